@@ -1,0 +1,216 @@
+"""The configuration schema: frozen pydantic models, unknown keys are errors.
+
+One `RodfeedConfig` is loaded once (see `config.loader`) and handed to the
+constructors that need a part of it. Units are in the key names.
+
+Error tree: validation errors are pydantic's `ValidationError`; the loader
+translates them into `config.loader.ConfigError` naming the key and the file.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+Vec3 = tuple[float, float, float]
+Axis = Literal["x", "y", "z"]
+JointVariable = Literal["height", "translation", "angle"]
+SensorName = Literal["lift", "translation", "angle"]
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class Link(Frozen):
+    """One row of the link parameter table (method §3): a translation, then a rotation.
+
+    The translation is `offset_mm`, plus the joint variable along `prismatic_axis`
+    when the link has a prismatic joint. The rotation is about `revolute_axis` by
+    `rig.angle_sign` times the joint variable (degrees) when it has a revolute joint.
+    """
+
+    name: str
+    offset_mm: tuple[Finite, Finite, Finite]
+    prismatic: JointVariable | None = None
+    prismatic_axis: Axis = "z"
+    revolute: JointVariable | None = None
+    revolute_axis: Axis = "y"
+
+    @model_validator(mode="after")
+    def _one_variable_per_kind(self) -> Link:
+        if self.prismatic is not None and self.prismatic == self.revolute:
+            raise ValueError(f"link {self.name!r} uses {self.prismatic!r} twice")
+        return self
+
+
+class RigConfig(Frozen):
+    """Geometry of the rig: link table, feed point and gripper mounting."""
+
+    model: str = "ZDY4500LK"
+    links: tuple[Link, ...]
+    feed_point_mm: tuple[Finite, Finite, Finite]
+    angle_sign: Literal[-1, 1] = -1
+    gripper_c0_deg: Finite = -90.0
+
+    @model_validator(mode="after")
+    def _each_variable_once(self) -> RigConfig:
+        seen: list[str] = []
+        for link in self.links:
+            for var in (link.prismatic, link.revolute):
+                if var is None:
+                    continue
+                if var in seen:
+                    raise ValueError(f"joint variable {var!r} appears in more than one link")
+                seen.append(var)
+        if "angle" in seen and not any(link.revolute == "angle" for link in self.links):
+            raise ValueError("the angle must drive a revolute joint")
+        return self
+
+
+class SensorConfig(Frozen):
+    """A draw-wire encoder: value = coefficient · (count − zero_count) + zero_value."""
+
+    coefficient: Finite
+    factory_coefficient: Finite
+    zero_count: int = 0
+    zero_value: Finite = 0.0
+    min_value: Finite
+    max_value: Finite
+    node_id: int = Field(ge=1, le=127)
+    unit: Literal["mm", "deg"]
+    last_calibrated: dt.date | None = None
+
+    @field_validator("coefficient", "factory_coefficient")
+    @classmethod
+    def _nonzero(cls, value: float) -> float:
+        if value == 0.0:
+            raise ValueError("a coefficient of 0 maps every count to the same value")
+        return value
+
+    @model_validator(mode="after")
+    def _range_ordered(self) -> SensorConfig:
+        if not self.min_value < self.max_value:
+            raise ValueError("min_value must be below max_value")
+        return self
+
+
+class SensorsConfig(Frozen):
+    lift: SensorConfig
+    translation: SensorConfig
+    angle: SensorConfig
+
+    @model_validator(mode="after")
+    def _distinct_nodes(self) -> SensorsConfig:
+        nodes = [self.lift.node_id, self.translation.node_id, self.angle.node_id]
+        if len(set(nodes)) != len(nodes):
+            raise ValueError(f"sensor node ids must differ, got {nodes}")
+        return self
+
+
+class Interval(Frozen):
+    min: Finite
+    max: Finite
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Interval:
+        if not self.min <= self.max:
+            raise ValueError(f"min ({self.min}) must not exceed max ({self.max})")
+        return self
+
+    def contains(self, value: float) -> bool:
+        return self.min <= value <= self.max
+
+
+class Exclusion(Frozen):
+    """A box of sensor space the rig cannot reach (hoses, roadway, column)."""
+
+    name: str = ""
+    height_mm: Interval | None = None
+    translation_mm: Interval | None = None
+    angle_deg: Interval | None = None
+
+
+class WorkingRangeConfig(Frozen):
+    """Where a feed may be asked for: a box minus excluded boxes. Never clamped."""
+
+    height_mm: Interval
+    translation_mm: Interval
+    angle_deg: Interval
+    exclusions: tuple[Exclusion, ...] = ()
+
+
+class SectorGridConfig(Frozen):
+    """The sector grid of method §5 and the on-line tolerance of interfaces §2."""
+
+    height_step_mm: float = Field(gt=0, allow_inf_nan=False)
+    angle_step_deg: float = Field(gt=0, allow_inf_nan=False)
+    on_line_height_mm: float = Field(default=2.0, ge=0, allow_inf_nan=False)
+    on_line_angle_deg: float = Field(default=0.5, ge=0, allow_inf_nan=False)
+    min_points_per_line: int = Field(default=2, ge=1)
+
+
+class PaperWeights(Frozen):
+    """η1, η2, ω, τ of method §6 (Eq. 30–32)."""
+
+    eta1: float = Field(default=0.5, ge=0, le=1, allow_inf_nan=False)
+    eta2: float = Field(default=0.5, ge=0, le=1, allow_inf_nan=False)
+    omega: float = Field(default=1.0, gt=0, allow_inf_nan=False)
+    # Below 1 the direction weight 1/(τ + cos β) turns negative for obtuse β,
+    # and the weights would leave [0, 1].
+    tau: float = Field(default=1.0, ge=1, allow_inf_nan=False)
+
+    @model_validator(mode="after")
+    def _etas_sum_to_one(self) -> PaperWeights:
+        if not math.isclose(self.eta1 + self.eta2, 1.0, abs_tol=1e-9):
+            raise ValueError(f"eta1 + eta2 must be 1, got {self.eta1} + {self.eta2}")
+        return self
+
+
+class CompensationConfig(Frozen):
+    model: str = "/var/lib/rodfeed/model.json"
+    default_method: str = "paper"
+    paper: PaperWeights = PaperWeights()
+
+
+class CanConfig(Frozen):
+    interface: str = "virtual"
+    channel: str = "rodfeed"
+    bitrate: int = Field(default=500_000, gt=0)
+
+
+class RobotConfig(Frozen):
+    host: str = "127.0.0.1"
+    status_port: int = Field(default=8008, ge=1, le=65535)
+    modbus_port: int = Field(default=502, ge=1, le=65535)
+
+
+class MqttConfig(Frozen):
+    enabled: bool = False
+    host: str = "localhost"
+    port: int = Field(default=1883, ge=1, le=65535)
+    username: str = ""
+    password: str = ""
+    tls: bool = False
+    allow_motion_commands: bool = False
+
+
+class PathsConfig(Frozen):
+    state_dir: str = "/var/lib/rodfeed"
+
+
+class RodfeedConfig(Frozen):
+    rig_id: str = "zdy4500lk-01"
+    rig: RigConfig
+    sensors: SensorsConfig
+    working_range: WorkingRangeConfig
+    sectors: SectorGridConfig
+    compensation: CompensationConfig = CompensationConfig()
+    can: CanConfig = CanConfig()
+    robot: RobotConfig = RobotConfig()
+    mqtt: MqttConfig = MqttConfig()
+    paths: PathsConfig = PathsConfig()
