@@ -177,16 +177,52 @@ class CompensationConfig(Frozen):
     paper: PaperWeights = PaperWeights()
 
 
+CanId = Annotated[int, Field(ge=0, le=0x7FF)]
+
+
 class CanConfig(Frozen):
+    """The CAN link (interfaces §4). Node ids of the encoders are in `sensors`."""
+
     interface: str = "virtual"
     channel: str = "rodfeed"
     bitrate: int = Field(default=500_000, gt=0)
+    tpdo1_base: CanId = 0x180
+    heartbeat_base: CanId = 0x700
+    nmt_id: CanId = 0x000
+    plc_request_id: CanId = 0x210
+    plc_answer_id: CanId = 0x290
+    pdo_cycle_ms: float = Field(default=20.0, gt=0, allow_inf_nan=False)
+    # A sensor is stale when no PDO came within this many cycles.
+    stale_after_cycles: float = Field(default=5.0, ge=1, allow_inf_nan=False)
+    # 0: devices may send no heartbeat (producer time 0x1017 = 0); staleness then
+    # comes from PDOs alone.
+    heartbeat_timeout_ms: float = Field(default=0.0, ge=0, allow_inf_nan=False)
+    # A repeated sequence number within this window is a retransmission.
+    retransmission_window_s: float = Field(default=10.0, gt=0, allow_inf_nan=False)
+    receive_queue_frames: int = Field(default=4096, ge=16)
 
 
 class RobotConfig(Frozen):
+    """The EFORT controller (interfaces §5)."""
+
     host: str = "127.0.0.1"
     status_port: int = Field(default=8008, ge=1, le=65535)
     modbus_port: int = Field(default=502, ge=1, le=65535)
+    modbus_unit: int = Field(default=1, ge=0, le=247)
+    mailbox_base_register: int = Field(default=0, ge=0, le=65535 - 23)
+    word_order: Literal["high_first", "low_first"] = "high_first"
+    configuration_flags: int = Field(default=0, ge=0, le=0xFFFF)
+    status_period_ms: float = Field(default=50.0, gt=0, allow_inf_nan=False)
+    status_timeout_ms: float = Field(default=500.0, gt=0, allow_inf_nan=False)
+    connect_timeout_ms: float = Field(default=1000.0, gt=0, allow_inf_nan=False)
+    acknowledge_timeout_ms: float = Field(default=2000.0, gt=0, allow_inf_nan=False)
+    arrival_timeout_ms: float = Field(default=30_000.0, gt=0, allow_inf_nan=False)
+    poll_period_ms: float = Field(default=20.0, gt=0, allow_inf_nan=False)
+    reconnect_initial_ms: float = Field(default=200.0, gt=0, allow_inf_nan=False)
+    reconnect_max_ms: float = Field(default=5000.0, gt=0, allow_inf_nan=False)
+    # Arrival is confirmed when the telegram's pose is this close to the target.
+    arrival_position_tolerance_mm: float = Field(default=1.0, gt=0, allow_inf_nan=False)
+    arrival_angle_tolerance_deg: float = Field(default=0.5, gt=0, allow_inf_nan=False)
 
 
 class MqttConfig(Frozen):
