@@ -1,0 +1,35 @@
+"""The numerical core of rodfeed: pure, vectorised, no I/O.
+
+Sensor correction (`sensors`), the kinematic chain (`kinematics`), rotations
+and Z-Y-Z Euler angles (`rotations`), teaching data (`teaching`), the sector
+grid (`grid`), the Kabsch fit (`kabsch`), the paper's compensation method
+(`paper`) and the model file format (`model_file`). Files and sockets are the
+callers' business: this package takes and returns text, arrays and models.
+
+Error tree::
+
+    CompensationError
+    ├── InputError (ValueError)      an argument or value that cannot be used
+    │   ├── TeachingDataError        a CSV row or header, with its line number
+    │   └── ModelFileError           a model file that is broken or for another rig
+    └── Refusal                      a query that cannot be answered, with a Reason
+                                     (0x82 out of range, 0x84 no compensation, ...)
+"""
+
+from compensation.errors import (
+    CompensationError,
+    InputError,
+    ModelFileError,
+    Reason,
+    Refusal,
+    TeachingDataError,
+)
+
+__all__ = [
+    "CompensationError",
+    "InputError",
+    "ModelFileError",
+    "Reason",
+    "Refusal",
+    "TeachingDataError",
+]

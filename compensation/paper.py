@@ -1,0 +1,340 @@
+"""The paper's compensation method (method §5–6): boundary-line fits and the
+anisotropic spatial difference inside a sector.
+
+Fit: taught poses are assigned to the nearest boundary line (node (H_k, θ_j)
+within the on-line tolerance); each line with enough points gets two Kabsch
+fits, one of positions and one of Euler triplets treated as points.
+
+Euler triplets are taken in the rig's *chart*: the Z-Y-Z representation of
+each rotation nearest to the chain's orientation with every joint at zero
+(for the ZDY4500LK, (0°, 180°, c0), so B runs through 180° without folding
+as θ crosses 0). A taught triplet is expressed nearest to its theoretical one,
+so every difference is small and taken on the circle. Output poses are
+canonical again (B in [0°, 180°]).
+
+Predict: a query on a taught line (within tolerance of its node) gets its
+line's fit applied to its own theoretical pose. Any other query takes its
+sector, evaluates the four lines at its translation (vertices P1…P4) and
+blends their errors with the weights of Eq. 26–34, computed on the unrolled
+cylinder slice of radius |L|. The singular cases are defined in `weights`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from compensation.errors import InputError, Reason
+from compensation.grid import SectorGrid, out_of_range_reason
+from compensation.kabsch import RigidFit, kabsch
+from compensation.kinematics import Chain
+from compensation.rotations import angle_diff_deg, canonical_zyz_deg, nearest_equivalent_zyz_deg
+from compensation.teaching import TeachingSet
+from config.schema import PaperWeights, WorkingRangeConfig
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.intp]
+
+METHOD = "paper"
+VERTEX_NAMES = ("P1", "P2", "P3", "P4")
+# (height index offset, angle index offset) of P1…P4 from the sector's lower node.
+_VERTEX_OFFSETS = ((0, 1), (0, 0), (1, 0), (1, 1))
+# Distances (mm on the unrolled slice) below this are a coincidence.
+DISTANCE_EPS_MM = 1e-9
+# τ + cos β below this is the singular direction of Eq. 32 (P on the segment P0–Pi).
+DIRECTION_EPS = 1e-12
+
+
+@dataclass(frozen=True)
+class LineFit:
+    """The two fits of one boundary line."""
+
+    height_index: int
+    angle_index: int
+    points: int
+    translation_range_mm: tuple[float, float]
+    position: RigidFit
+    orientation: RigidFit
+    position_rms_mm: float
+    orientation_rms_deg: float
+
+
+@dataclass(frozen=True)
+class PaperModel:
+    """Per-line fits on a sector grid; everything `predict` needs."""
+
+    grid: SectorGrid
+    lines: dict[tuple[int, int], LineFit]
+    unassigned_rows: tuple[int, ...] = ()
+    undersized_lines: tuple[tuple[int, int], ...] = ()
+    _tables: dict[str, FloatArray] = field(default_factory=dict, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        nk, nj = self.grid.shape
+        taught = np.zeros((nk, nj), dtype=bool)
+        rot_p = np.broadcast_to(np.eye(3), (nk, nj, 3, 3)).copy()
+        tr_p = np.zeros((nk, nj, 3))
+        rot_a = rot_p.copy()
+        tr_a = np.zeros((nk, nj, 3))
+        for (k, j), fit in self.lines.items():
+            taught[k, j] = True
+            rot_p[k, j], tr_p[k, j] = fit.position.rotation, fit.position.translation
+            rot_a[k, j], tr_a[k, j] = fit.orientation.rotation, fit.orientation.translation
+        self._tables.update(
+            taught=taught.astype(np.float64), rot_p=rot_p, tr_p=tr_p, rot_a=rot_a, tr_a=tr_a
+        )
+
+    @property
+    def taught(self) -> NDArray[np.bool_]:
+        return self._tables["taught"] > 0.5
+
+    def apply_lines(self, k: IntArray, j: IntArray, pose_chart: FloatArray) -> FloatArray:
+        """Each line's fits applied to poses (…, 6) in the chart: the corrected poses."""
+        t = self._tables
+        xyz = np.einsum("...ij,...j->...i", t["rot_p"][k, j], pose_chart[..., :3]) + t["tr_p"][k, j]
+        abc = np.einsum("...ij,...j->...i", t["rot_a"][k, j], pose_chart[..., 3:]) + t["tr_a"][k, j]
+        return np.concatenate([xyz, abc], axis=-1)
+
+
+def chart_poses(
+    chain: Chain, height: FloatArray, translation: FloatArray, angle: FloatArray
+) -> FloatArray:
+    """Theoretical poses (…, 6) with the orientation in the rig's chart."""
+    poses = chain.poses(height, translation, angle)
+    poses[..., 3:] = nearest_equivalent_zyz_deg(poses[..., 3:], chain.chart_reference_deg)
+    return poses
+
+
+def fit(
+    teaching: TeachingSet, chain: Chain, grid: SectorGrid, min_points_per_line: int = 2
+) -> PaperModel:
+    """Boundary-line fits of the paper (method §5) for a teaching set."""
+    h, tr, t = teaching.sensors.T
+    k, j, near = grid.nearest_node(h, t)
+    theoretical = chart_poses(chain, h, tr, t)
+    taught = teaching.poses.copy()
+    taught[:, 3:] = nearest_equivalent_zyz_deg(taught[:, 3:], theoretical[:, 3:])
+    lines: dict[tuple[int, int], LineFit] = {}
+    undersized: list[tuple[int, int]] = []
+    for key in sorted({(int(a), int(b)) for a, b in zip(k[near], j[near], strict=True)}):
+        rows = np.flatnonzero(near & (k == key[0]) & (j == key[1]))
+        if len(rows) < min_points_per_line:
+            undersized.append(key)
+            continue
+        position = kabsch(theoretical[rows, :3], taught[rows, :3])
+        orientation = kabsch(theoretical[rows, 3:], taught[rows, 3:])
+        res_p = position.apply(theoretical[rows, :3]) - taught[rows, :3]
+        res_a = orientation.apply(theoretical[rows, 3:]) - taught[rows, 3:]
+        lines[key] = LineFit(
+            key[0],
+            key[1],
+            len(rows),
+            (float(tr[rows].min()), float(tr[rows].max())),
+            position,
+            orientation,
+            float(np.sqrt(np.mean(np.sum(res_p**2, axis=1)))),
+            float(np.sqrt(np.mean(np.sum(res_a**2, axis=1)))),
+        )
+    unassigned = tuple(teaching.source_lines[i] for i in np.flatnonzero(~near))
+    return PaperModel(grid, lines, unassigned, tuple(undersized))
+
+
+@dataclass(frozen=True)
+class Weights:
+    distance: FloatArray  # (N, 4) |P Pi| on the unrolled slice, mm
+    distance_weight: FloatArray  # λ normalised
+    direction_weight: FloatArray  # γ normalised
+    weight: FloatArray  # σ
+
+
+def _normalised_power(values: FloatArray, omega: float) -> FloatArray:
+    # Scaled by the row maximum first, so that large ω cannot overflow.
+    top = values.max(axis=-1, keepdims=True)
+    scaled = (values / top) ** omega
+    return np.asarray(scaled / scaled.sum(axis=-1, keepdims=True), dtype=np.float64)
+
+
+def _share(mask: NDArray[np.bool_]) -> FloatArray:
+    # Rows without any flagged entry get zeros; callers select them away.
+    return np.asarray(mask / np.maximum(mask.sum(axis=-1, keepdims=True), 1), dtype=np.float64)
+
+
+def weights(
+    point: FloatArray, vertices: FloatArray, centre: FloatArray, params: PaperWeights
+) -> Weights:
+    """σ of Eq. 26–32 for points (N, 2), vertices (N, 4, 2), sector centres (N, 2).
+
+    Singular cases, each the limit of the regular formula where one exists:
+
+    * P on a vertex (d_i = 0): that vertex takes all of both weights (shared
+      equally when the slice collapses several vertices onto P).
+    * P at the centre P0 (β undefined): the direction weights are uniform.
+    * τ + cos β_i = 0 (P on the segment from P0 to P_i, τ = 1): the direction
+      weight goes to the vertices in that direction, shared equally.
+    """
+    to_vertex = vertices - point[:, None, :]
+    to_centre = centre - point
+    d = np.linalg.norm(to_vertex, axis=-1)
+    d0 = np.linalg.norm(to_centre, axis=-1)
+    on_vertex = d <= DISTANCE_EPS_MM
+    any_on_vertex = on_vertex.any(axis=-1, keepdims=True)
+
+    safe_d = np.where(on_vertex, 1.0, d)
+    lam = _normalised_power(1.0 / safe_d, params.omega)
+    lam = np.where(any_on_vertex, _share(on_vertex), lam)
+
+    safe_d0 = np.where(d0 <= DISTANCE_EPS_MM, 1.0, d0)
+    cos_beta = np.einsum("nij,nj->ni", to_vertex, to_centre) / (safe_d * safe_d0[:, None])
+    cos_beta = np.clip(cos_beta, -1.0, 1.0)
+    denominator = params.tau + cos_beta
+    singular_direction = denominator <= DIRECTION_EPS
+    gamma = _normalised_power(1.0 / np.where(singular_direction, 1.0, denominator), params.omega)
+    gamma = np.where(
+        singular_direction.any(axis=-1, keepdims=True), _share(singular_direction), gamma
+    )
+    at_centre = (d0 <= DISTANCE_EPS_MM)[:, None]
+    gamma = np.where(at_centre, 0.25, gamma)
+    gamma = np.where(any_on_vertex, _share(on_vertex), gamma)
+
+    sigma = params.eta1 * lam + params.eta2 * gamma
+    return Weights(d, lam, gamma, sigma)
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """A batch of N answers. Refused queries have reason > 0 and NaN poses."""
+
+    theoretical: FloatArray  # (N, 6) canonical
+    corrected: FloatArray  # (N, 6) canonical
+    reason: NDArray[np.int64]  # 0 answered, else a Reason code
+    message: list[str | None]
+    sector: FloatArray  # (N, 4) height lower, upper, angle lower, upper (NaN: none)
+    on_line: FloatArray  # (N, 2) node height, angle (NaN: not on a line)
+    vertex_nodes: FloatArray  # (N, 4, 2) height, angle of P1…P4 (NaN: on line)
+    weights: Weights  # (N, 4) each (NaN where unused)
+    vertex_error: FloatArray  # (N, 4, 6) Δ_i, angles in the query's canonical chart
+
+    @property
+    def answered(self) -> NDArray[np.bool_]:
+        return np.asarray(self.reason == 0)
+
+
+def predict(
+    model: PaperModel,
+    chain: Chain,
+    working: WorkingRangeConfig,
+    params: PaperWeights,
+    sensors: FloatArray,
+) -> Prediction:
+    """Compensated poses for queries (N, 3) of corrected h, l, θ."""
+    q = np.atleast_2d(np.asarray(sensors, dtype=np.float64))
+    if q.ndim != 2 or q.shape[1] != 3:
+        raise InputError(f"queries must be (N, 3) height, translation, angle; got {q.shape}")
+    n = len(q)
+    grid = model.grid
+    h, t = q[:, 0], q[:, 2]
+    messages = out_of_range_reason(q, working)
+    reason = np.array([0 if m is None else int(Reason.OUT_OF_RANGE) for m in messages])
+    ok = reason == 0
+    # Refused queries are evaluated at a harmless stand-in and masked out after.
+    hs, ls, ts = np.where(ok[:, None], q, 0.0).T
+
+    theo_canon = chain.poses(hs, ls, ts)
+    theo = theo_canon.copy()
+    theo[:, 3:] = nearest_equivalent_zyz_deg(theo_canon[:, 3:], chain.chart_reference_deg)
+    corrected_chart = np.full((n, 6), np.nan)
+    taught = model.taught
+
+    # On a taught line: the line's own fit on the query's theoretical pose.
+    kn, jn, near = grid.nearest_node(hs, ts)
+    on_line = ok & near & taught[kn, jn]
+    if on_line.any():
+        corrected_chart[on_line] = model.apply_lines(kn[on_line], jn[on_line], theo[on_line])
+
+    # Inside a sector: prefer the containing one, then neighbours across an edge.
+    interior = ok & ~on_line
+    sec_k = np.full(n, -1, dtype=np.intp)
+    sec_j = np.full(n, -1, dtype=np.intp)
+    for ck, cj in grid.sector_candidates(hs, ts):
+        complete = taught[ck, cj] & taught[ck + 1, cj] & taught[ck, cj + 1] & taught[ck + 1, cj + 1]
+        take = interior & (sec_k < 0) & complete
+        sec_k[take], sec_j[take] = ck[take], cj[take]
+    untaught = interior & (sec_k < 0)
+    hn, an = grid.height_nodes_mm, grid.angle_nodes_deg
+    k0, j0 = grid.sector_candidates(hs, ts)[0]
+    for i in np.flatnonzero(untaught):
+        messages[i] = (
+            f"no compensation for height {h[i]:g} mm, angle {t[i]:g}°: the sector "
+            f"H {hn[k0[i]]:g}…{hn[k0[i] + 1]:g} mm, θ {an[j0[i]]:g}…{an[j0[i] + 1]:g}° "
+            "has boundary lines that were never taught"
+        )
+    reason[untaught] = int(Reason.NO_COMPENSATION)
+    inside = interior & ~untaught
+
+    sector = np.full((n, 4), np.nan)
+    vertex_nodes = np.full((n, 4, 2), np.nan)
+    vertex_error = np.full((n, 4, 6), np.nan)
+    nan4 = np.full((n, 4), np.nan)
+    w_all = Weights(nan4.copy(), nan4.copy(), nan4.copy(), nan4.copy())
+    sector[on_line] = np.column_stack([hn[k0], hn[k0 + 1], an[j0], an[j0 + 1]])[on_line]
+
+    if inside.any():
+        idx = np.flatnonzero(inside)
+        k, j = sec_k[idx], sec_j[idx]
+        vk = np.stack([k + dk for dk, _ in _VERTEX_OFFSETS], axis=1)  # (m, 4)
+        vj = np.stack([j + dj for _, dj in _VERTEX_OFFSETS], axis=1)
+        v_h, v_t = hn[vk], an[vj]
+        v_l = np.broadcast_to(ls[idx, None], v_h.shape)
+        v_theo = chart_poses(chain, v_h, v_l, v_t)  # (m, 4, 6)
+        delta = model.apply_lines(vk, vj, v_theo) - v_theo
+
+        radius = np.abs(ls[idx])
+        point = np.column_stack([radius * np.radians(ts[idx]), hs[idx]])
+        verts = np.stack([radius[:, None] * np.radians(v_t), v_h], axis=-1)
+        centre = np.column_stack(
+            [radius * np.radians((an[j] + an[j + 1]) / 2.0), (hn[k] + hn[k + 1]) / 2.0]
+        )
+        w = weights(point, verts, centre, params)
+        corrected_chart[idx] = theo[idx] + np.einsum("ni,nij->nj", w.weight, delta)
+
+        sector[idx] = np.column_stack([hn[k], hn[k + 1], an[j], an[j + 1]])
+        vertex_nodes[idx] = np.stack([v_h, v_t], axis=-1)
+        vertex_error[idx] = _to_query_chart(delta, theo_canon[idx], theo[idx])
+        for name in ("distance", "distance_weight", "direction_weight", "weight"):
+            getattr(w_all, name)[idx] = getattr(w, name)
+
+    answered = reason == 0
+    corrected = np.full((n, 6), np.nan)
+    corrected[answered, :3] = corrected_chart[answered, :3]
+    corrected[answered, 3:] = canonical_zyz_deg(
+        corrected_chart[answered, 3:], theo_canon[answered, 3:]
+    )
+    theoretical = np.where(ok[:, None], theo_canon, np.nan)
+    on_line_nodes = np.full((n, 2), np.nan)
+    on_line_nodes[on_line] = np.column_stack([hn[kn[on_line]], an[jn[on_line]]])
+    return Prediction(
+        theoretical,
+        corrected,
+        reason,
+        messages,
+        sector,
+        on_line_nodes,
+        vertex_nodes,
+        w_all,
+        vertex_error,
+    )
+
+
+def _to_query_chart(delta: FloatArray, canonical: FloatArray, chart: FloatArray) -> FloatArray:
+    """Vertex errors (m, 4, 6) re-expressed for a reader of the query's canonical pose.
+
+    Where the canonical triplet is the other Z-Y-Z branch of the chart triplet
+    (A + 180°, −B, C + 180°), a change of B changes canonical B the other way.
+    """
+    same = np.abs(angle_diff_deg(canonical[:, 4], chart[:, 4])) < 1e-6
+    flipped = ~same & (np.abs(angle_diff_deg(canonical[:, 4], -chart[:, 4])) < 1e-6)
+    out = delta.copy()
+    out[flipped, :, 4] = -out[flipped, :, 4]
+    return out
