@@ -1,0 +1,205 @@
+"""The compensation model file (interfaces §3): JSON with format name and version.
+
+    {"format": "rodfeed-compensation-model", "version": 1,
+     "method": "paper", "created_at": "…",
+     "rig": {"model": "ZDY4500LK", "fingerprint": "<sha256 of the rig geometry>"},
+     "provenance": {"teaching_file": "…", "sha256": "…", "rows": N, "created_at": "…", …},
+     "parameters": {…method-specific…}}
+
+Pure: text in, text out. Writing it atomically is the caller's job
+(`drivers.files.write_atomic`). A model fitted for other rig geometry is refused,
+because its errors were measured against another chain.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from compensation.errors import ModelFileError
+from compensation.grid import SectorGrid
+from compensation.kabsch import RigidFit
+from compensation.paper import LineFit, PaperModel
+from config.schema import RigConfig, SectorGridConfig
+
+FORMAT = "rodfeed-compensation-model"
+VERSION = 1
+
+Matrix3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
+Vector3 = tuple[float, float, float]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class RigStamp(_Strict):
+    model: str
+    fingerprint: str
+
+
+class Provenance(_Strict):
+    teaching_file: str
+    sha256: str
+    rows: int = Field(ge=0)
+    rows_used: int = Field(ge=0)
+    unassigned_lines: tuple[int, ...] = ()
+    created_at: str
+
+
+class RigidFitFile(_Strict):
+    rotation: Matrix3
+    translation: Vector3
+    rank: int = Field(ge=0, le=3)
+    reflection_corrected: bool = False
+    rms: float = Field(ge=0)
+
+
+class LineFile(_Strict):
+    height_mm: float
+    angle_deg: float
+    points: int = Field(ge=1)
+    translation_range_mm: tuple[float, float]
+    position: RigidFitFile
+    orientation: RigidFitFile
+
+
+class PaperParameters(_Strict):
+    height_nodes_mm: tuple[float, ...] = Field(min_length=2)
+    angle_nodes_deg: tuple[float, ...] = Field(min_length=2)
+    lines: tuple[LineFile, ...]
+
+
+class ModelFile(_Strict):
+    format: Literal["rodfeed-compensation-model"]
+    version: Literal[1]
+    method: Literal["paper"]
+    created_at: str
+    rig: RigStamp
+    provenance: Provenance
+    parameters: PaperParameters
+
+
+def rig_fingerprint(rig: RigConfig) -> str:
+    """A hash of what the theoretical poses depend on: the links, feed point and mounting."""
+    geometry = rig.model_dump(mode="json", exclude={"model"})
+    return hashlib.sha256(json.dumps(geometry, sort_keys=True).encode()).hexdigest()
+
+
+def _rigid_to_file(fit: RigidFit, rms: float) -> RigidFitFile:
+    rotation = tuple(tuple(float(v) for v in row) for row in fit.rotation)
+    return RigidFitFile(
+        rotation=rotation,
+        translation=tuple(float(v) for v in fit.translation),
+        rank=fit.rank,
+        reflection_corrected=fit.reflection_corrected,
+        rms=rms,
+    )
+
+
+def _rigid_from_file(data: RigidFitFile, where: str) -> RigidFit:
+    rotation = np.array(data.rotation, dtype=np.float64)
+    if not np.all(np.isfinite(rotation)) or not np.all(np.isfinite(data.translation)):
+        raise ModelFileError(f"{where}: non-finite fit parameters")
+    if np.abs(rotation @ rotation.T - np.eye(3)).max() > 1e-6 or np.linalg.det(rotation) < 0:
+        raise ModelFileError(f"{where}: the rotation is not a proper rotation matrix")
+    return RigidFit(rotation, np.array(data.translation), data.rank, data.reflection_corrected)
+
+
+def paper_model_to_text(
+    model: PaperModel, rig: RigConfig, provenance: Provenance, created_at: str
+) -> str:
+    hn, an = model.grid.height_nodes_mm, model.grid.angle_nodes_deg
+    lines = tuple(
+        LineFile(
+            height_mm=float(hn[k]),
+            angle_deg=float(an[j]),
+            points=fit.points,
+            translation_range_mm=fit.translation_range_mm,
+            position=_rigid_to_file(fit.position, fit.position_rms_mm),
+            orientation=_rigid_to_file(fit.orientation, fit.orientation_rms_deg),
+        )
+        for (k, j), fit in sorted(model.lines.items())
+    )
+    document = ModelFile(
+        format=FORMAT,
+        version=VERSION,
+        method="paper",
+        created_at=created_at,
+        rig=RigStamp(model=rig.model, fingerprint=rig_fingerprint(rig)),
+        provenance=provenance,
+        parameters=PaperParameters(
+            height_nodes_mm=tuple(float(v) for v in hn),
+            angle_nodes_deg=tuple(float(v) for v in an),
+            lines=lines,
+        ),
+    )
+    return document.model_dump_json(indent=2) + "\n"
+
+
+def _first_error(exc: ValidationError) -> str:
+    first = exc.errors()[0]
+    loc = ".".join(str(p) for p in first["loc"]) or "(top level)"
+    return f"{loc}: {first['msg']}"
+
+
+def parse_model_text(text: str, source: str = "model") -> ModelFile:
+    """The validated model document; ModelFileError names what is wrong."""
+    try:
+        raw: Any = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ModelFileError(f"{source}: not JSON: {exc}") from exc
+    if not isinstance(raw, dict):
+        raise ModelFileError(f"{source}: expected a JSON object")
+    if raw.get("format") != FORMAT:
+        raise ModelFileError(f"{source}: not a rodfeed compensation model (format {FORMAT!r})")
+    if raw.get("version") != VERSION:
+        raise ModelFileError(
+            f"{source}: model format version {raw.get('version')!r}, this rodfeed reads {VERSION}"
+        )
+    try:
+        return ModelFile.model_validate(raw)
+    except ValidationError as exc:
+        raise ModelFileError(f"{source}: {_first_error(exc)}") from exc
+
+
+def paper_model_from_file(
+    document: ModelFile, rig: RigConfig, sectors: SectorGridConfig, source: str = "model"
+) -> PaperModel:
+    """The PaperModel of a validated document, checked against this rig."""
+    if document.rig.fingerprint != rig_fingerprint(rig):
+        raise ModelFileError(
+            f"{source}: fitted for other rig geometry ({document.rig.model}, fingerprint "
+            f"{document.rig.fingerprint[:12]}…) than the configured one "
+            f"({rig.model}, {rig_fingerprint(rig)[:12]}…); fit it again"
+        )
+    p = document.parameters
+    hn, an = np.array(p.height_nodes_mm), np.array(p.angle_nodes_deg)
+    if np.any(np.diff(hn) <= 0) or np.any(np.diff(an) <= 0):
+        raise ModelFileError(f"{source}: grid nodes must increase")
+    grid = SectorGrid(hn, an, sectors.on_line_height_mm, sectors.on_line_angle_deg)
+    lines: dict[tuple[int, int], LineFit] = {}
+    for number, line in enumerate(p.lines):
+        where = f"{source}: parameters.lines.{number}"
+        k = np.flatnonzero(np.isclose(hn, line.height_mm, rtol=0, atol=1e-9))
+        j = np.flatnonzero(np.isclose(an, line.angle_deg, rtol=0, atol=1e-9))
+        if len(k) != 1 or len(j) != 1:
+            raise ModelFileError(f"{where}: ({line.height_mm}, {line.angle_deg}) is not a node")
+        key = (int(k[0]), int(j[0]))
+        if key in lines:
+            raise ModelFileError(f"{where}: line ({line.height_mm}, {line.angle_deg}) twice")
+        lines[key] = LineFit(
+            key[0],
+            key[1],
+            line.points,
+            line.translation_range_mm,
+            _rigid_from_file(line.position, where + ".position"),
+            _rigid_from_file(line.orientation, where + ".orientation"),
+            line.position.rms,
+            line.orientation.rms,
+        )
+    return PaperModel(grid, lines)

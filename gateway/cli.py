@@ -1,0 +1,222 @@
+"""The `rodfeed` command line (interfaces §2).
+
+Machine output is JSON on stdout, one object per line. Bad input exits with
+status 2 and one line on stderr naming what and where; runtime failures (a
+link that cannot be reached, a file that cannot be written) exit with 1.
+No traceback reaches the user.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+import numpy as np
+
+from compensation.errors import CompensationError, InputError
+from config import ConfigError, RodfeedConfig, load_config
+from drivers.files import FileStoreError
+from gateway import offline
+
+EXIT_OK = 0
+EXIT_RUNTIME = 1
+EXIT_BAD_INPUT = 2
+
+
+class _UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line and exit 2 without the usage dump."""
+
+    def error(self, message: str) -> NoReturn:
+        raise _UsageError(f"{self.prog}: {message}")
+
+
+def _emit(obj: dict[str, Any]) -> None:
+    sys.stdout.write(json.dumps(obj, ensure_ascii=False, allow_nan=False) + "\n")
+
+
+def _float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return value
+
+
+def _int(text: str) -> int:
+    try:
+        return int(text, 0)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+
+
+def _cmd_pose(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    _emit(offline.pose(config, args.height, args.translation, args.angle))
+    return EXIT_OK
+
+
+def _cmd_calibrate(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    _emit(
+        offline.calibrate(
+            config,
+            args.counts[0],
+            args.counts[1],
+            args.span,
+            sensor=args.sensor,
+            readings=args.read or (),
+        )
+    )
+    return EXIT_OK
+
+
+def _cmd_fit(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    method = args.method or config.compensation.default_method
+    _emit(offline.fit(config, args.teaching, args.out, method))
+    return EXIT_OK
+
+
+def _cmd_predict(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    single = args.input is None
+    if single and None in (args.height, args.translation, args.angle):
+        raise _UsageError("rodfeed predict: give --height, --translation and --angle, or --input")
+    if not single and any(v is not None for v in (args.height, args.translation, args.angle)):
+        raise _UsageError("rodfeed predict: --input excludes --height/--translation/--angle")
+    params = offline.weights_with_eta(config, args.eta)
+    model = offline.load_model(config, args.model)
+    if single:
+        queries = [[args.height, args.translation, args.angle]]
+    else:
+        queries = offline.read_queries(args.input).tolist()
+    for answer in offline.predict(config, model, np.array(queries, dtype=float), params):
+        if single and answer.reason:
+            raise InputError(f"{answer.message} (reason 0x{answer.reason:02x})")
+        _emit(answer.line)
+    return EXIT_OK
+
+
+def _cmd_methods(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    for name, summary in offline.METHODS.items():
+        _emit(
+            {
+                "method": name,
+                "summary": summary,
+                "default": name == config.compensation.default_method,
+            }
+        )
+    return EXIT_OK
+
+
+Command = Callable[[RodfeedConfig, argparse.Namespace], int]
+
+
+def build_parser() -> _Parser:
+    common = _Parser(add_help=False)
+    common.add_argument(
+        "--config",
+        type=Path,
+        metavar="PATH",
+        help="TOML configuration (default: the shipped ZDY4500LK setup)",
+    )
+    parser = _Parser(prog="rodfeed", description="Drill-rod feed positioning for drilling rigs.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    p = sub.add_parser("pose", parents=[common], help="theoretical feed pose for sensor values")
+    p.add_argument("--height", type=_float, required=True, metavar="H", help="lift, mm")
+    p.add_argument("--translation", type=_float, required=True, metavar="L", help="feed, mm")
+    p.add_argument("--angle", type=_float, required=True, metavar="T", help="platform, degrees")
+    p.set_defaults(run=_cmd_pose)
+
+    p = sub.add_parser("calibrate", parents=[common], help="two-point sensor coefficient")
+    p.add_argument("--counts", type=_int, nargs=2, required=True, metavar=("N1", "N2"))
+    p.add_argument(
+        "--span",
+        type=_float,
+        required=True,
+        metavar="S",
+        help="travel measured between the two positions (mm or degrees)",
+    )
+    p.add_argument(
+        "--sensor",
+        metavar="NAME",
+        help="lift, translation or angle: compare with its factory coefficient",
+    )
+    p.add_argument(
+        "--read",
+        type=_int,
+        action="append",
+        metavar="N",
+        help="a count to read with the factory and corrected k (repeatable)",
+    )
+    p.set_defaults(run=_cmd_calibrate)
+
+    p = sub.add_parser("fit", parents=[common], help="build a compensation model")
+    p.add_argument("teaching", type=Path, metavar="TEACH.csv")
+    p.add_argument("--out", type=Path, required=True, metavar="MODEL.json")
+    p.add_argument("--method", metavar="NAME", help=f"one of: {', '.join(offline.METHODS)}")
+    p.set_defaults(run=_cmd_fit)
+
+    p = sub.add_parser("predict", parents=[common], help="compensated feed poses")
+    p.add_argument("model", type=Path, metavar="MODEL.json")
+    p.add_argument("--height", type=_float, metavar="H")
+    p.add_argument("--translation", type=_float, metavar="L")
+    p.add_argument("--angle", type=_float, metavar="T")
+    p.add_argument("--input", type=Path, metavar="QUERIES.csv")
+    p.add_argument("--eta", metavar="E1,E2", help="distance and direction weights, sum 1")
+    p.set_defaults(run=_cmd_predict)
+
+    p = sub.add_parser("methods", parents=[common], help="list the compensation methods")
+    p.set_defaults(run=_cmd_methods)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        config = load_config(args.config)
+        run: Command = args.run
+        return run(config, args)
+    except _UsageError as exc:
+        print(exc, file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except (ConfigError, CompensationError) as exc:
+        print(f"rodfeed: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except FileStoreError as exc:
+        print(f"rodfeed: {exc}", file=sys.stderr)
+        return EXIT_RUNTIME
+    except KeyboardInterrupt:
+        return 130
+    except BrokenPipeError:
+        # A reader that went away (`| head`) is not an error of ours.
+        sys.stderr.close()
+        return EXIT_OK
+    except Exception as exc:
+        # A bug of ours: still one line for the operator; the traceback on request.
+        if os.environ.get("RODFEED_DEBUG"):
+            raise
+        print(
+            f"rodfeed: internal error: {type(exc).__name__}: {exc} "
+            "(set RODFEED_DEBUG=1 for the traceback)",
+            file=sys.stderr,
+        )
+        return EXIT_RUNTIME
+
+
+def entry() -> NoReturn:
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry()
