@@ -124,9 +124,7 @@ def validate(data: Mapping[str, Any], origin: Mapping[tuple[str, ...], str]) -> 
         message = first["msg"]
         if first["type"] == "extra_forbidden":
             message = "unknown key"
-        raise ConfigError(
-            f"{_source_for(loc, origin)}: {_key_name(loc)}: {message}{more}"
-        ) from exc
+        raise ConfigError(f"{_source_for(loc, origin)}: {_key_name(loc)}: {message}{more}") from exc
 
 
 def load_config(
