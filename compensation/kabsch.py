@@ -15,6 +15,12 @@ only off it. rodfeed makes the fit unique and proper:
   both alone;
 * rank 0 (one point, or all points equal): R = I, a pure translation.
 
+The rank counts only directions along which the theoretical points spread by
+more than `min_spread` (RMS): a rotation estimated from a spread no larger
+than the teaching jitter is noise. The paper says as much of its Euler
+triplets ("the fit is in effect a translation"), and the same holds for the
+rotation about a line estimated from points a millimetre off it.
+
 On the line itself all of these agree with the paper's uncorrected fit.
 """
 
@@ -27,10 +33,8 @@ from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 
-# Singular values below this fraction of the largest (or below an absolute floor
-# for data that does not move at all) count as zero.
+# Singular values below this fraction of the largest count as zero (round-off).
 _RANK_RTOL = 1e-9
-_RANK_ATOL = 1e-12
 
 
 @dataclass(frozen=True)
@@ -71,17 +75,21 @@ def paper_kabsch(theoretical: FloatArray, taught: FloatArray) -> tuple[FloatArra
     return r, cb - r @ ca
 
 
-def kabsch(theoretical: FloatArray, taught: FloatArray) -> RigidFit:
-    """The rigid motion taking theoretical points (n, 3) to taught ones, made unique."""
+def kabsch(theoretical: FloatArray, taught: FloatArray, min_spread: float = 0.0) -> RigidFit:
+    """The rigid motion taking theoretical points (n, 3) to taught ones, made unique.
+
+    Directions along which the theoretical points spread less than `min_spread`
+    (RMS, in their unit) count as undetermined.
+    """
     a = np.asarray(theoretical, dtype=np.float64)
     b = np.asarray(taught, dtype=np.float64)
     if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3 or len(a) == 0:
         raise ValueError(f"need two (n, 3) point sets of equal size, got {a.shape}, {b.shape}")
     ca, cb = a.mean(axis=0), b.mean(axis=0)
     ap, bp = a - ca, b - cb
-    scale = max(float(np.abs(ap).max(initial=0.0)), float(np.abs(bp).max(initial=0.0)))
-    spread_a = np.linalg.svd(ap, compute_uv=False)
-    rank_a = int(np.sum(spread_a > max(_RANK_ATOL, _RANK_RTOL * scale)))
+    spread_a = np.linalg.svd(ap, compute_uv=False) / np.sqrt(len(a))
+    floor = max(min_spread, _RANK_RTOL * float(spread_a[0]), 1e-15)
+    rank_a = int(np.sum(spread_a > floor))
 
     corrected = False
     if rank_a == 0:
@@ -89,10 +97,10 @@ def kabsch(theoretical: FloatArray, taught: FloatArray) -> RigidFit:
         rank = 0
     else:
         ux, s, uyt = np.linalg.svd(ap.T @ bp)
-        rank = int(np.sum(s > max(_RANK_ATOL, _RANK_RTOL * s[0])))
+        rank = min(rank_a, int(np.sum(s > _RANK_RTOL * s[0])))
         if rank == 0:
             rotation = np.eye(3)
-        elif rank == 1 or rank_a == 1:
+        elif rank == 1:
             # Collinear theoretical points: only the line's direction is determined.
             rotation = _minimal_rotation(ux[:, 0], uyt[0])
             rank = 1

@@ -45,6 +45,11 @@ _VERTEX_OFFSETS = ((0, 1), (0, 0), (1, 0), (1, 1))
 DISTANCE_EPS_MM = 1e-9
 # τ + cos β below this is the singular direction of Eq. 32 (P on the segment P0–Pi).
 DIRECTION_EPS = 1e-12
+# Spreads of a line's theoretical points below these (RMS) determine no rotation:
+# positions a few mm off the line (the node tolerance) cannot fix the rotation about
+# it, and Euler triplets that differ by the angle jitter only are one point (method §5).
+POSITION_MIN_SPREAD_MM = 5.0
+ORIENTATION_MIN_SPREAD_DEG = 1.0
 
 
 @dataclass(frozen=True)
@@ -123,8 +128,8 @@ def fit(
         if len(rows) < min_points_per_line:
             undersized.append(key)
             continue
-        position = kabsch(theoretical[rows, :3], taught[rows, :3])
-        orientation = kabsch(theoretical[rows, 3:], taught[rows, 3:])
+        position = kabsch(theoretical[rows, :3], taught[rows, :3], POSITION_MIN_SPREAD_MM)
+        orientation = kabsch(theoretical[rows, 3:], taught[rows, 3:], ORIENTATION_MIN_SPREAD_DEG)
         res_p = position.apply(theoretical[rows, :3]) - taught[rows, :3]
         res_a = orientation.apply(theoretical[rows, 3:]) - taught[rows, 3:]
         lines[key] = LineFit(

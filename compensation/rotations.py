@@ -27,7 +27,7 @@ def wrap_deg(angle_deg: Array | float) -> Array:
     """Angles wrapped into [−180°, 180°)."""
     a = np.asarray(angle_deg, dtype=np.float64)
     wrapped = (a + 180.0) % 360.0 - 180.0
-    return np.where(wrapped >= 180.0 - WRAP_SNAP_DEG, wrapped - 360.0, wrapped)
+    return np.where(wrapped >= 180.0 - WRAP_SNAP_DEG, -180.0, wrapped)
 
 
 def angle_diff_deg(a_deg: Array | float, b_deg: Array | float) -> Array:
@@ -132,4 +132,10 @@ def rotation_angle_deg(a_matrix: Array, b_matrix: Array) -> Array:
     """The angle of the rotation taking a to b (…), degrees in [0°, 180°]."""
     rel = np.swapaxes(a_matrix, -1, -2) @ b_matrix
     cos_t = (np.trace(rel, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.asarray(np.degrees(np.arccos(np.clip(cos_t, -1.0, 1.0))), dtype=np.float64)
+    # atan2 of sine and cosine keeps small angles exact, where arccos loses half the digits.
+    axial = np.stack(
+        [rel[..., 2, 1] - rel[..., 1, 2], rel[..., 0, 2] - rel[..., 2, 0],
+         rel[..., 1, 0] - rel[..., 0, 1]], axis=-1
+    )
+    sin_t = np.linalg.norm(axial, axis=-1) / 2.0
+    return np.asarray(np.degrees(np.arctan2(sin_t, cos_t)), dtype=np.float64)

@@ -1,0 +1,84 @@
+"""Shared fixtures: the shipped configuration, its chain and grid, and synthetic teaching."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+
+from compensation.grid import SectorGrid
+from compensation.kinematics import Chain
+from compensation.rotations import matrix_from_zyz_deg, zyz_deg_from_matrix
+from compensation.teaching import TeachingSet
+from config import RodfeedConfig, load_config
+
+PAPER_TEACH_L_MM = (-110.0, 0.0, 220.0, 440.0)
+
+
+@pytest.fixture(scope="session")
+def config() -> RodfeedConfig:
+    return load_config(environ={})
+
+
+@pytest.fixture(scope="session")
+def chain(config: RodfeedConfig) -> Chain:
+    return Chain.from_config(config.rig)
+
+
+@pytest.fixture(scope="session")
+def grid(config: RodfeedConfig) -> SectorGrid:
+    return SectorGrid.from_config(config.sectors, config.working_range)
+
+
+PoseError = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def rigid_error(
+    rotation_deg: tuple[float, float, float] = (0.3, -0.2, 0.4),
+    translation_mm: tuple[float, float, float] = (6.0, 13.0, -4.0),
+    tool_tilt_deg: tuple[float, float, float] = (0.0, 0.6, 0.0),
+) -> PoseError:
+    """A fixed rigid error of the whole rig, as a real misassembly would be."""
+    from scipy.spatial.transform import Rotation
+
+    rot = Rotation.from_euler("xyz", rotation_deg, degrees=True).as_matrix()
+    tilt = Rotation.from_euler("xyz", tool_tilt_deg, degrees=True).as_matrix()
+
+    def apply(sensors: np.ndarray, poses: np.ndarray) -> np.ndarray:
+        out = poses.copy()
+        out[:, :3] = poses[:, :3] @ rot.T + np.asarray(translation_mm)
+        matrices = rot @ matrix_from_zyz_deg(poses[:, 3:]) @ tilt
+        out[:, 3:] = zyz_deg_from_matrix(matrices, poses[:, 3:])
+        return out
+
+    return apply
+
+
+def make_teaching(
+    chain: Chain,
+    grid: SectorGrid,
+    error: PoseError,
+    translations_mm: tuple[float, ...] = PAPER_TEACH_L_MM,
+    jitter: tuple[float, float] = (0.3, 0.2),
+    seed: int = 0,
+    skip: set[tuple[float, float]] | None = None,
+) -> TeachingSet:
+    """Teaching points on every boundary line, near each node as in the paper."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for h in grid.height_nodes_mm:
+        for t in grid.angle_nodes_deg:
+            if skip and (float(h), float(t)) in skip:
+                continue
+            for translation in translations_mm:
+                rows.append(
+                    (
+                        h + rng.uniform(-jitter[0], jitter[0]),
+                        translation,
+                        t + rng.uniform(-jitter[1], jitter[1]),
+                    )
+                )
+    sensors = np.array(rows)
+    theoretical = chain.poses(*sensors.T)
+    return TeachingSet(sensors, error(sensors, theoretical))
