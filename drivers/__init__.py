@@ -1,0 +1,1 @@
+"""Field drivers: sockets, buses and brokers."""

@@ -1,0 +1,292 @@
+"""The three draw-wire encoders' state, from their TPDO1s and heartbeats: no I/O.
+
+Every method takes the time (`now_s`, seconds as float) from the caller, so the live
+gateway passes its clock and a log replayer passes the log's timestamps. Ages are
+measured only on that one clock: a frame's own `timestamp_s` is not mixed in, because
+on a live bus it is the kernel's epoch time while the gateway may run on a monotonic one.
+
+Staleness comes from PDOs alone: many devices send no heartbeat (producer time 0x1017
+is 0) apart from the boot-up message. A PDO received after a non-operational heartbeat
+means the node is operational now (CANopen nodes send PDOs only when operational), so a
+device that announced boot-up once and then was started is not held NOT_OPERATIONAL.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+from typing import TYPE_CHECKING
+
+from drivers.can.frames import Heartbeat, NmtState, Outcome, TpdoPosition
+
+if TYPE_CHECKING:
+    from config.schema import CanConfig, SensorConfig, SensorName, SensorsConfig
+    from drivers.can.frames import Event
+
+SENSOR_NAMES: tuple[SensorName, ...] = ("lift", "translation", "angle")
+
+
+class SensorHealth(Enum):
+    OK = "ok"
+    NEVER_SEEN = "never_seen"
+    STALE = "stale"
+    HEARTBEAT_LOST = "heartbeat_lost"
+    NOT_OPERATIONAL = "not_operational"
+    IMPLAUSIBLE = "implausible"
+
+    @property
+    def refusal_outcome(self) -> Outcome | None:
+        if self is SensorHealth.OK:
+            return None
+        if self is SensorHealth.IMPLAUSIBLE:
+            return Outcome.IMPLAUSIBLE
+        return Outcome.SENSOR_STALE
+
+
+@dataclass(frozen=True, slots=True)
+class NmtStart:
+    """Action: send an NMT start to this node (`frames.encode_nmt_start`)."""
+
+    node_id: int
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class SensorReading:
+    name: SensorName
+    node_id: int
+    unit: str
+    health: SensorHealth
+    count: int | None
+    value: float | None
+    age_ms: float | None
+    nmt_state: NmtState | None
+    heartbeat_age_ms: float | None
+    detail: str
+
+
+@dataclass(frozen=True, slots=True)
+class Refusal:
+    """Why a request cannot be served now; `outcome` is the PLC answer's byte 2."""
+
+    outcome: Outcome
+    sensor: SensorName
+    message: str
+
+
+@dataclass(frozen=True, slots=True)
+class SensorSnapshot:
+    taken_s: float
+    lift: SensorReading
+    translation: SensorReading
+    angle: SensorReading
+
+    @property
+    def readings(self) -> tuple[SensorReading, SensorReading, SensorReading]:
+        return (self.lift, self.translation, self.angle)
+
+    @property
+    def all_ok(self) -> bool:
+        return all(r.health is SensorHealth.OK for r in self.readings)
+
+    def refusal(self) -> Refusal | None:
+        """The reason to refuse a request, or None when every sensor is OK.
+
+        Stale or not operational (0x81) wins over implausible (0x85): a value from a
+        sensor that is not reporting says nothing, and the fix is on the bus first.
+        """
+        failing = [r for r in self.readings if r.health is not SensorHealth.OK]
+        if not failing:
+            return None
+        failing.sort(key=lambda r: r.health is SensorHealth.IMPLAUSIBLE)
+        first = failing[0]
+        outcome = first.health.refusal_outcome
+        assert outcome is not None
+        message = "; ".join(f"{r.name} sensor (node {r.node_id:#04x}): {r.detail}" for r in failing)
+        return Refusal(outcome, first.name, message)
+
+
+@dataclass(slots=True)
+class _NodeState:
+    count: int | None = None
+    pdo_s: float | None = None
+    heartbeat_state: NmtState | None = None
+    heartbeat_s: float | None = None
+    pdo_since_heartbeat: bool = False
+    last_start_s: float | None = None
+
+
+class EncoderTracker:
+    """Per encoder node: last count and its time, NMT state, last heartbeat time."""
+
+    def __init__(
+        self,
+        can: CanConfig,
+        sensors: SensorsConfig,
+        *,
+        nmt_retry_s: float = 1.0,
+        start_s: float | None = None,
+    ) -> None:
+        """`nmt_retry_s`: least time between two NMT starts to one node.
+
+        `start_s`: when listening began; the heartbeat timeout of a node that never
+        sent one counts from here (default: the first call that passes a time).
+        """
+        self._stale_after_s = can.stale_after_cycles * can.pdo_cycle_ms / 1000.0
+        self._heartbeat_timeout_s = can.heartbeat_timeout_ms / 1000.0
+        self._nmt_retry_s = nmt_retry_s
+        self._start_s = start_s
+        self._sensors: dict[SensorName, SensorConfig] = {
+            name: getattr(sensors, name) for name in SENSOR_NAMES
+        }
+        self._by_node: dict[int, SensorName] = {
+            cfg.node_id: name for name, cfg in self._sensors.items()
+        }
+        self._nodes: dict[int, _NodeState] = {node: _NodeState() for node in self._by_node}
+
+    @property
+    def stale_after_s(self) -> float:
+        return self._stale_after_s
+
+    def _started(self, now_s: float) -> float:
+        if self._start_s is None:
+            self._start_s = now_s
+        return self._start_s
+
+    def initial_actions(self, now_s: float) -> tuple[NmtStart, ...]:
+        """Start every node: nodes already pre-operational when we came up say nothing."""
+        self._started(now_s)
+        actions = []
+        for node_id, state in self._nodes.items():
+            state.last_start_s = now_s
+            actions.append(NmtStart(node_id, "gateway start-up"))
+        return tuple(actions)
+
+    def observe(self, event: Event, now_s: float) -> tuple[NmtStart, ...]:
+        """Take in one classified frame received at `now_s`; return what to send."""
+        self._started(now_s)
+        if isinstance(event, TpdoPosition):
+            tpdo_state = self._nodes.get(event.node_id)
+            if tpdo_state is not None:
+                tpdo_state.count = event.count
+                tpdo_state.pdo_s = now_s
+                tpdo_state.pdo_since_heartbeat = True
+            return ()
+        if isinstance(event, Heartbeat):
+            state = self._nodes.get(event.node_id)
+            if state is None:
+                return ()
+            state.heartbeat_state = event.state
+            state.heartbeat_s = now_s
+            state.pdo_since_heartbeat = False
+            if event.state is NmtState.BOOT_UP:
+                # A reboot: start it now, whatever was sent before.
+                state.last_start_s = now_s
+                return (NmtStart(event.node_id, "boot-up"),)
+            if event.state is NmtState.PRE_OPERATIONAL and self._may_start(state, now_s):
+                state.last_start_s = now_s
+                return (NmtStart(event.node_id, "pre-operational"),)
+        return ()
+
+    def poll(self, now_s: float) -> tuple[NmtStart, ...]:
+        """Call periodically: start again nodes that send no PDOs and say nothing why.
+
+        An NMT start to an operational node is harmless; a node that missed the start
+        (or rebooted while we were deaf) otherwise stays silent for good.
+        """
+        self._started(now_s)
+        actions = []
+        for node_id, state in self._nodes.items():
+            silent = state.pdo_s is None or now_s - state.pdo_s > self._stale_after_s
+            stopped = state.heartbeat_state is NmtState.STOPPED and not state.pdo_since_heartbeat
+            if silent and not stopped and self._may_start(state, now_s):
+                state.last_start_s = now_s
+                actions.append(NmtStart(node_id, "no PDO"))
+        return tuple(actions)
+
+    def _may_start(self, state: _NodeState, now_s: float) -> bool:
+        return state.last_start_s is None or now_s - state.last_start_s >= self._nmt_retry_s
+
+    def snapshot(self, now_s: float) -> SensorSnapshot:
+        start_s = self._started(now_s)
+        readings = {
+            name: self._reading(name, cfg, self._nodes[cfg.node_id], now_s, start_s)
+            for name, cfg in self._sensors.items()
+        }
+        return SensorSnapshot(now_s, readings["lift"], readings["translation"], readings["angle"])
+
+    def _reading(
+        self, name: SensorName, cfg: SensorConfig, state: _NodeState, now_s: float, start_s: float
+    ) -> SensorReading:
+        value = None
+        age_ms = None
+        if state.count is not None:
+            value = cfg.coefficient * (state.count - cfg.zero_count) + cfg.zero_value
+        if state.pdo_s is not None:
+            age_ms = max(0.0, now_s - state.pdo_s) * 1000.0
+        heartbeat_age_ms = None
+        if state.heartbeat_s is not None:
+            heartbeat_age_ms = max(0.0, now_s - state.heartbeat_s) * 1000.0
+        nmt_state = state.heartbeat_state
+        if state.pdo_since_heartbeat:
+            nmt_state = NmtState.OPERATIONAL
+
+        health, detail = self._judge(
+            cfg,
+            state=state,
+            nmt_state=nmt_state,
+            value=value,
+            age_ms=age_ms,
+            now_s=now_s,
+            start_s=start_s,
+        )
+        return SensorReading(
+            name=name,
+            node_id=cfg.node_id,
+            unit=cfg.unit,
+            health=health,
+            count=state.count,
+            value=value,
+            age_ms=age_ms,
+            nmt_state=nmt_state,
+            heartbeat_age_ms=heartbeat_age_ms,
+            detail=detail,
+        )
+
+    def _judge(
+        self,
+        cfg: SensorConfig,
+        *,
+        state: _NodeState,
+        nmt_state: NmtState | None,
+        value: float | None,
+        age_ms: float | None,
+        now_s: float,
+        start_s: float,
+    ) -> tuple[SensorHealth, str]:
+        # Most fundamental first: a lost heartbeat makes the last NMT state old news.
+        if self._heartbeat_timeout_s > 0:
+            since_s = state.heartbeat_s if state.heartbeat_s is not None else start_s
+            silence_s = now_s - since_s
+            if silence_s > self._heartbeat_timeout_s:
+                return (
+                    SensorHealth.HEARTBEAT_LOST,
+                    f"no heartbeat for {silence_s * 1000:.0f} ms "
+                    f"(timeout {self._heartbeat_timeout_s * 1000:.0f} ms)",
+                )
+        if nmt_state is not None and nmt_state is not NmtState.OPERATIONAL:
+            return SensorHealth.NOT_OPERATIONAL, f"heartbeat says {nmt_state.name.lower()}"
+        if age_ms is None or value is None:
+            return SensorHealth.NEVER_SEEN, "no position PDO received yet"
+        if age_ms > self._stale_after_s * 1000.0:
+            return (
+                SensorHealth.STALE,
+                f"last position PDO {age_ms:.0f} ms ago "
+                f"(stale after {self._stale_after_s * 1000:.0f} ms)",
+            )
+        if not cfg.min_value <= value <= cfg.max_value:
+            return (
+                SensorHealth.IMPLAUSIBLE,
+                f"value {value:.3f} {cfg.unit} outside {cfg.min_value}..{cfg.max_value}",
+            )
+        return SensorHealth.OK, "ok"
