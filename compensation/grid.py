@@ -34,37 +34,38 @@ def _within(interval: Interval, values: FloatArray) -> BoolArray:
     return (values >= interval.min) & (values <= interval.max)
 
 
-def out_of_range_reason(sensors: FloatArray, working: WorkingRangeConfig) -> list[str | None]:
-    """Per query (N, 3): None inside the working range, else why not."""
-    h, tr, t = sensors[:, 0], sensors[:, 1], sensors[:, 2]
+def out_of_range(
+    sensors: FloatArray, working: WorkingRangeConfig
+) -> tuple[BoolArray, list[str | None]]:
+    """Per query (N, 3): whether it lies outside the working range, and why."""
+    boxes = (working.height_mm, working.translation_mm, working.angle_deg)
+    low = np.array([b.min for b in boxes])
+    high = np.array([b.max for b in boxes])
+    outside = ~((sensors >= low) & (sensors <= high))  # NaN compares False: outside too
+    bad = np.asarray(outside.any(axis=1))
     reasons: list[str | None] = [None] * len(sensors)
-    checks = (
-        ("height", h, working.height_mm, "mm"),
-        ("translation", tr, working.translation_mm, "mm"),
-        ("angle", t, working.angle_deg, "°"),
-    )
-    for name, values, interval, unit in checks:
-        bad = ~_within(interval, values) | ~np.isfinite(values)
-        for i in np.flatnonzero(bad):
-            if reasons[i] is None:
-                reasons[i] = (
-                    f"{name} {values[i]:g} {unit} is outside the working range "
-                    f"[{interval.min:g}, {interval.max:g}] {unit}"
-                )
+    names = (("height", "mm"), ("translation", "mm"), ("angle", "°"))
+    for i in np.flatnonzero(bad):
+        axis = int(np.argmax(outside[i]))
+        (name, unit), box = names[axis], boxes[axis]
+        reasons[i] = (
+            f"{name} {sensors[i, axis]:g} {unit} is outside the working range "
+            f"[{box.min:g}, {box.max:g}] {unit}"
+        )
     for exclusion in working.exclusions:
-        inside = np.ones(len(sensors), dtype=bool)
-        for bounds, values in (
-            (exclusion.height_mm, h),
-            (exclusion.translation_mm, tr),
-            (exclusion.angle_deg, t),
+        inside = ~bad
+        for bounds, values in zip(
+            (exclusion.height_mm, exclusion.translation_mm, exclusion.angle_deg),
+            sensors.T,
+            strict=True,
         ):
             if bounds is not None:
                 inside &= _within(bounds, values)
+        label = f" {exclusion.name!r}" if exclusion.name else ""
         for i in np.flatnonzero(inside):
-            if reasons[i] is None:
-                label = f" {exclusion.name!r}" if exclusion.name else ""
-                reasons[i] = f"the pose lies in the excluded region{label} of the working range"
-    return reasons
+            reasons[i] = f"the pose lies in the excluded region{label} of the working range"
+        bad = np.asarray(bad | inside)
+    return bad, reasons
 
 
 @dataclass(frozen=True)
@@ -99,20 +100,23 @@ class SectorGrid:
         )
         return k, j, near
 
-    def sector_candidates(
+    def containing_sector(
         self, height_mm: FloatArray, angle_deg: FloatArray
-    ) -> list[tuple[IntArray, IntArray]]:
-        """Sectors (k, j) a query may belong to, most natural first.
+    ) -> tuple[IntArray, IntArray]:
+        """The sector (k, j) containing each query (the last one for the upper edge)."""
+        return (
+            _containing(self.height_nodes_mm, height_mm),
+            _containing(self.angle_nodes_deg, angle_deg),
+        )
 
-        The first is the sector containing it (the last one for the upper edge);
-        then, for a query within the on-line tolerance of a sector edge, the sector
-        on the other side of that edge (interfaces §2: an edge point belongs to either).
-        """
-        k0 = _containing(self.height_nodes_mm, height_mm)
-        j0 = _containing(self.angle_nodes_deg, angle_deg)
+    def neighbour_sectors(
+        self, height_mm: FloatArray, angle_deg: FloatArray, k0: IntArray, j0: IntArray
+    ) -> list[tuple[IntArray, IntArray]]:
+        """For a query within the on-line tolerance of an edge of its sector (k0, j0), the
+        sectors across that edge (interfaces §2: an edge point belongs to either)."""
         k1 = _neighbour(self.height_nodes_mm, height_mm, k0, self.on_line_height_mm)
         j1 = _neighbour(self.angle_nodes_deg, angle_deg, j0, self.on_line_angle_deg)
-        return [(k0, j0), (k1, j0), (k0, j1), (k1, j1)]
+        return [(k1, j0), (k0, j1), (k1, j1)]
 
 
 def _nearest(nodes: FloatArray, values: FloatArray) -> IntArray:

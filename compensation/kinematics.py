@@ -18,7 +18,12 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from compensation.rotations import Array, axis_rotation, zyz_deg_from_matrix
+from compensation.rotations import (
+    Array,
+    axis_rotation,
+    nearest_branch_zyz_deg,
+    zyz_deg_from_matrix,
+)
 from config.schema import RigConfig
 
 _AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
@@ -104,3 +109,18 @@ class Chain:
         position, rotation = self.frames(height_mm, translation_mm, angle_deg)
         euler = zyz_deg_from_matrix(rotation, self.chart_reference_deg)
         return np.concatenate([position, euler], axis=-1)
+
+    def poses_and_chart(
+        self, height_mm: ArrayLike, translation_mm: ArrayLike, angle_deg: ArrayLike
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Canonical poses (…, 6) and the same poses with the orientation in the rig's chart.
+
+        The chart is the Z-Y-Z branch nearest to `chart_reference_deg`: continuous over
+        the whole working range, B running through 180° (see `compensation.paper`).
+        """
+        canonical = self.poses(height_mm, translation_mm, angle_deg)
+        chart = canonical.copy()
+        chart[..., 3:] = nearest_branch_zyz_deg(
+            canonical[..., 3:], np.broadcast_to(self.chart_reference_deg, canonical[..., 3:].shape)
+        )
+        return canonical, chart

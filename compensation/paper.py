@@ -21,16 +21,16 @@ cylinder slice of radius |L|. The singular cases are defined in `weights`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from compensation.errors import InputError, Reason
-from compensation.grid import SectorGrid, out_of_range_reason
+from compensation.grid import SectorGrid, out_of_range
 from compensation.kabsch import RigidFit, kabsch
 from compensation.kinematics import Chain
-from compensation.rotations import angle_diff_deg, canonical_zyz_deg, nearest_equivalent_zyz_deg
+from compensation.rotations import angle_diff_deg, fold_zyz_deg, nearest_equivalent_zyz_deg
 from compensation.teaching import TeachingSet
 from config.schema import PaperWeights, WorkingRangeConfig
 
@@ -39,8 +39,9 @@ IntArray = NDArray[np.intp]
 
 METHOD = "paper"
 VERTEX_NAMES = ("P1", "P2", "P3", "P4")
-# (height index offset, angle index offset) of P1…P4 from the sector's lower node.
-_VERTEX_OFFSETS = ((0, 1), (0, 0), (1, 0), (1, 1))
+# Height and angle index offsets of P1…P4 from the sector's lower node.
+_VERTEX_DK = np.array([0, 0, 1, 1])
+_VERTEX_DJ = np.array([1, 0, 0, 1])
 # Distances (mm on the unrolled slice) below this are a coincidence.
 DISTANCE_EPS_MM = 1e-9
 # τ + cos β below this is the singular direction of Eq. 32 (P on the segment P0–Pi).
@@ -68,48 +69,27 @@ class LineFit:
 
 @dataclass(frozen=True)
 class PaperModel:
-    """Per-line fits on a sector grid; everything `predict` needs."""
+    """Per-line fits on a sector grid: what the model file holds."""
 
     grid: SectorGrid
     lines: dict[tuple[int, int], LineFit]
     unassigned_rows: tuple[int, ...] = ()
     undersized_lines: tuple[tuple[int, int], ...] = ()
-    _tables: dict[str, FloatArray] = field(default_factory=dict, compare=False, repr=False)
-
-    def __post_init__(self) -> None:
-        nk, nj = self.grid.shape
-        taught = np.zeros((nk, nj), dtype=bool)
-        rot_p = np.broadcast_to(np.eye(3), (nk, nj, 3, 3)).copy()
-        tr_p = np.zeros((nk, nj, 3))
-        rot_a = rot_p.copy()
-        tr_a = np.zeros((nk, nj, 3))
-        for (k, j), fit in self.lines.items():
-            taught[k, j] = True
-            rot_p[k, j], tr_p[k, j] = fit.position.rotation, fit.position.translation
-            rot_a[k, j], tr_a[k, j] = fit.orientation.rotation, fit.orientation.translation
-        self._tables.update(
-            taught=taught.astype(np.float64), rot_p=rot_p, tr_p=tr_p, rot_a=rot_a, tr_a=tr_a
-        )
 
     @property
     def taught(self) -> NDArray[np.bool_]:
-        return self._tables["taught"] > 0.5
-
-    def apply_lines(self, k: IntArray, j: IntArray, pose_chart: FloatArray) -> FloatArray:
-        """Each line's fits applied to poses (…, 6) in the chart: the corrected poses."""
-        t = self._tables
-        xyz = np.einsum("...ij,...j->...i", t["rot_p"][k, j], pose_chart[..., :3]) + t["tr_p"][k, j]
-        abc = np.einsum("...ij,...j->...i", t["rot_a"][k, j], pose_chart[..., 3:]) + t["tr_a"][k, j]
-        return np.concatenate([xyz, abc], axis=-1)
+        """(heights, angles): which boundary lines have a fit."""
+        taught = np.zeros(self.grid.shape, dtype=bool)
+        for key in self.lines:
+            taught[key] = True
+        return taught
 
 
 def chart_poses(
     chain: Chain, height: FloatArray, translation: FloatArray, angle: FloatArray
 ) -> FloatArray:
     """Theoretical poses (…, 6) with the orientation in the rig's chart."""
-    poses = chain.poses(height, translation, angle)
-    poses[..., 3:] = nearest_equivalent_zyz_deg(poses[..., 3:], chain.chart_reference_deg)
-    return poses
+    return chain.poses_and_chart(height, translation, angle)[1]
 
 
 def fit(
@@ -226,6 +206,155 @@ class Prediction:
         return np.asarray(self.reason == 0)
 
 
+@dataclass(frozen=True)
+class Predictor:
+    """A model compiled against its chain, for fast repeated prediction.
+
+    A vertex lies on a grid node at the query's translation. Orientation does not
+    depend on a prismatic joint and position is affine in one, so each line's
+    error at its node is tabulated once: Δxyz(L) = a + L·b, Δabc constant.
+    """
+
+    model: PaperModel
+    chain: Chain
+    working: WorkingRangeConfig
+    taught: NDArray[np.bool_]
+    rot_p: FloatArray  # (K, J, 3, 3) position fits per line
+    tr_p: FloatArray
+    rot_a: FloatArray  # orientation fits per line
+    tr_a: FloatArray
+    delta_xyz_at_0: FloatArray  # (K, J, 3) a
+    delta_xyz_per_mm: FloatArray  # (K, J, 3) b
+    delta_abc: FloatArray  # (K, J, 3)
+
+    @classmethod
+    def build(cls, model: PaperModel, chain: Chain, working: WorkingRangeConfig) -> Predictor:
+        nk, nj = model.grid.shape
+        rot_p = np.broadcast_to(np.eye(3), (nk, nj, 3, 3)).copy()
+        tr_p = np.zeros((nk, nj, 3))
+        rot_a = rot_p.copy()
+        tr_a = np.zeros((nk, nj, 3))
+        for (k, j), line in model.lines.items():
+            rot_p[k, j], tr_p[k, j] = line.position.rotation, line.position.translation
+            rot_a[k, j], tr_a[k, j] = line.orientation.rotation, line.orientation.translation
+        h, t = np.meshgrid(model.grid.height_nodes_mm, model.grid.angle_nodes_deg, indexing="ij")
+        at_0 = chart_poses(chain, h, np.zeros_like(h), t)
+        at_1 = chart_poses(chain, h, np.ones_like(h), t)
+        minus_i = rot_p - np.eye(3)
+        a = np.einsum("kjab,kjb->kja", minus_i, at_0[..., :3]) + tr_p
+        b = np.einsum("kjab,kjb->kja", minus_i, at_1[..., :3] - at_0[..., :3])
+        abc = np.einsum("kjab,kjb->kja", rot_a - np.eye(3), at_0[..., 3:]) + tr_a
+        return cls(model, chain, working, model.taught, rot_p, tr_p, rot_a, tr_a, a, b, abc)
+
+    def _complete(self, k: IntArray, j: IntArray) -> NDArray[np.bool_]:
+        """Whether all four boundary lines of sectors (k, j) are taught."""
+        t = self.taught
+        return np.asarray(t[k, j] & t[k + 1, j] & t[k, j + 1] & t[k + 1, j + 1])
+
+    def _on_line(self, k: IntArray, j: IntArray, chart: FloatArray) -> FloatArray:
+        xyz = np.einsum("nab,nb->na", self.rot_p[k, j], chart[:, :3]) + self.tr_p[k, j]
+        abc = np.einsum("nab,nb->na", self.rot_a[k, j], chart[:, 3:]) + self.tr_a[k, j]
+        return np.concatenate([xyz, abc], axis=-1)
+
+    def predict(self, sensors: FloatArray, params: PaperWeights) -> Prediction:
+        """Compensated poses for queries (N, 3) of corrected h, l, θ."""
+        q = np.atleast_2d(np.asarray(sensors, dtype=np.float64))
+        if q.ndim != 2 or q.shape[1] != 3:
+            raise InputError(f"queries must be (N, 3) height, translation, angle; got {q.shape}")
+        n = len(q)
+        grid, taught = self.model.grid, self.taught
+        hn, an = grid.height_nodes_mm, grid.angle_nodes_deg
+        bad, messages = out_of_range(q, self.working)
+        reason = np.where(bad, int(Reason.OUT_OF_RANGE), 0).astype(np.int64)
+        ok = ~bad
+        # Refused queries are evaluated at a harmless stand-in and masked out after.
+        hs, ls, ts = (np.where(ok[:, None], q, 0.0) if bad.any() else q).T
+
+        theo_canon, theo = self.chain.poses_and_chart(hs, ls, ts)
+        corrected_chart = np.full((n, 6), np.nan)
+
+        # On a taught line: the line's own fit on the query's theoretical pose.
+        kn, jn, near = grid.nearest_node(hs, ts)
+        on_line = ok & near & taught[kn, jn]
+        if on_line.any():
+            corrected_chart[on_line] = self._on_line(kn[on_line], jn[on_line], theo[on_line])
+
+        # Inside a sector: prefer the containing one, then neighbours across an edge.
+        interior = ok & ~on_line
+        k0, j0 = grid.containing_sector(hs, ts)
+        sec_k = np.where(interior & self._complete(k0, j0), k0, -1)
+        sec_j = j0.copy()
+        if (interior & (sec_k < 0)).any():
+            for ck, cj in grid.neighbour_sectors(hs, ts, k0, j0):
+                take = interior & (sec_k < 0) & self._complete(ck, cj)
+                sec_k[take], sec_j[take] = ck[take], cj[take]
+        untaught = interior & (sec_k < 0)
+        for i in np.flatnonzero(untaught):
+            messages[i] = (
+                f"no compensation for height {q[i, 0]:g} mm, angle {q[i, 2]:g}°: the sector "
+                f"H {hn[k0[i]]:g}…{hn[k0[i] + 1]:g} mm, θ {an[j0[i]]:g}…{an[j0[i] + 1]:g}° "
+                "has boundary lines that were never taught"
+            )
+        reason[untaught] = int(Reason.NO_COMPENSATION)
+        inside = interior & ~untaught
+
+        sector = np.full((n, 4), np.nan)
+        sector[on_line] = np.column_stack([hn[k0], hn[k0 + 1], an[j0], an[j0 + 1]])[on_line]
+        vertex_nodes = np.full((n, 4, 2), np.nan)
+        vertex_error = np.full((n, 4, 6), np.nan)
+        w_all = Weights(*(np.full((n, 4), np.nan) for _ in range(4)))
+
+        if inside.any():
+            # All inside is the common case; a slice spares the gathers and scatters.
+            idx: slice | IntArray = slice(None) if inside.all() else np.flatnonzero(inside)
+            k, j = sec_k[idx], sec_j[idx]
+            vk = k[:, None] + _VERTEX_DK  # (m, 4)
+            vj = j[:, None] + _VERTEX_DJ
+            v_h, v_t = hn[vk], an[vj]
+            l_m = ls[idx]
+            delta = np.concatenate(
+                [
+                    self.delta_xyz_at_0[vk, vj]
+                    + l_m[:, None, None] * self.delta_xyz_per_mm[vk, vj],
+                    self.delta_abc[vk, vj],
+                ],
+                axis=-1,
+            )  # (m, 4, 6)
+            radius = np.abs(l_m)
+            point = np.column_stack([radius * np.radians(ts[idx]), hs[idx]])
+            verts = np.stack([radius[:, None] * np.radians(v_t), v_h], axis=-1)
+            centre = np.column_stack(
+                [radius * np.radians((an[j] + an[j + 1]) / 2.0), (hn[k] + hn[k + 1]) / 2.0]
+            )
+            w = weights(point, verts, centre, params)
+            corrected_chart[idx] = theo[idx] + np.einsum("ni,nij->nj", w.weight, delta)
+
+            sector[idx] = np.column_stack([hn[k], hn[k + 1], an[j], an[j + 1]])
+            vertex_nodes[idx] = np.stack([v_h, v_t], axis=-1)
+            vertex_error[idx] = _to_query_chart(delta, theo_canon[idx], theo[idx])
+            for name in ("distance", "distance_weight", "direction_weight", "weight"):
+                getattr(w_all, name)[idx] = getattr(w, name)
+
+        answered = reason == 0
+        corrected = np.full((n, 6), np.nan)
+        corrected[answered, :3] = corrected_chart[answered, :3]
+        corrected[answered, 3:] = fold_zyz_deg(corrected_chart[answered, 3:])
+        theoretical = np.where(ok[:, None], theo_canon, np.nan)
+        on_line_nodes = np.full((n, 2), np.nan)
+        on_line_nodes[on_line] = np.column_stack([hn[kn[on_line]], an[jn[on_line]]])
+        return Prediction(
+            theoretical,
+            corrected,
+            reason,
+            messages,
+            sector,
+            on_line_nodes,
+            vertex_nodes,
+            w_all,
+            vertex_error,
+        )
+
+
 def predict(
     model: PaperModel,
     chain: Chain,
@@ -233,103 +362,8 @@ def predict(
     params: PaperWeights,
     sensors: FloatArray,
 ) -> Prediction:
-    """Compensated poses for queries (N, 3) of corrected h, l, θ."""
-    q = np.atleast_2d(np.asarray(sensors, dtype=np.float64))
-    if q.ndim != 2 or q.shape[1] != 3:
-        raise InputError(f"queries must be (N, 3) height, translation, angle; got {q.shape}")
-    n = len(q)
-    grid = model.grid
-    h, t = q[:, 0], q[:, 2]
-    messages = out_of_range_reason(q, working)
-    reason = np.array([0 if m is None else int(Reason.OUT_OF_RANGE) for m in messages])
-    ok = reason == 0
-    # Refused queries are evaluated at a harmless stand-in and masked out after.
-    hs, ls, ts = np.where(ok[:, None], q, 0.0).T
-
-    theo_canon = chain.poses(hs, ls, ts)
-    theo = theo_canon.copy()
-    theo[:, 3:] = nearest_equivalent_zyz_deg(theo_canon[:, 3:], chain.chart_reference_deg)
-    corrected_chart = np.full((n, 6), np.nan)
-    taught = model.taught
-
-    # On a taught line: the line's own fit on the query's theoretical pose.
-    kn, jn, near = grid.nearest_node(hs, ts)
-    on_line = ok & near & taught[kn, jn]
-    if on_line.any():
-        corrected_chart[on_line] = model.apply_lines(kn[on_line], jn[on_line], theo[on_line])
-
-    # Inside a sector: prefer the containing one, then neighbours across an edge.
-    interior = ok & ~on_line
-    sec_k = np.full(n, -1, dtype=np.intp)
-    sec_j = np.full(n, -1, dtype=np.intp)
-    for ck, cj in grid.sector_candidates(hs, ts):
-        complete = taught[ck, cj] & taught[ck + 1, cj] & taught[ck, cj + 1] & taught[ck + 1, cj + 1]
-        take = interior & (sec_k < 0) & complete
-        sec_k[take], sec_j[take] = ck[take], cj[take]
-    untaught = interior & (sec_k < 0)
-    hn, an = grid.height_nodes_mm, grid.angle_nodes_deg
-    k0, j0 = grid.sector_candidates(hs, ts)[0]
-    for i in np.flatnonzero(untaught):
-        messages[i] = (
-            f"no compensation for height {h[i]:g} mm, angle {t[i]:g}°: the sector "
-            f"H {hn[k0[i]]:g}…{hn[k0[i] + 1]:g} mm, θ {an[j0[i]]:g}…{an[j0[i] + 1]:g}° "
-            "has boundary lines that were never taught"
-        )
-    reason[untaught] = int(Reason.NO_COMPENSATION)
-    inside = interior & ~untaught
-
-    sector = np.full((n, 4), np.nan)
-    vertex_nodes = np.full((n, 4, 2), np.nan)
-    vertex_error = np.full((n, 4, 6), np.nan)
-    nan4 = np.full((n, 4), np.nan)
-    w_all = Weights(nan4.copy(), nan4.copy(), nan4.copy(), nan4.copy())
-    sector[on_line] = np.column_stack([hn[k0], hn[k0 + 1], an[j0], an[j0 + 1]])[on_line]
-
-    if inside.any():
-        idx = np.flatnonzero(inside)
-        k, j = sec_k[idx], sec_j[idx]
-        vk = np.stack([k + dk for dk, _ in _VERTEX_OFFSETS], axis=1)  # (m, 4)
-        vj = np.stack([j + dj for _, dj in _VERTEX_OFFSETS], axis=1)
-        v_h, v_t = hn[vk], an[vj]
-        v_l = np.broadcast_to(ls[idx, None], v_h.shape)
-        v_theo = chart_poses(chain, v_h, v_l, v_t)  # (m, 4, 6)
-        delta = model.apply_lines(vk, vj, v_theo) - v_theo
-
-        radius = np.abs(ls[idx])
-        point = np.column_stack([radius * np.radians(ts[idx]), hs[idx]])
-        verts = np.stack([radius[:, None] * np.radians(v_t), v_h], axis=-1)
-        centre = np.column_stack(
-            [radius * np.radians((an[j] + an[j + 1]) / 2.0), (hn[k] + hn[k + 1]) / 2.0]
-        )
-        w = weights(point, verts, centre, params)
-        corrected_chart[idx] = theo[idx] + np.einsum("ni,nij->nj", w.weight, delta)
-
-        sector[idx] = np.column_stack([hn[k], hn[k + 1], an[j], an[j + 1]])
-        vertex_nodes[idx] = np.stack([v_h, v_t], axis=-1)
-        vertex_error[idx] = _to_query_chart(delta, theo_canon[idx], theo[idx])
-        for name in ("distance", "distance_weight", "direction_weight", "weight"):
-            getattr(w_all, name)[idx] = getattr(w, name)
-
-    answered = reason == 0
-    corrected = np.full((n, 6), np.nan)
-    corrected[answered, :3] = corrected_chart[answered, :3]
-    corrected[answered, 3:] = canonical_zyz_deg(
-        corrected_chart[answered, 3:], theo_canon[answered, 3:]
-    )
-    theoretical = np.where(ok[:, None], theo_canon, np.nan)
-    on_line_nodes = np.full((n, 2), np.nan)
-    on_line_nodes[on_line] = np.column_stack([hn[kn[on_line]], an[jn[on_line]]])
-    return Prediction(
-        theoretical,
-        corrected,
-        reason,
-        messages,
-        sector,
-        on_line_nodes,
-        vertex_nodes,
-        w_all,
-        vertex_error,
-    )
+    """Compensated poses for queries (N, 3); compiles the model first (see `Predictor`)."""
+    return Predictor.build(model, chain, working).predict(sensors, params)
 
 
 def _to_query_chart(delta: FloatArray, canonical: FloatArray, chart: FloatArray) -> FloatArray:

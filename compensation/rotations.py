@@ -35,20 +35,24 @@ def angle_diff_deg(a_deg: Array | float, b_deg: Array | float) -> Array:
     return wrap_deg(np.asarray(a_deg, dtype=np.float64) - np.asarray(b_deg, dtype=np.float64))
 
 
+# For a rotation about axis k: the plane (i, j) it turns, in right-handed order.
+_PLANE = {"x": (1, 2, 0), "y": (2, 0, 1), "z": (0, 1, 2)}
+
+
 def axis_rotation(axis: str, angle_deg: Array) -> Array:
     """Rotation matrices (…, 3, 3) about a principal axis by angle_deg (…)."""
+    if axis not in _PLANE:
+        raise ValueError(f"unknown axis {axis!r}")
     t = np.radians(np.asarray(angle_deg, dtype=np.float64))
     c, s = np.cos(t), np.sin(t)
-    one, zero = np.ones_like(t), np.zeros_like(t)
-    if axis == "x":
-        rows = ((one, zero, zero), (zero, c, -s), (zero, s, c))
-    elif axis == "y":
-        rows = ((c, zero, s), (zero, one, zero), (-s, zero, c))
-    elif axis == "z":
-        rows = ((c, -s, zero), (s, c, zero), (zero, zero, one))
-    else:
-        raise ValueError(f"unknown axis {axis!r}")
-    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+    i, j, k = _PLANE[axis]
+    out = np.zeros((*t.shape, 3, 3))
+    out[..., k, k] = 1.0
+    out[..., i, i] = c
+    out[..., j, j] = c
+    out[..., j, i] = s
+    out[..., i, j] = -s
+    return out
 
 
 def matrix_from_zyz_deg(euler_deg: Array) -> Array:
@@ -113,7 +117,11 @@ def nearest_equivalent_zyz_deg(euler_deg: Array, reference_deg: Array) -> Array:
     """
     e = np.asarray(euler_deg, dtype=np.float64)
     ref = np.broadcast_to(np.asarray(reference_deg, dtype=np.float64), e.shape)
-    canon = zyz_deg_from_matrix(matrix_from_zyz_deg(e), ref)
+    return nearest_branch_zyz_deg(zyz_deg_from_matrix(matrix_from_zyz_deg(e), ref), ref)
+
+
+def nearest_branch_zyz_deg(canon: Array, ref: Array) -> Array:
+    """`nearest_equivalent_zyz_deg` for a triplet that is canonical already."""
     flipped = canon + np.array([180.0, 0.0, 180.0])
     flipped[..., 1] = -canon[..., 1]
     d_canon = angle_diff_deg(canon, ref)
@@ -121,6 +129,20 @@ def nearest_equivalent_zyz_deg(euler_deg: Array, reference_deg: Array) -> Array:
     use_flip = np.sum(d_flip**2, axis=-1) < np.sum(d_canon**2, axis=-1)
     delta = np.where(use_flip[..., None], d_flip, d_canon)
     return np.asarray(ref + delta, dtype=np.float64)
+
+
+def fold_zyz_deg(euler_deg: Array) -> Array:
+    """Canonical form of a Z-Y-Z triplet by branch arithmetic, without a matrix.
+
+    (A, B, C) is the same rotation as (A, B mod 360°, C) and as (A + 180°, −B, C + 180°);
+    B is folded into [0°, 180°] with the matching A and C. At B = 0° or 180° the
+    triplet's own split of A ± C is kept.
+    """
+    e = np.asarray(euler_deg, dtype=np.float64)
+    b = wrap_deg(e[..., 1])
+    flip = b < 0
+    half = np.where(flip, 180.0, 0.0)
+    return np.stack([wrap_deg(e[..., 0] + half), np.abs(b), wrap_deg(e[..., 2] + half)], axis=-1)
 
 
 def canonical_zyz_deg(euler_deg: Array, reference_deg: Array | None = None) -> Array:
@@ -134,8 +156,12 @@ def rotation_angle_deg(a_matrix: Array, b_matrix: Array) -> Array:
     cos_t = (np.trace(rel, axis1=-2, axis2=-1) - 1.0) / 2.0
     # atan2 of sine and cosine keeps small angles exact, where arccos loses half the digits.
     axial = np.stack(
-        [rel[..., 2, 1] - rel[..., 1, 2], rel[..., 0, 2] - rel[..., 2, 0],
-         rel[..., 1, 0] - rel[..., 0, 1]], axis=-1
+        [
+            rel[..., 2, 1] - rel[..., 1, 2],
+            rel[..., 0, 2] - rel[..., 2, 0],
+            rel[..., 1, 0] - rel[..., 0, 1],
+        ],
+        axis=-1,
     )
     sin_t = np.linalg.norm(axial, axis=-1) / 2.0
     return np.asarray(np.degrees(np.arctan2(sin_t, cos_t)), dtype=np.float64)

@@ -107,7 +107,12 @@ def _key_name(loc: tuple[int | str, ...]) -> str:
 
 
 def _source_for(loc: tuple[int | str, ...], origin: Mapping[tuple[str, ...], str]) -> str:
+    """Where the offending value came from: the layer that set it or, for a whole table
+    (a check across keys), the last layer that set any key inside it."""
     keys = tuple(str(p) for p in loc)
+    inside = [source for path, source in origin.items() if path[: len(keys)] == keys and path]
+    if inside:
+        return inside[-1]
     for n in range(len(keys), 0, -1):
         if keys[:n] in origin:
             return origin[keys[:n]]
@@ -121,7 +126,7 @@ def validate(data: Mapping[str, Any], origin: Mapping[tuple[str, ...], str]) -> 
         first = exc.errors()[0]
         loc = tuple(first["loc"])
         more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
-        message = first["msg"]
+        message = str(first["msg"]).removeprefix("Value error, ")
         if first["type"] == "extra_forbidden":
             message = "unknown key"
         raise ConfigError(f"{_source_for(loc, origin)}: {_key_name(loc)}: {message}{more}") from exc

@@ -117,6 +117,13 @@ def _cmd_methods(config: RodfeedConfig, args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_demo(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    # rich and the simulation load only for the demo, not for every command.
+    from gateway.demo import run_demo  # noqa: PLC0415
+
+    return run_demo(config, args.seed, interactive=not args.non_interactive and sys.stdout.isatty())
+
+
 Command = Callable[[RodfeedConfig, argparse.Namespace], int]
 
 
@@ -175,6 +182,11 @@ def build_parser() -> _Parser:
     p.add_argument("--input", type=Path, metavar="QUERIES.csv")
     p.add_argument("--eta", metavar="E1,E2", help="distance and direction weights, sum 1")
     p.set_defaults(run=_cmd_predict)
+
+    p = sub.add_parser("demo", parents=[common], help="the method on a simulated rig")
+    p.add_argument("--seed", type=_int, default=1, metavar="N", help="simulated rig (default 1)")
+    p.add_argument("--non-interactive", action="store_true", help="plain output, no colours")
+    p.set_defaults(run=_cmd_demo)
 
     p = sub.add_parser("methods", parents=[common], help="list the compensation methods")
     p.set_defaults(run=_cmd_methods)

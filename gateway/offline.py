@@ -19,7 +19,7 @@ from pydantic import ValidationError
 
 from compensation import paper
 from compensation.errors import InputError, Reason
-from compensation.grid import SectorGrid, out_of_range_reason
+from compensation.grid import SectorGrid, out_of_range
 from compensation.kinematics import Chain
 from compensation.model_file import (
     Provenance,
@@ -72,7 +72,7 @@ def pose(
     config: RodfeedConfig, height_mm: float, translation_mm: float, angle_deg: float
 ) -> dict[str, float]:
     query = np.array([[height_mm, translation_mm, angle_deg]])
-    problem = out_of_range_reason(query, config.working_range)[0]
+    problem = out_of_range(query, config.working_range)[1][0]
     if problem is not None:
         raise BadInputError(f"{problem} (reason 0x{Reason.OUT_OF_RANGE:02x})")
     chain = Chain.from_config(config.rig)

@@ -1,0 +1,1 @@
+"""The simulated rig: ground truth, and (later) encoder and PLC traffic."""

@@ -1,0 +1,138 @@
+"""`rodfeed demo`: the method on the embedded default, from counts to compensated poses.
+
+For now (before the gateway service exists) the demo is a worked example on a
+simulated ZDY4500LK: the paper's sensor correction, the theoretical poses of its
+Table 4, then a simulated rig (ground truth with geometric errors, gripper sag,
+column play and teaching noise) taught on every boundary line, fitted with the
+`paper` method through a real model file, and checked on held-out poses.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from compensation import paper
+from compensation.grid import SectorGrid
+from compensation.kinematics import Chain
+from compensation.rotations import matrix_from_zyz_deg, rotation_angle_deg
+from compensation.sensors import corrected_value, two_point_calibration
+from compensation.teaching import TeachingSet, format_teaching_csv
+from config.schema import RodfeedConfig
+from drivers.files import write_atomic
+from drivers.sim.truth import GroundTruth
+from gateway import offline
+
+PAPER_CALIBRATIONS = (
+    ("lift", 1, 8282, 400.0, 4151, 200.5),
+    ("translation", -9100, 9101, 880.0, 2068, 100.0),
+    ("angle", 0, 1043, 90.0, 116, 10.0),
+)
+PAPER_POSES = ((100.02, -110.7, 20.04), (199.82, 439.9, 19.84))
+TEACH_TRANSLATIONS_MM = (-110.0, 0.0, 220.0, 440.0)
+
+
+def _errors(predicted: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    position = np.linalg.norm(predicted[:, :3] - truth[:, :3], axis=1)
+    angle = rotation_angle_deg(
+        matrix_from_zyz_deg(predicted[:, 3:]), matrix_from_zyz_deg(truth[:, 3:])
+    )
+    return position, angle
+
+
+def run_demo(config: RodfeedConfig, seed: int, interactive: bool, held_out: int = 2000) -> int:
+    console = Console(
+        force_terminal=interactive, no_color=not interactive, width=None if interactive else 100
+    )
+    console.rule("rodfeed demo: the paper's method on a simulated ZDY4500LK")
+
+    table = Table(title="Sensor coefficient correction (method §2)")
+    for column in ("sensor", "counts", "span", "k'", "count", "factory k", "corrected", "true"):
+        table.add_column(column, justify="right")
+    for name, n1, n2, span, count, true in PAPER_CALIBRATIONS:
+        sensor = getattr(config.sensors, name)
+        k = two_point_calibration(n1, n2, span).coefficient
+        factory = float(
+            corrected_value(
+                count, sensor.model_copy(update={"coefficient": sensor.factory_coefficient})
+            )
+        )
+        fixed = float(corrected_value(count, sensor.model_copy(update={"coefficient": k})))
+        table.add_row(
+            name,
+            f"{n1}…{n2}",
+            f"{span:g}",
+            f"{k:.9f}",
+            str(count),
+            f"{factory:.3f}",
+            f"{fixed:.3f}",
+            f"{true:g}",
+        )
+    console.print(table)
+
+    table = Table(title="Theoretical feed poses (method §3)")
+    for column in ("H mm", "L mm", "θ °", "x", "y", "z", "a", "b", "c"):
+        table.add_column(column, justify="right")
+    for height, reach, theta in PAPER_POSES:
+        pose = offline.pose(config, height, reach, theta)
+        table.add_row(
+            f"{height:g}", f"{reach:g}", f"{theta:g}", *(f"{pose[k]:.3f}" for k in "xyzabc")
+        )
+    console.print(table)
+
+    chain = Chain.from_config(config.rig)
+    grid = SectorGrid.from_config(config.sectors, config.working_range)
+    truth = GroundTruth.from_seed(config.rig, seed)
+    rng = np.random.default_rng(seed)
+    h_grid, t_grid, l_grid = np.meshgrid(
+        grid.height_nodes_mm, grid.angle_nodes_deg, TEACH_TRANSLATIONS_MM, indexing="ij"
+    )
+    sensors = np.column_stack([h_grid.ravel(), l_grid.ravel(), t_grid.ravel()])
+    sensors[:, 0] += rng.uniform(-0.3, 0.3, len(sensors))
+    sensors[:, 2] += rng.uniform(-0.2, 0.2, len(sensors))
+    teaching = TeachingSet(sensors, truth.teach(sensors, rng))
+
+    with tempfile.TemporaryDirectory(prefix="rodfeed-demo-") as tmp:
+        teach_path, model_path = Path(tmp) / "teach.csv", Path(tmp) / "model.json"
+        write_atomic(teach_path, format_teaching_csv(teaching))
+        fitted = offline.fit(config, teach_path, model_path, "paper")
+        model = offline.load_model(config, model_path)
+    console.print(
+        f"Taught {fitted['rows']} poses on {fitted['lines']} boundary lines "
+        f"(teaching noise {truth.teaching_noise_mm} mm, "
+        f"{truth.teaching_noise_deg}° per axis); model file written and read back."
+    )
+
+    working = config.working_range
+    queries = np.column_stack(
+        [
+            rng.uniform(working.height_mm.min, working.height_mm.max, held_out),
+            rng.uniform(working.translation_mm.min, working.translation_mm.max, held_out),
+            rng.uniform(working.angle_deg.min, working.angle_deg.max, held_out),
+        ]
+    )
+    result = paper.predict(model, chain, working, config.compensation.paper, queries)
+    real = truth.pose(queries)
+    ok = result.answered
+    table = Table(title=f"{int(ok.sum())} held-out poses against the simulated truth")
+    for column in ("target", "RMS mm", "95 % mm", "max mm", "RMS °", "max °"):
+        table.add_column(column, justify="right")
+    for label, predicted in (
+        ("theoretical", result.theoretical),
+        ("compensated", result.corrected),
+    ):
+        position, angle = _errors(predicted[ok], real[ok])
+        table.add_row(
+            label,
+            f"{np.sqrt(np.mean(position**2)):.2f}",
+            f"{np.percentile(position, 95):.2f}",
+            f"{position.max():.2f}",
+            f"{np.sqrt(np.mean(angle**2)):.3f}",
+            f"{angle.max():.3f}",
+        )
+    console.print(table)
+    return 0
