@@ -18,11 +18,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from compensation import paper  # noqa: E402
-from compensation.grid import SectorGrid  # noqa: E402
-from compensation.kinematics import Chain  # noqa: E402
-from config import load_config  # noqa: E402
-from tests.conftest import make_teaching, rigid_error  # noqa: E402
+from compensation import paper
+from compensation.grid import SectorGrid
+from compensation.kinematics import Chain
+from config import load_config
+from tests.conftest import make_teaching, rigid_error
 
 
 def timed(fn, repeat: int) -> list[float]:  # type: ignore[no-untyped-def]
@@ -46,8 +46,13 @@ def main() -> None:
     model = paper.fit(make_teaching(chain, grid, rigid_error()), chain, grid)
     weights, working = config.compensation.paper, config.working_range
     rng = np.random.default_rng(0)
-    q = np.column_stack([rng.uniform(0, 400, args.batch), rng.uniform(-440, 440, args.batch),
-                         rng.uniform(-90, 90, args.batch)])
+    q = np.column_stack(
+        [
+            rng.uniform(0, 400, args.batch),
+            rng.uniform(-440, 440, args.batch),
+            rng.uniform(-90, 90, args.batch),
+        ]
+    )
     one = q[:1]
     paper.predict(model, chain, working, weights, one)  # warm caches
 
@@ -60,12 +65,18 @@ def main() -> None:
     single_us = statistics.median(single) * 1e6
     p99_us = sorted(single)[int(0.99 * len(single))] * 1e6
     batch_s, bare_s = statistics.median(batch), statistics.median(bare)
-    print(f"predict, one query:        median {single_us:8.1f} µs, p99 {p99_us:8.1f} µs "
-          f"({single_us / 20_000 * 100:.2f} % of a 20 ms cycle)")
-    print(f"predict, one query, model compiled per call (as the CLI does): "
-          f"median {statistics.median(cold) * 1e6:8.1f} µs")
-    print(f"predict, batch of {args.batch}: median {batch_s * 1e3:8.1f} ms "
-          f"({batch_s / args.batch * 1e6:.2f} µs per query)")
+    print(
+        f"predict, one query:        median {single_us:8.1f} µs, p99 {p99_us:8.1f} µs "
+        f"({single_us / 20_000 * 100:.2f} % of a 20 ms cycle)"
+    )
+    print(
+        f"predict, one query, model compiled per call (as the CLI does): "
+        f"median {statistics.median(cold) * 1e6:8.1f} µs"
+    )
+    print(
+        f"predict, batch of {args.batch}: median {batch_s * 1e3:8.1f} ms "
+        f"({batch_s / args.batch * 1e6:.2f} µs per query)"
+    )
     print(f"bare chain, same batch:    median {bare_s * 1e3:8.1f} ms")
     print(f"batch / bare chain:        {batch_s / bare_s:8.2f} x")
 

@@ -6,6 +6,7 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
@@ -40,8 +41,6 @@ def rigid_error(
     tool_tilt_deg: tuple[float, float, float] = (0.0, 0.6, 0.0),
 ) -> PoseError:
     """A fixed rigid error of the whole rig, as a real misassembly would be."""
-    from scipy.spatial.transform import Rotation
-
     rot = Rotation.from_euler("xyz", rotation_deg, degrees=True).as_matrix()
     tilt = Rotation.from_euler("xyz", tool_tilt_deg, degrees=True).as_matrix()
 
@@ -59,6 +58,7 @@ def make_teaching(
     chain: Chain,
     grid: SectorGrid,
     error: PoseError,
+    *,
     translations_mm: tuple[float, ...] = PAPER_TEACH_L_MM,
     jitter: tuple[float, float] = (0.3, 0.2),
     seed: int = 0,

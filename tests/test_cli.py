@@ -22,8 +22,9 @@ RODFEED = shutil.which("rodfeed", path=str(Path(sys.executable).parent)) or "rod
 
 def rodfeed(*args: str | Path, check: bool = True) -> subprocess.CompletedProcess[str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("RODFEED_")}
-    result = subprocess.run([RODFEED, *map(str, args)], capture_output=True, text=True,
-                            timeout=60, env=env, check=False)
+    result = subprocess.run(
+        [RODFEED, *map(str, args)], capture_output=True, text=True, timeout=60, env=env, check=False
+    )
     if check:
         assert result.returncode == 0, result.stderr
     return result
@@ -45,14 +46,16 @@ def files(tmp_path_factory: pytest.TempPathFactory, chain: Chain, grid: SectorGr
 
 
 def test_pose_gives_the_papers_numbers() -> None:
-    pose = lines(rodfeed("pose", "--height", "100.02", "--translation", "-110.7",
-                         "--angle", "20.04"))[0]
+    pose = lines(
+        rodfeed("pose", "--height", "100.02", "--translation", "-110.7", "--angle", "20.04")
+    )[0]
     assert set(pose) == {"x", "y", "z", "a", "b", "c"}
     assert pose["x"] == pytest.approx(-1.445, abs=1e-3)
     assert pose["z"] == pytest.approx(916.25, abs=1e-2)
     assert (pose["a"], pose["b"], pose["c"]) == (0.0, pytest.approx(159.96), -90.0)
-    pose = lines(rodfeed("pose", "--height", "199.82", "--translation", "439.9",
-                         "--angle", "19.84"))[0]
+    pose = lines(
+        rodfeed("pose", "--height", "199.82", "--translation", "439.9", "--angle", "19.84")
+    )[0]
     assert pose["x"] == pytest.approx(517.44, abs=1e-2)
     assert pose["z"] == pytest.approx(1202.9, abs=0.05)
     negative = lines(rodfeed("pose", "--height", "0", "--translation", "0", "--angle", "-30"))[0]
@@ -67,11 +70,20 @@ def test_pose_gives_the_papers_numbers() -> None:
         (("0", "1043"), "90", "angle", "116", 0.086289549, 10.195, 10.010),
     ],
 )
-def test_calibrate_gives_the_papers_numbers(counts: tuple[str, str], span: str, sensor: str,
-                                            read: str, k: float, factory: float,
-                                            corrected: float) -> None:
-    out = lines(rodfeed("calibrate", "--counts", *counts, "--span", span, "--sensor", sensor,
-                        "--read", read))[0]
+def test_calibrate_gives_the_papers_numbers(
+    counts: tuple[str, str],
+    span: str,
+    sensor: str,
+    read: str,
+    k: float,
+    factory: float,
+    corrected: float,
+) -> None:
+    out = lines(
+        rodfeed(
+            "calibrate", "--counts", *counts, "--span", span, "--sensor", sensor, "--read", read
+        )
+    )[0]
     assert out["k"] == pytest.approx(k, abs=5e-10)
     assert 0.9 < out["factory_error_percent"] < 1.9
     assert out["readings"][0]["factory_value"] == pytest.approx(factory, abs=5e-4)
@@ -90,8 +102,18 @@ def test_fit_reports_and_writes_a_model(files: dict) -> None:  # type: ignore[ty
 
 
 def test_predict_interior_query(files: dict) -> None:  # type: ignore[type-arg]
-    out = lines(rodfeed("predict", files["model"], "--height", "183.03", "--translation",
-                        "280.51", "--angle", "17.05"))
+    out = lines(
+        rodfeed(
+            "predict",
+            files["model"],
+            "--height",
+            "183.03",
+            "--translation",
+            "280.51",
+            "--angle",
+            "17.05",
+        )
+    )
     assert len(out) == 1
     line = out[0]
     assert set(line) == {"query", "theoretical", "corrected", "method", "detail"}
@@ -103,33 +125,62 @@ def test_predict_interior_query(files: dict) -> None:  # type: ignore[type-arg]
     names = [v["name"] for v in detail["vertices"]]
     assert names == ["P1", "P2", "P3", "P4"]
     assert [(v["height_mm"], v["angle_deg"]) for v in detail["vertices"]] == [
-        (100.0, 20.0), (100.0, 10.0), (200.0, 10.0), (200.0, 20.0)]
+        (100.0, 20.0),
+        (100.0, 10.0),
+        (200.0, 10.0),
+        (200.0, 20.0),
+    ]
     assert [round(v["distance"], 1) for v in detail["vertices"]] == [84.3, 89.9, 38.5, 22.3]
     assert sum(v["weight"] for v in detail["vertices"]) == pytest.approx(1.0)
     for v in detail["vertices"]:
-        assert v["weight"] == pytest.approx(0.5 * v["distance_weight"]
-                                            + 0.5 * v["direction_weight"])
+        assert v["weight"] == pytest.approx(
+            0.5 * v["distance_weight"] + 0.5 * v["direction_weight"]
+        )
         assert set(v["error"]) == {"x", "y", "z", "a", "b", "c"}
     for axis in "xyz":
         blended = sum(v["weight"] * v["error"][axis] for v in detail["vertices"])
-        assert line["corrected"][axis] - line["theoretical"][axis] == pytest.approx(blended,
-                                                                                    abs=1e-6)
+        assert line["corrected"][axis] - line["theoretical"][axis] == pytest.approx(
+            blended, abs=1e-6
+        )
 
 
 def test_predict_on_line_and_eta(files: dict) -> None:  # type: ignore[type-arg]
-    line = lines(rodfeed("predict", files["model"], "--height", "200.5", "--translation", "100",
-                         "--angle", "-29.8"))[0]
+    line = lines(
+        rodfeed(
+            "predict",
+            files["model"],
+            "--height",
+            "200.5",
+            "--translation",
+            "100",
+            "--angle",
+            "-29.8",
+        )
+    )[0]
     assert line["detail"]["on_line"] == {"height_mm": 200.0, "angle_deg": -30.0}
     assert "vertices" not in line["detail"]
-    idw = lines(rodfeed("predict", files["model"], "--height", "183.03", "--translation",
-                        "280.51", "--angle", "17.05", "--eta", "1,0"))[0]
+    idw = lines(
+        rodfeed(
+            "predict",
+            files["model"],
+            "--height",
+            "183.03",
+            "--translation",
+            "280.51",
+            "--angle",
+            "17.05",
+            "--eta",
+            "1,0",
+        )
+    )[0]
     vertices = idw["detail"]["vertices"]
     assert [v["weight"] for v in vertices] == [v["distance_weight"] for v in vertices]
 
 
 def test_predict_batch_matches_single_and_reports_errors(files: dict, chain: Chain) -> None:  # type: ignore[type-arg]
-    queries = np.array([[183.03, 280.51, 17.05], [500.0, 0.0, 0.0], [250.0, -300.0, -45.5],
-                        [0.0, 440.0, 90.0]])
+    queries = np.array(
+        [[183.03, 280.51, 17.05], [500.0, 0.0, 0.0], [250.0, -300.0, -45.5], [0.0, 440.0, 90.0]]
+    )
     path = files["root"] / "queries.csv"
     path.write_text(format_query_csv(queries))
     batch = lines(rodfeed("predict", files["model"], "--input", path))
@@ -138,9 +189,19 @@ def test_predict_batch_matches_single_and_reports_errors(files: dict, chain: Cha
     assert "outside the working range" in batch[1]["error"]["message"]
     assert "corrected" not in batch[1]
     for i in (0, 2, 3):
-        h, l, t = queries[i]
-        single = lines(rodfeed("predict", files["model"], "--height", repr(float(h)),
-                               "--translation", repr(float(l)), "--angle", repr(float(t))))[0]
+        h, tr, t = queries[i]
+        single = lines(
+            rodfeed(
+                "predict",
+                files["model"],
+                "--height",
+                repr(float(h)),
+                "--translation",
+                repr(float(tr)),
+                "--angle",
+                repr(float(t)),
+            )
+        )[0]
         assert single == batch[i]
 
 
@@ -150,8 +211,9 @@ def test_untaught_region_is_refused(files: dict, chain: Chain, grid: SectorGrid)
     teach.write_text(format_teaching_csv(teaching))
     model = files["root"] / "partial.json"
     rodfeed("fit", teach, "--out", model)
-    single = rodfeed("predict", model, "--height", "150", "--translation", "0", "--angle", "15",
-                     check=False)
+    single = rodfeed(
+        "predict", model, "--height", "150", "--translation", "0", "--angle", "15", check=False
+    )
     assert single.returncode == 2
     assert single.stdout == ""
     assert len(single.stderr.splitlines()) == 1
@@ -169,7 +231,8 @@ def _bad_inputs(files: dict) -> list[tuple[list[str | Path], str]]:  # type: ign
     (root / "notjson.json").write_text("{")
     (root / "bad.csv").write_text("height_mm,translation_mm\n1,2\n")
     (root / "badrow.csv").write_text(
-        "height_mm,translation_mm,angle_deg,x_mm,y_mm,z_mm,a_deg,b_deg,c_deg\n1,2,3,4,5,6,7,8\n")
+        "height_mm,translation_mm,angle_deg,x_mm,y_mm,z_mm,a_deg,b_deg,c_deg\n1,2,3,4,5,6,7,8\n"
+    )
     (root / "bad.toml").write_text("[can]\nbogus = 1\n")
     (root / "q.csv").write_text("height_mm,translation_mm,angle_deg\n1,2,oops\n")
     other = json.loads(files["model"].read_text())
@@ -180,33 +243,104 @@ def _bad_inputs(files: dict) -> list[tuple[list[str | Path], str]]:  # type: ign
         (["pose", "--height", "401", "--translation", "0", "--angle", "0"], "working range"),
         (["pose", "--height", "1", "--translation", "0", "--angle", "nan"], "not a finite"),
         (["pose", "--height", "1", "--translation", "0"], "required: --angle"),
-        (["pose", "--config", root / "bad.toml", "--height", "1", "--translation", "0",
-          "--angle", "0"], "can.bogus: unknown key"),
-        (["pose", "--config", root / "none.toml", "--height", "1", "--translation", "0",
-          "--angle", "0"], "cannot read configuration"),
+        (
+            [
+                "pose",
+                "--config",
+                root / "bad.toml",
+                "--height",
+                "1",
+                "--translation",
+                "0",
+                "--angle",
+                "0",
+            ],
+            "can.bogus: unknown key",
+        ),
+        (
+            [
+                "pose",
+                "--config",
+                root / "none.toml",
+                "--height",
+                "1",
+                "--translation",
+                "0",
+                "--angle",
+                "0",
+            ],
+            "cannot read configuration",
+        ),
         (["calibrate", "--counts", "5", "5", "--span", "1"], "must differ"),
         (["calibrate", "--counts", "1", "x", "--span", "1"], "not a whole number"),
-        (["calibrate", "--counts", "1", "2", "--span", "1", "--sensor", "depth"],
-         "unknown sensor"),
+        (["calibrate", "--counts", "1", "2", "--span", "1", "--sensor", "depth"], "unknown sensor"),
         (["fit", root / "missing.csv", "--out", root / "m.json"], "missing.csv"),
         (["fit", root / "bad.csv", "--out", root / "m.json"], "bad.csv:1: header lacks"),
         (["fit", root / "badrow.csv", "--out", root / "m.json"], "badrow.csv:2: 8 fields"),
-        (["fit", files["teach"], "--out", root / "m.json", "--method", "magic"],
-         "unknown method"),
-        (["predict", root / "broken.json", "--height", "1", "--translation", "0", "--angle",
-          "0"], "broken.json: method: Field required"),
-        (["predict", root / "notjson.json", "--height", "1", "--translation", "0", "--angle",
-          "0"], "notjson.json: not JSON"),
-        (["predict", root / "other.json", "--height", "1", "--translation", "0", "--angle",
-          "0"], "other rig geometry"),
+        (["fit", files["teach"], "--out", root / "m.json", "--method", "magic"], "unknown method"),
+        (
+            [
+                "predict",
+                root / "broken.json",
+                "--height",
+                "1",
+                "--translation",
+                "0",
+                "--angle",
+                "0",
+            ],
+            "broken.json: method: Field required",
+        ),
+        (
+            [
+                "predict",
+                root / "notjson.json",
+                "--height",
+                "1",
+                "--translation",
+                "0",
+                "--angle",
+                "0",
+            ],
+            "notjson.json: not JSON",
+        ),
+        (
+            ["predict", root / "other.json", "--height", "1", "--translation", "0", "--angle", "0"],
+            "other rig geometry",
+        ),
         (["predict", model, "--height", "1"], "give --height, --translation and --angle"),
         (["predict", model, "--input", root / "q.csv"], "q.csv:2: column 'angle_deg'"),
-        (["predict", model, "--height", "1", "--translation", "0", "--angle", "0", "--eta",
-          "0.7,0.7"], "--eta: "),
-        (["predict", model, "--height", "1", "--translation", "0", "--angle", "0", "--eta",
-          "half"], "--eta: expected E1,E2"),
-        (["predict", model, "--height", "1", "--translation", "999", "--angle", "0"],
-         "0x82"),
+        (
+            [
+                "predict",
+                model,
+                "--height",
+                "1",
+                "--translation",
+                "0",
+                "--angle",
+                "0",
+                "--eta",
+                "0.7,0.7",
+            ],
+            "--eta: ",
+        ),
+        (
+            [
+                "predict",
+                model,
+                "--height",
+                "1",
+                "--translation",
+                "0",
+                "--angle",
+                "0",
+                "--eta",
+                "half",
+            ],
+            "--eta: expected E1,E2",
+        ),
+        (["predict", model, "--height", "1", "--translation", "999", "--angle", "0"], "0x82"),
         (["frobnicate"], "invalid choice"),
         ([], "required: COMMAND"),
     ]
@@ -223,8 +357,9 @@ def test_bad_input_exits_2_with_one_line(files: dict) -> None:  # type: ignore[t
 
 
 def test_unwritable_model_is_a_runtime_failure(files: dict) -> None:  # type: ignore[type-arg]
-    result = rodfeed("fit", files["teach"], "--out", files["root"] / "no" / "dir" / "m.json",
-                     check=False)
+    result = rodfeed(
+        "fit", files["teach"], "--out", files["root"] / "no" / "dir" / "m.json", check=False
+    )
     assert result.returncode == 1
     assert len(result.stderr.strip().splitlines()) == 1
     assert "cannot write" in result.stderr
@@ -234,3 +369,17 @@ def test_methods_lists_paper() -> None:
     out = lines(rodfeed("methods"))
     assert out[0]["method"] == "paper"
     assert out[0]["default"] is True
+
+
+def test_demo_runs_the_worked_example() -> None:
+    result = rodfeed("demo", "--non-interactive", "--seed", "3")
+    assert "200.507" in result.stdout  # the corrected lift reading of method §2
+    assert "916.250" in result.stdout  # the theoretical z of Table 4
+    rows = {
+        line.split("│")[1].strip(): line
+        for line in result.stdout.splitlines()
+        if line.count("│") > 3
+    }
+    theoretical = float(rows["theoretical"].split("│")[2])
+    compensated = float(rows["compensated"].split("│")[2])
+    assert compensated < theoretical / 5

@@ -19,8 +19,9 @@ def test_shipped_default_is_the_zdy4500lk() -> None:
     assert config.sensors.translation.coefficient == 0.048348992
     assert config.sensors.angle.coefficient == 0.086289549
     assert (config.sensors.lift.zero_count, config.sensors.lift.zero_value) == (0, 0.0)
-    assert [s.node_id for s in (config.sensors.lift, config.sensors.translation,
-                                config.sensors.angle)] == [0x11, 0x12, 0x13]
+    assert [
+        s.node_id for s in (config.sensors.lift, config.sensors.translation, config.sensors.angle)
+    ] == [0x11, 0x12, 0x13]
     assert config.can.interface == "virtual"
     assert config.mqtt.allow_motion_commands is False
 
@@ -35,8 +36,11 @@ def test_a_file_may_set_only_some_keys(tmp_path: Path) -> None:
     path = tmp_path / "rig.toml"
     path.write_text('rig_id = "rig-7"\n[can]\ninterface = "socketcan"\nchannel = "can0"\n')
     config = load_config(path, environ={})
-    assert (config.rig_id, config.can.interface, config.can.channel) == ("rig-7", "socketcan",
-                                                                         "can0")
+    assert (config.rig_id, config.can.interface, config.can.channel) == (
+        "rig-7",
+        "socketcan",
+        "can0",
+    )
     assert config.can.bitrate == 500_000
     assert len(config.rig.links) == 4
 
@@ -44,11 +48,19 @@ def test_a_file_may_set_only_some_keys(tmp_path: Path) -> None:
 def test_environment_overrides_file(tmp_path: Path) -> None:
     path = tmp_path / "rig.toml"
     path.write_text('[can]\nchannel = "can0"\n')
-    env = {"RODFEED_CAN__CHANNEL": "can1", "RODFEED_CAN__BITRATE": "250000",
-           "RODFEED_MQTT__ENABLED": "true", "RODFEED_RIG_ID": "0"}
+    env = {
+        "RODFEED_CAN__CHANNEL": "can1",
+        "RODFEED_CAN__BITRATE": "250000",
+        "RODFEED_MQTT__ENABLED": "true",
+        "RODFEED_RIG_ID": "0",
+    }
     config = load_config(path, environ=env)
     assert (config.can.channel, config.can.bitrate, config.mqtt.enabled, config.rig_id) == (
-        "can1", 250_000, True, "0")
+        "can1",
+        250_000,
+        True,
+        "0",
+    )
 
 
 @pytest.mark.parametrize(
@@ -74,9 +86,9 @@ def test_errors_name_the_key_and_the_file(tmp_path: Path, text: str, fragment: s
 
 
 def test_environment_errors_name_the_variable() -> None:
-    with pytest.raises(ConfigError, match="environment variable RODFEED_CAN__CHANEL: can.chanel"):
+    with pytest.raises(ConfigError, match=r"environment variable RODFEED_CAN__CHANEL: can\.chanel"):
         load_config(environ={"RODFEED_CAN__CHANEL": "x"})
-    with pytest.raises(ConfigError, match="RODFEED_ROBOT__STATUS_PORT: robot.status_port"):
+    with pytest.raises(ConfigError, match=r"RODFEED_ROBOT__STATUS_PORT: robot\.status_port"):
         load_config(environ={"RODFEED_ROBOT__STATUS_PORT": "eighty"})
 
 

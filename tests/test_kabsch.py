@@ -15,8 +15,9 @@ offsets = st.tuples(*[st.floats(-50, 50)] * 3)
 
 @settings(max_examples=50)
 @given(rotations, offsets, st.integers(0, 2**32 - 1))
-def test_general_rigid_motion_is_recovered(rot: tuple[float, float, float],
-                                           t: tuple[float, float, float], seed: int) -> None:
+def test_general_rigid_motion_is_recovered(
+    rot: tuple[float, float, float], t: tuple[float, float, float], seed: int
+) -> None:
     a = np.random.default_rng(seed).uniform(-500, 500, (6, 3))
     r = Rotation.from_euler("xyz", rot, degrees=True).as_matrix()
     fit = kabsch(a, a @ r.T + np.array(t))
@@ -78,8 +79,9 @@ def test_single_point_and_equal_points_give_a_translation() -> None:
     np.testing.assert_array_equal(fit.rotation, np.eye(3))
     np.testing.assert_allclose(fit.translation, [1.0, 0.0, 2.0])
     triplets = np.tile([0.0, 160.0, -90.0], (4, 1))
-    taught = triplets + np.array([[0.1, 0.5, -0.1], [0.0, 0.7, 0.1], [0.1, 0.6, 0.0],
-                                  [0.0, 0.6, 0.0]])
+    taught = triplets + np.array(
+        [[0.1, 0.5, -0.1], [0.0, 0.7, 0.1], [0.1, 0.6, 0.0], [0.0, 0.6, 0.0]]
+    )
     fit = kabsch(triplets, taught)
     assert fit.rank == 0
     np.testing.assert_allclose(fit.translation, [0.05, 0.6, 0.0], atol=1e-12)

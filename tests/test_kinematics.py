@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
 
 from compensation.kinematics import Chain
 from compensation.rotations import angle_diff_deg, matrix_from_zyz_deg, rotation_angle_deg
@@ -17,29 +18,32 @@ thetas = st.floats(-90, 90)
 
 
 @pytest.mark.parametrize(
-    ("h", "l", "t", "x", "z"),
+    ("h", "tr", "t", "x", "z"),
     [(100.02, -110.7, 20.04, -1.445, 916.25), (199.82, 439.9, 19.84, 517.44, 1202.9)],
 )
-def test_paper_table_4_positions(chain: Chain, h: float, l: float, t: float, x: float,
-                                 z: float) -> None:
-    pose = chain.poses(h, l, t)
+def test_paper_table_4_positions(
+    chain: Chain, h: float, tr: float, t: float, x: float, z: float
+) -> None:
+    pose = chain.poses(h, tr, t)
     assert pose[0] == pytest.approx(x, abs=2e-3)
     assert pose[1] == pytest.approx(1345.0)
     assert pose[2] == pytest.approx(z, abs=0.06)
 
 
 @given(heights, translations, thetas)
-def test_chain_equals_the_corrected_closed_form(chain: Chain, h: float, l: float,
-                                                t: float) -> None:
+def test_chain_equals_the_corrected_closed_form(
+    chain: Chain, h: float, tr: float, t: float
+) -> None:
     j = np.radians(-t)
-    x = 260 * np.sin(j) + (204 + l) * np.cos(j)
-    z = 260 * np.cos(j) + 540 + h - (204 + l) * np.sin(j)
-    np.testing.assert_allclose(chain.poses(h, l, t)[:3], [x, 1345.0, z], atol=1e-9)
+    x = 260 * np.sin(j) + (204 + tr) * np.cos(j)
+    z = 260 * np.cos(j) + 540 + h - (204 + tr) * np.sin(j)
+    np.testing.assert_allclose(chain.poses(h, tr, t)[:3], [x, 1345.0, z], atol=1e-9)
 
 
 def test_orientation_cases_of_eq_7_to_9_with_measured_mounting(chain: Chain) -> None:
-    np.testing.assert_allclose(chain.poses(100.02, -110.7, 20.04)[3:], [0.0, 159.96, -90.0],
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        chain.poses(100.02, -110.7, 20.04)[3:], [0.0, 159.96, -90.0], atol=1e-9
+    )
     np.testing.assert_allclose(chain.poses(100, 0, -35.0)[3:], [-180.0, 145.0, 90.0], atol=1e-9)
     np.testing.assert_allclose(chain.poses(100, 0, 0.0)[3:], [0.0, 180.0, -90.0], atol=1e-9)
 
@@ -52,15 +56,14 @@ def test_paper_cases_with_c0_plus_90(config: RodfeedConfig) -> None:
     # θ = 0: the paper writes (−90, 180, 0); the same rotation, split continuously.
     at_zero = chain.poses(0, 0, 0.0)[3:]
     paper = np.array([-90.0, 180.0, 0.0])
-    assert float(rotation_angle_deg(matrix_from_zyz_deg(at_zero), matrix_from_zyz_deg(paper))) \
-        == pytest.approx(0.0, abs=1e-9)
+    assert float(
+        rotation_angle_deg(matrix_from_zyz_deg(at_zero), matrix_from_zyz_deg(paper))
+    ) == pytest.approx(0.0, abs=1e-9)
     np.testing.assert_allclose(at_zero, [0.0, 180.0, 90.0], atol=1e-9)
 
 
 @given(thetas)
 def test_orientation_is_one_rotation(chain: Chain, t: float) -> None:
-    from scipy.spatial.transform import Rotation
-
     expected = (
         Rotation.from_euler("y", -t, degrees=True)
         * Rotation.from_euler("y", 180, degrees=True)

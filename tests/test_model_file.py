@@ -21,8 +21,13 @@ from config import RodfeedConfig
 from config.schema import PaperWeights
 from tests.conftest import make_teaching, rigid_error
 
-PROVENANCE = Provenance(teaching_file="teach.csv", sha256="0" * 64, rows=380, rows_used=380,
-                        created_at="2026-12-14T00:00:00+00:00")
+PROVENANCE = Provenance(
+    teaching_file="teach.csv",
+    sha256="0" * 64,
+    rows=380,
+    rows_used=380,
+    created_at="2026-12-14T00:00:00+00:00",
+)
 
 
 @pytest.fixture(scope="module")
@@ -35,8 +40,9 @@ def test_round_trip_predicts_the_same(text_and_model, chain: Chain, config: Rodf
     text, model = text_and_model
     again = paper_model_from_file(parse_model_text(text), config.rig, config.sectors)
     rng = np.random.default_rng(4)
-    q = np.column_stack([rng.uniform(0, 400, 100), rng.uniform(-440, 440, 100),
-                         rng.uniform(-90, 90, 100)])
+    q = np.column_stack(
+        [rng.uniform(0, 400, 100), rng.uniform(-440, 440, 100), rng.uniform(-90, 90, 100)]
+    )
     a = paper.predict(model, chain, config.working_range, PaperWeights(), q)
     b = paper.predict(again, chain, config.working_range, PaperWeights(), q)
     np.testing.assert_array_equal(a.corrected, b.corrected)
@@ -57,8 +63,11 @@ def _damaged(text: str, path: list[str | int], value: object) -> str:
         (["format"], "something-else", "not a rodfeed compensation model"),
         (["version"], 2, "version 2"),
         (["method"], "magic", "method"),
-        (["parameters", "lines", 0, "position", "rotation"], [[2, 0, 0], [0, 1, 0], [0, 0, 1]],
-         "not a proper rotation"),
+        (
+            ["parameters", "lines", 0, "position", "rotation"],
+            [[2, 0, 0], [0, 1, 0], [0, 0, 1]],
+            "not a proper rotation",
+        ),
         (["parameters", "lines", 0, "height_mm"], 55.0, "is not a node"),
         (["parameters", "lines", 0, "points"], 0, "parameters.lines.0.points"),
         (["parameters", "height_nodes_mm"], [0.0, 0.0], "grid nodes must increase"),
@@ -66,13 +75,21 @@ def _damaged(text: str, path: list[str | int], value: object) -> str:
         (["surprise"], 1, "surprise"),
     ],
 )
-def test_damage_is_refused_with_a_reason(text_and_model, config: RodfeedConfig,  # type: ignore[no-untyped-def]
-                                         path: list[str | int], value: object,
-                                         fragment: str) -> None:
+def test_damage_is_refused_with_a_reason(
+    text_and_model,
+    config: RodfeedConfig,  # type: ignore[no-untyped-def]
+    path: list[str | int],
+    value: object,
+    fragment: str,
+) -> None:
     text, _ = text_and_model
     with pytest.raises(ModelFileError, match=fragment):
-        paper_model_from_file(parse_model_text(_damaged(text, path, value), "m.json"),
-                              config.rig, config.sectors, "m.json")
+        paper_model_from_file(
+            parse_model_text(_damaged(text, path, value), "m.json"),
+            config.rig,
+            config.sectors,
+            "m.json",
+        )
 
 
 def test_duplicate_line_is_refused(text_and_model, config: RodfeedConfig) -> None:  # type: ignore[no-untyped-def]

@@ -65,19 +65,23 @@ def test_nearest_equivalent_is_the_same_rotation_and_near(
 
 def test_branch_through_180_is_continuous() -> None:
     # The rig at θ = −20°: canonical (−180, 160, 90); in the chart of (0, 180, −90): (0, 200, −90).
-    chart = nearest_equivalent_zyz_deg(np.array([-180.0, 160.0, 90.0]), np.array([0.0, 180.0, -90.0]))
+    chart = nearest_equivalent_zyz_deg(
+        np.array([-180.0, 160.0, 90.0]), np.array([0.0, 180.0, -90.0])
+    )
     np.testing.assert_allclose(chart, [0.0, 200.0, -90.0], atol=1e-9)
     np.testing.assert_allclose(canonical_zyz_deg(chart), [-180.0, 160.0, 90.0], atol=1e-9)
 
 
 def test_singularity_split_follows_the_reference() -> None:
     m = matrix_from_zyz_deg(np.array([-90.0, 180.0, 0.0]))  # the paper's θ = 0 case, c0 = +90
-    np.testing.assert_allclose(zyz_deg_from_matrix(m, np.array([0.0, 180.0, 90.0])),
-                               [0.0, 180.0, 90.0], atol=1e-9)
+    np.testing.assert_allclose(
+        zyz_deg_from_matrix(m, np.array([0.0, 180.0, 90.0])), [0.0, 180.0, 90.0], atol=1e-9
+    )
     np.testing.assert_allclose(zyz_deg_from_matrix(m), [0.0, 180.0, 90.0], atol=1e-9)
     up = matrix_from_zyz_deg(np.array([10.0, 0.0, 20.0]))
-    np.testing.assert_allclose(zyz_deg_from_matrix(up, np.array([15.0, 0.0, 0.0])),
-                               [22.5, 0.0, 7.5], atol=1e-9)
+    np.testing.assert_allclose(
+        zyz_deg_from_matrix(up, np.array([15.0, 0.0, 0.0])), [22.5, 0.0, 7.5], atol=1e-9
+    )
 
 
 def test_rotation_angle() -> None:

@@ -65,7 +65,9 @@ def test_degenerate_calibrations_are_refused(n1: int, n2: int, span: float) -> N
 def test_value_and_count_are_inverse(
     config: RodfeedConfig, count: int, zero_count: int, zero_value: float
 ) -> None:
-    cfg = config.sensors.lift.model_copy(update={"zero_count": zero_count, "zero_value": zero_value})
+    cfg = config.sensors.lift.model_copy(
+        update={"zero_count": zero_count, "zero_value": zero_value}
+    )
     assert float(value_to_count(corrected_value(count, cfg), cfg)) == pytest.approx(count, abs=1e-3)
 
 

@@ -22,17 +22,29 @@ HEADER = "height_mm,translation_mm,angle_deg,x_mm,y_mm,z_mm,a_deg,b_deg,c_deg"
 ROW = "100.1,-110,20.05,-1.2,1357,913.4,0,159.8,-90.1"
 
 finite = st.floats(-1e4, 1e4, allow_nan=False)
-label = st.text(st.characters(blacklist_categories=("Cs",), blacklist_characters="\r\n\x00"),
-                max_size=12)
+label = st.text(
+    st.characters(blacklist_categories=("Cs",), blacklist_characters="\r\n\x00"), max_size=12
+)
 
 
-@given(st.lists(st.tuples(st.tuples(*[st.floats(-5, 400)] * 3),
-                          st.tuples(*[finite] * 3, *[st.floats(-360, 360)] * 3),
-                          label, label), min_size=1, max_size=8))
+@given(
+    st.lists(
+        st.tuples(
+            st.tuples(*[st.floats(-5, 400)] * 3),
+            st.tuples(*[finite] * 3, *[st.floats(-360, 360)] * 3),
+            label,
+            label,
+        ),
+        min_size=1,
+        max_size=8,
+    )
+)
 def test_round_trip_keeps_values_and_extra_columns(rows: list) -> None:  # type: ignore[type-arg]
     teaching = TeachingSet(
-        np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
-        ("label", "taught_at"), tuple((r[2], r[3]) for r in rows),
+        np.array([r[0] for r in rows]),
+        np.array([r[1] for r in rows]),
+        ("label", "taught_at"),
+        tuple((r[2], r[3]) for r in rows),
     )
     again = parse_teaching_csv(format_teaching_csv(teaching))
     np.testing.assert_array_equal(again.sensors, teaching.sensors)
@@ -75,8 +87,9 @@ def test_bad_rows_name_the_line(config: RodfeedConfig, text: str, fragment: str)
 
 def test_implausible_sensor_value_is_refused(config: RodfeedConfig) -> None:
     with pytest.raises(TeachingDataError, match=r"teach.csv:2: column 'height_mm': 500"):
-        parse_teaching_csv(f"{HEADER}\n{ROW.replace('100.1', '500')}\n", "teach.csv",
-                           config.sensors)
+        parse_teaching_csv(
+            f"{HEADER}\n{ROW.replace('100.1', '500')}\n", "teach.csv", config.sensors
+        )
 
 
 def test_columns_in_any_order_and_bom() -> None:

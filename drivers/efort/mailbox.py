@@ -1,0 +1,500 @@
+"""The Modbus TCP target mailbox of interfaces §5: a pure register codec and `MailboxClient`.
+
+Register map, relative to `RobotConfig.mailbox_base_register`::
+
+    0-11  X, Y, Z, A, B, C   float32, two registers each (word order configurable)
+    12    configuration flags (passed through)
+    13    command: 0 none, 1 feed (place a rod), 2 unload (pick a rod)
+    14    sequence number; the robot program acts when it changes
+    20    acknowledged sequence      (written by the robot program)
+    21    program state: 0 idle, 1 moving, 2 arrived, 3 error
+    22    program error code
+
+Handshake (`MailboxClient.send_target`): interlock check, registers 0-13 in one
+write request, register 14 in a second, then poll 20-22 until register 20 equals the
+sequence written. A sequence counts as *pending* from the moment its write of
+register 14 is sent until the robot acknowledges it; while one is pending no new
+target is written (`TargetUnacknowledged`), even across a dropped link, because the
+robot may already be acting on it. `abandon_pending()` is the explicit way out.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import struct
+import time
+from collections.abc import Awaitable, Callable, Sequence
+from dataclasses import dataclass
+from enum import IntEnum
+from types import TracebackType
+from typing import Literal, Protocol, Self, TypeVar
+
+import numpy as np
+from pymodbus.client import AsyncModbusTcpClient
+from pymodbus.exceptions import ModbusException
+from pymodbus.pdu import ModbusPDU
+
+from compensation.rotations import matrix_from_zyz_deg, rotation_angle_deg
+from config.schema import RobotConfig
+from drivers.efort import (
+    ArrivalTimeout,
+    HandshakeTimeout,
+    RobotClosedError,
+    RobotConnectError,
+    RobotLinkError,
+    RobotNotReady,
+    RobotProgramError,
+    RobotProtocolError,
+    RobotTimeoutError,
+    TargetUnacknowledged,
+)
+from drivers.efort.telegram import Pose
+
+WordOrder = Literal["high_first", "low_first"]
+
+REG_POSE = 0
+REG_FLAGS = 12
+REG_COMMAND = 13
+REG_SEQUENCE = 14
+REG_ACK = 20
+REG_STATE = 21
+REG_ERROR = 22
+TARGET_REGISTER_COUNT = 14
+REPLY_REGISTER_COUNT = 3
+MAILBOX_SPAN = 23
+
+_FLOAT32_MAX = 3.4028234663852886e38
+
+
+class Command(IntEnum):
+    """Register 13."""
+
+    NONE = 0
+    FEED = 1
+    UNLOAD = 2
+
+
+class ProgramState(IntEnum):
+    """Register 21, written by the robot program."""
+
+    IDLE = 0
+    MOVING = 1
+    ARRIVED = 2
+    ERROR = 3
+
+
+@dataclass(frozen=True)
+class MailboxTarget:
+    """Registers 0-13 decoded. `command` stays a raw int: the robot side decides what an
+    unknown command means."""
+
+    pose: Pose
+    flags: int
+    command: int
+
+
+@dataclass(frozen=True)
+class MailboxReply:
+    """Registers 20-22 decoded."""
+
+    acknowledged_sequence: int
+    state: ProgramState
+    error_code: int
+
+
+def _check_u16(value: int, what: str) -> None:
+    if not 0 <= value <= 0xFFFF:
+        raise ValueError(f"{what} {value} is not a uint16")
+
+
+def float32_to_registers(value: float, word_order: WordOrder = "high_first") -> tuple[int, int]:
+    """The two registers of an IEEE-754 float32, in the mailbox's word order."""
+    if not math.isfinite(value) or abs(value) > _FLOAT32_MAX:
+        raise ValueError(f"{value} cannot be sent as a finite float32")
+    high, low = struct.unpack(">HH", struct.pack(">f", value))
+    return (high, low) if word_order == "high_first" else (low, high)
+
+
+def registers_to_float32(first: int, second: int, word_order: WordOrder = "high_first") -> float:
+    high, low = (first, second) if word_order == "high_first" else (second, first)
+    value: float = struct.unpack(">f", struct.pack(">HH", high, low))[0]
+    return value
+
+
+def encode_target_registers(
+    pose: Pose, flags: int, command: Command, word_order: WordOrder = "high_first"
+) -> list[int]:
+    """Registers 0-13: six float32 (X..C), the flags, the command."""
+    _check_u16(flags, "configuration flags")
+    registers: list[int] = []
+    for value in pose.as_tuple():
+        registers.extend(float32_to_registers(value, word_order))
+    registers.append(flags)
+    registers.append(int(Command(command)))
+    return registers
+
+
+def decode_target_registers(
+    registers: Sequence[int], word_order: WordOrder = "high_first"
+) -> MailboxTarget:
+    """Registers 0-13 back into a target (the fake robot's side)."""
+    if len(registers) != TARGET_REGISTER_COUNT:
+        raise RobotProtocolError(
+            f"target block has {len(registers)} registers, expected {TARGET_REGISTER_COUNT}"
+        )
+    values = [
+        registers_to_float32(registers[i], registers[i + 1], word_order) for i in range(0, 12, 2)
+    ]
+    return MailboxTarget(
+        pose=Pose(*values), flags=registers[REG_FLAGS], command=registers[REG_COMMAND]
+    )
+
+
+def decode_reply_registers(registers: Sequence[int]) -> MailboxReply:
+    """Registers 20-22."""
+    if len(registers) != REPLY_REGISTER_COUNT:
+        raise RobotProtocolError(
+            f"reply block has {len(registers)} registers, expected {REPLY_REGISTER_COUNT}"
+        )
+    ack, state_raw, code = registers
+    try:
+        state = ProgramState(state_raw)
+    except ValueError:
+        raise RobotProtocolError(
+            f"program state {state_raw} in register {REG_STATE} is not 0..3"
+        ) from None
+    return MailboxReply(acknowledged_sequence=ack, state=state, error_code=code)
+
+
+def encode_reply_registers(reply: MailboxReply) -> list[int]:
+    """Registers 20-22 (the fake robot's side)."""
+    _check_u16(reply.acknowledged_sequence, "acknowledged sequence")
+    _check_u16(reply.error_code, "error code")
+    return [reply.acknowledged_sequence, int(reply.state), reply.error_code]
+
+
+def next_sequence(sequence: int) -> int:
+    """The sequence after `sequence`, wrapping at 16 bits."""
+    return (sequence + 1) & 0xFFFF
+
+
+def pose_error(target: Pose, actual: Pose) -> tuple[float, float]:
+    """(position error in mm, orientation error in degrees as one rotation angle).
+
+    Orientations are compared as rotations: the Z-Y-Z triplets are singular at B = 0,
+    where equal orientations can differ by tens of degrees in A and C.
+    """
+    position_mm = math.dist(target.as_tuple()[:3], actual.as_tuple()[:3])
+    r_target = matrix_from_zyz_deg(np.array(target.as_tuple()[3:]))
+    r_actual = matrix_from_zyz_deg(np.array(actual.as_tuple()[3:]))
+    return position_mm, float(rotation_angle_deg(r_target, r_actual))
+
+
+class StatusView(Protocol):
+    """What the mailbox needs from the status telegram (`StatusClient` provides it)."""
+
+    def interlock_reason(self) -> str | None:
+        """Why the robot must not move now (also: no fresh telegram), or None."""
+        ...
+
+    def current_pose(self) -> Pose | None:
+        """The pose from a fresh telegram, or None when there is none."""
+        ...
+
+
+_T = TypeVar("_T")
+
+
+class MailboxClient:
+    """The gateway's side of the mailbox, one handshake at a time.
+
+    Use as ``async with MailboxClient(config, status_view) as mailbox: ...``. The link is
+    opened on demand by each call and dropped on any link failure, so the next call
+    reconnects; no background task. Single Modbus requests time out after
+    `request_timeout_s` (default: `config.status_timeout_ms`, the controller's reply
+    timeout; RobotConfig has no separate Modbus request timeout).
+    """
+
+    def __init__(
+        self,
+        config: RobotConfig,
+        status: StatusView,
+        *,
+        request_timeout_s: float | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._config = config
+        self._status = status
+        self._clock = clock
+        self._base = config.mailbox_base_register
+        self._word_order: WordOrder = config.word_order
+        self._request_timeout_s = (
+            request_timeout_s if request_timeout_s is not None else config.status_timeout_ms / 1e3
+        )
+        self._client: AsyncModbusTcpClient | None = None
+        self._lost = asyncio.Event()
+        self._lock = asyncio.Lock()
+        self._pending: int | None = None
+        self._last_sequence: int | None = None
+        self._targets: dict[int, Pose] = {}
+        self._open = False
+
+    async def __aenter__(self) -> Self:
+        self._open = True
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        await self.aclose()
+
+    async def aclose(self) -> None:
+        self._open = False
+        self._drop_link()
+
+    @property
+    def connected(self) -> bool:
+        return self._client is not None and self._client.connected and not self._lost.is_set()
+
+    @property
+    def pending_sequence(self) -> int | None:
+        """The sequence written to register 14 but not yet acknowledged, if any."""
+        return self._pending
+
+    @property
+    def last_sequence(self) -> int | None:
+        """Register 14 as last written or read back on connect."""
+        return self._last_sequence
+
+    def abandon_pending(self) -> None:
+        """Forget an unacknowledged sequence. Only after confirming the robot is not acting
+        on it (e.g. telegram: axes not moving, program idle)."""
+        self._pending = None
+
+    # -- link ------------------------------------------------------------------------
+
+    def _drop_link(self) -> None:
+        client, self._client = self._client, None
+        if client is not None:
+            client.close()
+
+    async def connect(self) -> None:
+        """Open the link now (the calls do it on demand); `RobotConnectError` if it fails."""
+        if not self._open:
+            raise RobotClosedError("mailbox client is not open (use 'async with')")
+        if self.connected:
+            return
+        self._drop_link()
+        host, port = self._config.host, self._config.modbus_port
+        timeout_s = self._config.connect_timeout_ms / 1e3
+        lost = asyncio.Event()
+        self._lost = lost
+
+        def on_connection_change(up: bool) -> None:
+            if not up:
+                lost.set()
+
+        # reconnect_delay=0: pymodbus must not reconnect behind our back; retries=0: a
+        # write is never silently repeated.
+        client = AsyncModbusTcpClient(
+            host,
+            port=port,
+            timeout=self._request_timeout_s,
+            retries=0,
+            reconnect_delay=0,
+            trace_connect=on_connection_change,
+        )
+        try:
+            ok = await asyncio.wait_for(client.connect(), timeout_s)
+        except (OSError, TimeoutError) as exc:
+            client.close()
+            raise RobotConnectError(f"Modbus {host}:{port}: cannot connect: {exc!r}") from exc
+        if not ok or not client.connected:
+            client.close()
+            raise RobotConnectError(
+                f"Modbus {host}:{port}: connection refused or not answered within {timeout_s} s"
+            )
+        self._client = client
+        # Learn the robot's current sequence so that a restarted gateway never reuses it.
+        regs = await self._read(REG_SEQUENCE, 1)
+        self._last_sequence = regs[0]
+
+    async def _request(self, what: str, make: Callable[[], Awaitable[_T]]) -> _T:
+        client = self._client
+        if client is None or not client.connected or self._lost.is_set():
+            self._drop_link()
+            raise RobotClosedError(f"Modbus link closed before {what}")
+        request = asyncio.ensure_future(make())
+        lost = asyncio.ensure_future(self._lost.wait())
+        try:
+            done, _ = await asyncio.wait(
+                {request, lost},
+                timeout=self._request_timeout_s,
+                return_when=asyncio.FIRST_COMPLETED,
+            )
+        finally:
+            lost.cancel()
+        if request not in done:
+            request.cancel()
+            self._drop_link()
+            if lost in done:
+                raise RobotClosedError(f"Modbus link dropped during {what}")
+            raise RobotTimeoutError(f"no Modbus reply to {what} within {self._request_timeout_s} s")
+        try:
+            return request.result()
+        except (ModbusException, OSError, TimeoutError) as exc:
+            self._drop_link()
+            raise RobotLinkError(f"Modbus {what} failed: {exc}") from exc
+
+    @staticmethod
+    def _check_pdu(pdu: ModbusPDU, what: str) -> ModbusPDU:
+        if pdu.isError():
+            code = getattr(pdu, "exception_code", "?")
+            raise RobotProtocolError(f"Modbus exception {code} answering {what}")
+        return pdu
+
+    async def _read(self, offset: int, count: int) -> list[int]:
+        what = f"read of registers {offset}..{offset + count - 1}"
+        unit = self._config.modbus_unit
+
+        def make() -> Awaitable[ModbusPDU]:
+            assert self._client is not None
+            return self._client.read_holding_registers(
+                self._base + offset, count=count, device_id=unit
+            )
+
+        pdu = self._check_pdu(await self._request(what, make), what)
+        registers = list(pdu.registers)
+        if len(registers) != count:
+            raise RobotProtocolError(f"{what} returned {len(registers)} registers")
+        return registers
+
+    async def _write(self, offset: int, values: list[int]) -> None:
+        what = f"write of registers {offset}..{offset + len(values) - 1}"
+        unit = self._config.modbus_unit
+
+        def make() -> Awaitable[ModbusPDU]:
+            assert self._client is not None
+            return self._client.write_registers(self._base + offset, values, device_id=unit)
+
+        self._check_pdu(await self._request(what, make), what)
+
+    # -- handshake -------------------------------------------------------------------
+
+    def _refuse_if_interlocked(self) -> None:
+        reason = self._status.interlock_reason()
+        if reason is not None:
+            raise RobotNotReady(reason)
+
+    async def read_reply(self) -> MailboxReply:
+        """Registers 20-22 now (connecting if needed)."""
+        await self.connect()
+        return decode_reply_registers(await self._read(REG_ACK, REPLY_REGISTER_COUNT))
+
+    async def send_target(self, pose: Pose, command: Command, sequence: int) -> Literal["accepted"]:
+        """Write a target and wait until the robot program acknowledges `sequence`.
+
+        Raises `RobotNotReady` (interlock; nothing written), `TargetUnacknowledged` (an
+        earlier sequence is pending; nothing written), `HandshakeTimeout`, `RobotLinkError`
+        (the sequence stays pending if register 14 may have been written),
+        `RobotProtocolError`, `ValueError` (bad pose/sequence, or a sequence equal to the
+        one in register 14, which the robot would ignore).
+        """
+        _check_u16(sequence, "sequence")
+        registers = encode_target_registers(
+            pose, self._config.configuration_flags, command, self._word_order
+        )
+        self._refuse_if_interlocked()
+        async with self._lock:
+            await self.connect()
+            if self._pending is not None:
+                reply = decode_reply_registers(await self._read(REG_ACK, REPLY_REGISTER_COUNT))
+                if reply.acknowledged_sequence != self._pending:
+                    raise TargetUnacknowledged(self._pending)
+                self._pending = None
+            if sequence == self._last_sequence:
+                raise ValueError(
+                    f"sequence {sequence} is already in register {REG_SEQUENCE}; "
+                    "the robot acts only when it changes"
+                )
+            # The status may have changed while we waited for the link.
+            self._refuse_if_interlocked()
+            await self._write(REG_POSE, registers)
+            self._refuse_if_interlocked()
+            self._targets = {sequence: pose}
+            # Pending from before the write: if its reply is lost the robot may still act.
+            self._pending = sequence
+            await self._write(REG_SEQUENCE, [sequence])
+            self._last_sequence = sequence
+            await self._await_acknowledge(sequence)
+            self._pending = None
+            return "accepted"
+
+    async def _await_acknowledge(self, sequence: int) -> None:
+        timeout_s = self._config.acknowledge_timeout_ms / 1e3
+        deadline = self._clock() + timeout_s
+        poll_s = self._config.poll_period_ms / 1e3
+        while True:
+            reply = decode_reply_registers(await self._read(REG_ACK, REPLY_REGISTER_COUNT))
+            if reply.acknowledged_sequence == sequence:
+                return
+            remaining = deadline - self._clock()
+            if remaining <= 0:
+                raise HandshakeTimeout(sequence, timeout_s)
+            await asyncio.sleep(min(poll_s, remaining))
+
+    async def wait_arrival(self, sequence: int, *, timeout_s: float | None = None) -> Pose:
+        """Poll until the robot reports ARRIVED for `sequence` and the telegram's pose is
+        within the configured tolerances of the target; returns that telegram pose.
+
+        Raises `RobotProgramError` (state ERROR, with its code), `RobotNotReady` (an
+        interlock appeared during the motion), `ArrivalTimeout`, `RobotLinkError`,
+        `RobotProtocolError` (register 20 moved to another sequence).
+        """
+        if timeout_s is None:
+            timeout_s = self._config.arrival_timeout_ms / 1e3
+        target = self._targets.get(sequence)
+        deadline = self._clock() + timeout_s
+        poll_s = self._config.poll_period_ms / 1e3
+        detail = "robot never reported arrival"
+        async with self._lock:
+            await self.connect()
+            while True:
+                reply = decode_reply_registers(await self._read(REG_ACK, REPLY_REGISTER_COUNT))
+                if reply.acknowledged_sequence != sequence:
+                    raise RobotProtocolError(
+                        f"register {REG_ACK} holds sequence {reply.acknowledged_sequence}, "
+                        f"not {sequence}"
+                    )
+                if reply.state is ProgramState.ERROR:
+                    raise RobotProgramError(sequence, reply.error_code)
+                if reply.state is not ProgramState.ARRIVED:
+                    reason = self._status.interlock_reason()
+                    if reason is not None:
+                        raise RobotNotReady(reason)
+                else:
+                    actual = self._status.current_pose()
+                    if actual is None:
+                        detail = "arrived, but there is no fresh status telegram to confirm it"
+                    elif target is None:
+                        return actual
+                    else:
+                        # The telegram may lag the register by a period: keep polling.
+                        err_mm, err_deg = pose_error(target, actual)
+                        if (
+                            err_mm <= self._config.arrival_position_tolerance_mm
+                            and err_deg <= self._config.arrival_angle_tolerance_deg
+                        ):
+                            return actual
+                        detail = (
+                            f"arrived, but the telegram pose is {err_mm:.3f} mm and "
+                            f"{err_deg:.3f} deg from the target"
+                        )
+                remaining = deadline - self._clock()
+                if remaining <= 0:
+                    raise ArrivalTimeout(sequence, timeout_s, detail)
+                await asyncio.sleep(min(poll_s, remaining))

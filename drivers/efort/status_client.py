@@ -1,0 +1,302 @@
+"""`StatusClient`: polls the EFORT status telegram (interfaces §5) and keeps the latest.
+
+One background task owns the TCP connection: every `status_period_ms` it sends the
+38-byte request with a wrapping uint16 heartbeat and reads exactly 788 bytes back
+within `status_timeout_ms`. Any failure (refused, timeout, closed, bad telegram) drops
+the connection, is recorded as `last_error`, and the task reconnects after an
+exponential backoff with jitter (`reconnect_initial_ms` doubling up to
+`reconnect_max_ms`, each wait drawn uniformly from [½, 1] of the current step); the step
+resets only after a good reply, so a peer that accepts and then hangs up is not hammered.
+
+Reading it, errors as data (no callbacks)::
+
+    async with StatusClient(config.robot) as status:
+        snap = status.snapshot()              # StatusSnapshot: status, received_s, connected,
+                                              # last_error, version
+        reason = status.interlock_reason()    # None, or why the robot must not move
+        async for snap in status.updates():   # every change (latest wins; never queues up)
+            ...
+        fresh = await status.wait_for_status(timeout_s=1.0)   # next decoded RobotStatus
+
+If the task itself dies of an unexpected exception (a bug), `updates()`,
+`next_snapshot()` and `wait_for_status()` re-raise it and `interlock_reason()` refuses,
+so the failure cannot go unnoticed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import random
+import time
+from collections import deque
+from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Self
+
+from config.schema import RobotConfig
+from drivers.efort import (
+    RobotClosedError,
+    RobotConnectError,
+    RobotError,
+    RobotLinkError,
+    RobotTimeoutError,
+)
+from drivers.efort.telegram import (
+    REPLY_LEN,
+    Pose,
+    RobotStatus,
+    decode_status_reply,
+    encode_status_request,
+    interlock_reason,
+)
+
+
+@dataclass(frozen=True)
+class StatusSnapshot:
+    """The client's state at one moment. `status` may be older than the link state: it is
+    the last telegram decoded, received at monotonic time `received_s`."""
+
+    status: RobotStatus | None
+    received_s: float | None
+    connected: bool
+    last_error: RobotError | None
+    version: int
+
+
+class StatusClient:
+    """Async context manager polling the status telegram in a background task."""
+
+    def __init__(
+        self,
+        config: RobotConfig,
+        *,
+        stale_after_s: float | None = None,
+        rng: random.Random | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._config = config
+        self._clock = clock
+        self._rng = rng if rng is not None else random.Random()
+        self._period_s = config.status_period_ms / 1e3
+        self._reply_timeout_s = config.status_timeout_ms / 1e3
+        self._connect_timeout_s = config.connect_timeout_ms / 1e3
+        self._initial_backoff_s = config.reconnect_initial_ms / 1e3
+        self._max_backoff_s = max(config.reconnect_max_ms, config.reconnect_initial_ms) / 1e3
+        # Older than one missed reply plus a period means the link is not keeping up.
+        self._stale_after_s = (
+            stale_after_s
+            if stale_after_s is not None
+            else (config.status_timeout_ms + config.status_period_ms) / 1e3
+        )
+        self._heartbeat = 0
+        self._snapshot = StatusSnapshot(None, None, False, None, 0)
+        self._changed = asyncio.Event()
+        self._task: asyncio.Task[None] | None = None
+        self._crash: BaseException | None = None
+        self.recent_backoffs_s: deque[float] = deque(maxlen=32)
+        """The last waits before reconnecting, in seconds (for diagnostics and tests)."""
+
+    async def __aenter__(self) -> Self:
+        if self._task is not None:
+            raise RuntimeError("StatusClient is already running")
+        self._task = asyncio.create_task(self._run(), name="efort-status")
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        await self.aclose()
+
+    async def aclose(self) -> None:
+        task, self._task = self._task, None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        if self._snapshot.connected:
+            self._publish(connected=False)
+
+    # -- reading the state -------------------------------------------------------------
+
+    def snapshot(self) -> StatusSnapshot:
+        return self._snapshot
+
+    @property
+    def connected(self) -> bool:
+        return self._snapshot.connected
+
+    @property
+    def latest(self) -> RobotStatus | None:
+        return self._snapshot.status
+
+    @property
+    def received_s(self) -> float | None:
+        return self._snapshot.received_s
+
+    @property
+    def last_error(self) -> RobotError | None:
+        return self._snapshot.last_error
+
+    def _fresh_status(self) -> RobotStatus | None:
+        snap = self._snapshot
+        if self._crash is not None or not snap.connected or snap.status is None:
+            return None
+        if snap.received_s is None or self._clock() - snap.received_s > self._stale_after_s:
+            return None
+        return snap.status
+
+    def interlock_reason(self) -> str | None:
+        """Why the robot must not move: an interlock in a fresh telegram, or no fresh one."""
+        if self._crash is not None:
+            return f"status client stopped: {self._crash!r}"
+        snap = self._snapshot
+        if not snap.connected or snap.status is None:
+            why = f" ({snap.last_error})" if snap.last_error is not None else ""
+            return f"no status telegram from the robot{why}"
+        if snap.received_s is None or self._clock() - snap.received_s > self._stale_after_s:
+            age_ms = (self._clock() - (snap.received_s or 0.0)) * 1e3
+            return f"status telegram is stale ({age_ms:.0f} ms old)"
+        return interlock_reason(snap.status)
+
+    def current_pose(self) -> Pose | None:
+        status = self._fresh_status()
+        return status.pose if status is not None else None
+
+    async def next_snapshot(
+        self, after_version: int, timeout_s: float | None = None
+    ) -> StatusSnapshot:
+        """The first snapshot with a version above `after_version`; `TimeoutError` if
+        none comes within `timeout_s`."""
+        async with asyncio.timeout(timeout_s):
+            while True:
+                self._raise_if_crashed()
+                if self._snapshot.version > after_version:
+                    return self._snapshot
+                await self._changed.wait()
+
+    async def updates(self) -> AsyncIterator[StatusSnapshot]:
+        """Every change of state, latest first; a slow consumer skips intermediate ones."""
+        version = self._snapshot.version
+        yield self._snapshot
+        while True:
+            snap = await self.next_snapshot(version)
+            version = snap.version
+            yield snap
+
+    async def wait_for_status(self, timeout_s: float | None = None) -> RobotStatus:
+        """The next telegram decoded after this call. `RobotTimeoutError` (naming the last
+        link error) if none arrives within `timeout_s`."""
+        version = self._snapshot.version
+        previous = self._snapshot.received_s
+        try:
+            async with asyncio.timeout(timeout_s):
+                while True:
+                    snap = await self.next_snapshot(version)
+                    version = snap.version
+                    if snap.status is not None and snap.received_s != previous:
+                        return snap.status
+        except TimeoutError:
+            raise RobotTimeoutError(
+                f"no status telegram within {timeout_s} s (last error: {self.last_error})"
+            ) from None
+
+    def _raise_if_crashed(self) -> None:
+        if self._crash is not None:
+            raise RobotError(f"status client stopped: {self._crash!r}") from self._crash
+
+    # -- the background task -----------------------------------------------------------
+
+    def _publish(
+        self,
+        *,
+        connected: bool,
+        status: RobotStatus | None = None,
+        error: RobotError | None = None,
+    ) -> None:
+        old = self._snapshot
+        self._snapshot = StatusSnapshot(
+            status=status if status is not None else old.status,
+            received_s=self._clock() if status is not None else old.received_s,
+            connected=connected,
+            last_error=error if error is not None else old.last_error,
+            version=old.version + 1,
+        )
+        # Wake every waiter, then give later ones a fresh event.
+        self._changed.set()
+        self._changed = asyncio.Event()
+
+    def _next_heartbeat(self) -> int:
+        heartbeat = self._heartbeat
+        self._heartbeat = (heartbeat + 1) & 0xFFFF
+        return heartbeat
+
+    async def _run(self) -> None:
+        backoff_s = self._initial_backoff_s
+        try:
+            while True:
+                try:
+                    reader, writer = await self._connect()
+                    try:
+                        self._publish(connected=True)
+                        while True:
+                            started_s = self._clock()
+                            status = await self._exchange(reader, writer)
+                            backoff_s = self._initial_backoff_s
+                            self._publish(connected=True, status=status)
+                            elapsed_s = self._clock() - started_s
+                            await asyncio.sleep(max(0.0, self._period_s - elapsed_s))
+                    finally:
+                        writer.close()
+                        # A peer that stopped reading must not hold up the reconnect.
+                        with contextlib.suppress(OSError, TimeoutError):
+                            await asyncio.wait_for(writer.wait_closed(), self._reply_timeout_s)
+                except RobotError as exc:
+                    self._publish(connected=False, error=exc)
+                wait_s = backoff_s * self._rng.uniform(0.5, 1.0)
+                self.recent_backoffs_s.append(wait_s)
+                await asyncio.sleep(wait_s)
+                backoff_s = min(backoff_s * 2.0, self._max_backoff_s)
+        except asyncio.CancelledError:
+            raise
+        except BaseException as exc:
+            self._crash = exc
+            self._publish(connected=False)
+            raise
+
+    async def _connect(self) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
+        host, port = self._config.host, self._config.status_port
+        try:
+            return await asyncio.wait_for(
+                asyncio.open_connection(host, port), self._connect_timeout_s
+            )
+        except TimeoutError as exc:
+            raise RobotConnectError(
+                f"status {host}:{port}: no connection within {self._connect_timeout_s} s"
+            ) from exc
+        except OSError as exc:
+            raise RobotConnectError(f"status {host}:{port}: {exc.strerror or exc}") from exc
+
+    async def _exchange(
+        self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
+    ) -> RobotStatus:
+        heartbeat = self._next_heartbeat()
+        try:
+            writer.write(encode_status_request(heartbeat))
+            await asyncio.wait_for(writer.drain(), self._reply_timeout_s)
+            data = await asyncio.wait_for(reader.readexactly(REPLY_LEN), self._reply_timeout_s)
+        except TimeoutError as exc:
+            raise RobotTimeoutError(
+                f"no status reply to heartbeat {heartbeat} within {self._reply_timeout_s} s"
+            ) from exc
+        except asyncio.IncompleteReadError as exc:
+            raise RobotClosedError(
+                f"status link closed after {len(exc.partial)} of {REPLY_LEN} bytes"
+            ) from exc
+        except OSError as exc:
+            raise RobotLinkError(f"status link failed: {exc}") from exc
+        return decode_status_reply(data)

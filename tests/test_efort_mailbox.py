@@ -1,0 +1,449 @@
+"""Target mailbox of interfaces §5: register layout by hand, and the handshake against the
+fake robot with every fault. Registers are checked with a raw pymodbus client and `struct`,
+never with the driver's own codec."""
+
+from __future__ import annotations
+
+import asyncio
+import struct
+import time
+from collections.abc import Awaitable, Callable, Coroutine
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from pymodbus.client import AsyncModbusTcpClient
+
+from config.schema import RobotConfig
+from drivers.efort import (
+    ArrivalTimeout,
+    HandshakeTimeout,
+    RobotConnectError,
+    RobotLinkError,
+    RobotNotReady,
+    RobotProgramError,
+    RobotProtocolError,
+    TargetUnacknowledged,
+)
+from drivers.efort.fake_robot import (
+    DEFAULT_HOME,
+    ERROR_NOT_READY,
+    FakeRobot,
+    Faults,
+)
+from drivers.efort.mailbox import (
+    Command,
+    MailboxClient,
+    MailboxReply,
+    ProgramState,
+    decode_reply_registers,
+    decode_target_registers,
+    encode_reply_registers,
+    encode_target_registers,
+    next_sequence,
+    pose_error,
+)
+from drivers.efort.status_client import StatusClient
+from drivers.efort.telegram import Pose
+
+T = TypeVar("T")
+
+POSE = Pose(1234.5, -250.25, 3000.0, 90.0, -45.5, 179.75)
+NEAR_HOME = Pose(850.0, 20.0, 1180.0, 5.0, 85.0, -5.0)
+
+
+def run(coro: Coroutine[Any, Any, T], timeout_s: float = 20.0) -> T:
+    async def bounded() -> T:
+        return await asyncio.wait_for(coro, timeout_s)
+
+    return asyncio.run(bounded())
+
+
+def words(value: float) -> tuple[int, int]:
+    """High word, low word of a big-endian float32, by hand."""
+    high, low = struct.unpack(">HH", struct.pack(">f", value))
+    return high, low
+
+
+# -- pure codec ----------------------------------------------------------------------
+
+
+def test_target_registers_layout_high_first() -> None:
+    regs = encode_target_registers(POSE, 0x00A5, Command.FEED)
+    assert len(regs) == 14
+    expected: list[int] = []
+    for v in (1234.5, -250.25, 3000.0, 90.0, -45.5, 179.75):
+        expected.extend(words(v))
+    assert regs[:12] == expected
+    # 1234.5 = 0x449A5000: literal words, independent of struct
+    assert regs[0:2] == [0x449A, 0x5000]
+    assert regs[12] == 0x00A5
+    assert regs[13] == 1
+
+
+def test_target_registers_layout_low_first_and_unload() -> None:
+    regs = encode_target_registers(POSE, 0, Command.UNLOAD, "low_first")
+    assert regs[0:2] == [0x5000, 0x449A]
+    high, low = words(-45.5)
+    assert regs[8:10] == [low, high]
+    assert regs[13] == 2
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), 1e39])
+def test_target_refuses_unsendable_floats(bad: float) -> None:
+    with pytest.raises(ValueError, match="float32"):
+        encode_target_registers(Pose(0, 0, bad, 0, 0, 0), 0, Command.FEED)
+
+
+def test_target_refuses_bad_flags() -> None:
+    with pytest.raises(ValueError, match="uint16"):
+        encode_target_registers(POSE, 0x10000, Command.FEED)
+
+
+f32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
+
+
+@given(
+    st.builds(Pose, f32, f32, f32, f32, f32, f32),
+    st.integers(0, 0xFFFF),
+    st.sampled_from(Command),
+    st.sampled_from(["high_first", "low_first"]),
+)
+def test_target_round_trip(pose: Pose, flags: int, command: Command, order: Any) -> None:
+    target = decode_target_registers(encode_target_registers(pose, flags, command, order), order)
+    assert target.pose == pose
+    assert (target.flags, target.command) == (flags, int(command))
+
+
+@given(st.integers(0, 0xFFFF), st.sampled_from(ProgramState), st.integers(0, 0xFFFF))
+def test_reply_round_trip(ack: int, state: ProgramState, code: int) -> None:
+    reply = MailboxReply(ack, state, code)
+    assert encode_reply_registers(reply) == [ack, int(state), code]
+    assert decode_reply_registers([ack, int(state), code]) == reply
+
+
+def test_reply_rejects_unknown_state_and_length() -> None:
+    assert decode_reply_registers([5, 2, 0]).state is ProgramState.ARRIVED
+    with pytest.raises(RobotProtocolError, match="state"):
+        decode_reply_registers([5, 4, 0])
+    with pytest.raises(RobotProtocolError):
+        decode_reply_registers([5, 2])
+
+
+def test_sequence_wraps() -> None:
+    assert next_sequence(0) == 1
+    assert next_sequence(0xFFFF) == 0
+
+
+def test_pose_error_compares_rotations_not_triplets() -> None:
+    # At B = 0 only A + C matters: (30, 0, -30) is the identity rotation.
+    mm, deg = pose_error(Pose(0, 0, 0, 30, 0, -30), Pose(3, 4, 0, 0, 0, 0))
+    assert mm == pytest.approx(5.0)
+    assert deg == pytest.approx(0.0, abs=1e-6)
+    _, deg = pose_error(Pose(0, 0, 0, 0, 90, 0), Pose(0, 0, 0, 0, 92, 0))
+    assert deg == pytest.approx(2.0)
+
+
+# -- against the fake robot ----------------------------------------------------------
+
+
+@dataclass
+class StubStatus:
+    """A StatusView with fixed answers (to bypass or force interlocks)."""
+
+    reason: str | None = None
+    pose: Pose | None = None
+
+    def interlock_reason(self) -> str | None:
+        return self.reason
+
+    def current_pose(self) -> Pose | None:
+        return self.pose
+
+
+def config_for(robot: FakeRobot, **overrides: Any) -> RobotConfig:
+    values: dict[str, Any] = {
+        "host": "127.0.0.1",
+        "status_port": robot.status_port,
+        "modbus_port": robot.modbus_port,
+        "status_period_ms": 10.0,
+        "status_timeout_ms": 300.0,
+        "connect_timeout_ms": 500.0,
+        "acknowledge_timeout_ms": 500.0,
+        "arrival_timeout_ms": 3000.0,
+        "poll_period_ms": 5.0,
+        "reconnect_initial_ms": 20.0,
+        "reconnect_max_ms": 200.0,
+    }
+    values.update(overrides)
+    return RobotConfig(**values)
+
+
+async def raw_registers(robot: FakeRobot, address: int, count: int) -> list[int]:
+    client = AsyncModbusTcpClient("127.0.0.1", port=robot.modbus_port, reconnect_delay=0)
+    assert await client.connect()
+    try:
+        pdu = await client.read_holding_registers(address, count=count, device_id=1)
+        assert not pdu.isError()
+        return list(pdu.registers)
+    finally:
+        client.close()
+
+
+async def until(predicate: Callable[[], bool], timeout_s: float = 2.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        assert time.monotonic() < deadline, "condition not reached in time"
+        await asyncio.sleep(0.005)
+
+
+async def with_robot(
+    body: Callable[[FakeRobot], Awaitable[None]], faults: Faults | None = None, **kwargs: Any
+) -> None:
+    async with FakeRobot(faults=faults, **kwargs) as robot:
+        await body(robot)
+
+
+def test_feed_handshake_writes_the_spec_registers_and_arrives() -> None:
+    async def body(robot: FakeRobot) -> None:
+        cfg = config_for(robot, configuration_flags=0x0102)
+        async with StatusClient(cfg) as status, MailboxClient(cfg, status) as mailbox:
+            await status.wait_for_status(2.0)
+            assert await mailbox.send_target(NEAR_HOME, Command.FEED, 7) == "accepted"
+            # One write of registers 0-13, then a second write of register 14 alone.
+            assert robot.modbus_writes == [(0, 14), (14, 1)]
+            regs = await raw_registers(robot, 0, 23)
+            expected: list[int] = []
+            for v in (850.0, 20.0, 1180.0, 5.0, 85.0, -5.0):
+                expected.extend(words(v))
+            assert regs[0:12] == expected
+            assert regs[12:15] == [0x0102, 1, 7]
+            assert regs[20] == 7
+            arrived = await mailbox.wait_arrival(7)
+            assert pose_error(NEAR_HOME, arrived)[0] < 1.0
+            assert robot.program_state is ProgramState.ARRIVED
+            assert (await raw_registers(robot, 20, 3))[:2] == [7, 2]
+            assert [(t.sequence, t.command, t.flags) for t in robot.received] == [(7, 1, 0x0102)]
+            assert robot.received[0].pose == NEAR_HOME
+            assert mailbox.pending_sequence is None
+
+    run(with_robot(body))
+
+
+def test_base_register_and_low_word_first() -> None:
+    async def body(robot: FakeRobot) -> None:
+        cfg = config_for(robot, mailbox_base_register=100, word_order="low_first")
+        async with MailboxClient(cfg, StubStatus()) as mailbox:
+            await mailbox.send_target(POSE, Command.UNLOAD, 1)
+        regs = await raw_registers(robot, 100, 15)
+        high, low = words(1234.5)
+        assert regs[0:2] == [low, high]
+        assert regs[13:15] == [2, 1]
+        assert robot.received[0].pose == POSE
+
+    run(with_robot(body, base_register=100, word_order="low_first"))
+
+
+def test_two_feeds_in_a_row_and_same_sequence_is_refused() -> None:
+    async def body(robot: FakeRobot) -> None:
+        cfg = config_for(robot)
+        async with MailboxClient(cfg, StubStatus()) as mailbox:
+            await mailbox.send_target(NEAR_HOME, Command.FEED, 1)
+            await until(lambda: robot.program_state is ProgramState.ARRIVED)
+            with pytest.raises(ValueError, match="already in register 14"):
+                await mailbox.send_target(DEFAULT_HOME, Command.FEED, 1)
+            await mailbox.send_target(DEFAULT_HOME, Command.UNLOAD, 2)
+            assert [t.sequence for t in robot.received] == [1, 2]
+
+    run(with_robot(body))
+
+
+def test_restarted_client_learns_the_robots_sequence() -> None:
+    async def body(robot: FakeRobot) -> None:
+        cfg = config_for(robot)
+        async with MailboxClient(cfg, StubStatus()) as mailbox:
+            await mailbox.send_target(NEAR_HOME, Command.FEED, 41)
+        async with MailboxClient(cfg, StubStatus()) as fresh:
+            await fresh.connect()
+            assert fresh.last_sequence == 41
+            with pytest.raises(ValueError, match="41"):
+                await fresh.send_target(NEAR_HOME, Command.FEED, 41)
+
+    run(with_robot(body))
+
+
+def test_refused_connection_is_a_link_error_and_the_next_call_reconnects() -> None:
+    async def body(robot: FakeRobot) -> None:
+        cfg = config_for(robot)
+        async with MailboxClient(cfg, StubStatus()) as mailbox:
+            with pytest.raises(RobotConnectError) as info:
+                await mailbox.send_target(NEAR_HOME, Command.FEED, 1)
+            assert isinstance(info.value, RobotLinkError)
+            assert not mailbox.connected
+            assert robot.received == []
+            await robot.set_faults(refuse_modbus=False)
+            assert await mailbox.send_target(NEAR_HOME, Command.FEED, 1) == "accepted"
+            assert mailbox.connected
+
+    run(with_robot(body, Faults(refuse_modbus=True)))
+
+
+def test_link_dropped_mid_handshake_never_leads_to_a_second_target() -> None:
+    async def body(robot: FakeRobot) -> None:
+        cfg = config_for(robot)
+        async with MailboxClient(cfg, StubStatus()) as mailbox:
+            with pytest.raises(RobotLinkError):
+                await mailbox.send_target(NEAR_HOME, Command.FEED, 5)
+            assert mailbox.pending_sequence == 5
+            await robot.set_faults(drop_mid_handshake=False)
+            with pytest.raises(TargetUnacknowledged, match="sequence 5"):
+                await mailbox.send_target(DEFAULT_HOME, Command.UNLOAD, 6)
+            assert mailbox.connected  # it did reconnect to check
+            # Nothing beyond the first target reached the robot.
+            assert [t.sequence for t in robot.received] == [5]
+            regs = await raw_registers(robot, 0, 15)
+            assert regs[0:2] == list(words(850.0))
+            assert regs[13:15] == [1, 5]
+            assert robot.modbus_writes == [(0, 14), (14, 1)]
+            # The explicit way out, once someone has confirmed the robot is idle.
+            mailbox.abandon_pending()
+            assert await mailbox.send_target(DEFAULT_HOME, Command.UNLOAD, 6) == "accepted"
+            assert [t.sequence for t in robot.received] == [5, 6]
+
+    run(with_robot(body, Faults(drop_mid_handshake=True)))
+
+
+def test_never_acknowledged_is_a_handshake_timeout_and_blocks_new_targets() -> None:
+    async def body(robot: FakeRobot) -> None:
+        cfg = config_for(robot, acknowledge_timeout_ms=300.0)
+        async with MailboxClient(cfg, StubStatus()) as mailbox:
+            started = time.monotonic()
+            with pytest.raises(HandshakeTimeout) as info:
+                await mailbox.send_target(NEAR_HOME, Command.FEED, 9)
+            assert 0.25 <= time.monotonic() - started < 1.5
+            assert info.value.sequence == 9
+            with pytest.raises(TargetUnacknowledged):
+                await mailbox.send_target(NEAR_HOME, Command.FEED, 10)
+            assert [t.sequence for t in robot.received] == [9]
+            assert robot.modbus_writes == [(0, 14), (14, 1)]
+
+    run(with_robot(body, Faults(never_acknowledge=True)))
+
+
+def test_slow_acknowledgement_times_out_then_is_picked_up_later() -> None:
+    async def body(robot: FakeRobot) -> None:
+        cfg = config_for(robot, acknowledge_timeout_ms=150.0)
+        async with MailboxClient(cfg, StubStatus()) as mailbox:
+            with pytest.raises(HandshakeTimeout):
+                await mailbox.send_target(NEAR_HOME, Command.FEED, 3)
+            assert robot.acknowledged_sequence == 0
+            await until(lambda: robot.acknowledged_sequence == 3)
+            robot.faults.acknowledge_delay_ms = 0.0
+            # The late acknowledgement clears the pending sequence; the next target goes.
+            assert await mailbox.send_target(DEFAULT_HOME, Command.FEED, 4) == "accepted"
+            assert [t.sequence for t in robot.received] == [3, 4]
+
+    run(with_robot(body, Faults(acknowledge_delay_ms=400.0)))
+
+
+def test_slow_acknowledgement_within_the_timeout_is_accepted() -> None:
+    async def body(robot: FakeRobot) -> None:
+        cfg = config_for(robot, acknowledge_timeout_ms=1000.0)
+        async with MailboxClient(cfg, StubStatus()) as mailbox:
+            started = time.monotonic()
+            assert await mailbox.send_target(NEAR_HOME, Command.FEED, 1) == "accepted"
+            assert time.monotonic() - started >= 0.2
+
+    run(with_robot(body, Faults(acknowledge_delay_ms=200.0)))
+
+
+@pytest.mark.parametrize(
+    ("faults", "word"),
+    [
+        (Faults(alarm="E1042 overload"), "E1042 overload"),
+        (Faults(estop=True), "emergency stop"),
+        (Faults(manual_mode=True), "manual"),
+        (Faults(servo_off=True), "servo"),
+        (Faults(refuse_status=True), "no status telegram"),
+    ],
+    ids=["alarm", "estop", "manual", "servo_off", "no_status"],
+)
+def test_interlock_refuses_and_nothing_is_written_or_moves(faults: Faults, word: str) -> None:
+    async def body(robot: FakeRobot) -> None:
+        cfg = config_for(robot)
+        async with StatusClient(cfg) as status, MailboxClient(cfg, status) as mailbox:
+            await until(lambda: status.latest is not None or status.last_error is not None)
+            reason = status.interlock_reason()
+            assert reason is not None
+            assert word in reason
+            with pytest.raises(RobotNotReady) as info:
+                await mailbox.send_target(NEAR_HOME, Command.FEED, 1)
+            assert word in info.value.reason
+            await asyncio.sleep(0.05)
+            assert robot.received == []
+            assert robot.modbus_writes == []
+            assert await raw_registers(robot, 0, 15) == [0] * 15
+            assert robot.pose == DEFAULT_HOME
+
+    run(with_robot(body, faults))
+
+
+def test_fake_refuses_to_move_when_interlocked_and_reports_program_error() -> None:
+    async def body(robot: FakeRobot) -> None:
+        cfg = config_for(robot)
+        # A status view that sees no interlock: the robot program is the last line.
+        async with MailboxClient(cfg, StubStatus()) as mailbox:
+            assert await mailbox.send_target(NEAR_HOME, Command.FEED, 1) == "accepted"
+            with pytest.raises(RobotProgramError) as info:
+                await mailbox.wait_arrival(1)
+            assert info.value.code == ERROR_NOT_READY
+            await asyncio.sleep(0.05)
+            assert robot.pose == DEFAULT_HOME
+
+    run(with_robot(body, Faults(estop=True)))
+
+
+def test_estop_during_motion_stops_the_wait() -> None:
+    async def body(robot: FakeRobot) -> None:
+        cfg = config_for(robot)
+        far = Pose(1400.0, 0.0, 1200.0, 0.0, 90.0, 0.0)
+        async with StatusClient(cfg) as status, MailboxClient(cfg, status) as mailbox:
+            await status.wait_for_status(2.0)
+            await mailbox.send_target(far, Command.FEED, 1)
+            await until(lambda: robot.pose.x_mm > 850.0)
+            robot.faults.estop = True
+            with pytest.raises((RobotNotReady, RobotProgramError)):
+                await mailbox.wait_arrival(1)
+            await asyncio.sleep(0.05)
+            assert robot.pose.x_mm < 1300.0
+            assert not robot.moving
+
+    run(with_robot(body, speed_mm_s=500.0))
+
+
+def test_arrival_is_confirmed_by_the_telegram_pose() -> None:
+    async def body(robot: FakeRobot) -> None:
+        cfg = config_for(robot, arrival_timeout_ms=300.0)
+        off = Pose(855.0, 20.0, 1180.0, 5.0, 85.0, -5.0)  # 5 mm from the target
+        async with MailboxClient(cfg, StubStatus(pose=off)) as mailbox:
+            await mailbox.send_target(NEAR_HOME, Command.FEED, 1)
+            with pytest.raises(ArrivalTimeout, match=r"5\.000 mm"):
+                await mailbox.wait_arrival(1)
+        assert robot.program_state is ProgramState.ARRIVED
+
+    run(with_robot(body))
+
+
+def test_arrival_timeout_when_the_robot_is_too_slow() -> None:
+    async def body(robot: FakeRobot) -> None:
+        cfg = config_for(robot, arrival_timeout_ms=200.0)
+        async with StatusClient(cfg) as status, MailboxClient(cfg, status) as mailbox:
+            await status.wait_for_status(2.0)
+            await mailbox.send_target(Pose(1800.0, 0, 1200.0, 0, 90.0, 0), Command.FEED, 1)
+            with pytest.raises(ArrivalTimeout, match="never reported arrival"):
+                await mailbox.wait_arrival(1)
+            assert robot.moving
+
+    run(with_robot(body, speed_mm_s=100.0))
