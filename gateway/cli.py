@@ -22,7 +22,7 @@ import numpy as np
 from compensation.errors import CompensationError, InputError
 from config import ConfigError, RodfeedConfig, load_config
 from drivers.files import FileStoreError
-from gateway import offline
+from gateway import offline, replay
 
 EXIT_OK = 0
 EXIT_RUNTIME = 1
@@ -117,6 +117,13 @@ def _cmd_methods(config: RodfeedConfig, args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_replay(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    predictor = replay.load_predictor(config, args.model)
+    for line in replay.replay(config, replay.read_log(args.log), predictor):
+        _emit(line)
+    return EXIT_OK
+
+
 def _cmd_demo(config: RodfeedConfig, args: argparse.Namespace) -> int:
     # rich and the simulation load only for the demo, not for every command.
     from gateway.demo import run_demo  # noqa: PLC0415
@@ -182,6 +189,16 @@ def build_parser() -> _Parser:
     p.add_argument("--input", type=Path, metavar="QUERIES.csv")
     p.add_argument("--eta", metavar="E1,E2", help="distance and direction weights, sum 1")
     p.set_defaults(run=_cmd_predict)
+
+    p = sub.add_parser("replay", parents=[common], help="a recorded CAN log through the live path")
+    p.add_argument("log", type=Path, metavar="LOG", help="candump -L .log, .asc, .blf, …")
+    p.add_argument(
+        "--model",
+        type=Path,
+        metavar="MODEL.json",
+        help="compensate with this model (without: theoretical targets)",
+    )
+    p.set_defaults(run=_cmd_replay)
 
     p = sub.add_parser("demo", parents=[common], help="the method on a simulated rig")
     p.add_argument("--seed", type=_int, default=1, metavar="N", help="simulated rig (default 1)")

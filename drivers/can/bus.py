@@ -113,13 +113,15 @@ def _is_tx_full(exc: can.CanOperationError) -> bool:
 
 def frame_from_message(msg: Any) -> Frame:
     """A `can.Message` (from a bus or `can.LogReader`) as the driver-neutral `Frame`."""
+    # Positional and without re-coercion: this runs for every frame read.
+    error = msg.is_error_frame
     return Frame(
-        arbitration_id=int(msg.arbitration_id),
-        data=bytes(msg.data),
-        timestamp_s=float(msg.timestamp),
-        is_error_frame=bool(msg.is_error_frame),
-        is_remote=bool(msg.is_remote_frame),
-        is_extended_id=bool(msg.is_extended_id) and not msg.is_error_frame,
+        msg.arbitration_id,
+        bytes(msg.data),
+        msg.timestamp,
+        error,
+        msg.is_remote_frame,
+        msg.is_extended_id and not error,
     )
 
 

@@ -289,6 +289,22 @@ class CanLayout:
             },
         )
 
+    # Identifier → (what, node): one dict lookup per frame instead of a scan, since
+    # classify runs for every frame on the bus.
+    routes: Mapping[int, tuple[str, int]] = field(
+        init=False, hash=False, compare=False, repr=False
+    )
+
+    def __post_init__(self) -> None:
+        routes: dict[int, tuple[str, int]] = {}
+        for node_id in self.sensor_nodes:
+            routes[self.tpdo1_base + node_id] = ("tpdo", node_id)
+            routes[self.heartbeat_base + node_id] = ("heartbeat", node_id)
+        routes[self.plc_request_id] = ("plc_request", 0)
+        routes[self.plc_answer_id] = ("plc_answer", 0)
+        routes[self.nmt_id] = ("nmt", 0)
+        object.__setattr__(self, "routes", routes)
+
     def tpdo1_id(self, node_id: int) -> int:
         return self.tpdo1_base + node_id
 
@@ -302,19 +318,19 @@ def classify(frame: Frame, layout: CanLayout) -> Event:
         return BusErrorInfo(frame.arbitration_id, frame.data, frame.timestamp_s)
     if frame.is_extended_id:
         return Unrelated(frame)
-    arbitration_id = frame.arbitration_id
-    for node_id in layout.sensor_nodes:
-        if arbitration_id == layout.tpdo1_id(node_id):
-            return _decode_tpdo(frame, node_id)
-        if arbitration_id == layout.heartbeat_id(node_id):
-            return _decode_heartbeat(frame, node_id)
-    if arbitration_id == layout.plc_request_id:
+    route = layout.routes.get(frame.arbitration_id)
+    if route is None:
+        return Unrelated(frame)
+    kind, node_id = route
+    if kind == "tpdo":
+        return _decode_tpdo(frame, node_id)
+    if kind == "heartbeat":
+        return _decode_heartbeat(frame, node_id)
+    if kind == "plc_request":
         return _decode_plc_request(frame)
-    if arbitration_id == layout.plc_answer_id:
+    if kind == "plc_answer":
         return _decode_plc_answer(frame)
-    if arbitration_id == layout.nmt_id:
-        return _decode_nmt(frame)
-    return Unrelated(frame)
+    return _decode_nmt(frame)
 
 
 def _decode_tpdo(frame: Frame, node_id: int) -> TpdoPosition | Malformed:

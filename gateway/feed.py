@@ -1,0 +1,112 @@
+"""The decision at the heart of a feed cycle: sensors in, a target or a refusal out.
+
+Pure and shared: the live gateway and `rodfeed replay` call the same `decide`,
+so a recorded log is judged exactly as the rig would have judged it. Order of
+the checks (first failing wins):
+
+1. every sensor fresh, operational and plausible  (0x81 stale / not operational,
+   0x85 implausible), from `drivers.can.encoders.SensorSnapshot`;
+2. the pose inside the configured working range   (0x82);
+3. compensation available for the region           (0x84);
+then the target is the compensated pose. Robot readiness (0x83) and the
+handshake (0x86, 0x87) belong to the live cycle, not to this decision.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from compensation import paper
+from compensation.errors import Reason
+from compensation.grid import out_of_range
+from compensation.kinematics import Chain
+from config.schema import PaperWeights, WorkingRangeConfig
+from drivers.can.encoders import SensorSnapshot
+
+
+@dataclass(frozen=True)
+class SensorValues:
+    height_mm: float | None
+    translation_mm: float | None
+    angle_deg: float | None
+    counts: dict[str, int | None]
+
+    @classmethod
+    def from_snapshot(cls, snapshot: SensorSnapshot) -> SensorValues:
+        return cls(
+            snapshot.lift.value,
+            snapshot.translation.value,
+            snapshot.angle.value,
+            {r.name: r.count for r in snapshot.readings},
+        )
+
+    def as_json(self) -> dict[str, Any]:
+        return {
+            "height_mm": self.height_mm,
+            "translation_mm": self.translation_mm,
+            "angle_deg": self.angle_deg,
+            "counts": dict(self.counts),
+        }
+
+
+@dataclass(frozen=True)
+class Decision:
+    """A target (reason None) or a refusal with its interfaces-§4 reason code."""
+
+    sensors: SensorValues
+    reason: int | None
+    message: str
+    theoretical: np.ndarray | None = None  # (6,) canonical x…c
+    target: np.ndarray | None = None
+    method: str | None = None
+
+    @property
+    def refused(self) -> bool:
+        return self.reason is not None
+
+
+@dataclass(frozen=True)
+class FeedPlanner:
+    """What `decide` needs: the chain, the working range and, if any, a compiled model."""
+
+    chain: Chain
+    working: WorkingRangeConfig
+    weights: PaperWeights
+    predictor: paper.Predictor | None = None
+    # Only an analysis (replay without a model) may hand out theoretical targets;
+    # the live gateway without a model refuses every feed (0x84).
+    allow_uncompensated: bool = False
+
+    def decide(self, snapshot: SensorSnapshot) -> Decision:
+        values = SensorValues.from_snapshot(snapshot)
+        refusal = snapshot.refusal()
+        if refusal is not None:
+            return Decision(values, int(refusal.outcome), refusal.message)
+        assert values.height_mm is not None
+        assert values.translation_mm is not None
+        assert values.angle_deg is not None
+        query = np.array([[values.height_mm, values.translation_mm, values.angle_deg]])
+        if self.predictor is None:
+            bad, messages = out_of_range(query, self.working)
+            if bad[0]:
+                return Decision(values, int(Reason.OUT_OF_RANGE), messages[0] or "")
+            if not self.allow_uncompensated:
+                return Decision(
+                    values, int(Reason.NO_COMPENSATION), "no compensation model is loaded"
+                )
+            theoretical = self.chain.poses(*query[0])
+            return Decision(values, None, "uncompensated", theoretical, theoretical, None)
+        result = self.predictor.predict(query, self.weights)
+        if result.reason[0]:
+            return Decision(
+                values,
+                int(result.reason[0]),
+                result.message[0] or "",
+                None if np.isnan(result.theoretical[0, 0]) else result.theoretical[0],
+            )
+        return Decision(
+            values, None, "compensated", result.theoretical[0], result.corrected[0], paper.METHOD
+        )
