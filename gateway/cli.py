@@ -9,9 +9,12 @@ No traceback reaches the user.
 from __future__ import annotations
 
 import argparse
+import asyncio
+import contextlib
 import json
 import math
 import os
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -59,6 +62,13 @@ def _int(text: str) -> int:
         return int(text, 0)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+
+
+def _port(text: str) -> int:
+    value = _int(text)
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a TCP port (0-65535, 0: any free)")
+    return value
 
 
 def _cmd_pose(config: RodfeedConfig, args: argparse.Namespace) -> int:
@@ -121,6 +131,67 @@ def _cmd_replay(config: RodfeedConfig, args: argparse.Namespace) -> int:
     predictor = replay.load_predictor(config, args.model)
     for line in replay.replay(config, replay.read_log(args.log), predictor):
         _emit(line)
+    return EXIT_OK
+
+
+FAULT_FLAGS = {
+    "refuse-status": "refuse_status",
+    "refuse-modbus": "refuse_modbus",
+    "drop-mid-handshake": "drop_mid_handshake",
+    "never-acknowledge": "never_acknowledge",
+    "estop": "estop",
+    "manual": "manual_mode",
+    "servo-off": "servo_off",
+}
+
+
+def _cmd_fake_robot(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    from drivers.efort.fake_robot import Faults, serve_fake_robot  # noqa: PLC0415
+
+    faults = Faults(
+        **{FAULT_FLAGS[name]: True for name in args.fault or ()},
+        alarm=args.alarm,
+        status_delay_ms=args.status_delay_ms,
+        acknowledge_delay_ms=args.ack_delay_ms,
+    )
+    host = args.host or config.robot.host
+    status_port = config.robot.status_port if args.status_port is None else args.status_port
+    modbus_port = config.robot.modbus_port if args.modbus_port is None else args.modbus_port
+
+    def started(robot: Any) -> None:
+        _emit(
+            {
+                "fake_robot": "serving",
+                "host": host,
+                "status_port": robot.status_port,
+                "modbus_port": robot.modbus_port,
+            }
+        )
+        sys.stdout.flush()
+
+    async def serve() -> None:
+        task = asyncio.create_task(
+            serve_fake_robot(
+                host,
+                status_port,
+                modbus_port,
+                faults=faults,
+                speed_mm_s=args.speed_mm_s,
+                speed_deg_s=args.speed_deg_s,
+                on_started=started,
+            )
+        )
+        loop = asyncio.get_running_loop()
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(signum, task.cancel)
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+
+    try:
+        asyncio.run(serve())
+    except OSError as exc:
+        print(f"rodfeed fake-robot: cannot serve on {host}: {exc.strerror or exc}", file=sys.stderr)
+        return EXIT_RUNTIME
     return EXIT_OK
 
 
@@ -199,6 +270,24 @@ def build_parser() -> _Parser:
         help="compensate with this model (without: theoretical targets)",
     )
     p.set_defaults(run=_cmd_replay)
+
+    p = sub.add_parser("fake-robot", parents=[common], help="the fake EFORT controller")
+    p.add_argument("--host", metavar="H", help="address to listen on (default: robot.host)")
+    p.add_argument("--status-port", type=_port, metavar="P", help="status telegram port")
+    p.add_argument("--modbus-port", type=_port, metavar="Q", help="Modbus TCP mailbox port")
+    p.add_argument(
+        "--fault",
+        action="append",
+        choices=sorted(FAULT_FLAGS),
+        metavar="NAME",
+        help=f"misbehave (repeatable): {', '.join(sorted(FAULT_FLAGS))}",
+    )
+    p.add_argument("--alarm", metavar="TEXT", help="raise an alarm with this error text")
+    p.add_argument("--status-delay-ms", type=_float, default=0.0, metavar="MS")
+    p.add_argument("--ack-delay-ms", type=_float, default=0.0, metavar="MS")
+    p.add_argument("--speed-mm-s", type=_float, default=500.0, metavar="V")
+    p.add_argument("--speed-deg-s", type=_float, default=90.0, metavar="W")
+    p.set_defaults(run=_cmd_fake_robot)
 
     p = sub.add_parser("demo", parents=[common], help="the method on a simulated rig")
     p.add_argument("--seed", type=_int, default=1, metavar="N", help="simulated rig (default 1)")
