@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import TYPE_CHECKING
 
+from compensation.errors import Reason
+
 if TYPE_CHECKING:
     from config.schema import CanConfig, SensorName, SensorsConfig
 
@@ -64,13 +66,14 @@ class Outcome(IntEnum):
     TARGET_SENT = 0x00
     ACCEPTED = 0x01
     PLACED = 0x02
-    SENSOR_STALE = 0x81
-    OUT_OF_RANGE = 0x82
-    ROBOT_NOT_READY = 0x83
-    NO_COMPENSATION = 0x84
-    IMPLAUSIBLE = 0x85
-    ROBOT_TIMEOUT = 0x86
-    ABORTED = 0x87
+    # The refusals are the core's reason codes: one definition for the wire and the maths.
+    SENSOR_STALE = Reason.SENSOR_STALE.value
+    OUT_OF_RANGE = Reason.OUT_OF_RANGE.value
+    ROBOT_NOT_READY = Reason.ROBOT_NOT_READY.value
+    NO_COMPENSATION = Reason.NO_COMPENSATION.value
+    IMPLAUSIBLE = Reason.IMPLAUSIBLE.value
+    ROBOT_TIMEOUT = Reason.ROBOT_TIMEOUT.value
+    ABORTED = Reason.ABORTED.value
 
     @property
     def is_failure(self) -> bool:
@@ -291,9 +294,7 @@ class CanLayout:
 
     # Identifier → (what, node): one dict lookup per frame instead of a scan, since
     # classify runs for every frame on the bus.
-    routes: Mapping[int, tuple[str, int]] = field(
-        init=False, hash=False, compare=False, repr=False
-    )
+    routes: Mapping[int, tuple[str, int]] = field(init=False, hash=False, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         routes: dict[int, tuple[str, int]] = {}
