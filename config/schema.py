@@ -84,6 +84,8 @@ class SensorConfig(Frozen):
     node_id: int = Field(ge=1, le=127)
     unit: Literal["mm", "deg"]
     last_calibrated: dt.date | None = None
+    # Set when the sensor was swapped: feeds are refused until it is zeroed after this.
+    replaced_at: dt.date | None = None
 
     @field_validator("coefficient", "factory_coefficient")
     @classmethod
@@ -236,7 +238,25 @@ class MqttConfig(Frozen):
 
 
 class PathsConfig(Frozen):
-    state_dir: str = "/var/lib/rodfeed"
+    state_dir: str = "/var/lib/rodfeed"  # teaching data, calibration records, the model
+    log_dir: str = ""  # empty: log to stderr only (journald under systemd)
+
+
+class MaintenanceConfig(Frozen):
+    """The paper's field lessons: zero points go stale when the rig is taken apart."""
+
+    last_reassembly: dt.date | None = None
+    calibration_max_age_days: int = Field(default=180, ge=1)
+
+
+class ServiceConfig(Frozen):
+    """The gateway daemon's own rhythm."""
+
+    state_period_ms: float = Field(default=1000.0, gt=0, allow_inf_nan=False)
+    sensors_rate_hz: float = Field(default=10.0, gt=0, allow_inf_nan=False)
+    nmt_poll_period_ms: float = Field(default=500.0, gt=0, allow_inf_nan=False)
+    # The watchdog is fed only while the event loop answers within this lag.
+    max_loop_lag_ms: float = Field(default=500.0, gt=0, allow_inf_nan=False)
 
 
 class RodfeedConfig(Frozen):
@@ -250,3 +270,5 @@ class RodfeedConfig(Frozen):
     robot: RobotConfig = RobotConfig()
     mqtt: MqttConfig = MqttConfig()
     paths: PathsConfig = PathsConfig()
+    maintenance: MaintenanceConfig = MaintenanceConfig()
+    service: ServiceConfig = ServiceConfig()

@@ -44,10 +44,14 @@ class SensorValues:
         )
 
     def as_json(self) -> dict[str, Any]:
+        # Nine decimals, as every rodfeed JSON (no 349.90943117999996).
+        def rounded(value: float | None) -> float | None:
+            return None if value is None else round(value, 9)
+
         return {
-            "height_mm": self.height_mm,
-            "translation_mm": self.translation_mm,
-            "angle_deg": self.angle_deg,
+            "height_mm": rounded(self.height_mm),
+            "translation_mm": rounded(self.translation_mm),
+            "angle_deg": rounded(self.angle_deg),
             "counts": dict(self.counts),
         }
 

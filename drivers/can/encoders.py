@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import TYPE_CHECKING
 
+from compensation.sensors import corrected_value
 from drivers.can.frames import Heartbeat, NmtState, Outcome, TpdoPosition
 
 if TYPE_CHECKING:
@@ -144,6 +145,15 @@ class EncoderTracker:
         }
         self._nodes: dict[int, _NodeState] = {node: _NodeState() for node in self._by_node}
 
+    def set_calibration(self, name: SensorName, sensor: SensorConfig) -> None:
+        """Use a new coefficient or zero point for a sensor (after zeroing); same node."""
+        if sensor.node_id != self._sensors[name].node_id:
+            raise ValueError(f"{name}: a calibration cannot move the sensor to another node")
+        self._sensors[name] = sensor
+
+    def calibration(self, name: SensorName) -> SensorConfig:
+        return self._sensors[name]
+
     @property
     def stale_after_s(self) -> float:
         return self._stale_after_s
@@ -221,7 +231,7 @@ class EncoderTracker:
         value = None
         age_ms = None
         if state.count is not None:
-            value = cfg.coefficient * (state.count - cfg.zero_count) + cfg.zero_value
+            value = float(corrected_value(state.count, cfg))
         if state.pdo_s is not None:
             age_ms = max(0.0, now_s - state.pdo_s) * 1000.0
         heartbeat_age_ms = None

@@ -395,8 +395,18 @@ class MailboxClient:
         await self.connect()
         return decode_reply_registers(await self._read(REG_ACK, REPLY_REGISTER_COUNT))
 
-    async def send_target(self, pose: Pose, command: Command, sequence: int) -> Literal["accepted"]:
+    async def send_target(
+        self,
+        pose: Pose,
+        command: Command,
+        sequence: int,
+        *,
+        on_written: Callable[[], None] | None = None,
+    ) -> Literal["accepted"]:
         """Write a target and wait until the robot program acknowledges `sequence`.
+
+        `on_written` is called once the sequence register is written (the target is
+        out), before the wait for the acknowledgement.
 
         Raises `RobotNotReady` (interlock; nothing written), `TargetUnacknowledged` (an
         earlier sequence is pending; nothing written), `HandshakeTimeout`, `RobotLinkError`
@@ -430,6 +440,8 @@ class MailboxClient:
             self._pending = sequence
             await self._write(REG_SEQUENCE, [sequence])
             self._last_sequence = sequence
+            if on_written is not None:
+                on_written()
             await self._await_acknowledge(sequence)
             self._pending = None
             return "accepted"

@@ -1,0 +1,58 @@
+"""systemd's notify protocol (sd_notify): READY, WATCHDOG, STATUS, STOPPING.
+
+A datagram to the unix socket named by $NOTIFY_SOCKET (a leading `@` is the
+abstract namespace). Outside systemd the variable is unset and every call is a
+no-op, so the service runs the same under a terminal, Docker or the tests.
+A few lines instead of a dependency: the protocol is one `sendto`.
+
+Errors: none escape; a failed notification is returned as False (systemd that
+misses a watchdog ping restarts the service, which is the right outcome).
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+from collections.abc import Mapping
+
+
+class Notifier:
+    def __init__(self, environ: Mapping[str, str] | None = None) -> None:
+        env = os.environ if environ is None else environ
+        address = env.get("NOTIFY_SOCKET", "")
+        self._address = "\0" + address[1:] if address.startswith("@") else address
+        usec = env.get("WATCHDOG_USEC", "")
+        pid = env.get("WATCHDOG_PID", "")
+        # The watchdog is ours only if systemd set it for this process.
+        mine = not pid or pid == str(os.getpid())
+        self.watchdog_interval_s: float | None = (
+            int(usec) / 1e6 if usec.isdigit() and int(usec) > 0 and mine else None
+        )
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self._address)
+
+    def notify(self, **fields: str | int) -> bool:
+        """Send `KEY=value` lines, e.g. notify(READY=1, STATUS="ready")."""
+        if not self._address:
+            return False
+        message = "\n".join(f"{key}={value}" for key, value in fields.items()).encode()
+        try:
+            with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sock:
+                sock.sendto(message, self._address)
+        except OSError:
+            return False
+        return True
+
+    def ready(self, status: str) -> bool:
+        return self.notify(READY=1, STATUS=status)
+
+    def watchdog(self) -> bool:
+        return self.notify(WATCHDOG=1)
+
+    def status(self, status: str) -> bool:
+        return self.notify(STATUS=status)
+
+    def stopping(self) -> bool:
+        return self.notify(STOPPING=1, STATUS="stopping")
