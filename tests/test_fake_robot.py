@@ -17,6 +17,7 @@ from pymodbus.client import AsyncModbusTcpClient
 from config.schema import RobotConfig
 from drivers.efort import RobotConnectError, RobotError, RobotTimeoutError
 from drivers.efort.fake_robot import DEFAULT_HOME, FakeRobot, Faults, serve_fake_robot
+from drivers.efort.mailbox import Command, MailboxClient
 from drivers.efort.status_client import StatusClient
 from drivers.efort.telegram import Pose, RobotMode
 
@@ -438,3 +439,23 @@ def test_a_crash_of_the_background_task_is_not_silent() -> None:
     assert reason is not None
     assert "stopped" in reason
     assert calls["n"] > 6
+
+
+def test_the_judge_tells_whether_a_placement_would_succeed() -> None:
+    verdicts: list[tuple[float, int]] = []
+
+    def judge(pose: Pose, command: int) -> str:
+        verdicts.append((pose.x_mm, command))
+        return "hit" if abs(pose.x_mm - 500.0) < 2.0 else "collision"
+
+    async def body() -> None:
+        async with FakeRobot(judge=judge) as robot:
+            status = StatusClient(config_for(robot))
+            async with status, MailboxClient(config_for(robot), status) as mailbox:
+                await status.wait_for_status(timeout_s=2.0)
+                await mailbox.send_target(Pose(500.5, 0, 1200, 0, 90, 0), Command.FEED, 1)
+                await mailbox.send_target(Pose(520.0, 0, 1200, 0, 90, 0), Command.UNLOAD, 2)
+            assert [r.verdict for r in robot.received] == ["hit", "collision"]
+        assert verdicts == [(pytest.approx(500.5), 1), (520.0, 2)]
+
+    run(body())

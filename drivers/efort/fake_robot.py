@@ -124,6 +124,8 @@ class ReceivedTarget:
     flags: int
     sequence: int
     time_s: float
+    # What the placement judge (the simulated rig's truth) said of this target, if any.
+    verdict: Any = None
 
 
 def _wrap_deg(angle_deg: float) -> float:
@@ -148,7 +150,10 @@ class FakeRobot:
         speed_deg_s: float = 90.0,
         tick_s: float = 0.01,
         clock: Callable[[], float] = time.monotonic,
+        judge: Callable[[Pose, int], Any] | None = None,
     ) -> None:
+        """`judge(pose, command)`: asked for each target whether placing the rod there
+        would succeed (the simulated rig's `judge_placement` against its truth)."""
         if speed_mm_s <= 0 or speed_deg_s <= 0 or tick_s <= 0:
             raise ValueError("speeds and tick must be positive")
         self.host = host
@@ -162,6 +167,7 @@ class FakeRobot:
         self.speed_deg_s = speed_deg_s
         self._tick_s = tick_s
         self._clock = clock
+        self._judge = judge
 
         self.pose = home_pose
         self.received: list[ReceivedTarget] = []
@@ -441,6 +447,7 @@ class FakeRobot:
                 flags=target.flags,
                 sequence=sequence,
                 time_s=self._clock(),
+                verdict=None if self._judge is None else self._judge(target.pose, target.command),
             )
         )
         if self.faults.drop_mid_handshake:
