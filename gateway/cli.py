@@ -12,10 +12,13 @@ import argparse
 import asyncio
 import contextlib
 import json
+import logging
+import logging.handlers
 import math
 import os
 import signal
 import sys
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
@@ -134,6 +137,56 @@ def _cmd_replay(config: RodfeedConfig, args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_run(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    # The service's modules (asyncio drivers, MQTT) load only for the daemon.
+    from gateway.service import Gateway, GatewayFault, Links  # noqa: PLC0415
+
+    _setup_logging(config)
+
+    async def serve() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(signum, stop.set)
+        await Gateway(config, Links.from_config(config)).run(stop)
+
+    from drivers.can import CanError  # noqa: PLC0415
+
+    try:
+        asyncio.run(serve())
+    except (GatewayFault, CanError, OSError) as exc:
+        print(f"rodfeed run: {exc}", file=sys.stderr)
+        return EXIT_RUNTIME
+    return EXIT_OK
+
+
+def _cmd_health(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    """Exit 0 when a running gateway rewrote its health file recently and is not faulted."""
+    path = Path(config.paths.state_dir) / "health.json"
+    try:
+        health = json.loads(path.read_text())
+        age_s = time.time() - float(health["time"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        _emit({"healthy": False, "reason": f"{path}: {exc}"})
+        return EXIT_RUNTIME
+    healthy = age_s <= args.max_age and health.get("state") not in ("fault", "stopping")
+    _emit({"healthy": healthy, "state": health.get("state"), "age_s": round(age_s, 3)})
+    return EXIT_OK if healthy else EXIT_RUNTIME
+
+
+def _setup_logging(config: RodfeedConfig) -> None:
+    handlers: list[logging.Handler] = [logging.StreamHandler(sys.stderr)]
+    if config.paths.log_dir:
+        log_dir = Path(config.paths.log_dir)
+        log_dir.mkdir(parents=True, exist_ok=True)
+        handlers.append(logging.handlers.WatchedFileHandler(log_dir / "rodfeed.log"))
+    logging.basicConfig(
+        level=logging.INFO,
+        handlers=handlers,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+
+
 FAULT_FLAGS = {
     "refuse-status": "refuse_status",
     "refuse-modbus": "refuse_modbus",
@@ -197,9 +250,17 @@ def _cmd_fake_robot(config: RodfeedConfig, args: argparse.Namespace) -> int:
 
 def _cmd_demo(config: RodfeedConfig, args: argparse.Namespace) -> int:
     # rich and the simulation load only for the demo, not for every command.
-    from gateway.demo import run_demo  # noqa: PLC0415
+    interactive = not args.non_interactive and sys.stdout.isatty()
+    if args.worked_example:
+        from gateway.demo import run_demo  # noqa: PLC0415
 
-    return run_demo(config, args.seed, interactive=not args.non_interactive and sys.stdout.isatty())
+        return run_demo(config, args.seed, interactive=interactive)
+    from gateway.live_demo import run_live_demo  # noqa: PLC0415
+
+    summary = run_live_demo(config, args.duration, args.seed, interactive)
+    if args.non_interactive:
+        _emit({"summary": summary})
+    return EXIT_OK
 
 
 Command = Callable[[RodfeedConfig, argparse.Namespace], int]
@@ -271,6 +332,19 @@ def build_parser() -> _Parser:
     )
     p.set_defaults(run=_cmd_replay)
 
+    p = sub.add_parser("run", parents=[common], help="the gateway daemon")
+    p.set_defaults(run=_cmd_run)
+
+    p = sub.add_parser("health", parents=[common], help="is the running gateway healthy?")
+    p.add_argument(
+        "--max-age",
+        type=_float,
+        default=10.0,
+        metavar="S",
+        help="seconds since its last heartbeat (default 10)",
+    )
+    p.set_defaults(run=_cmd_health)
+
     p = sub.add_parser("fake-robot", parents=[common], help="the fake EFORT controller")
     p.add_argument("--host", metavar="H", help="address to listen on (default: robot.host)")
     p.add_argument("--status-port", type=_port, metavar="P", help="status telegram port")
@@ -291,7 +365,23 @@ def build_parser() -> _Parser:
 
     p = sub.add_parser("demo", parents=[common], help="the method on a simulated rig")
     p.add_argument("--seed", type=_int, default=1, metavar="N", help="simulated rig (default 1)")
-    p.add_argument("--non-interactive", action="store_true", help="plain output, no colours")
+    p.add_argument(
+        "--duration",
+        type=_float,
+        default=30.0,
+        metavar="S",
+        help="seconds of rig motion (default 30)",
+    )
+    p.add_argument(
+        "--non-interactive",
+        action="store_true",
+        help="plain lines and a JSON summary, no live view",
+    )
+    p.add_argument(
+        "--worked-example",
+        action="store_true",
+        help="only the worked numbers of the method, no live system",
+    )
     p.set_defaults(run=_cmd_demo)
 
     p = sub.add_parser("methods", parents=[common], help="list the compensation methods")

@@ -372,7 +372,7 @@ def test_methods_lists_paper() -> None:
 
 
 def test_demo_runs_the_worked_example() -> None:
-    result = rodfeed("demo", "--non-interactive", "--seed", "3")
+    result = rodfeed("demo", "--worked-example", "--non-interactive", "--seed", "3")
     assert "200.507" in result.stdout  # the corrected lift reading of method §2
     assert "916.250" in result.stdout  # the theoretical z of Table 4
     rows = {
@@ -383,3 +383,14 @@ def test_demo_runs_the_worked_example() -> None:
     theoretical = float(rows["theoretical"].split("│")[2])
     compensated = float(rows["compensated"].split("│")[2])
     assert compensated < theoretical / 5
+
+
+def test_demo_runs_the_whole_system() -> None:
+    result = rodfeed("demo", "--non-interactive", "--duration", "10", "--seed", "2")
+    summary = json.loads(result.stdout.strip().splitlines()[-1])["summary"]
+    assert summary["requests"] >= 2
+    assert summary["placed"] == summary["requests"]
+    theoretical, compensated = summary["theoretical_targets"], summary["compensated_targets"]
+    assert compensated["rms_mm"] < theoretical["rms_mm"] / 5
+    assert compensated["success_rate"] == 1.0
+    assert theoretical["success_rate"] == 0.0

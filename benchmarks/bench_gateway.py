@@ -1,0 +1,121 @@
+"""Gateway latency and idle CPU, against the fake robot on loopback.
+
+    .venv/bin/python benchmarks/bench_gateway.py [--cycles N] [--idle-s S]
+
+1. Latency from the PLC's request frame (as the gateway receives it) to the
+   mailbox write of the target, over N feed cycles: median and 99th percentile.
+2. CPU use at idle with the three encoders at their 20 ms cycle: the process's
+   CPU time over S seconds with the gateway running, minus the same without it
+   (the simulated rig and the fake robot share the process).
+
+Prints figures; asserts nothing. Aim (issue 4): p99 under 5 ms (a quarter of a
+20 ms cycle); idle CPU a few percent of one core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from compensation.grid import SectorGrid
+from compensation.kinematics import Chain
+from compensation.teaching import format_teaching_csv
+from config import load_config
+from drivers.can.bus import PythonCanPort
+from drivers.can.frames import PlcCommand
+from drivers.efort.fake_robot import FakeRobot
+from drivers.sim.rig import Hold, Motion, SensorTruth, SimulatedRig
+from gateway import offline
+from tests.conftest import make_teaching, rigid_error
+from tests.gateway_harness import FEED_AT, finished, running_system, write_config
+
+FAST = """
+[robot]
+poll_period_ms = 1
+"""
+
+
+async def latency(tmp: Path, model: Path, cycles: int) -> list[float]:
+    async with running_system(tmp, model=model) as system:
+        system.gateway.config = system.gateway.config.model_copy(
+            update={"robot": system.gateway.config.robot.model_copy(update={"poll_period_ms": 1.0})}
+        )
+        for _ in range(cycles):
+            seq = await system.request(PlcCommand.FEED)
+            await system.wait_answer(seq, finished, timeout_s=10.0)
+        return list(system.gateway.latencies_s)
+
+
+async def cpu_over(tmp: Path, model: Path, seconds: float, with_gateway: bool) -> float:
+    if with_gateway:
+        async with running_system(tmp, model=model):
+            start = time.process_time()
+            await asyncio.sleep(seconds)
+            return time.process_time() - start
+    config = load_config(environ={})
+    async with FakeRobot() as robot:
+        config = load_config(
+            write_config(tmp, robot, interface="virtual", channel="bench-idle", model=model),
+            environ={},
+        )
+        rig = SimulatedRig.from_config(
+            config,
+            Motion(FEED_AT, [Hold(3600.0)]),
+            sensors=SensorTruth.exact(config.sensors),
+            heartbeat_period_s=0.2,
+        )
+        port = PythonCanPort(config.can)
+        async with port:
+            task = asyncio.create_task(rig.run(port))
+            await asyncio.sleep(0.5)
+            # Nobody starts the nodes here: start them as the gateway would.
+            from drivers.can.frames import encode_nmt_start  # noqa: PLC0415
+
+            await port.send(encode_nmt_start(0))
+            start = time.process_time()
+            await asyncio.sleep(seconds)
+            used = time.process_time() - start
+            task.cancel()
+            return used
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--cycles", type=int, default=1000)
+    parser.add_argument("--idle-s", type=float, default=10.0)
+    args = parser.parse_args()
+    config = load_config(environ={})
+    chain = Chain.from_config(config.rig)
+    grid = SectorGrid.from_config(config.sectors, config.working_range)
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        teach = tmp / "teach.csv"
+        teach.write_text(format_teaching_csv(make_teaching(chain, grid, rigid_error())))
+        model = tmp / "model.json"
+        offline.fit(config, teach, model, "paper")
+        for sub in ("a", "b", "c"):
+            (tmp / sub).mkdir()
+        lat = asyncio.run(latency(tmp / "a", model, args.cycles))
+        base = asyncio.run(cpu_over(tmp / "b", model, args.idle_s, with_gateway=False))
+        full = asyncio.run(cpu_over(tmp / "c", model, args.idle_s, with_gateway=True))
+    ms = sorted(v * 1e3 for v in lat)
+    print(f"feed cycles: {len(ms)}")
+    print(
+        f"request frame -> mailbox write: median {statistics.median(ms):.2f} ms, "
+        f"p99 {ms[int(0.99 * (len(ms) - 1))]:.2f} ms, max {ms[-1]:.2f} ms"
+    )
+    print(
+        f"CPU over {args.idle_s:g} s: rig + fake robot {base:.2f} s, with the gateway {full:.2f} s"
+    )
+    print(f"gateway idle CPU: {100 * (full - base) / args.idle_s:.1f} % of one core")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,200 @@
+"""The whole system in one process for end-to-end tests: the gateway on a CAN bus
+(python-can `virtual`, or SocketCAN vcan0), the simulated rig on the same bus, the
+fake EFORT robot on loopback, and optionally a real Mosquitto broker."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+import sys
+import time
+from collections.abc import AsyncIterator, Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from config import RodfeedConfig, load_config
+from config.schema import CanConfig
+from drivers.can.bus import PythonCanPort
+from drivers.can.frames import CanLayout, PlcAnswer, PlcCommand, encode_plc_request
+from drivers.efort.fake_robot import FakeRobot, Faults
+from drivers.sim.rig import Fault, Hold, Motion, SensorTruth, SimulatedRig
+from gateway.service import Gateway, GatewayState, Links
+
+_channels = itertools.count()
+FEED_AT = (150.0, 120.0, 25.0)
+
+
+def write_config(
+    tmp: Path,
+    robot: FakeRobot,
+    *,
+    interface: str,
+    channel: str,
+    model: Path | None,
+    extra: str = "",
+) -> Path:
+    path = tmp / "rodfeed.toml"
+    model_line = f'model = "{model}"' if model else f'model = "{tmp / "no-model.json"}"'
+    path.write_text(f"""
+[can]
+interface = "{interface}"
+channel = "{channel}"
+[robot]
+host = "127.0.0.1"
+status_port = {robot.status_port}
+modbus_port = {robot.modbus_port}
+status_period_ms = 20
+status_timeout_ms = 200
+connect_timeout_ms = 500
+acknowledge_timeout_ms = 600
+arrival_timeout_ms = 5000
+poll_period_ms = 10
+reconnect_initial_ms = 50
+reconnect_max_ms = 200
+[compensation]
+{model_line}
+[paths]
+state_dir = "{tmp / "state"}"
+[service]
+state_period_ms = 200
+{extra}
+""")
+    return path
+
+
+@dataclass
+class System:
+    config: RodfeedConfig
+    gateway: Gateway
+    robot: FakeRobot
+    rig_port: PythonCanPort
+    answers: list[PlcAnswer] = field(default_factory=list)
+    sequence: itertools.count[int] = field(default_factory=lambda: itertools.count(1))
+
+    async def request(
+        self, command: PlcCommand = PlcCommand.FEED, rod: int = 1, sequence: int | None = None
+    ) -> int:
+        seq = next(self.sequence) % 256 if sequence is None else sequence
+        layout = CanLayout.from_config(self.config.can, self.config.sensors)
+        await self.rig_port.send(encode_plc_request(command, seq, rod, layout))
+        return seq
+
+    def answers_for(self, sequence: int) -> list[int]:
+        return [int(a.outcome) for a in self.answers if a.sequence == sequence]
+
+    async def wait_answer(
+        self, sequence: int, final: Callable[[list[int]], bool], timeout_s: float = 8.0
+    ) -> list[int]:
+        deadline = time.monotonic() + timeout_s
+        while not final(self.answers_for(sequence)):
+            if time.monotonic() > deadline:
+                raise AssertionError(
+                    f"answers for {sequence}: {self.answers_for(sequence)} (state "
+                    f"{self.gateway.state}, last {self.gateway.history[-1:]})"
+                )
+            await asyncio.sleep(0.01)
+        return self.answers_for(sequence)
+
+    async def feed(self, command: PlcCommand = PlcCommand.FEED, rod: int = 1) -> list[int]:
+        seq = await self.request(command, rod)
+        return await self.wait_answer(seq, lambda a: bool(a) and (a[-1] >= 0x80 or a[-1] == 2))
+
+
+def finished(answers: list[int]) -> bool:
+    return bool(answers) and (answers[-1] >= 0x80 or answers[-1] == 0x02)
+
+
+async def wait_for(predicate: Callable[[], bool], timeout_s: float = 5.0, what: str = "") -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what or predicate}")
+        await asyncio.sleep(0.01)
+
+
+@contextlib.asynccontextmanager
+async def running_system(
+    tmp: Path,
+    *,
+    model: Path | None,
+    interface: str = "virtual",
+    channel: str | None = None,
+    faults: Faults | None = None,
+    rig_faults: Sequence[Fault] = (),
+    at: Sequence[float] = FEED_AT,
+    extra_config: str = "",
+    mqtt: Any = None,
+    wait_ready: bool = True,
+    judge: Any = None,
+) -> AsyncIterator[System]:
+    channel = channel or f"rodfeed-test-{next(_channels)}"
+    async with FakeRobot(
+        faults=faults, speed_mm_s=20_000.0, speed_deg_s=3_000.0, judge=judge
+    ) as robot:
+        config = load_config(
+            write_config(
+                tmp, robot, interface=interface, channel=channel, model=model, extra=extra_config
+            ),
+            environ={},
+        )
+        links = Links.from_config(config)
+        if mqtt is not None:
+            links.mqtt = mqtt
+        gateway = Gateway(config, links)
+        rig = SimulatedRig.from_config(
+            config,
+            Motion(at, [Hold(3600.0)]),
+            sensors=SensorTruth.exact(config.sensors),
+            faults=rig_faults,
+            heartbeat_period_s=0.2,
+        )
+        rig_port = PythonCanPort(CanConfig(interface=interface, channel=channel))
+        system = System(config, gateway, robot, rig_port)
+
+        def on_event(event: object) -> None:
+            if isinstance(event, PlcAnswer):
+                system.answers.append(event)
+
+        stop = asyncio.Event()
+        async with rig_port:
+            rig_task = asyncio.create_task(rig.run(rig_port, on_event=on_event), name="rig")
+            gateway_task = asyncio.create_task(gateway.run(stop), name="gateway")
+            try:
+                if wait_ready:
+                    await wait_for(
+                        lambda: (
+                            gateway.tracker.snapshot(time.monotonic()).all_ok
+                            and gateway.links.status.connected
+                        ),
+                        5.0,
+                        "sensors and robot",
+                    )
+                yield system
+            finally:
+                stop.set()
+                with contextlib.suppress(Exception):
+                    await asyncio.wait_for(gateway_task, 10.0)
+                rig_task.cancel()
+                with contextlib.suppress(BaseException):
+                    await rig_task
+
+
+def run(coro: Any, timeout_s: float = 60.0) -> Any:
+    async def bounded() -> Any:
+        main = asyncio.ensure_future(coro)
+        done, _ = await asyncio.wait({main}, timeout=timeout_s)
+        if not done:
+            # Say where it hung, before cancelling: every task's stack, for the CI log.
+            for task in asyncio.all_tasks():
+                print(f"--- task {task.get_name()}", file=sys.stderr)
+                task.print_stack(file=sys.stderr)
+            main.cancel()
+            raise TimeoutError(f"end-to-end test still running after {timeout_s} s")
+        return main.result()
+
+    return asyncio.run(bounded())
+
+
+__all__ = ["FEED_AT", "GatewayState", "System", "finished", "run", "running_system", "wait_for"]
