@@ -211,3 +211,24 @@ def test_state_machine_names_its_state(tmp_path: Path, model: Path) -> None:
             json.dumps(state)
 
     run(body())
+
+
+@pytest.mark.vcan
+def test_full_feed_cycle_on_socketcan_vcan(tmp_path: Path, model: Path) -> None:
+    from drivers.can.vcan import vcan_available  # noqa: PLC0415
+
+    if not vcan_available("vcan0"):
+        pytest.skip("no vcan0 here; tests/uml/run-vcan-tests.sh runs these in user-mode Linux")
+
+    async def body() -> None:
+        async with running_system(
+            tmp_path, model=model, interface="socketcan", channel="vcan0"
+        ) as system:
+            assert await system.feed(PlcCommand.FEED) == [0x00, 0x01, 0x02]
+            seq = await system.request(rod=2)
+            await system.wait_answer(seq, finished)
+            await system.request(rod=2, sequence=seq)
+            await wait_for(lambda: len(system.answers_for(seq)) == 6, 3.0, "answers repeated")
+            assert len(system.robot.received) == 2
+
+    run(body())
