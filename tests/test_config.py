@@ -95,3 +95,10 @@ def test_environment_errors_name_the_variable() -> None:
 def test_missing_file_is_an_error(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="cannot read configuration"):
         load_config(tmp_path / "nope.toml", environ={})
+
+
+def test_the_example_rig_configuration_loads() -> None:
+    config = load_config(Path(__file__).parents[1] / "config" / "example-rig.toml", environ={})
+    assert (config.can.interface, config.can.channel) == ("socketcan", "can0")
+    assert config.mqtt.enabled is True
+    assert config.paths.state_dir == "/var/lib/rodfeed"
