@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -230,5 +231,41 @@ def test_full_feed_cycle_on_socketcan_vcan(tmp_path: Path, model: Path) -> None:
             await system.request(rod=2, sequence=seq)
             await wait_for(lambda: len(system.answers_for(seq)) == 6, 3.0, "answers repeated")
             assert len(system.robot.received) == 2
+
+    run(body())
+
+
+def test_a_replaced_sensor_is_refused_until_zeroed(tmp_path: Path, model: Path) -> None:
+    async def body() -> None:
+        extra = (
+            "[sensors.angle]\nreplaced_at = 2026-01-01\n[maintenance]\n"
+            "last_reassembly = 2026-01-01\n"
+        )
+        async with running_system(tmp_path, model=model, extra_config=extra) as system:
+            warnings, blocking = system.gateway.calibration_problems()
+            assert "angle" in blocking
+            assert "lift" in warnings  # never zeroed since the reassembly
+            assert await system.feed() == [0x85]
+            assert "replaced" in system.gateway.history[-1].message
+            assert system.gateway.state.value == "degraded"
+            reading = system.gateway.tracker.snapshot(time.monotonic()).angle
+            await system.gateway.zero("angle", float(reading.value))
+            assert "angle" not in system.gateway.calibration_problems()[1]
+            assert await system.feed() == [0x00, 0x01, 0x02]
+
+    run(body())
+
+
+def test_teach_then_refit_without_enough_points_is_an_error(tmp_path: Path) -> None:
+    from gateway.service import GatewayCommandError  # noqa: PLC0415
+
+    async def body() -> None:
+        async with running_system(tmp_path, model=None) as system:
+            point = await system.gateway.teach("first")
+            assert point["label"] == "first"
+            with pytest.raises(GatewayCommandError, match="refit failed"):
+                await system.gateway.teach("second", refit=True)
+            rows = (Path(system.config.paths.state_dir) / "teach.csv").read_text().splitlines()
+            assert len(rows) == 3  # header and both points, whatever the refit said
 
     run(body())
