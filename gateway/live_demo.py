@@ -259,7 +259,8 @@ async def _run(
                     await asyncio.sleep(0.1)
                 collector.collect()
             stop.set()
-            await asyncio.wait_for(gateway_task, 10.0)
+            async with asyncio.timeout(10.0):
+                await gateway_task
             with contextlib.suppress(BaseException):
                 await rig_task
     return result

@@ -896,7 +896,8 @@ class Gateway:
                     self._notifier.stopping()
                     self._event("stopping")
                     # Let queued teaching rows and calibration records reach the disk.
-                    await asyncio.wait_for(self._writes.join(), timeout=5.0)
+                    async with asyncio.timeout(5.0):
+                        await self._writes.join()
                     if self.links.mqtt is not None:
                         await self.links.mqtt.close()
                     for task in tasks:

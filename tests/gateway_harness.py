@@ -175,7 +175,8 @@ async def running_system(
             finally:
                 stop.set()
                 with contextlib.suppress(Exception):
-                    await asyncio.wait_for(gateway_task, 10.0)
+                    async with asyncio.timeout(10.0):
+                        await gateway_task
                 rig_task.cancel()
                 with contextlib.suppress(BaseException):
                     await rig_task

@@ -212,11 +212,13 @@ def test_broker_restart_mid_run_loses_nothing(
                 f"{BASE}/events"
             ) as observer:
                 await asyncio.sleep(0.3)
-            server.stop()
+            # In a thread: stopping mosquitto blocks, and the encoders must stay fresh.
+            await asyncio.to_thread(server.stop)
+            await asyncio.sleep(0.3)
             # A feed while the broker is away: its events wait in the gateway's buffer.
             seq = await system.request()
-            await system.wait_answer(seq, finished)
-            server.start()
+            assert await system.wait_answer(seq, finished) == [0x00, 0x01, 0x02]
+            await asyncio.to_thread(server.start)
             with Observer(server, client_id="dash", clean_session=False).connect(
                 f"{BASE}/events"
             ) as observer:
@@ -225,6 +227,7 @@ def test_broker_restart_mid_run_loses_nothing(
                 )
             with Observer(server).connect(f"{BASE}/state", f"{BASE}/status") as late:
                 await late.wait_for(retained_on(f"{BASE}/state"), 5.0, "state restored")
+                await late.wait_for(retained_on(f"{BASE}/status"), 5.0, "status restored")
                 assert [m.text() for m in late.on(f"{BASE}/status")] == ["online"]
 
     run(body())
@@ -362,9 +365,10 @@ def test_mqtt_trouble_never_touches_the_can_side(
     async def body() -> None:
         link = MqttLink(broker.mqtt_config(), RIG, backoff_initial_s=0.05, backoff_max_s=0.2)
         async with running_system(tmp_path, model=model, mqtt=link) as system:
-            broker.kill()
+            await asyncio.to_thread(broker.kill)
+            await asyncio.sleep(0.3)
             assert await system.feed(PlcCommand.FEED) == [0x00, 0x01, 0x02]
-            broker.start()
+            await asyncio.to_thread(broker.start)
             assert await system.feed(PlcCommand.UNLOAD) == [0x00, 0x01, 0x02]
 
     run(body())

@@ -309,7 +309,8 @@ class MailboxClient:
             trace_connect=on_connection_change,
         )
         try:
-            ok = await asyncio.wait_for(client.connect(), timeout_s)
+            async with asyncio.timeout(timeout_s):  # not wait_for: see status_client
+                ok = await client.connect()
         except (OSError, TimeoutError) as exc:
             client.close()
             raise RobotConnectError(f"Modbus {host}:{port}: cannot connect: {exc!r}") from exc

@@ -253,8 +253,11 @@ class StatusClient:
                     finally:
                         writer.close()
                         # A peer that stopped reading must not hold up the reconnect.
+                        # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow a
+                        # cancellation that races its timeout, and the task never ends.
                         with contextlib.suppress(OSError, TimeoutError):
-                            await asyncio.wait_for(writer.wait_closed(), self._reply_timeout_s)
+                            async with asyncio.timeout(self._reply_timeout_s):
+                                await writer.wait_closed()
                 except RobotError as exc:
                     self._publish(connected=False, error=exc)
                 wait_s = backoff_s * self._rng.uniform(0.5, 1.0)
@@ -271,9 +274,8 @@ class StatusClient:
     async def _connect(self) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
         host, port = self._config.host, self._config.status_port
         try:
-            return await asyncio.wait_for(
-                asyncio.open_connection(host, port), self._connect_timeout_s
-            )
+            async with asyncio.timeout(self._connect_timeout_s):
+                return await asyncio.open_connection(host, port)
         except TimeoutError as exc:
             raise RobotConnectError(
                 f"status {host}:{port}: no connection within {self._connect_timeout_s} s"
@@ -287,8 +289,10 @@ class StatusClient:
         heartbeat = self._next_heartbeat()
         try:
             writer.write(encode_status_request(heartbeat))
-            await asyncio.wait_for(writer.drain(), self._reply_timeout_s)
-            data = await asyncio.wait_for(reader.readexactly(REPLY_LEN), self._reply_timeout_s)
+            async with asyncio.timeout(self._reply_timeout_s):
+                await writer.drain()
+            async with asyncio.timeout(self._reply_timeout_s):
+                data = await reader.readexactly(REPLY_LEN)
         except TimeoutError as exc:
             raise RobotTimeoutError(
                 f"no status reply to heartbeat {heartbeat} within {self._reply_timeout_s} s"
