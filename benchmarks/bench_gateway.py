@@ -36,11 +36,6 @@ from gateway import offline
 from tests.conftest import make_teaching, rigid_error
 from tests.gateway_harness import FEED_AT, finished, running_system, write_config
 
-FAST = """
-[robot]
-poll_period_ms = 1
-"""
-
 
 async def latency(tmp: Path, model: Path, cycles: int) -> list[float]:
     async with running_system(tmp, model=model) as system:
@@ -55,11 +50,11 @@ async def latency(tmp: Path, model: Path, cycles: int) -> list[float]:
 
 async def cpu_over(tmp: Path, model: Path, seconds: float, with_gateway: bool) -> float:
     if with_gateway:
-        async with running_system(tmp, model=model):
+        # The shipped status period (50 ms), not the tests' faster one.
+        async with running_system(tmp, model=model, status_period_ms=50.0):
             start = time.process_time()
             await asyncio.sleep(seconds)
             return time.process_time() - start
-    config = load_config(environ={})
     async with FakeRobot() as robot:
         config = load_config(
             write_config(tmp, robot, interface="virtual", channel="bench-idle", model=model),

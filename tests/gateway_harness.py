@@ -34,6 +34,7 @@ def write_config(
     channel: str,
     model: Path | None,
     extra: str = "",
+    status_period_ms: float = 20.0,
 ) -> Path:
     path = tmp / "rodfeed.toml"
     model_line = f'model = "{model}"' if model else f'model = "{tmp / "no-model.json"}"'
@@ -45,7 +46,7 @@ channel = "{channel}"
 host = "127.0.0.1"
 status_port = {robot.status_port}
 modbus_port = {robot.modbus_port}
-status_period_ms = 20
+status_period_ms = {status_period_ms}
 status_timeout_ms = 200
 connect_timeout_ms = 500
 acknowledge_timeout_ms = 600
@@ -128,6 +129,7 @@ async def running_system(
     mqtt: Any = None,
     wait_ready: bool = True,
     judge: Any = None,
+    status_period_ms: float = 20.0,
 ) -> AsyncIterator[System]:
     channel = channel or f"rodfeed-test-{next(_channels)}"
     async with FakeRobot(
@@ -135,7 +137,13 @@ async def running_system(
     ) as robot:
         config = load_config(
             write_config(
-                tmp, robot, interface=interface, channel=channel, model=model, extra=extra_config
+                tmp,
+                robot,
+                interface=interface,
+                channel=channel,
+                model=model,
+                extra=extra_config,
+                status_period_ms=status_period_ms,
             ),
             environ={},
         )
