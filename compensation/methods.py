@@ -1,0 +1,321 @@
+"""The compensation methods beside the paper's, behind one protocol (issue 5).
+
+* `kinematic`: kinematic identification only (`compensation.identification`);
+* `kinematic+gp`: identification, plus a Gaussian process on what it leaves
+  (`compensation.residual`), with its own uncertainty;
+* `auto`: `kinematic` with fewer than `AUTO_MIN_POSES` taught poses, or when the GP
+  does not improve the K-fold cross-validated error by at least `AUTO_MIN_GAIN`;
+  otherwise `kinematic+gp`. The fitted model records which it picked and why.
+
+Orientation is corrected on the rotation group only: R = exp(δ) · R_kin with δ a
+world-frame rotation vector; Euler angles appear only at output (canonical Z-Y-Z,
+as `Chain.poses`).
+
+Validity: each fitted model keeps its support, the taught sensor positions.
+`support_distance` is the Euclidean distance to the nearest of them in sensor
+space normalised by `SUPPORT_SCALE` = (100 mm, 100 mm, 10°), i.e. in steps of the
+default sector grid; a caller refuses (reason 0x84) beyond its configured threshold
+(`validity_reasons`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from compensation.errors import InputError, Reason
+from compensation.identification import (
+    MM_PER_DEG,
+    KinematicModel,
+    identify,
+    orientation_residual_deg,
+)
+from compensation.kinematics import Chain
+from compensation.residual import HYPER_MAX_POINTS, ResidualModel, normalise
+from compensation.rotations import matrix_from_zyz_deg, zyz_deg_from_matrix
+from compensation.teaching import TeachingSet
+from config.schema import RigConfig, SensorsConfig, WorkingRangeConfig
+
+FloatArray = NDArray[np.float64]
+
+METHODS = ("kinematic", "kinematic+gp", "auto")
+# Normalisation of sensor space for the support distance: one default grid step.
+SUPPORT_SCALE = np.array([100.0, 100.0, 10.0])
+# `auto` uses the GP from this many taught poses on ...
+AUTO_MIN_POSES = 30
+# ... if it lowers the cross-validated error by at least this fraction.
+AUTO_MIN_GAIN = 0.05
+AUTO_FOLDS = 5
+# In cross-validation the GP hyperparameters are refitted on at most this many poses.
+CV_MAX_POINTS = 120
+
+
+@dataclass(frozen=True)
+class MethodPrediction:
+    corrected: FloatArray  # (N, 6) canonical x, y, z mm, a, b, c degrees
+    uncertainty_mm: FloatArray | None  # (N,) predictive std of the position, when known
+    support_distance: FloatArray  # (N,) in grid steps, see SUPPORT_SCALE
+
+
+def support_distance(support: FloatArray, sensors: FloatArray) -> FloatArray:
+    """Distance (N,) from each query to the nearest taught pose, in grid steps."""
+    tree = cKDTree(np.asarray(support) / SUPPORT_SCALE)
+    q = np.atleast_2d(np.asarray(sensors, dtype=np.float64)) / SUPPORT_SCALE
+    distance, _ = tree.query(q)
+    return np.asarray(distance, dtype=np.float64)
+
+
+def validity_reasons(
+    prediction: MethodPrediction, max_support_distance: float
+) -> NDArray[np.int64]:
+    """0 where the query is within the support threshold, else Reason.NO_COMPENSATION."""
+    far = ~(prediction.support_distance <= max_support_distance)  # NaN: refused too
+    return np.where(far, int(Reason.NO_COMPENSATION), 0).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class FittedMethod:
+    """A fitted model of one concrete method, ready to predict."""
+
+    method: str  # "kinematic" or "kinematic+gp"
+    kinematic: KinematicModel
+    residual: ResidualModel | None
+    support: FloatArray  # (N, 3) taught sensor positions
+    choice: Mapping[str, object] = field(default_factory=dict)  # what `auto` decided, why
+
+    def predict(self, sensors: FloatArray) -> MethodPrediction:
+        s = np.atleast_2d(np.asarray(sensors, dtype=np.float64))
+        position, rotation = self.kinematic.frames(s)
+        uncertainty: FloatArray | None = None
+        if self.residual is not None:
+            dp, dr, sp, _ = self.residual.predict(s)
+            position = position + dp
+            rotation = Rotation.from_rotvec(np.radians(dr)).as_matrix() @ rotation
+            uncertainty = sp
+        euler = zyz_deg_from_matrix(rotation, self.kinematic.layout.chain.chart_reference_deg)
+        return MethodPrediction(
+            np.concatenate([position, euler], axis=-1),
+            uncertainty,
+            support_distance(self.support, s),
+        )
+
+    def support_distance(self, sensors: FloatArray) -> FloatArray:
+        return support_distance(self.support, sensors)
+
+    def to_parameters(self) -> dict[str, object]:
+        return {
+            "method": self.method,
+            "kinematic": self.kinematic.to_parameters(),
+            "residual": None if self.residual is None else self.residual.to_parameters(),
+            "support": self.support.tolist(),
+            "support_scale": SUPPORT_SCALE.tolist(),
+            "choice": dict(self.choice),
+        }
+
+    @classmethod
+    def from_parameters(cls, data: Mapping[str, object], rig: RigConfig) -> FittedMethod:
+        method = data.get("method")
+        if method not in ("kinematic", "kinematic+gp"):
+            raise InputError(f"unknown fitted method {method!r}")
+        kin, res = data.get("kinematic"), data.get("residual")
+        if not isinstance(kin, Mapping):
+            raise InputError("fitted method: 'kinematic' must be a mapping")
+        residual = ResidualModel.from_parameters(res) if isinstance(res, Mapping) else None
+        if (method == "kinematic+gp") != (residual is not None):
+            raise InputError(f"fitted method {method!r}: residual model missing or unexpected")
+        support = np.asarray(data.get("support"), dtype=np.float64).reshape(-1, 3)
+        choice = data.get("choice", {})
+        return cls(
+            str(method),
+            KinematicModel.from_parameters(kin, rig),
+            residual,
+            support,
+            dict(choice) if isinstance(choice, Mapping) else {},
+        )
+
+
+def describe_methods() -> list[dict[str, str]]:
+    return [
+        {
+            "name": "paper",
+            "summary": "the paper's method: per boundary-line Kabsch fits of positions and "
+            "Euler triplets, blended inside a sector by distance/direction weights; needs "
+            "every line taught (compensation.paper)",
+        },
+        {
+            "name": "kinematic",
+            "summary": "kinematic identification by nonlinear least squares: base transform, "
+            "link offsets, feed point, axis and tool rotations, sensor scales and zeros, "
+            "from any taught poses; unidentifiable parameters fixed or regularised",
+        },
+        {
+            "name": "kinematic+gp",
+            "summary": "kinematic identification plus a Gaussian process (Matérn 5/2) on the "
+            "residual positions and rotation vectors, with a predictive uncertainty",
+        },
+        {
+            "name": "auto",
+            "summary": f"kinematic below {AUTO_MIN_POSES} taught poses or when the GP does "
+            f"not lower the {AUTO_FOLDS}-fold cross-validated error by "
+            f"{AUTO_MIN_GAIN:.0%}; kinematic+gp otherwise (the model records the choice)",
+        },
+    ]
+
+
+def kinematic_residuals(
+    model: KinematicModel, teaching: TeachingSet
+) -> tuple[FloatArray, FloatArray]:
+    """Taught − kinematic: positions (N, 3) mm and δ = log(R_taught · R_kinᵀ) (N, 3) degrees."""
+    position, rotation = model.frames(teaching.sensors)
+    taught = matrix_from_zyz_deg(teaching.poses[:, 3:])
+    return teaching.poses[:, :3] - position, orientation_residual_deg(taught, rotation)
+
+
+def _subset(teaching: TeachingSet, rows: NDArray[np.intp]) -> TeachingSet:
+    return TeachingSet(teaching.sensors[rows], teaching.poses[rows])
+
+
+def _cross_validate(
+    teaching: TeachingSet,
+    rig: RigConfig,
+    *,
+    full: KinematicModel,
+    mm_per_deg: float,
+    seed: int,
+    max_points: int = CV_MAX_POINTS,
+) -> dict[str, float]:
+    """K-fold RMS errors of positions (mm) and orientations (°), without and with the GP.
+
+    Each fold refits everything on its training part: the identification (warm-started)
+    and the GP with its hyperparameters (one start, on at most `max_points` poses), so
+    that a GP that only learnt the noise does not look better than it is."""
+    n = len(teaching)
+    order = np.random.default_rng(seed).permutation(n)
+    sq: dict[str, list[FloatArray]] = {"kp": [], "kr": [], "gp": [], "gr": []}
+    for fold in range(AUTO_FOLDS):
+        test = np.sort(order[fold::AUTO_FOLDS])
+        train = np.setdiff1d(np.arange(n), test)
+        train_set, test_set = _subset(teaching, train), _subset(teaching, test)
+        kin = identify(train_set, rig, mm_per_deg=mm_per_deg, initial=full.values)
+        rp, rr = kinematic_residuals(kin, train_set)
+        tp, tr = kinematic_residuals(kin, test_set)
+        gp = ResidualModel.fit(
+            train_set.sensors, rp, rr, restarts=1, seed=seed + fold, max_points=max_points
+        )
+        gp_p, gp_r, _, _ = gp.predict(test_set.sensors)
+        sq["kp"].append(np.sum(tp**2, axis=1))
+        sq["gp"].append(np.sum((tp - gp_p) ** 2, axis=1))
+        sq["kr"].append(np.sum(tr**2, axis=1))
+        sq["gr"].append(np.sum((tr - gp_r) ** 2, axis=1))
+    out = {key: float(np.sqrt(np.mean(np.concatenate(v)))) for key, v in sq.items() if v}
+    return {
+        "position_kinematic_mm": out["kp"],
+        "position_gp_mm": out["gp"],
+        "orientation_kinematic_deg": out["kr"],
+        "orientation_gp_deg": out["gr"],
+    }
+
+
+def fit_method(  # noqa: PLR0917 - the common protocol of every method
+    name: str,
+    teaching: TeachingSet,
+    chain: Chain,
+    rig: RigConfig,
+    sensors_cfg: SensorsConfig | None = None,
+    working: WorkingRangeConfig | None = None,
+    *,
+    mm_per_deg: float = MM_PER_DEG,
+    restarts: int = 3,
+    seed: int = 0,
+    gp_max_points: int = HYPER_MAX_POINTS,
+) -> FittedMethod:
+    """Fit one method (`kinematic`, `kinematic+gp` or `auto`) to a teaching set.
+
+    `chain` must be the nominal chain of `rig` (it only checks that); `sensors_cfg`
+    bounds the plausible sensor values of the teaching set; `working` is accepted for
+    the common protocol (the support, not the range, limits these models).
+    `restarts` and `gp_max_points` trade the GP's hyperparameter fit against time."""
+    if name == "paper":
+        raise InputError("the paper's method is fitted by compensation.paper.fit")
+    if name not in METHODS:
+        raise InputError(f"unknown method {name!r}; known: paper, {', '.join(METHODS)}")
+    if not np.allclose(chain.feed_point_mm, rig.feed_point_mm):
+        raise InputError("the chain does not belong to this rig configuration")
+    if sensors_cfg is not None:
+        for k, sensor in enumerate((sensors_cfg.lift, sensors_cfg.translation, sensors_cfg.angle)):
+            values = teaching.sensors[:, k]
+            if np.any((values < sensor.min_value) | (values > sensor.max_value)):
+                raise InputError(
+                    f"teaching sensor column {k} has values outside the plausible range "
+                    f"[{sensor.min_value:g}, {sensor.max_value:g}]"
+                )
+    del working
+    support = np.asarray(teaching.sensors, dtype=np.float64).copy()
+    kin = identify(teaching, rig, mm_per_deg=mm_per_deg)
+    if name == "kinematic":
+        return FittedMethod("kinematic", kin, None, support)
+    n = len(teaching)
+    if name == "auto" and n < AUTO_MIN_POSES:
+        return FittedMethod(
+            "kinematic",
+            kin,
+            None,
+            support,
+            {
+                "requested": "auto",
+                "picked": "kinematic",
+                "reason": f"{n} taught poses, fewer than {AUTO_MIN_POSES}: too few to "
+                "learn a residual beyond the kinematic parameters",
+            },
+        )
+    rp, rr = kinematic_residuals(kin, teaching)
+    residual = ResidualModel.fit(
+        teaching.sensors, rp, rr, restarts=restarts, seed=seed, max_points=gp_max_points
+    )
+    if name == "kinematic+gp":
+        return FittedMethod("kinematic+gp", kin, residual, support)
+    cv = _cross_validate(
+        teaching,
+        rig,
+        full=kin,
+        mm_per_deg=mm_per_deg,
+        seed=seed,
+        max_points=min(gp_max_points, CV_MAX_POINTS),
+    )
+    use_position = cv["position_gp_mm"] < (1.0 - AUTO_MIN_GAIN) * cv["position_kinematic_mm"]
+    use_rotation = (
+        cv["orientation_gp_deg"] < (1.0 - AUTO_MIN_GAIN) * cv["orientation_kinematic_deg"]
+    )
+    picked = "kinematic+gp" if use_position or use_rotation else "kinematic"
+    verdict = {True: "used", False: f"not used (less than {AUTO_MIN_GAIN:.0%} better)"}
+    choice: dict[str, object] = {
+        "requested": "auto",
+        "picked": picked,
+        "position_gp": use_position,
+        "orientation_gp": use_rotation,
+        "cross_validation": cv,
+        "reason": (
+            f"{AUTO_FOLDS}-fold cross-validated position RMS {cv['position_gp_mm']:.3f} mm "
+            f"with the GP against {cv['position_kinematic_mm']:.3f} mm without: "
+            f"{verdict[use_position]}; orientation RMS {cv['orientation_gp_deg']:.4f}° "
+            f"against {cv['orientation_kinematic_deg']:.4f}°: {verdict[use_rotation]}"
+        ),
+    }
+    if picked == "kinematic":
+        return FittedMethod("kinematic", kin, None, support, choice)
+    if not use_position:
+        # Only the orientation GP helps: the position group is kept with zero weights
+        # (no position correction), its predictive std still describes the support.
+        residual = ResidualModel(
+            residual.sensors,
+            residual.position.refit_weights(normalise(teaching.sensors), np.zeros_like(rp)),
+            residual.rotation,
+        )
+    elif not use_rotation:
+        residual = ResidualModel(residual.sensors, residual.position, None)
+    return FittedMethod("kinematic+gp", kin, residual, support, choice)

@@ -1,0 +1,95 @@
+"""Which poses to teach: a plan that conditions the identification and covers the range.
+
+Candidates are a scrambled Sobol set over the working range box, without the
+excluded boxes. The plan is built greedily: each step adds the candidate with the
+best sum of
+
+* its D-optimal gain, log det(M + JᵢᵀJᵢ) − log det(M), with Jᵢ the identification
+  Jacobian rows (6 per pose) at the nominal rig over the parameters that the data
+  can separate, and M the information of the poses chosen so far (plus a small
+  ridge, so that the first steps are defined), normalised by the best gain; and
+* a maximin coverage term: its distance to the nearest chosen pose in the range
+  normalised to the unit cube, normalised by the largest such distance,
+
+weighted by `coverage_weight`. D-optimality alone piles poses on the corners, where
+the lever arms are longest; the coverage term keeps the residual model fed.
+Deterministic for a seed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.stats import qmc
+
+from compensation.errors import InputError
+from compensation.grid import out_of_range
+from compensation.identification import jacobian_for_planning, rig_from_chain
+from compensation.kinematics import Chain
+from config.schema import RigConfig, WorkingRangeConfig
+
+FloatArray = NDArray[np.float64]
+
+CANDIDATES_LOG2 = 11  # 2048 Sobol candidates
+RIDGE = 1e-6  # relative to the mean diagonal of the full candidate information
+COVERAGE_WEIGHT = 1.0
+
+
+def _bounds(working: WorkingRangeConfig) -> tuple[FloatArray, FloatArray]:
+    boxes = (working.height_mm, working.translation_mm, working.angle_deg)
+    return np.array([b.min for b in boxes]), np.array([b.max for b in boxes])
+
+
+def plan_poses(
+    budget: int,
+    chain: Chain | RigConfig,
+    working: WorkingRangeConfig,
+    seed: int = 0,
+    *,
+    coverage_weight: float = COVERAGE_WEIGHT,
+) -> FloatArray:
+    """`budget` sensor positions (N, 3) height mm, translation mm, angle degrees to teach.
+
+    `chain`: the nominal chain (or the rig configuration it comes from)."""
+    rig = chain if isinstance(chain, RigConfig) else rig_from_chain(chain)
+    if budget < 1:
+        raise InputError(f"a plan needs a budget of at least 1 pose, got {budget}")
+    low, high = _bounds(working)
+    span = np.where(high > low, high - low, 1.0)
+    sample = qmc.Sobol(d=3, scramble=True, seed=seed).random_base2(CANDIDATES_LOG2)
+    # The box's corners and edge midpoints belong to the candidates: the lever arms.
+    corners = (
+        np.array(np.meshgrid([0.0, 0.5, 1.0], [0.0, 0.5, 1.0], [0.0, 0.5, 1.0])).reshape(3, -1).T
+    )
+    unit = np.vstack([corners, sample])
+    candidates = low + unit * (high - low)
+    bad, _ = out_of_range(candidates, working)
+    candidates, unit = candidates[~bad], unit[~bad]
+    if len(candidates) < budget:
+        raise InputError("the working range leaves too few reachable candidate poses")
+    jac, _ = jacobian_for_planning(rig, candidates)
+    p = jac.shape[1]
+    blocks = jac.reshape(len(candidates), 6, p)
+    blocks_t = np.ascontiguousarray(blocks.transpose(0, 2, 1))
+    full = np.einsum("cri,crj->ij", blocks, blocks)
+    info = np.eye(p) * RIDGE * float(np.trace(full)) / p
+    cube = (candidates - low) / span
+    chosen: list[int] = []
+    nearest = np.full(len(candidates), np.inf)
+    available = np.ones(len(candidates), dtype=bool)
+    for _ in range(budget):
+        inv = np.linalg.inv(info)
+        a = (blocks @ inv) @ blocks_t
+        _, logdet = np.linalg.slogdet(np.eye(6) + a)
+        gain = logdet - logdet[available].min()
+        score = gain / max(float(gain[available].max()), 1e-300)
+        if chosen:
+            score = score + coverage_weight * nearest / max(float(nearest[available].max()), 1e-300)
+        score = np.where(available, score, -np.inf)
+        best = int(np.argmax(score))
+        chosen.append(best)
+        available[best] = False
+        info = info + blocks[best].T @ blocks[best]
+        nearest = np.minimum(nearest, np.linalg.norm(cube - cube[best], axis=1))
+    del unit
+    return np.asarray(candidates[chosen], dtype=np.float64)
