@@ -319,3 +319,69 @@ def fit_method(  # noqa: PLR0917 - the common protocol of every method
     elif not use_rotation:
         residual = ResidualModel(residual.sensors, residual.position, None)
     return FittedMethod("kinematic+gp", kin, residual, support, choice)
+
+
+@dataclass(frozen=True)
+class FittedPrediction:
+    """A batch of answers of a fitted method, in the shape the gateway and CLI read."""
+
+    theoretical: FloatArray  # (N, 6) canonical, NaN where out of range
+    corrected: FloatArray  # (N, 6) canonical, NaN where refused
+    reason: NDArray[np.int64]  # 0 answered, else a Reason code
+    message: list[str | None]
+    uncertainty_mm: FloatArray | None
+    support_distance: FloatArray  # (N,) grid steps
+
+    @property
+    def answered(self) -> NDArray[np.bool_]:
+        return np.asarray(self.reason == 0)
+
+
+@dataclass(frozen=True)
+class FittedPredictor:
+    """A fitted method with the checks every answer needs: working range, then support.
+
+    `max_support_distance` (grid steps, see `SUPPORT_SCALE`) is where the model stops
+    answering: beyond it, a query is refused with 0x84 instead of extrapolated."""
+
+    fitted: FittedMethod
+    chain: Chain
+    working: WorkingRangeConfig
+    max_support_distance: float
+
+    @property
+    def method(self) -> str:
+        return self.fitted.method
+
+    def predict(self, sensors: FloatArray, params: object = None) -> FittedPrediction:
+        """Answers for queries (N, 3); `params` is unused (the paper's weights)."""
+        from compensation.grid import out_of_range  # noqa: PLC0415 - a sibling, no cycle
+
+        del params
+        q = np.atleast_2d(np.asarray(sensors, dtype=np.float64))
+        if q.ndim != 2 or q.shape[1] != 3:
+            raise InputError(f"queries must be (N, 3) height, translation, angle; got {q.shape}")
+        bad, messages = out_of_range(q, self.working)
+        safe = np.where(bad[:, None], 0.0, q) if bad.any() else q
+        theoretical = self.chain.poses(safe[:, 0], safe[:, 1], safe[:, 2])
+        result = self.fitted.predict(safe)
+        reason = np.where(bad, int(Reason.OUT_OF_RANGE), 0).astype(np.int64)
+        far = ~bad & (validity_reasons(result, self.max_support_distance) != 0)
+        for i in np.flatnonzero(far):
+            messages[i] = (
+                f"no compensation for height {q[i, 0]:g} mm, translation {q[i, 1]:g} mm, "
+                f"angle {q[i, 2]:g}°: {result.support_distance[i]:.2f} grid steps from the "
+                f"nearest taught pose, beyond the model's validity "
+                f"({self.max_support_distance:g})"
+            )
+        reason[far] = int(Reason.NO_COMPENSATION)
+        answered = reason == 0
+        corrected = np.where(answered[:, None], result.corrected, np.nan)
+        return FittedPrediction(
+            np.where(bad[:, None], np.nan, theoretical),
+            corrected,
+            reason,
+            messages,
+            result.uncertainty_mm,
+            result.support_distance,
+        )

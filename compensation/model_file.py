@@ -23,6 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from compensation.errors import ModelFileError
 from compensation.grid import SectorGrid
 from compensation.kabsch import RigidFit
+from compensation.methods import FittedMethod
 from compensation.paper import LineFit, PaperModel
 from config.schema import RigConfig, SectorGridConfig
 
@@ -82,6 +83,20 @@ class ModelFile(_Strict):
     rig: RigStamp
     provenance: Provenance
     parameters: PaperParameters
+
+
+class FittedModelFile(_Strict):
+    """A model of `compensation.methods` (kinematic, kinematic+gp); `requested_method`
+    is what was asked for (e.g. `auto`), `method` what was fitted."""
+
+    format: Literal["rodfeed-compensation-model"]
+    version: Literal[1]
+    method: Literal["kinematic", "kinematic+gp"]
+    requested_method: str
+    created_at: str
+    rig: RigStamp
+    provenance: Provenance
+    parameters: dict[str, Any]
 
 
 def rig_fingerprint(rig: RigConfig) -> str:
@@ -147,7 +162,7 @@ def _first_error(exc: ValidationError) -> str:
     return f"{loc}: {first['msg']}"
 
 
-def parse_model_text(text: str, source: str = "model") -> ModelFile:
+def parse_model_text(text: str, source: str = "model") -> ModelFile | FittedModelFile:
     """The validated model document; ModelFileError names what is wrong."""
     try:
         raw: Any = json.loads(text)
@@ -161,22 +176,65 @@ def parse_model_text(text: str, source: str = "model") -> ModelFile:
         raise ModelFileError(
             f"{source}: model format version {raw.get('version')!r}, this rodfeed reads {VERSION}"
         )
+    schema: type[ModelFile] | type[FittedModelFile] = (
+        FittedModelFile if raw.get("method") in ("kinematic", "kinematic+gp") else ModelFile
+    )
     try:
-        return ModelFile.model_validate(raw)
+        return schema.model_validate(raw)
     except ValidationError as exc:
         raise ModelFileError(f"{source}: {_first_error(exc)}") from exc
 
 
-def paper_model_from_file(
-    document: ModelFile, rig: RigConfig, sectors: SectorGridConfig, source: str = "model"
-) -> PaperModel:
-    """The PaperModel of a validated document, checked against this rig."""
+def _check_rig(document: ModelFile | FittedModelFile, rig: RigConfig, source: str) -> None:
     if document.rig.fingerprint != rig_fingerprint(rig):
         raise ModelFileError(
             f"{source}: fitted for other rig geometry ({document.rig.model}, fingerprint "
             f"{document.rig.fingerprint[:12]}…) than the configured one "
             f"({rig.model}, {rig_fingerprint(rig)[:12]}…); fit it again"
         )
+
+
+def fitted_model_to_text(
+    fitted: FittedMethod,
+    rig: RigConfig,
+    provenance: Provenance,
+    created_at: str,
+    requested_method: str,
+) -> str:
+    document = FittedModelFile(
+        format=FORMAT,
+        version=VERSION,
+        method=fitted.method,
+        requested_method=requested_method,
+        created_at=created_at,
+        rig=RigStamp(model=rig.model, fingerprint=rig_fingerprint(rig)),
+        provenance=provenance,
+        parameters=fitted.to_parameters(),
+    )
+    return document.model_dump_json(indent=1) + "\n"
+
+
+def fitted_from_file(
+    document: FittedModelFile, rig: RigConfig, source: str = "model"
+) -> FittedMethod:
+    """The FittedMethod of a validated document, checked against this rig."""
+    _check_rig(document, rig, source)
+    try:
+        fitted = FittedMethod.from_parameters(document.parameters, rig)
+    except (ValueError, KeyError, TypeError, IndexError) as exc:
+        raise ModelFileError(f"{source}: parameters: {exc}") from exc
+    if fitted.method != document.method:
+        raise ModelFileError(
+            f"{source}: method {document.method!r} but parameters of {fitted.method!r}"
+        )
+    return fitted
+
+
+def paper_model_from_file(
+    document: ModelFile, rig: RigConfig, sectors: SectorGridConfig, source: str = "model"
+) -> PaperModel:
+    """The PaperModel of a validated document, checked against this rig."""
+    _check_rig(document, rig, source)
     p = document.parameters
     hn, an = np.array(p.height_nodes_mm), np.array(p.angle_nodes_deg)
     if np.any(np.diff(hn) <= 0) or np.any(np.diff(an) <= 0):

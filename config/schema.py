@@ -175,8 +175,11 @@ class PaperWeights(Frozen):
 
 class CompensationConfig(Frozen):
     model: str = "/var/lib/rodfeed/model.json"
-    default_method: str = "paper"
+    default_method: Literal["paper", "kinematic", "kinematic+gp", "auto"] = "paper"
     paper: PaperWeights = PaperWeights()
+    # A fitted model (kinematic, kinematic+gp) answers only this close to a taught pose,
+    # in steps of (100 mm, 100 mm, 10°); farther, it refuses (0x84) instead of guessing.
+    max_support_distance: float = Field(default=5.0, gt=0, allow_inf_nan=False)
 
 
 CanId = Annotated[int, Field(ge=0, le=0x7FF)]

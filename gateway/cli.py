@@ -106,15 +106,63 @@ def _cmd_predict(config: RodfeedConfig, args: argparse.Namespace) -> int:
     if not single and any(v is not None for v in (args.height, args.translation, args.angle)):
         raise _UsageError("rodfeed predict: --input excludes --height/--translation/--angle")
     params = offline.weights_with_eta(config, args.eta)
-    model = offline.load_model(config, args.model)
+    predictor = offline.load_predictor(config, args.model)
     if single:
         queries = [[args.height, args.translation, args.angle]]
     else:
         queries = offline.read_queries(args.input).tolist()
-    for answer in offline.predict(config, model, np.array(queries, dtype=float), params):
+    for answer in offline.predict(config, predictor, np.array(queries, dtype=float), params):
         if single and answer.reason:
             raise InputError(f"{answer.message} (reason 0x{answer.reason:02x})")
         _emit(answer.line)
+    return EXIT_OK
+
+
+def _cmd_plan(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    from gateway import commissioning  # noqa: PLC0415
+
+    sensors = commissioning.plan(config, args.budget, args.seed, args.grid, args.random)
+    text = commissioning.write_plan(sensors, args.out)
+    if text is not None:
+        sys.stdout.write(text)
+    else:
+        _emit({"plan": str(args.out), "poses": len(sensors), "seed": args.seed, "grid": args.grid})
+    return EXIT_OK
+
+
+def _cmd_simulate(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    from compensation.teaching import format_teaching_csv  # noqa: PLC0415
+    from drivers.files import write_atomic  # noqa: PLC0415
+    from gateway import commissioning  # noqa: PLC0415
+
+    teaching = commissioning.simulate(
+        config, args.queries, seed=args.seed, structure=args.structure, exact=args.exact
+    )
+    write_atomic(args.out, format_teaching_csv(teaching))
+    _emit(
+        {
+            "teaching": str(args.out),
+            "poses": len(teaching),
+            "seed": args.seed,
+            "structure": args.structure,
+            "noise": not args.exact,
+        }
+    )
+    return EXIT_OK
+
+
+def _cmd_evaluate(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    from gateway import commissioning  # noqa: PLC0415
+
+    names = args.method or list(commissioning.DEFAULT_METHODS)
+    lines, data = commissioning.evaluate(config, args.teaching, args.heldout, names)
+    for line in lines:
+        _emit(line)
+    if args.report is not None:
+        path = commissioning.write_report(
+            config, args.report, lines, data, (args.teaching, args.heldout)
+        )
+        print(f"rodfeed evaluate: report written to {path}", file=sys.stderr)
     return EXIT_OK
 
 
@@ -383,6 +431,43 @@ def build_parser() -> _Parser:
         help="only the worked numbers of the method, no live system",
     )
     p.set_defaults(run=_cmd_demo)
+
+    p = sub.add_parser("evaluate", parents=[common], help="errors of methods on held-out poses")
+    p.add_argument("teaching", type=Path, metavar="TEACH.csv")
+    p.add_argument("heldout", type=Path, metavar="HELDOUT.csv")
+    p.add_argument(
+        "--method",
+        action="append",
+        metavar="NAME",
+        help=f"repeatable (default: all): {', '.join(offline.METHODS)}",
+    )
+    p.add_argument("--report", type=Path, metavar="DIR", help="write report.md and plots here")
+    p.set_defaults(run=_cmd_evaluate)
+
+    p = sub.add_parser("plan", parents=[common], help="sensor positions worth teaching")
+    p.add_argument("--budget", type=_int, metavar="N", help="how many poses to teach")
+    p.add_argument("--grid", action="store_true", help="the paper's full grid instead")
+    p.add_argument(
+        "--random",
+        type=_int,
+        metavar="N",
+        help="N uniformly random positions instead (a held-out set)",
+    )
+    p.add_argument("--seed", type=_int, default=0, metavar="N")
+    p.add_argument("--out", type=Path, metavar="PLAN.csv", help="(default: stdout)")
+    p.set_defaults(run=_cmd_plan)
+
+    p = sub.add_parser(
+        "simulate", parents=[common], help="the simulated rig teaches a plan (or gives true poses)"
+    )
+    p.add_argument("queries", type=Path, metavar="QUERIES.csv", help="true sensor positions")
+    p.add_argument("--out", type=Path, required=True, metavar="TEACH.csv")
+    p.add_argument("--seed", type=_int, default=1, metavar="N", help="which simulated rig")
+    p.add_argument("--structure", choices=("geometric", "compliant"), default="geometric")
+    p.add_argument(
+        "--exact", action="store_true", help="no teaching noise: the true poses (a held-out set)"
+    )
+    p.set_defaults(run=_cmd_simulate)
 
     p = sub.add_parser("methods", parents=[common], help="list the compensation methods")
     p.set_defaults(run=_cmd_methods)

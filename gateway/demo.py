@@ -16,9 +16,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from compensation import paper
 from compensation.grid import SectorGrid
-from compensation.kinematics import Chain
 from compensation.rotations import matrix_from_zyz_deg, rotation_angle_deg
 from compensation.sensors import corrected_value, two_point_calibration
 from compensation.teaching import TeachingSet, format_teaching_csv
@@ -84,7 +82,6 @@ def run_demo(config: RodfeedConfig, seed: int, interactive: bool, held_out: int 
         )
     console.print(table)
 
-    chain = Chain.from_config(config.rig)
     grid = SectorGrid.from_config(config.sectors, config.working_range)
     truth = GroundTruth.from_seed(config.rig, seed)
     rng = np.random.default_rng(seed)
@@ -100,7 +97,7 @@ def run_demo(config: RodfeedConfig, seed: int, interactive: bool, held_out: int 
         teach_path, model_path = Path(tmp) / "teach.csv", Path(tmp) / "model.json"
         write_atomic(teach_path, format_teaching_csv(teaching))
         fitted = offline.fit(config, teach_path, model_path, "paper")
-        model = offline.load_model(config, model_path)
+        predictor = offline.load_predictor(config, model_path)
     console.print(
         f"Taught {fitted['rows']} poses on {fitted['lines']} boundary lines "
         f"(teaching noise {truth.teaching_noise_mm} mm, "
@@ -115,7 +112,7 @@ def run_demo(config: RodfeedConfig, seed: int, interactive: bool, held_out: int 
             rng.uniform(working.angle_deg.min, working.angle_deg.max, held_out),
         ]
     )
-    result = paper.predict(model, chain, working, config.compensation.paper, queries)
+    result = predictor.predict(queries, config.compensation.paper)
     real = truth.pose(queries)
     ok = result.answered
     table = Table(title=f"{int(ok.sum())} held-out poses against the simulated truth")

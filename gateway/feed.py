@@ -23,6 +23,7 @@ from compensation import paper
 from compensation.errors import Reason
 from compensation.grid import out_of_range
 from compensation.kinematics import Chain
+from compensation.methods import FittedPredictor
 from config.schema import PaperWeights, WorkingRangeConfig
 from drivers.can.encoders import SensorSnapshot
 
@@ -79,7 +80,7 @@ class FeedPlanner:
     chain: Chain
     working: WorkingRangeConfig
     weights: PaperWeights
-    predictor: paper.Predictor | None = None
+    predictor: paper.Predictor | FittedPredictor | None = None
     # Only an analysis (replay without a model) may hand out theoretical targets;
     # the live gateway without a model refuses every feed (0x84).
     allow_uncompensated: bool = False
@@ -112,5 +113,10 @@ class FeedPlanner:
                 None if np.isnan(result.theoretical[0, 0]) else result.theoretical[0],
             )
         return Decision(
-            values, None, "compensated", result.theoretical[0], result.corrected[0], paper.METHOD
+            values,
+            None,
+            "compensated",
+            result.theoretical[0],
+            result.corrected[0],
+            paper.METHOD if isinstance(self.predictor, paper.Predictor) else self.predictor.method,
         )

@@ -17,12 +17,16 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
-from compensation import paper
+from compensation import methods, paper
 from compensation.errors import InputError, Reason
 from compensation.grid import SectorGrid, out_of_range
 from compensation.kinematics import Chain
+from compensation.methods import FittedMethod
 from compensation.model_file import (
+    FittedModelFile,
     Provenance,
+    fitted_from_file,
+    fitted_model_to_text,
     paper_model_from_file,
     paper_model_to_text,
     parse_model_text,
@@ -33,7 +37,7 @@ from config.schema import PaperWeights, RodfeedConfig
 from drivers.files import FileStoreError, read_text, write_atomic
 
 POSE_KEYS = ("x", "y", "z", "a", "b", "c")
-METHODS = {"paper": "the paper's boundary-line Kabsch fits and anisotropic weighting"}
+METHODS = {m["name"]: m["summary"] for m in methods.describe_methods()}
 SENSOR_ALIASES = {"lift": "lift", "height": "lift", "translation": "translation", "angle": "angle"}
 # JSON carries 9 decimals: far below a micrometre or a micro-degree, and free of
 # round-off noise such as 179.99999999999997 for −180.
@@ -58,7 +62,8 @@ def pose_json(pose: Sequence[float] | np.ndarray) -> dict[str, float]:
     return dict(zip(POSE_KEYS, values, strict=True))
 
 
-def _read(path: Path) -> str:
+def read_input(path: Path) -> str:
+    """A file the user named, as text; unreadable is bad input (exit 2)."""
     try:
         return read_text(path)
     except FileStoreError as exc:
@@ -125,6 +130,19 @@ def calibrate(
 # --- fit --------------------------------------------------------------------
 
 
+def _provenance(
+    path: Path, text: str, *, rows: int, used: int, unassigned: tuple[int, ...], stamp: str
+) -> Provenance:
+    return Provenance(
+        teaching_file=str(path),
+        sha256=hashlib.sha256(text.encode("utf-8")).hexdigest(),
+        rows=rows,
+        rows_used=used,
+        unassigned_lines=unassigned,
+        created_at=stamp,
+    )
+
+
 def fit(
     config: RodfeedConfig,
     teaching_path: Path,
@@ -134,8 +152,11 @@ def fit(
 ) -> dict[str, Any]:
     if method not in METHODS:
         raise BadInputError(f"--method: unknown method {method!r} (known: {', '.join(METHODS)})")
-    text = _read(teaching_path)
+    text = read_input(teaching_path)
     teaching = parse_teaching_csv(text, str(teaching_path), config.sensors)
+    stamp = (now or dt.datetime.now(dt.UTC)).isoformat(timespec="seconds")
+    if method != paper.METHOD:
+        return _fit_method(config, teaching_path, out_path, method=method, text=text, stamp=stamp)
     chain = Chain.from_config(config.rig)
     grid = SectorGrid.from_config(config.sectors, config.working_range)
     model = paper.fit(teaching, chain, grid, config.sectors.min_points_per_line)
@@ -144,15 +165,14 @@ def fit(
             f"{teaching_path}: no boundary line has {config.sectors.min_points_per_line} or more "
             "taught poses within the on-line tolerance of its node"
         )
-    stamp = (now or dt.datetime.now(dt.UTC)).isoformat(timespec="seconds")
     used = sum(f.points for f in model.lines.values())
-    provenance = Provenance(
-        teaching_file=str(teaching_path),
-        sha256=hashlib.sha256(text.encode("utf-8")).hexdigest(),
+    provenance = _provenance(
+        teaching_path,
+        text,
         rows=len(teaching),
-        rows_used=used,
-        unassigned_lines=model.unassigned_rows,
-        created_at=stamp,
+        used=used,
+        unassigned=model.unassigned_rows,
+        stamp=stamp,
     )
     write_atomic(out_path, paper_model_to_text(model, config.rig, provenance, stamp))
     hn, an = grid.height_nodes_mm, grid.angle_nodes_deg
@@ -173,6 +193,36 @@ def fit(
     }
 
 
+def _fit_method(
+    config: RodfeedConfig,
+    teaching_path: Path,
+    out_path: Path,
+    *,
+    method: str,
+    text: str,
+    stamp: str,
+) -> dict[str, Any]:
+    teaching = parse_teaching_csv(text, str(teaching_path), config.sensors)
+    chain = Chain.from_config(config.rig)
+    fitted = methods.fit_method(
+        method, teaching, chain, config.rig, config.sensors, config.working_range
+    )
+    provenance = _provenance(
+        teaching_path, text, rows=len(teaching), used=len(teaching), unassigned=(), stamp=stamp
+    )
+    write_atomic(out_path, fitted_model_to_text(fitted, config.rig, provenance, stamp, method))
+    report = fitted.kinematic.report
+    return {
+        "model": str(out_path),
+        "method": fitted.method,
+        "requested_method": method,
+        "rows": len(teaching),
+        "rows_used": len(teaching),
+        "choice": dict(fitted.choice) or None,
+        "identification": report,
+    }
+
+
 # --- predict ----------------------------------------------------------------
 
 
@@ -183,9 +233,27 @@ class Answer:
     message: str | None
 
 
-def load_model(config: RodfeedConfig, model_path: Path) -> paper.PaperModel:
-    document = parse_model_text(_read(model_path), str(model_path))
+Predictor = paper.Predictor | methods.FittedPredictor
+
+
+def load_model(config: RodfeedConfig, model_path: Path) -> paper.PaperModel | FittedMethod:
+    document = parse_model_text(read_input(model_path), str(model_path))
+    if isinstance(document, FittedModelFile):
+        return fitted_from_file(document, config.rig, str(model_path))
     return paper_model_from_file(document, config.rig, config.sectors, str(model_path))
+
+
+def build_predictor(config: RodfeedConfig, model: paper.PaperModel | FittedMethod) -> Predictor:
+    chain = Chain.from_config(config.rig)
+    if isinstance(model, paper.PaperModel):
+        return paper.Predictor.build(model, chain, config.working_range)
+    return methods.FittedPredictor(
+        model, chain, config.working_range, config.compensation.max_support_distance
+    )
+
+
+def load_predictor(config: RodfeedConfig, model_path: Path) -> Predictor:
+    return build_predictor(config, load_model(config, model_path))
 
 
 def weights_with_eta(config: RodfeedConfig, eta: str | None) -> PaperWeights:
@@ -202,11 +270,58 @@ def weights_with_eta(config: RodfeedConfig, eta: str | None) -> PaperWeights:
         raise BadInputError(f"--eta: {exc.errors()[0]['msg']}") from None
 
 
+def _paper_detail(result: paper.Prediction, i: int) -> dict[str, Any]:
+    sector = result.sector[i]
+    detail: dict[str, Any] = {
+        "sector": {
+            "height_mm": [float(sector[0]), float(sector[1])],
+            "angle_deg": [float(sector[2]), float(sector[3])],
+        },
+        "on_line": None,
+    }
+    if not np.isnan(result.on_line[i, 0]):
+        detail["on_line"] = {
+            "height_mm": float(result.on_line[i, 0]),
+            "angle_deg": float(result.on_line[i, 1]),
+        }
+        return detail
+    w = result.weights
+    detail["vertices"] = [
+        {
+            "name": name,
+            "height_mm": float(result.vertex_nodes[i, v, 0]),
+            "angle_deg": float(result.vertex_nodes[i, v, 1]),
+            "distance": number(w.distance[i, v]),
+            "distance_weight": number(w.distance_weight[i, v]),
+            "direction_weight": number(w.direction_weight[i, v]),
+            "weight": number(w.weight[i, v]),
+            "error": dict(
+                zip(POSE_KEYS, (number(e) for e in result.vertex_error[i, v]), strict=True)
+            ),
+        }
+        for v, name in enumerate(paper.VERTEX_NAMES)
+    ]
+    return detail
+
+
+def _fitted_detail(
+    result: methods.FittedPrediction, i: int, predictor: methods.FittedPredictor
+) -> dict[str, Any]:
+    return {
+        "support_distance": number(result.support_distance[i]),
+        "max_support_distance": predictor.max_support_distance,
+        "uncertainty_mm": None
+        if result.uncertainty_mm is None
+        else number(result.uncertainty_mm[i]),
+        "choice": dict(predictor.fitted.choice) or None,
+    }
+
+
 def predict(
-    config: RodfeedConfig, model: paper.PaperModel, sensors: np.ndarray, params: PaperWeights
+    config: RodfeedConfig, predictor: Predictor, sensors: np.ndarray, params: PaperWeights
 ) -> Iterator[Answer]:
-    chain = Chain.from_config(config.rig)
-    result = paper.predict(model, chain, config.working_range, params, sensors)
+    result = predictor.predict(sensors, params)
+    method = paper.METHOD if isinstance(predictor, paper.Predictor) else predictor.method
     for i, query in enumerate(np.atleast_2d(sensors)):
         line: dict[str, Any] = {
             "query": {
@@ -221,44 +336,18 @@ def predict(
         reason = int(result.reason[i])
         if reason:
             line["error"] = {"reason": reason, "message": result.message[i]}
-            line["method"] = paper.METHOD
+            line["method"] = method
             yield Answer(line, reason, result.message[i])
             continue
         line["corrected"] = pose_json(result.corrected[i])
-        line["method"] = paper.METHOD
-        sector = result.sector[i]
-        detail: dict[str, Any] = {
-            "sector": {
-                "height_mm": [float(sector[0]), float(sector[1])],
-                "angle_deg": [float(sector[2]), float(sector[3])],
-            },
-            "on_line": None,
-        }
-        if not np.isnan(result.on_line[i, 0]):
-            detail["on_line"] = {
-                "height_mm": float(result.on_line[i, 0]),
-                "angle_deg": float(result.on_line[i, 1]),
-            }
+        line["method"] = method
+        if isinstance(result, paper.Prediction):
+            line["detail"] = _paper_detail(result, i)
         else:
-            w = result.weights
-            detail["vertices"] = [
-                {
-                    "name": name,
-                    "height_mm": float(result.vertex_nodes[i, v, 0]),
-                    "angle_deg": float(result.vertex_nodes[i, v, 1]),
-                    "distance": number(w.distance[i, v]),
-                    "distance_weight": number(w.distance_weight[i, v]),
-                    "direction_weight": number(w.direction_weight[i, v]),
-                    "weight": number(w.weight[i, v]),
-                    "error": dict(
-                        zip(POSE_KEYS, (number(e) for e in result.vertex_error[i, v]), strict=True)
-                    ),
-                }
-                for v, name in enumerate(paper.VERTEX_NAMES)
-            ]
-        line["detail"] = detail
+            assert isinstance(predictor, methods.FittedPredictor)
+            line["detail"] = _fitted_detail(result, i, predictor)
         yield Answer(line, 0, None)
 
 
 def read_queries(path: Path) -> np.ndarray:
-    return parse_query_csv(_read(path), str(path)).sensors
+    return parse_query_csv(read_input(path), str(path)).sensors

@@ -25,7 +25,6 @@ from typing import Any
 
 import can
 
-from compensation import paper
 from compensation.kinematics import Chain
 from config.schema import RodfeedConfig
 from drivers.can.bus import frame_from_message
@@ -42,7 +41,8 @@ from drivers.can.frames import (
 )
 from drivers.can.plc import PlcRequestTracker, RequestKind
 from gateway.feed import Decision, FeedPlanner
-from gateway.offline import BadInputError, load_model, pose_json
+from gateway.offline import BadInputError, Predictor, pose_json
+from gateway.offline import load_predictor as load_predictor_from_file
 
 LOG_SUFFIXES = (".asc", ".blf", ".csv", ".db", ".log", ".mf4", ".trc")
 
@@ -92,7 +92,7 @@ def _decision_json(decision: Decision) -> dict[str, Any]:
 def replay(
     config: RodfeedConfig,
     frames: Iterator[Frame],
-    predictor: paper.Predictor | None,
+    predictor: Predictor | None,
     stats: ReplayStats | None = None,
 ) -> Iterator[dict[str, Any]]:
     """One JSON-ready object per feed or unload request in `frames`."""
@@ -140,9 +140,7 @@ def replay(
             yield line
 
 
-def load_predictor(config: RodfeedConfig, model_path: Path | None) -> paper.Predictor | None:
+def load_predictor(config: RodfeedConfig, model_path: Path | None) -> Predictor | None:
     if model_path is None:
         return None
-    return paper.Predictor.build(
-        load_model(config, model_path), Chain.from_config(config.rig), config.working_range
-    )
+    return load_predictor_from_file(config, model_path)

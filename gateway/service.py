@@ -41,7 +41,6 @@ from typing import Any
 
 import numpy as np
 
-from compensation import paper
 from compensation.errors import CompensationError
 from compensation.kinematics import Chain
 from compensation.teaching import TEACHING_COLUMNS, format_teaching_row
@@ -78,6 +77,7 @@ from drivers.efort.telegram import Pose
 from drivers.files import FileStoreError, append_durable, read_text, write_atomic
 from drivers.systemd import Notifier
 from gateway.feed import Decision, FeedPlanner
+from gateway.offline import Predictor, fit, load_predictor
 
 log = logging.getLogger("rodfeed.gateway")
 
@@ -189,7 +189,7 @@ class Gateway:
         self._chain = Chain.from_config(config.rig)
         self.state_dir = Path(config.paths.state_dir)
         self._model_path = Path(config.compensation.model)
-        self._predictor: paper.Predictor | None = None
+        self._predictor: Predictor | None = None
         self.model_info: dict[str, Any] | None = None
         self._queue: asyncio.Queue[FeedRequest] = asyncio.Queue(maxsize=16)
         self._writes: asyncio.Queue[tuple[Callable[[], None], asyncio.Future[None]]] = (
@@ -211,19 +211,17 @@ class Gateway:
 
     def load_model(self) -> None:
         """(Re)load the configured model; without one every feed is refused (0x84)."""
-        from gateway.offline import load_model  # noqa: PLC0415 - avoids an import cycle
-
         if not self._model_path.exists():
             self._predictor, self.model_info = None, None
             self._health.warnings["model"] = f"no compensation model at {self._model_path}"
             return
         try:
-            model = load_model(self.config, self._model_path)
+            predictor = load_predictor(self.config, self._model_path)
         except CompensationError as exc:
             self._predictor, self.model_info = None, None
             self._health.warnings["model"] = str(exc)
             return
-        self._predictor = paper.Predictor.build(model, self._chain, self.config.working_range)
+        self._predictor = predictor
         document = json.loads(read_text(self._model_path))
         self.model_info = {
             "path": str(self._model_path),
@@ -709,8 +707,6 @@ class Gateway:
         return point
 
     async def refit(self) -> dict[str, Any]:
-        from gateway.offline import fit  # noqa: PLC0415 - avoids an import cycle
-
         teach_path = self.state_dir / TEACHING_FILE
         summary: dict[str, Any] = {}
 
