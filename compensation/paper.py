@@ -161,27 +161,34 @@ def weights(
     """
     to_vertex = vertices - point[:, None, :]
     to_centre = centre - point
-    d = np.linalg.norm(to_vertex, axis=-1)
-    d0 = np.linalg.norm(to_centre, axis=-1)
+    d = np.sqrt(np.einsum("nij,nij->ni", to_vertex, to_vertex))
+    d0 = np.sqrt(np.einsum("nj,nj->n", to_centre, to_centre))
     on_vertex = d <= DISTANCE_EPS_MM
-    any_on_vertex = on_vertex.any(axis=-1, keepdims=True)
+    # The singular cases are rare: their masks are applied only where they occur.
+    vertex_rows = on_vertex.any(axis=-1)
+    any_vertex = bool(vertex_rows.any())
 
-    safe_d = np.where(on_vertex, 1.0, d)
+    safe_d = np.where(on_vertex, 1.0, d) if any_vertex else d
     lam = _normalised_power(1.0 / safe_d, params.omega)
-    lam = np.where(any_on_vertex, _share(on_vertex), lam)
 
-    safe_d0 = np.where(d0 <= DISTANCE_EPS_MM, 1.0, d0)
+    centre_rows = d0 <= DISTANCE_EPS_MM
+    safe_d0 = np.where(centre_rows, 1.0, d0)
     cos_beta = np.einsum("nij,nj->ni", to_vertex, to_centre) / (safe_d * safe_d0[:, None])
-    cos_beta = np.clip(cos_beta, -1.0, 1.0)
+    np.clip(cos_beta, -1.0, 1.0, out=cos_beta)
     denominator = params.tau + cos_beta
     singular_direction = denominator <= DIRECTION_EPS
-    gamma = _normalised_power(1.0 / np.where(singular_direction, 1.0, denominator), params.omega)
-    gamma = np.where(
-        singular_direction.any(axis=-1, keepdims=True), _share(singular_direction), gamma
-    )
-    at_centre = (d0 <= DISTANCE_EPS_MM)[:, None]
-    gamma = np.where(at_centre, 0.25, gamma)
-    gamma = np.where(any_on_vertex, _share(on_vertex), gamma)
+    direction_rows = singular_direction.any(axis=-1)
+    if direction_rows.any():
+        denominator = np.where(singular_direction, 1.0, denominator)
+    gamma = _normalised_power(1.0 / denominator, params.omega)
+    if direction_rows.any():
+        gamma[direction_rows] = _share(singular_direction[direction_rows])
+    if centre_rows.any():
+        gamma[centre_rows] = 0.25
+    if any_vertex:
+        shared = _share(on_vertex[vertex_rows])
+        lam[vertex_rows] = shared
+        gamma[vertex_rows] = shared
 
     sigma = params.eta1 * lam + params.eta2 * gamma
     return Weights(d, lam, gamma, sigma)
@@ -223,9 +230,8 @@ class Predictor:
     tr_p: FloatArray
     rot_a: FloatArray  # orientation fits per line
     tr_a: FloatArray
-    delta_xyz_at_0: FloatArray  # (K, J, 3) a
+    delta_at_0: FloatArray  # (K, J, 6): a, then Δabc
     delta_xyz_per_mm: FloatArray  # (K, J, 3) b
-    delta_abc: FloatArray  # (K, J, 3)
 
     @classmethod
     def build(cls, model: PaperModel, chain: Chain, working: WorkingRangeConfig) -> Predictor:
@@ -244,7 +250,8 @@ class Predictor:
         a = np.einsum("kjab,kjb->kja", minus_i, at_0[..., :3]) + tr_p
         b = np.einsum("kjab,kjb->kja", minus_i, at_1[..., :3] - at_0[..., :3])
         abc = np.einsum("kjab,kjb->kja", rot_a - np.eye(3), at_0[..., 3:]) + tr_a
-        return cls(model, chain, working, model.taught, rot_p, tr_p, rot_a, tr_a, a, b, abc)
+        at_zero = np.concatenate([a, abc], axis=-1)
+        return cls(model, chain, working, model.taught, rot_p, tr_p, rot_a, tr_a, at_zero, b)
 
     def _complete(self, k: IntArray, j: IntArray) -> NDArray[np.bool_]:
         """Whether all four boundary lines of sectors (k, j) are taught."""
@@ -303,23 +310,18 @@ class Predictor:
         vertex_nodes = np.full((n, 4, 2), np.nan)
         vertex_error = np.full((n, 4, 6), np.nan)
         w_all = Weights(*(np.full((n, 4), np.nan) for _ in range(4)))
+        all_inside = bool(inside.all())
 
         if inside.any():
             # All inside is the common case; a slice spares the gathers and scatters.
-            idx: slice | IntArray = slice(None) if inside.all() else np.flatnonzero(inside)
+            idx: slice | IntArray = slice(None) if all_inside else np.flatnonzero(inside)
             k, j = sec_k[idx], sec_j[idx]
             vk = k[:, None] + _VERTEX_DK  # (m, 4)
             vj = j[:, None] + _VERTEX_DJ
             v_h, v_t = hn[vk], an[vj]
             l_m = ls[idx]
-            delta = np.concatenate(
-                [
-                    self.delta_xyz_at_0[vk, vj]
-                    + l_m[:, None, None] * self.delta_xyz_per_mm[vk, vj],
-                    self.delta_abc[vk, vj],
-                ],
-                axis=-1,
-            )  # (m, 4, 6)
+            delta = self.delta_at_0[vk, vj]  # (m, 4, 6), a fresh array
+            delta[..., :3] += l_m[:, None, None] * self.delta_xyz_per_mm[vk, vj]
             radius = np.abs(l_m)
             point = np.column_stack([radius * np.radians(ts[idx]), hs[idx]])
             verts = np.stack([radius[:, None] * np.radians(v_t), v_h], axis=-1)
@@ -330,10 +332,15 @@ class Predictor:
             corrected_chart[idx] = theo[idx] + np.einsum("ni,nij->nj", w.weight, delta)
 
             sector[idx] = np.column_stack([hn[k], hn[k + 1], an[j], an[j + 1]])
-            vertex_nodes[idx] = np.stack([v_h, v_t], axis=-1)
-            vertex_error[idx] = _to_query_chart(delta, theo_canon[idx], theo[idx])
-            for name in ("distance", "distance_weight", "direction_weight", "weight"):
-                getattr(w_all, name)[idx] = getattr(w, name)
+            if all_inside:
+                vertex_nodes = np.stack([v_h, v_t], axis=-1)
+                vertex_error = _to_query_chart(delta, theo_canon, theo)
+                w_all = w
+            else:
+                vertex_nodes[idx] = np.stack([v_h, v_t], axis=-1)
+                vertex_error[idx] = _to_query_chart(delta, theo_canon[idx], theo[idx])
+                for name in ("distance", "distance_weight", "direction_weight", "weight"):
+                    getattr(w_all, name)[idx] = getattr(w, name)
 
         answered = reason == 0
         corrected = np.full((n, 6), np.nan)
