@@ -42,8 +42,12 @@ async def latency(tmp: Path, model: Path, cycles: int) -> list[float]:
         system.gateway.config = system.gateway.config.model_copy(
             update={"robot": system.gateway.config.robot.model_copy(update={"poll_period_ms": 1.0})}
         )
-        for _ in range(cycles):
-            seq = await system.request(PlcCommand.FEED)
+        for i in range(cycles):
+            # A new rod each time: the sequence wraps at 256, and the same sequence with
+            # the same command and rod inside the window is a retransmission.
+            seq = (i + 1) % 256
+            system.forget(seq)
+            await system.request(PlcCommand.FEED, rod=i, sequence=seq)
             await system.wait_answer(seq, finished, timeout_s=10.0)
         return list(system.gateway.latencies_s)
 

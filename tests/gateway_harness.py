@@ -73,30 +73,42 @@ class System:
     rig_port: PythonCanPort
     answers: list[PlcAnswer] = field(default_factory=list)
     sequence: itertools.count[int] = field(default_factory=lambda: itertools.count(1))
+    marks: dict[int, int] = field(default_factory=dict)
 
     async def request(
         self, command: PlcCommand = PlcCommand.FEED, rod: int = 1, sequence: int | None = None
     ) -> int:
         seq = next(self.sequence) % 256 if sequence is None else sequence
         layout = CanLayout.from_config(self.config.can, self.config.sensors)
+        # Answers from before this request (a wrapped sequence) are not its answers.
+        self.marks.setdefault(seq, len(self.answers))
         await self.rig_port.send(encode_plc_request(command, seq, rod, layout))
         return seq
 
-    def answers_for(self, sequence: int) -> list[int]:
-        return [int(a.outcome) for a in self.answers if a.sequence == sequence]
+    def answers_for(self, sequence: int, since: int = 0) -> list[int]:
+        return [int(a.outcome) for a in self.answers[since:] if a.sequence == sequence]
 
     async def wait_answer(
-        self, sequence: int, final: Callable[[list[int]], bool], timeout_s: float = 8.0
+        self,
+        sequence: int,
+        final: Callable[[list[int]], bool],
+        timeout_s: float = 8.0,
+        since: int | None = None,
     ) -> list[int]:
+        start = self.marks.get(sequence, 0) if since is None else since
         deadline = time.monotonic() + timeout_s
-        while not final(self.answers_for(sequence)):
+        while not final(self.answers_for(sequence, start)):
             if time.monotonic() > deadline:
                 raise AssertionError(
-                    f"answers for {sequence}: {self.answers_for(sequence)} (state "
+                    f"answers for {sequence}: {self.answers_for(sequence, start)} (state "
                     f"{self.gateway.state}, last {self.gateway.history[-1:]})"
                 )
             await asyncio.sleep(0.01)
-        return self.answers_for(sequence)
+        return self.answers_for(sequence, start)
+
+    def forget(self, sequence: int) -> None:
+        """The next request with this sequence starts its own answers."""
+        self.marks.pop(sequence, None)
 
     async def feed(self, command: PlcCommand = PlcCommand.FEED, rod: int = 1) -> list[int]:
         seq = await self.request(command, rod)
