@@ -32,7 +32,7 @@ from compensation.teaching import (
 )
 from config.schema import RodfeedConfig
 from drivers.files import write_atomic
-from drivers.sim.rig import SensorTruth, SensorValues
+from drivers.sim.rig import SensorTruth, teach_positions
 from drivers.sim.truth import GroundTruth
 from gateway import offline
 from gateway.offline import BadInputError, number
@@ -108,19 +108,7 @@ def simulate(
     truth = GroundTruth.from_seed(config.rig, seed, structure)  # type: ignore[arg-type]
     sensors = SensorTruth.from_config(config.sensors, seed)
     rng = np.random.default_rng(seed + 1)
-    read = np.array([[float(v) for v in _read_values(config, sensors, row)] for row in true_values])
-    poses = truth.pose(true_values) if exact else truth.teach(true_values, rng)
-    return TeachingSet(read, poses)
-
-
-def _read_values(config: RodfeedConfig, sensors: SensorTruth, row: np.ndarray) -> list[float]:
-    from compensation.sensors import corrected_value  # noqa: PLC0415
-
-    counts = sensors.counts_for(SensorValues(*(float(v) for v in row)))
-    return [
-        float(corrected_value(count, getattr(config.sensors, name)))
-        for name, count in zip(("lift", "translation", "angle"), counts, strict=True)
-    ]
+    return teach_positions(true_values, truth, sensors, config.sensors, rng, exact=exact)
 
 
 # --- evaluate -------------------------------------------------------------------------

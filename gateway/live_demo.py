@@ -27,8 +27,6 @@ from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 
-from compensation.grid import SectorGrid
-from compensation.sensors import corrected_value
 from compensation.teaching import TeachingSet, format_teaching_csv
 from config.schema import RodfeedConfig
 from drivers.can.frames import PlcCommand
@@ -39,16 +37,16 @@ from drivers.sim.rig import (
     PlacementVerdict,
     PlcRequestScript,
     SensorTruth,
-    SensorValues,
     SimulatedRig,
     judge_placement,
     random_motion,
+    teach_positions,
 )
 from drivers.sim.truth import GroundTruth
 from gateway import offline
+from gateway.commissioning import plan
 from gateway.service import FeedRecord, Gateway, Links
 
-TEACH_TRANSLATIONS_MM = (-110.0, 0.0, 220.0, 440.0)
 POSITION_TOLERANCE_MM = 2.0
 ANGLE_TOLERANCE_DEG = 1.0
 _channels = itertools.count()
@@ -93,24 +91,12 @@ def _teach_full_grid(
 ) -> TeachingSet:
     """What an operator would record on every boundary line: the corrected sensor values
     the gateway reads, and the pose the robot reports for the rod placed right."""
-    grid = SectorGrid.from_config(config.sectors, config.working_range)
     rng = np.random.default_rng(seed)
-    h, t, length = np.meshgrid(
-        grid.height_nodes_mm, grid.angle_nodes_deg, TEACH_TRANSLATIONS_MM, indexing="ij"
-    )
-    true_values = np.column_stack([h.ravel(), length.ravel(), t.ravel()])
+    true_values = plan(config, None, seed, grid=True)
+    # The paper's operator stops within ±0.3 mm and ±0.2° of a node.
     true_values[:, 0] += rng.uniform(-0.3, 0.3, len(true_values))
     true_values[:, 2] += rng.uniform(-0.2, 0.2, len(true_values))
-    read = np.array([_read_values(config, sensors, v) for v in true_values])
-    return TeachingSet(read, truth.teach(true_values, rng))
-
-
-def _read_values(config: RodfeedConfig, sensors: SensorTruth, true_values: Any) -> list[float]:
-    counts = sensors.counts_for(SensorValues(*(float(v) for v in true_values)))
-    return [
-        float(corrected_value(count, getattr(config.sensors, name)))
-        for name, count in zip(("lift", "translation", "angle"), counts, strict=True)
-    ]
+    return teach_positions(true_values, truth, sensors, config.sensors, rng)
 
 
 def _view(gateway: Gateway, result: DemoResult, elapsed_s: float, duration_s: float) -> Group:

@@ -40,6 +40,8 @@ import can
 import numpy as np
 
 from compensation.rotations import matrix_from_zyz_deg, rotation_angle_deg
+from compensation.sensors import corrected_value
+from compensation.teaching import TeachingSet
 from drivers.can.bus import frame_from_message
 from drivers.can.frames import (
     NMT_ALL_NODES,
@@ -909,3 +911,37 @@ def judge_placement(
         position_error_mm=position_error_mm,
         angle_error_deg=angle_error_deg,
     )
+
+
+def read_values(
+    true_values: np.ndarray, encoders: SensorTruth, sensors: SensorsConfig
+) -> np.ndarray:
+    """What the gateway reads (N, 3) at true sensor values (N, 3): the encoders' counts,
+    with their true coefficient and zero errors, corrected with the configured ones."""
+    rows = []
+    for row in np.atleast_2d(np.asarray(true_values, dtype=np.float64)):
+        counts = encoders.counts_for(SensorValues(*(float(v) for v in row)))
+        rows.append(
+            [
+                float(corrected_value(count, getattr(sensors, name)))
+                for name, count in zip(SENSOR_ORDER, counts, strict=True)
+            ]
+        )
+    return np.array(rows)
+
+
+def teach_positions(
+    true_values: np.ndarray,
+    truth: GroundTruth,
+    encoders: SensorTruth,
+    sensors: SensorsConfig,
+    rng: np.random.Generator,
+    *,
+    exact: bool = False,
+) -> TeachingSet:
+    """An operator teaching the rod at these true sensor positions: the sensor columns
+    are what the gateway reads, the poses what the robot reports (the truth, plus
+    teaching noise unless `exact`, which makes a held-out set whose poses ARE truth)."""
+    values = np.atleast_2d(np.asarray(true_values, dtype=np.float64))
+    poses = truth.pose(values) if exact else truth.teach(values, rng)
+    return TeachingSet(read_values(values, encoders, sensors), poses)
