@@ -25,6 +25,22 @@ def _rms(values: FloatArray) -> float:
     return float(np.sqrt(np.mean(values**2))) if values.size else float("nan")
 
 
+def point_errors(predicted: FloatArray, truth: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Per pose (N,): the position error norm (mm) and the orientation error angle (°);
+    NaN where the prediction is NaN (a refused query)."""
+    p = np.atleast_2d(np.asarray(predicted, dtype=np.float64))
+    t = np.atleast_2d(np.asarray(truth, dtype=np.float64))
+    if p.shape != t.shape or p.shape[-1] != 6:
+        raise InputError(f"predicted {p.shape} and true {t.shape} poses must both be (N, 6)")
+    answered = np.all(np.isfinite(p), axis=1)
+    position = np.linalg.norm(p[:, :3] - t[:, :3], axis=1)
+    angle = np.full(len(p), np.nan)
+    angle[answered] = rotation_angle_deg(
+        matrix_from_zyz_deg(p[answered, 3:]), matrix_from_zyz_deg(t[answered, 3:])
+    )
+    return position, angle
+
+
 def pose_errors(predicted: FloatArray, truth: FloatArray) -> dict[str, object]:
     """Metrics of predicted poses (N, 6) against true poses (N, 6)."""
     p = np.atleast_2d(np.asarray(predicted, dtype=np.float64))
@@ -32,10 +48,9 @@ def pose_errors(predicted: FloatArray, truth: FloatArray) -> dict[str, object]:
     if p.shape != t.shape or p.shape[-1] != 6:
         raise InputError(f"predicted {p.shape} and true {t.shape} poses must both be (N, 6)")
     answered = np.all(np.isfinite(p), axis=1)
+    norm, angle = (e[answered] for e in point_errors(p, t))
     p, t = p[answered], t[answered]
     diff = p[:, :3] - t[:, :3]
-    norm = np.linalg.norm(diff, axis=1)
-    angle = rotation_angle_deg(matrix_from_zyz_deg(p[:, 3:]), matrix_from_zyz_deg(t[:, 3:]))
     empty = not len(p)
     return {
         "count": len(p),

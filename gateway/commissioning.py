@@ -19,11 +19,10 @@ from typing import Any
 import numpy as np
 
 from compensation import methods
-from compensation.evaluation import pose_errors
+from compensation.evaluation import point_errors, pose_errors
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
 from compensation.planning import plan_poses
-from compensation.rotations import matrix_from_zyz_deg, rotation_angle_deg
 from compensation.teaching import (
     TeachingSet,
     format_query_csv,
@@ -189,16 +188,6 @@ def _rounded(value: Any) -> Any:
 # --- report ---------------------------------------------------------------------------
 
 
-def _errors(predicted: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    position = np.linalg.norm(predicted[:, :3] - truth[:, :3], axis=1)
-    ok = np.all(np.isfinite(predicted), axis=1)
-    angle = np.full(len(truth), np.nan)
-    angle[ok] = rotation_angle_deg(
-        matrix_from_zyz_deg(predicted[ok, 3:]), matrix_from_zyz_deg(truth[ok, 3:])
-    )
-    return position, angle
-
-
 def _fmt(value: float | None) -> str:
     return "—" if value is None else f"{value:.3f}"
 
@@ -227,7 +216,7 @@ def write_report(
     images: list[tuple[str, str]] = []
 
     for label, poses in predicted.items():
-        position, _ = _errors(poses, truth)
+        position, _ = point_errors(poses, truth)
         fig, axes = plt.subplots(1, 3, figsize=(13, 3.6), sharey=True, constrained_layout=True)
         vmax = float(np.nanpercentile(position, 98)) if np.isfinite(position).any() else 1.0
         for ax, lo, hi in zip(axes, bands[:-1], bands[1:], strict=True):
@@ -273,7 +262,7 @@ def write_report(
     for label, poses in predicted.items():
         if label == "theoretical":
             continue
-        position, _ = _errors(poses, truth)
+        position, _ = point_errors(poses, truth)
         ax.scatter(distance, position, s=5, alpha=0.5, label=label)
     ax.set_xlabel("distance to the nearest taught pose (grid steps of 100 mm, 100 mm, 10°)")
     ax.set_ylabel("position error (mm)")

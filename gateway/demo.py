@@ -16,8 +16,8 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from compensation.evaluation import point_errors
 from compensation.grid import SectorGrid
-from compensation.rotations import matrix_from_zyz_deg, rotation_angle_deg
 from compensation.sensors import corrected_value, two_point_calibration
 from compensation.teaching import TeachingSet, format_teaching_csv
 from config.schema import RodfeedConfig
@@ -32,14 +32,6 @@ PAPER_CALIBRATIONS = (
 )
 PAPER_POSES = ((100.02, -110.7, 20.04), (199.82, 439.9, 19.84))
 TEACH_TRANSLATIONS_MM = (-110.0, 0.0, 220.0, 440.0)
-
-
-def _errors(predicted: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    position = np.linalg.norm(predicted[:, :3] - truth[:, :3], axis=1)
-    angle = rotation_angle_deg(
-        matrix_from_zyz_deg(predicted[:, 3:]), matrix_from_zyz_deg(truth[:, 3:])
-    )
-    return position, angle
 
 
 def run_demo(config: RodfeedConfig, seed: int, interactive: bool, held_out: int = 2000) -> int:
@@ -122,7 +114,7 @@ def run_demo(config: RodfeedConfig, seed: int, interactive: bool, held_out: int 
         ("theoretical", result.theoretical),
         ("compensated", result.corrected),
     ):
-        position, angle = _errors(predicted[ok], real[ok])
+        position, angle = point_errors(predicted[ok], real[ok])
         table.add_row(
             label,
             f"{np.sqrt(np.mean(position**2)):.2f}",

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from compensation import paper
 from compensation.errors import InputError, Reason
-from compensation.evaluation import evaluate, pose_errors
+from compensation.evaluation import evaluate, point_errors, pose_errors
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
 from compensation.methods import (
@@ -190,3 +190,16 @@ def test_pose_errors_on_known_differences(chain: Chain) -> None:
     assert orientation["max"] == pytest.approx(0.5, abs=1e-9)
     predicted[0] = np.nan
     assert pose_errors(predicted, truth)["refused"] == 1
+
+
+def test_point_errors_per_pose_with_refusals() -> None:
+    truth = np.array([[0.0, 0, 0, 0, 90, 0], [10.0, 0, 0, 0, 90, 0]])
+    predicted = truth.copy()
+    predicted[0, :3] += [3.0, 4.0, 0.0]
+    predicted[0, 4] += 2.0
+    predicted[1] = np.nan
+    position, angle = point_errors(predicted, truth)
+    assert position[0] == pytest.approx(5.0)
+    assert angle[0] == pytest.approx(2.0)
+    assert np.isnan(position[1])
+    assert np.isnan(angle[1])
