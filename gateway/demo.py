@@ -17,13 +17,13 @@ from rich.console import Console
 from rich.table import Table
 
 from compensation.evaluation import point_errors
-from compensation.grid import SectorGrid
 from compensation.sensors import corrected_value, two_point_calibration
 from compensation.teaching import TeachingSet, format_teaching_csv
 from config.schema import RodfeedConfig
 from drivers.files import write_atomic
 from drivers.sim.truth import GroundTruth
 from gateway import offline
+from gateway.commissioning import plan
 
 PAPER_CALIBRATIONS = (
     ("lift", 1, 8282, 400.0, 4151, 200.5),
@@ -31,7 +31,6 @@ PAPER_CALIBRATIONS = (
     ("angle", 0, 1043, 90.0, 116, 10.0),
 )
 PAPER_POSES = ((100.02, -110.7, 20.04), (199.82, 439.9, 19.84))
-TEACH_TRANSLATIONS_MM = (-110.0, 0.0, 220.0, 440.0)
 
 
 def run_demo(config: RodfeedConfig, seed: int, interactive: bool, held_out: int = 2000) -> int:
@@ -74,13 +73,9 @@ def run_demo(config: RodfeedConfig, seed: int, interactive: bool, held_out: int 
         )
     console.print(table)
 
-    grid = SectorGrid.from_config(config.sectors, config.working_range)
     truth = GroundTruth.from_seed(config.rig, seed)
     rng = np.random.default_rng(seed)
-    h_grid, t_grid, l_grid = np.meshgrid(
-        grid.height_nodes_mm, grid.angle_nodes_deg, TEACH_TRANSLATIONS_MM, indexing="ij"
-    )
-    sensors = np.column_stack([h_grid.ravel(), l_grid.ravel(), t_grid.ravel()])
+    sensors = plan(config, None, seed, grid=True)
     sensors[:, 0] += rng.uniform(-0.3, 0.3, len(sensors))
     sensors[:, 2] += rng.uniform(-0.2, 0.2, len(sensors))
     teaching = TeachingSet(sensors, truth.teach(sensors, rng))
