@@ -10,6 +10,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,7 +19,7 @@ from scipy.spatial.transform import Rotation
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
 from compensation.rotations import matrix_from_zyz_deg, zyz_deg_from_matrix
-from compensation.teaching import TeachingSet
+from compensation.teaching import TeachingSet, format_teaching_csv
 from config import RodfeedConfig, load_config
 
 PAPER_TEACH_L_MM = (-110.0, 0.0, 220.0, 440.0)
@@ -37,6 +38,23 @@ def chain(config: RodfeedConfig) -> Chain:
 @pytest.fixture(scope="session")
 def grid(config: RodfeedConfig) -> SectorGrid:
     return SectorGrid.from_config(config.sectors, config.working_range)
+
+
+@pytest.fixture(scope="session")
+def model(
+    tmp_path_factory: pytest.TempPathFactory, config: RodfeedConfig, chain: Chain, grid: SectorGrid
+) -> Path:
+    """A paper model file for the end-to-end tests: every line taught, a rigid rig error.
+
+    (tests/test_paper.py has its own `model`, the PaperModel object.)"""
+    from gateway.offline import fit  # noqa: PLC0415 - only the tests that ask for it
+
+    root = tmp_path_factory.mktemp("paper-model")
+    teach = root / "teach.csv"
+    teach.write_text(format_teaching_csv(make_teaching(chain, grid, rigid_error())))
+    path = root / "model.json"
+    fit(config, teach, path, "paper")
+    return path
 
 
 PoseError = Callable[[np.ndarray, np.ndarray], np.ndarray]

@@ -11,26 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from compensation.grid import SectorGrid
-from compensation.kinematics import Chain
 from compensation.rotations import matrix_from_zyz_deg, rotation_angle_deg
-from compensation.teaching import format_teaching_csv
 from drivers.can.frames import PlcCommand
 from drivers.efort.fake_robot import Faults
 from drivers.sim.rig import ImplausibleValue, StalePdo
-from tests.conftest import make_teaching, rigid_error
 from tests.gateway_harness import finished, run, running_system, wait_for
 from tests.test_cli import lines, rodfeed
-
-
-@pytest.fixture(scope="module")
-def model(tmp_path_factory: pytest.TempPathFactory, chain: Chain, grid: SectorGrid) -> Path:
-    root = tmp_path_factory.mktemp("gateway-model")
-    teach = root / "teach.csv"
-    teach.write_text(format_teaching_csv(make_teaching(chain, grid, rigid_error())))
-    path = root / "model.json"
-    rodfeed("fit", teach, "--out", path)
-    return path
 
 
 def test_full_feed_cycle_target_equals_predict(tmp_path: Path, model: Path) -> None:

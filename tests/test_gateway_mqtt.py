@@ -15,31 +15,18 @@ from pathlib import Path
 
 import pytest
 
-from compensation.grid import SectorGrid
-from compensation.kinematics import Chain
-from compensation.teaching import format_teaching_csv, parse_teaching_csv
+from compensation.teaching import parse_teaching_csv
 from drivers.can.frames import PlcCommand
 from drivers.mqtt import MqttLink
 from tests.broker import Broker, BrokerFactory, Observer, broker, broker_factory
-from tests.conftest import make_teaching, rigid_error
 from tests.gateway_harness import finished, run, running_system
-from tests.test_cli import RODFEED, rodfeed
+from tests.test_cli import RODFEED
 
 __all__ = ["broker", "broker_factory"]  # fixtures, re-exported for pytest
 
 RIG = "zdy4500lk-01"
 BASE = f"rodfeed/{RIG}"
 REPO = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def model(tmp_path_factory: pytest.TempPathFactory, chain: Chain, grid: SectorGrid) -> Path:
-    root = tmp_path_factory.mktemp("mqtt-model")
-    teach = root / "teach.csv"
-    teach.write_text(format_teaching_csv(make_teaching(chain, grid, rigid_error())))
-    path = root / "model.json"
-    rodfeed("fit", teach, "--out", path)
-    return path
 
 
 def events(observer: Observer) -> list[dict]:  # type: ignore[type-arg]

@@ -8,25 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
-from compensation.teaching import format_teaching_csv
 from config import RodfeedConfig
-from tests.conftest import make_teaching, rigid_error
 from tests.test_cli import lines, rodfeed
 
 FIXTURES = Path(__file__).parent / "fixtures" / "can"
 SCENARIOS = ["feed_ok", "stale_sensor", "preop_drop", "out_of_range", "malformed", "retransmission"]
-
-
-@pytest.fixture(scope="module")
-def model(tmp_path_factory: pytest.TempPathFactory, chain: Chain, grid: SectorGrid) -> Path:
-    root = tmp_path_factory.mktemp("replay")
-    teach = root / "teach.csv"
-    teach.write_text(format_teaching_csv(make_teaching(chain, grid, rigid_error())))
-    path = root / "model.json"
-    rodfeed("fit", teach, "--out", path)
-    return path
 
 
 def expected(name: str) -> list[dict]:  # type: ignore[type-arg]
