@@ -77,7 +77,7 @@ from drivers.efort.telegram import Pose
 from drivers.files import FileStoreError, append_durable, read_text, write_atomic
 from drivers.systemd import Notifier
 from gateway.feed import Decision, FeedPlanner
-from gateway.offline import Predictor, fit, load_predictor
+from gateway.offline import Predictor, fit, load_predictor, pose_json
 
 log = logging.getLogger("rodfeed.gateway")
 
@@ -156,16 +156,8 @@ def _pose_of(values: np.ndarray) -> Pose:
 
 
 def _pose_json(pose: Pose | None) -> dict[str, float] | None:
-    if pose is None:
-        return None
-    return {
-        "x": pose.x_mm,
-        "y": pose.y_mm,
-        "z": pose.z_mm,
-        "a": pose.a_deg,
-        "b": pose.b_deg,
-        "c": pose.c_deg,
-    }
+    # The same x…c JSON (and rounding) as every other rodfeed output.
+    return None if pose is None else pose_json(pose.as_tuple())
 
 
 class Gateway:
