@@ -1,20 +1,28 @@
-"""The compensation model file (interfaces §3): JSON with format name and version.
+"""The compensation model file (interfaces §3, §14): JSON with format name and version.
 
-    {"format": "rodfeed-compensation-model", "version": 1,
+    {"format": "rodfeed-compensation-model", "version": 2,
      "method": "paper", "created_at": "…",
      "rig": {"model": "ZDY4500LK", "fingerprint": "<sha256 of the rig geometry>"},
      "provenance": {"teaching_file": "…", "sha256": "…", "rows": N, "created_at": "…", …},
-     "parameters": {…method-specific…}}
+     "parameters": {…method-specific…},
+     "content_sha256": "<sha256 of the canonical JSON of everything else>"}
+
+`content_sha256` is the SHA-256 of the document without that key, as canonical JSON
+(sorted keys, no spaces, UTF-8): a model edited by hand, truncated or damaged on disk
+is refused before any of its numbers is used. Every number must be finite (JSON's
+`NaN`, `Infinity` and overflowing literals such as `1e400` are refused), and a model
+fitted for other rig geometry is refused, because its errors were measured against
+another chain. Version 1 files (without the checksum) are refused: fit again.
 
 Pure: text in, text out. Writing it atomically is the caller's job
-(`drivers.files.write_atomic`). A model fitted for other rig geometry is refused,
-because its errors were measured against another chain.
+(`drivers.files.write_atomic`).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 from typing import Any, Literal
 
 import numpy as np
@@ -28,7 +36,10 @@ from compensation.paper import LineFit, PaperModel
 from config.schema import RigConfig, SectorGridConfig
 
 FORMAT = "rodfeed-compensation-model"
-VERSION = 1
+VERSION = 2
+CHECKSUM_KEY = "content_sha256"
+# Deeper than this is no model of ours; refusing it keeps json's recursion in bounds.
+MAX_NESTING = 32
 
 Matrix3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
 Vector3 = tuple[float, float, float]
@@ -77,12 +88,13 @@ class PaperParameters(_Strict):
 
 class ModelFile(_Strict):
     format: Literal["rodfeed-compensation-model"]
-    version: Literal[1]
+    version: Literal[2]
     method: Literal["paper"]
     created_at: str
     rig: RigStamp
     provenance: Provenance
     parameters: PaperParameters
+    content_sha256: str = ""
 
 
 class FittedModelFile(_Strict):
@@ -90,13 +102,52 @@ class FittedModelFile(_Strict):
     is what was asked for (e.g. `auto`), `method` what was fitted."""
 
     format: Literal["rodfeed-compensation-model"]
-    version: Literal[1]
+    version: Literal[2]
     method: Literal["kinematic", "kinematic+gp"]
     requested_method: str
     created_at: str
     rig: RigStamp
     provenance: Provenance
     parameters: dict[str, Any]
+    content_sha256: str = ""
+
+
+def canonical_json(document: dict[str, Any]) -> str:
+    """Sorted keys, no spaces, no NaN: the text the checksum is taken over."""
+    return json.dumps(document, sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+def content_checksum(document: dict[str, Any]) -> str:
+    """SHA-256 of the document without its checksum key."""
+    body = {k: v for k, v in document.items() if k != CHECKSUM_KEY}
+    return hashlib.sha256(canonical_json(body).encode("utf-8")).hexdigest()
+
+
+def _signed_text(document: ModelFile | FittedModelFile, indent: int) -> str:
+    data = document.model_dump(mode="json", exclude={"content_sha256"})
+    data[CHECKSUM_KEY] = content_checksum(data)
+    return json.dumps(data, indent=indent, allow_nan=False) + "\n"
+
+
+def _check_structure(raw: Any, source: str) -> None:
+    """No number that is not finite, no nesting beyond MAX_NESTING (iteratively)."""
+    stack: list[tuple[Any, int, str]] = [(raw, 0, "")]
+    while stack:
+        node, depth, where = stack.pop()
+        if depth > MAX_NESTING:
+            raise ModelFileError(f"{source}: nested deeper than {MAX_NESTING} levels")
+        if isinstance(node, float) and not math.isfinite(node):
+            raise ModelFileError(f"{source}: {where or '(top level)'}: {node} is not finite")
+        if isinstance(node, dict):
+            stack.extend(
+                (v, depth + 1, f"{where}.{k}" if where else str(k)) for k, v in node.items()
+            )
+        elif isinstance(node, list):
+            stack.extend((v, depth + 1, f"{where}.{i}") for i, v in enumerate(node))
+
+
+def _reject_constant(token: str) -> float:
+    raise ValueError(f"{token} is not a finite number")
 
 
 def rig_fingerprint(rig: RigConfig) -> str:
@@ -153,7 +204,7 @@ def paper_model_to_text(
             lines=lines,
         ),
     )
-    return document.model_dump_json(indent=2) + "\n"
+    return _signed_text(document, indent=2)
 
 
 def _first_error(exc: ValidationError) -> str:
@@ -165,16 +216,29 @@ def _first_error(exc: ValidationError) -> str:
 def parse_model_text(text: str, source: str = "model") -> ModelFile | FittedModelFile:
     """The validated model document; ModelFileError names what is wrong."""
     try:
-        raw: Any = json.loads(text)
-    except json.JSONDecodeError as exc:
+        raw: Any = json.loads(text, parse_constant=_reject_constant)
+    except (json.JSONDecodeError, ValueError) as exc:
         raise ModelFileError(f"{source}: not JSON: {exc}") from exc
+    except RecursionError:
+        raise ModelFileError(f"{source}: nested deeper than {MAX_NESTING} levels") from None
     if not isinstance(raw, dict):
         raise ModelFileError(f"{source}: expected a JSON object")
+    _check_structure(raw, source)
     if raw.get("format") != FORMAT:
         raise ModelFileError(f"{source}: not a rodfeed compensation model (format {FORMAT!r})")
     if raw.get("version") != VERSION:
+        hint = " (no checksum: fit it again)" if raw.get("version") == 1 else ""
         raise ModelFileError(
-            f"{source}: model format version {raw.get('version')!r}, this rodfeed reads {VERSION}"
+            f"{source}: model format version {raw.get('version')!r}, this rodfeed reads "
+            f"{VERSION}{hint}"
+        )
+    recorded = raw.get(CHECKSUM_KEY)
+    if not isinstance(recorded, str):
+        raise ModelFileError(f"{source}: no {CHECKSUM_KEY}: not a file rodfeed wrote")
+    if recorded != content_checksum(raw):
+        raise ModelFileError(
+            f"{source}: {CHECKSUM_KEY} does not match the content: the file was changed "
+            "or damaged after it was written; fit it again"
         )
     schema: type[ModelFile] | type[FittedModelFile] = (
         FittedModelFile if raw.get("method") in ("kinematic", "kinematic+gp") else ModelFile
@@ -211,7 +275,7 @@ def fitted_model_to_text(
         provenance=provenance,
         parameters=fitted.to_parameters(),
     )
-    return document.model_dump_json(indent=1) + "\n"
+    return _signed_text(document, indent=1)
 
 
 def fitted_from_file(

@@ -18,8 +18,19 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 Vec3 = tuple[float, float, float]
 Axis = Literal["x", "y", "z"]
 JointVariable = Literal["height", "translation", "angle"]
+JOINT_VARIABLES: tuple[JointVariable, ...] = ("height", "translation", "angle")
 SensorName = Literal["lift", "translation", "angle"]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+# Durations that drive timers and loops: positive and at most an hour, so that no value
+# can overflow a timer or turn a loop into a busy wait of its own.
+Millis = Annotated[float, Field(gt=0, le=3_600_000, allow_inf_nan=False)]
+# Periods of polling loops: at least 1 ms.
+PeriodMillis = Annotated[float, Field(ge=1, le=3_600_000, allow_inf_nan=False)]
+# Larger grids than this are a typo (a step of 1e-9), not a rig: the sector tables would
+# exhaust memory.
+MAX_GRID_NODES_PER_AXIS = 1000
+# rig_id is one MQTT topic level: no separators or wildcards, not empty.
+RIG_ID_PATTERN = r"^[^/+#\x00-\x1f\x7f]{1,64}$"
 
 
 class Frozen(BaseModel):
@@ -67,7 +78,11 @@ class RigConfig(Frozen):
                 if var in seen:
                     raise ValueError(f"joint variable {var!r} appears in more than one link")
                 seen.append(var)
-        if "angle" in seen and not any(link.revolute == "angle" for link in self.links):
+        missing = [var for var in JOINT_VARIABLES if var not in seen]
+        if missing:
+            # A table without a joint gives every query of that axis the same pose.
+            raise ValueError(f"the link table drives no joint by {', '.join(missing)}")
+        if not any(link.revolute == "angle" for link in self.links):
             raise ValueError("the angle must drive a revolute joint")
         return self
 
@@ -83,6 +98,9 @@ class SensorConfig(Frozen):
     max_value: Finite
     node_id: int = Field(ge=1, le=127)
     unit: Literal["mm", "deg"]
+    # Faster than the axis can move (mm/s or °/s): a reading that jumps so is implausible
+    # until readings agree again (interfaces §14).
+    max_rate_per_s: float = Field(gt=0, le=1e6, allow_inf_nan=False)
     last_calibrated: dt.date | None = None
     # Set when the sensor was swapped: feeds are refused until it is zeroed after this.
     replaced_at: dt.date | None = None
@@ -153,7 +171,7 @@ class SectorGridConfig(Frozen):
     angle_step_deg: float = Field(gt=0, allow_inf_nan=False)
     on_line_height_mm: float = Field(default=2.0, ge=0, allow_inf_nan=False)
     on_line_angle_deg: float = Field(default=0.5, ge=0, allow_inf_nan=False)
-    min_points_per_line: int = Field(default=2, ge=1)
+    min_points_per_line: int = Field(default=2, ge=1, le=10_000)
 
 
 class PaperWeights(Frozen):
@@ -161,10 +179,10 @@ class PaperWeights(Frozen):
 
     eta1: float = Field(default=0.5, ge=0, le=1, allow_inf_nan=False)
     eta2: float = Field(default=0.5, ge=0, le=1, allow_inf_nan=False)
-    omega: float = Field(default=1.0, gt=0, allow_inf_nan=False)
+    omega: float = Field(default=1.0, gt=0, le=100, allow_inf_nan=False)
     # Below 1 the direction weight 1/(τ + cos β) turns negative for obtuse β,
     # and the weights would leave [0, 1].
-    tau: float = Field(default=1.0, ge=1, allow_inf_nan=False)
+    tau: float = Field(default=1.0, ge=1, le=1e6, allow_inf_nan=False)
 
     @model_validator(mode="after")
     def _etas_sum_to_one(self) -> PaperWeights:
@@ -179,7 +197,12 @@ class CompensationConfig(Frozen):
     paper: PaperWeights = PaperWeights()
     # A fitted model (kinematic, kinematic+gp) answers only this close to a taught pose,
     # in steps of (100 mm, 100 mm, 10°); farther, it refuses (0x84) instead of guessing.
-    max_support_distance: float = Field(default=5.0, gt=0, allow_inf_nan=False)
+    max_support_distance: float = Field(default=5.0, gt=0, le=1e3, allow_inf_nan=False)
+    # Before any mailbox write the target must be this close to the theoretical pose
+    # (position distance, and the angle of the rotation between them): a correction
+    # beyond it is a broken model, not a rig (interfaces §14).
+    max_correction_mm: float = Field(default=30.0, gt=0, le=1000, allow_inf_nan=False)
+    max_correction_deg: float = Field(default=3.0, gt=0, le=180, allow_inf_nan=False)
 
 
 CanId = Annotated[int, Field(ge=0, le=0x7FF)]
@@ -190,21 +213,21 @@ class CanConfig(Frozen):
 
     interface: str = "virtual"
     channel: str = "rodfeed"
-    bitrate: int = Field(default=500_000, gt=0)
+    bitrate: int = Field(default=500_000, gt=0, le=8_000_000)
     tpdo1_base: CanId = 0x180
     heartbeat_base: CanId = 0x700
     nmt_id: CanId = 0x000
     plc_request_id: CanId = 0x210
     plc_answer_id: CanId = 0x290
-    pdo_cycle_ms: float = Field(default=20.0, gt=0, allow_inf_nan=False)
+    pdo_cycle_ms: PeriodMillis = 20.0
     # A sensor is stale when no PDO came within this many cycles.
-    stale_after_cycles: float = Field(default=5.0, ge=1, allow_inf_nan=False)
+    stale_after_cycles: float = Field(default=5.0, ge=1, le=10_000, allow_inf_nan=False)
     # 0: devices may send no heartbeat (producer time 0x1017 = 0); staleness then
     # comes from PDOs alone.
-    heartbeat_timeout_ms: float = Field(default=0.0, ge=0, allow_inf_nan=False)
+    heartbeat_timeout_ms: float = Field(default=0.0, ge=0, le=3_600_000, allow_inf_nan=False)
     # A repeated sequence number within this window is a retransmission.
-    retransmission_window_s: float = Field(default=10.0, gt=0, allow_inf_nan=False)
-    receive_queue_frames: int = Field(default=4096, ge=16)
+    retransmission_window_s: float = Field(default=10.0, gt=0, le=3600, allow_inf_nan=False)
+    receive_queue_frames: int = Field(default=4096, ge=16, le=1_000_000)
 
 
 class RobotConfig(Frozen):
@@ -217,17 +240,33 @@ class RobotConfig(Frozen):
     mailbox_base_register: int = Field(default=0, ge=0, le=65535 - 23)
     word_order: Literal["high_first", "low_first"] = "high_first"
     configuration_flags: int = Field(default=0, ge=0, le=0xFFFF)
-    status_period_ms: float = Field(default=50.0, gt=0, allow_inf_nan=False)
-    status_timeout_ms: float = Field(default=500.0, gt=0, allow_inf_nan=False)
-    connect_timeout_ms: float = Field(default=1000.0, gt=0, allow_inf_nan=False)
-    acknowledge_timeout_ms: float = Field(default=2000.0, gt=0, allow_inf_nan=False)
-    arrival_timeout_ms: float = Field(default=30_000.0, gt=0, allow_inf_nan=False)
-    poll_period_ms: float = Field(default=20.0, gt=0, allow_inf_nan=False)
-    reconnect_initial_ms: float = Field(default=200.0, gt=0, allow_inf_nan=False)
-    reconnect_max_ms: float = Field(default=5000.0, gt=0, allow_inf_nan=False)
+    status_period_ms: PeriodMillis = 50.0
+    status_timeout_ms: Millis = 500.0
+    connect_timeout_ms: Millis = 1000.0
+    acknowledge_timeout_ms: Millis = 2000.0
+    arrival_timeout_ms: Millis = 30_000.0
+    poll_period_ms: PeriodMillis = 20.0
+    reconnect_initial_ms: Millis = 200.0
+    reconnect_max_ms: Millis = 5000.0
     # Arrival is confirmed when the telegram's pose is this close to the target.
-    arrival_position_tolerance_mm: float = Field(default=1.0, gt=0, allow_inf_nan=False)
-    arrival_angle_tolerance_deg: float = Field(default=0.5, gt=0, allow_inf_nan=False)
+    arrival_position_tolerance_mm: float = Field(default=1.0, gt=0, le=1000, allow_inf_nan=False)
+    arrival_angle_tolerance_deg: float = Field(default=0.5, gt=0, le=180, allow_inf_nan=False)
+    # The box (robot base frame, x/y/z) a target must lie in before it is written: what
+    # the robot can reach at this rig, with the rod (interfaces §14).
+    workspace_min_mm: tuple[Finite, Finite, Finite] = (-500.0, 1200.0, -250.0)
+    workspace_max_mm: tuple[Finite, Finite, Finite] = (850.0, 1500.0, 1800.0)
+
+    @model_validator(mode="after")
+    def _workspace_ordered(self) -> RobotConfig:
+        for axis, low, high in zip(
+            "xyz", self.workspace_min_mm, self.workspace_max_mm, strict=True
+        ):
+            if not low < high:
+                raise ValueError(
+                    f"workspace_min_mm must be below workspace_max_mm in {axis} "
+                    f"({low:g} >= {high:g})"
+                )
+        return self
 
 
 class MqttConfig(Frozen):
@@ -238,6 +277,10 @@ class MqttConfig(Frozen):
     password: str = ""
     tls: bool = False
     allow_motion_commands: bool = False
+    # zero, teach, refit and reload change what later targets are (interfaces §14).
+    allow_commissioning_commands: bool = False
+    # Set: every command but abort must carry an HMAC-SHA256 made with this key.
+    command_key_file: str = ""
 
 
 class PathsConfig(Frozen):
@@ -249,21 +292,23 @@ class MaintenanceConfig(Frozen):
     """The paper's field lessons: zero points go stale when the rig is taken apart."""
 
     last_reassembly: dt.date | None = None
-    calibration_max_age_days: int = Field(default=180, ge=1)
+    calibration_max_age_days: int = Field(default=180, ge=1, le=36_500)
 
 
 class ServiceConfig(Frozen):
     """The gateway daemon's own rhythm."""
 
-    state_period_ms: float = Field(default=1000.0, gt=0, allow_inf_nan=False)
-    sensors_rate_hz: float = Field(default=10.0, gt=0, allow_inf_nan=False)
-    nmt_poll_period_ms: float = Field(default=500.0, gt=0, allow_inf_nan=False)
+    state_period_ms: float = Field(default=1000.0, ge=10, le=3_600_000, allow_inf_nan=False)
+    sensors_rate_hz: float = Field(default=10.0, gt=0, le=100, allow_inf_nan=False)
+    nmt_poll_period_ms: float = Field(default=500.0, ge=10, le=3_600_000, allow_inf_nan=False)
     # The watchdog is fed only while the event loop answers within this lag.
-    max_loop_lag_ms: float = Field(default=500.0, gt=0, allow_inf_nan=False)
+    max_loop_lag_ms: Millis = 500.0
+    # Feed requests waiting behind the one in progress; beyond, a request is refused busy.
+    max_queued_requests: int = Field(default=16, ge=1, le=256)
 
 
 class RodfeedConfig(Frozen):
-    rig_id: str = "zdy4500lk-01"
+    rig_id: str = Field(default="zdy4500lk-01", pattern=RIG_ID_PATTERN)
     rig: RigConfig
     sensors: SensorsConfig
     working_range: WorkingRangeConfig
@@ -275,3 +320,38 @@ class RodfeedConfig(Frozen):
     paths: PathsConfig = PathsConfig()
     maintenance: MaintenanceConfig = MaintenanceConfig()
     service: ServiceConfig = ServiceConfig()
+
+    @model_validator(mode="after")
+    def _grid_fits_in_memory(self) -> RodfeedConfig:
+        for name, interval, step in (
+            ("height_step_mm", self.working_range.height_mm, self.sectors.height_step_mm),
+            ("angle_step_deg", self.working_range.angle_deg, self.sectors.angle_step_deg),
+        ):
+            nodes = (interval.max - interval.min) / step + 1
+            if nodes > MAX_GRID_NODES_PER_AXIS:
+                raise ValueError(
+                    f"sectors.{name} = {step:g} makes {nodes:.3g} grid nodes over the "
+                    f"working range; at most {MAX_GRID_NODES_PER_AXIS}"
+                )
+        return self
+
+    @model_validator(mode="after")
+    def _can_ids_distinct(self) -> RodfeedConfig:
+        owners: dict[int, str] = {}
+
+        def claim(can_id: int, what: str) -> None:
+            if not 0 <= can_id <= 0x7FF:
+                raise ValueError(f"CAN id of {what} is {can_id:#x}, beyond 11 bits")
+            if can_id in owners:
+                raise ValueError(f"CAN id {can_id:#05x} is both {owners[can_id]} and {what}")
+            owners[can_id] = what
+
+        can = self.can
+        claim(can.nmt_id, "the NMT command")
+        claim(can.plc_request_id, "the PLC request")
+        claim(can.plc_answer_id, "the PLC answer")
+        for name in ("lift", "translation", "angle"):
+            node = getattr(self.sensors, name).node_id
+            claim(can.tpdo1_base + node, f"the {name} sensor's TPDO1")
+            claim(can.heartbeat_base + node, f"the {name} sensor's heartbeat")
+        return self

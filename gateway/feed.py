@@ -8,6 +8,8 @@ the checks (first failing wins):
    0x85 implausible), from `drivers.can.encoders.SensorSnapshot`;
 2. the pose inside the configured working range   (0x82);
 3. compensation available for the region           (0x84);
+4. the target inside the limits of interfaces §14   (0x84: finite, inside the robot's
+   workspace, within the largest correction of the theoretical pose);
 then the target is the compensated pose. Robot readiness (0x83) and the
 handshake (0x86, 0x87) belong to the live cycle, not to this decision.
 """
@@ -23,8 +25,9 @@ from compensation import paper
 from compensation.errors import Reason
 from compensation.grid import out_of_range
 from compensation.kinematics import Chain
+from compensation.limits import TargetLimits, refuse_beyond_limits
 from compensation.methods import FittedPredictor
-from config.schema import PaperWeights, WorkingRangeConfig
+from config.schema import PaperWeights, RodfeedConfig, WorkingRangeConfig
 from drivers.can.encoders import SensorSnapshot
 
 
@@ -80,10 +83,28 @@ class FeedPlanner:
     chain: Chain
     working: WorkingRangeConfig
     weights: PaperWeights
+    limits: TargetLimits
     predictor: paper.Predictor | FittedPredictor | None = None
     # Only an analysis (replay without a model) may hand out theoretical targets;
     # the live gateway without a model refuses every feed (0x84).
     allow_uncompensated: bool = False
+
+    @classmethod
+    def from_config(
+        cls,
+        config: RodfeedConfig,
+        predictor: paper.Predictor | FittedPredictor | None,
+        *,
+        allow_uncompensated: bool = False,
+    ) -> FeedPlanner:
+        return cls(
+            Chain.from_config(config.rig),
+            config.working_range,
+            config.compensation.paper,
+            TargetLimits.from_config(config.robot, config.compensation),
+            predictor,
+            allow_uncompensated,
+        )
 
     def decide(self, snapshot: SensorSnapshot) -> Decision:
         values = SensorValues.from_snapshot(snapshot)
@@ -102,14 +123,22 @@ class FeedPlanner:
                 return Decision(
                     values, int(Reason.NO_COMPENSATION), "no compensation model is loaded"
                 )
-            theoretical = self.chain.poses(*query[0])
-            return Decision(values, None, "uncompensated", theoretical, theoretical, None)
+            theoretical = self.chain.poses(*query[0])[None]
+            reason, message = refuse_beyond_limits(
+                theoretical, theoretical, np.zeros(1, dtype=np.int64), [None], self.limits
+            )
+            if reason[0]:
+                return Decision(values, int(reason[0]), message[0] or "", theoretical[0])
+            return Decision(values, None, "uncompensated", theoretical[0], theoretical[0], None)
         result = self.predictor.predict(query, self.weights)
-        if result.reason[0]:
+        reason, message = refuse_beyond_limits(
+            result.theoretical, result.corrected, result.reason, result.message, self.limits
+        )
+        if reason[0]:
             return Decision(
                 values,
-                int(result.reason[0]),
-                result.message[0] or "",
+                int(reason[0]),
+                message[0] or "",
                 None if np.isnan(result.theoretical[0, 0]) else result.theoretical[0],
             )
         return Decision(

@@ -18,9 +18,10 @@ import numpy as np
 from pydantic import ValidationError
 
 from compensation import methods, paper
-from compensation.errors import InputError, Reason
+from compensation.errors import InputError, ModelFileError, Reason
 from compensation.grid import SectorGrid, out_of_range
 from compensation.kinematics import Chain
+from compensation.limits import TargetLimits, refuse_beyond_limits
 from compensation.methods import FittedMethod
 from compensation.model_file import (
     FittedModelFile,
@@ -152,6 +153,10 @@ def fit(
 ) -> dict[str, Any]:
     if method not in METHODS:
         raise BadInputError(f"--method: unknown method {method!r} (known: {', '.join(METHODS)})")
+    if _same_file(teaching_path, out_path):
+        raise BadInputError(
+            f"--out {out_path} is the teaching file itself; fit never overwrites its input"
+        )
     text = read_input(teaching_path)
     teaching = parse_teaching_csv(text, str(teaching_path), config.sensors)
     stamp = (now or dt.datetime.now(dt.UTC)).isoformat(timespec="seconds")
@@ -191,6 +196,13 @@ def fit(
         "position_rms_mm": number(max(f.position_rms_mm for f in model.lines.values())),
         "orientation_rms_deg": number(max(f.orientation_rms_deg for f in model.lines.values())),
     }
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return a.resolve() == b.resolve() or (b.exists() and a.exists() and a.samefile(b))
+    except OSError:
+        return False
 
 
 def _fit_method(
@@ -252,8 +264,51 @@ def build_predictor(config: RodfeedConfig, model: paper.PaperModel | FittedMetho
     )
 
 
+def target_limits(config: RodfeedConfig) -> TargetLimits:
+    return TargetLimits.from_config(config.robot, config.compensation)
+
+
+def _taught_queries(model: paper.PaperModel | FittedMethod) -> np.ndarray:
+    """Where the model was taught: each line's node at the ends and middle of its
+    taught translations, or a fitted model's support."""
+    if isinstance(model, FittedMethod):
+        return np.asarray(model.support, dtype=np.float64).reshape(-1, 3)
+    hn, an = model.grid.height_nodes_mm, model.grid.angle_nodes_deg
+    rows = []
+    for (k, j), line in model.lines.items():
+        lo, hi = line.translation_range_mm
+        rows += [(hn[k], t, an[j]) for t in (lo, 0.5 * (lo + hi), hi)]
+    return np.array(rows, dtype=np.float64).reshape(-1, 3)
+
+
+def check_model_limits(
+    config: RodfeedConfig,
+    model: paper.PaperModel | FittedMethod,
+    predictor: Predictor,
+    source: str,
+) -> None:
+    """Interfaces §14: at its own taught poses a model's corrections keep the limits."""
+    queries = _taught_queries(model)
+    if not len(queries):
+        return
+    result = predictor.predict(queries, config.compensation.paper)
+    reason, message = refuse_beyond_limits(
+        result.theoretical, result.corrected, result.reason, result.message, target_limits(config)
+    )
+    for i in np.flatnonzero((reason != 0) & (np.asarray(result.reason) == 0)):
+        h, t, a = queries[i]
+        raise ModelFileError(
+            f"{source}: at its taught pose (height {h:g} mm, translation {t:g} mm, angle "
+            f"{a:g}°): {message[i]}; the model is not used"
+        )
+
+
 def load_predictor(config: RodfeedConfig, model_path: Path) -> Predictor:
-    return build_predictor(config, load_model(config, model_path))
+    """The model's predictor, after every check of interfaces §14 on load."""
+    model = load_model(config, model_path)
+    predictor = build_predictor(config, model)
+    check_model_limits(config, model, predictor, str(model_path))
+    return predictor
 
 
 def weights_with_eta(config: RodfeedConfig, eta: str | None) -> PaperWeights:
@@ -321,6 +376,9 @@ def predict(
     config: RodfeedConfig, predictor: Predictor, sensors: np.ndarray, params: PaperWeights
 ) -> Iterator[Answer]:
     result = predictor.predict(sensors, params)
+    reasons, messages = refuse_beyond_limits(
+        result.theoretical, result.corrected, result.reason, result.message, target_limits(config)
+    )
     method = paper.METHOD if isinstance(predictor, paper.Predictor) else predictor.method
     for i, query in enumerate(np.atleast_2d(sensors)):
         line: dict[str, Any] = {
@@ -333,11 +391,11 @@ def predict(
             if np.isnan(result.theoretical[i, 0])
             else pose_json(result.theoretical[i]),
         }
-        reason = int(result.reason[i])
+        reason = int(reasons[i])
         if reason:
-            line["error"] = {"reason": reason, "message": result.message[i]}
+            line["error"] = {"reason": reason, "message": messages[i]}
             line["method"] = method
-            yield Answer(line, reason, result.message[i])
+            yield Answer(line, reason, messages[i])
             continue
         line["corrected"] = pose_json(result.corrected[i])
         line["method"] = method

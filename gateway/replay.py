@@ -25,7 +25,6 @@ from typing import Any
 
 import can
 
-from compensation.kinematics import Chain
 from config.schema import RodfeedConfig
 from drivers.can.bus import frame_from_message
 from drivers.can.encoders import EncoderTracker
@@ -100,13 +99,7 @@ def replay(
     layout = CanLayout.from_config(config.can, config.sensors)
     tracker = EncoderTracker(config.can, config.sensors)
     requests = PlcRequestTracker.from_config(config.can)
-    planner = FeedPlanner(
-        Chain.from_config(config.rig),
-        config.working_range,
-        config.compensation.paper,
-        predictor,
-        allow_uncompensated=predictor is None,
-    )
+    planner = FeedPlanner.from_config(config, predictor, allow_uncompensated=predictor is None)
     judged: dict[int, dict[str, Any]] = {}
     observe = tracker.observe
     tracked = (TpdoPosition, Heartbeat)

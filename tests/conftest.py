@@ -9,8 +9,11 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from collections.abc import Callable
+import functools
+import time
+from collections.abc import Callable, Generator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -23,6 +26,81 @@ from compensation.teaching import TeachingSet, format_teaching_csv
 from config import RodfeedConfig, load_config
 
 PAPER_TEACH_L_MM = (-110.0, 0.0, 220.0, 440.0)
+
+
+# --- the envelope suites (tests/envelope.py): --long, and example counts ------------------
+
+_examples: dict[str, int] = {}
+_rounds: dict[str, int] = {}
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption(
+        "--long",
+        action="store_true",
+        help="run every envelope suite again and again until --long-seconds are spent",
+    )
+    parser.addoption(
+        "--long-seconds",
+        type=float,
+        default=3600.0,
+        help="the whole time of a --long run, shared by the envelope suites (default 3600)",
+    )
+
+
+def _counting(name: str, inner: Callable[..., Any]) -> Callable[..., Any]:
+    @functools.wraps(inner)
+    def counted(*args: Any, **kwargs: Any) -> Any:
+        _examples[name] = _examples.get(name, 0) + 1
+        return inner(*args, **kwargs)
+
+    return counted
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    wrapped: set[int] = set()
+    for item in items:
+        function = getattr(item, "obj", None)
+        handle = getattr(function, "hypothesis", None)
+        if item.get_closest_marker("envelope") is None or handle is None:
+            continue
+        if id(function) not in wrapped:
+            wrapped.add(id(function))
+            handle.inner_test = _counting(item.nodeid.split("[")[0], handle.inner_test)
+    config.stash[_ENVELOPE_ITEMS] = sum(
+        1 for item in items if item.get_closest_marker("envelope") is not None
+    )
+
+
+_ENVELOPE_ITEMS = pytest.StashKey[int]()
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_call(item: pytest.Item) -> Generator[None, None, None]:
+    result = yield
+    config = item.config
+    if item.get_closest_marker("envelope") is None:
+        return result
+    name = item.nodeid.split("[")[0]
+    _rounds[name] = _rounds.get(name, 0) + 1
+    if config.getoption("--long"):
+        share_s = config.getoption("--long-seconds") / max(1, config.stash[_ENVELOPE_ITEMS])
+        deadline = time.monotonic() + share_s
+        while time.monotonic() < deadline:
+            item.runtest()
+            _rounds[name] += 1
+    return result
+
+
+def pytest_terminal_summary(terminalreporter: Any) -> None:
+    if not _examples:
+        return
+    terminalreporter.section("safety envelope: generated examples per suite")
+    for name in sorted(_examples):
+        terminalreporter.write_line(
+            f"{_examples[name]:>9} examples  {_rounds.get(name, 0):>5} rounds  {name}"
+        )
+    terminalreporter.write_line(f"{sum(_examples.values()):>9} examples in all")
 
 
 @pytest.fixture(scope="session")

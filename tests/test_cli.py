@@ -95,7 +95,7 @@ def test_fit_reports_and_writes_a_model(files: dict) -> None:  # type: ignore[ty
     assert files["fit"]["rows_used"] == 380
     document = json.loads(files["model"].read_text())
     assert document["format"] == "rodfeed-compensation-model"
-    assert document["version"] == 1
+    assert document["version"] == 2
     assert document["method"] == "paper"
     assert len(document["provenance"]["sha256"]) == 64
     assert not list(files["root"].glob(".model.json.*"))  # no temporary left behind
@@ -227,7 +227,7 @@ def test_untaught_region_is_refused(files: dict, chain: Chain, grid: SectorGrid)
 
 def _bad_inputs(files: dict) -> list[tuple[list[str | Path], str]]:  # type: ignore[type-arg]
     root: Path = files["root"]
-    (root / "broken.json").write_text('{"format": "rodfeed-compensation-model", "version": 1}')
+    (root / "broken.json").write_text('{"format": "rodfeed-compensation-model", "version": 2}')
     (root / "notjson.json").write_text("{")
     (root / "bad.csv").write_text("height_mm,translation_mm\n1,2\n")
     (root / "badrow.csv").write_text(

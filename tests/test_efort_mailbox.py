@@ -176,6 +176,10 @@ def config_for(robot: FakeRobot, **overrides: Any) -> RobotConfig:
         "poll_period_ms": 5.0,
         "reconnect_initial_ms": 20.0,
         "reconnect_max_ms": 200.0,
+        # The fake robot's home (800, 0, 1200) and these tests' targets lie outside the
+        # rig's default workspace, which is the gateway's business, not the mailbox's.
+        "workspace_min_mm": (-5000.0, -5000.0, -5000.0),
+        "workspace_max_mm": (5000.0, 5000.0, 5000.0),
     }
     values.update(overrides)
     return RobotConfig(**values)

@@ -12,7 +12,9 @@ from compensation.errors import ModelFileError
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
 from compensation.model_file import (
+    CHECKSUM_KEY,
     Provenance,
+    content_checksum,
     paper_model_from_file,
     paper_model_to_text,
     parse_model_text,
@@ -48,20 +50,26 @@ def test_round_trip_predicts_the_same(text_and_model, chain: Chain, config: Rodf
     np.testing.assert_array_equal(a.corrected, b.corrected)
 
 
+def _signed(document: dict) -> str:  # type: ignore[type-arg]
+    """The document with a checksum that matches it: damage past the checksum."""
+    document[CHECKSUM_KEY] = content_checksum(document)
+    return json.dumps(document)
+
+
 def _damaged(text: str, path: list[str | int], value: object) -> str:
     document = json.loads(text)
     node = document
     for key in path[:-1]:
         node = node[key]
     node[path[-1]] = value
-    return json.dumps(document)
+    return _signed(document)
 
 
 @pytest.mark.parametrize(
     ("path", "value", "fragment"),
     [
         (["format"], "something-else", "not a rodfeed compensation model"),
-        (["version"], 2, "version 2"),
+        (["version"], 3, "version 3"),
         (["method"], "magic", "method"),
         (
             ["parameters", "lines", 0, "position", "rotation"],
@@ -97,10 +105,42 @@ def test_duplicate_line_is_refused(text_and_model, config: RodfeedConfig) -> Non
     document = json.loads(text)
     document["parameters"]["lines"].append(document["parameters"]["lines"][0])
     with pytest.raises(ModelFileError, match="twice"):
-        paper_model_from_file(parse_model_text(json.dumps(document)), config.rig, config.sectors)
+        paper_model_from_file(parse_model_text(_signed(document)), config.rig, config.sectors)
 
 
 def test_truncated_file_is_refused(text_and_model) -> None:  # type: ignore[no-untyped-def]
     text, _ = text_and_model
     with pytest.raises(ModelFileError, match="not JSON"):
         parse_model_text(text[: len(text) // 2], "m.json")
+
+
+def test_a_change_after_writing_is_refused_by_the_checksum(text_and_model) -> None:  # type: ignore[no-untyped-def]
+    text, _ = text_and_model
+    document = json.loads(text)
+    document["parameters"]["lines"][0]["position"]["translation"][0] += 1e6
+    with pytest.raises(ModelFileError, match="does not match the content"):
+        parse_model_text(json.dumps(document), "m.json")
+    del document[CHECKSUM_KEY]
+    with pytest.raises(ModelFileError, match="no content_sha256"):
+        parse_model_text(json.dumps(document), "m.json")
+
+
+@pytest.mark.parametrize(
+    ("raw", "fragment"),
+    [
+        ('{"a": NaN}', "not JSON"),
+        ('{"a": [1e400]}', "a.0: inf is not finite"),
+        ("[" * 60_000 + "]" * 60_000, "nested deeper"),
+        ('{"a":' * 40 + "1" + "}" * 40, "nested deeper"),
+    ],
+)
+def test_numbers_must_be_finite_and_nesting_bounded(raw: str, fragment: str) -> None:
+    with pytest.raises(ModelFileError, match=fragment):
+        parse_model_text(raw, "m.json")
+
+
+def test_version_1_without_a_checksum_says_fit_again(text_and_model) -> None:  # type: ignore[no-untyped-def]
+    document = json.loads(text_and_model[0])
+    document["version"] = 1
+    with pytest.raises(ModelFileError, match="fit it again"):
+        parse_model_text(json.dumps(document), "m.json")

@@ -22,6 +22,7 @@ Error tree (everything this package raises derives from `RobotError`)::
     ├── RobotNotReady              an interlock forbids motion; `.reason` says which
     ├── HandshakeTimeout           the robot program did not acknowledge a sequence in time
     ├── TargetUnacknowledged       a new target was refused: an earlier sequence is unacknowledged
+    ├── UnsafeTarget               a target not finite or outside the robot's workspace
     ├── ArrivalTimeout             the robot acknowledged but did not arrive in time
     └── RobotProgramError          the robot program reported state ERROR; `.code` is its code
 
@@ -86,6 +87,14 @@ class TargetUnacknowledged(RobotError):  # noqa: N818 - reads as a state, like i
         self.pending_sequence = pending_sequence
 
 
+class UnsafeTarget(RobotError):  # noqa: N818 - reads as a state, like its siblings
+    """A target that must not be written: not finite, or outside the robot's workspace."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
 class ArrivalTimeout(RobotError):  # noqa: N818 - pairs with HandshakeTimeout
     """The robot did not report arrival within the arrival timeout."""
 
@@ -117,4 +126,5 @@ __all__ = [
     "RobotProtocolError",
     "RobotTimeoutError",
     "TargetUnacknowledged",
+    "UnsafeTarget",
 ]

@@ -10,12 +10,20 @@ Register map, relative to `RobotConfig.mailbox_base_register`::
     21    program state: 0 idle, 1 moving, 2 arrived, 3 error
     22    program error code
 
-Handshake (`MailboxClient.send_target`): interlock check, registers 0-13 in one
-write request, register 14 in a second, then poll 20-22 until register 20 equals the
-sequence written. A sequence counts as *pending* from the moment its write of
-register 14 is sent until the robot acknowledges it; while one is pending no new
-target is written (`TargetUnacknowledged`), even across a dropped link, because the
-robot may already be acting on it. `abandon_pending()` is the explicit way out.
+Handshake, in three steps the feed cycle reads straight through:
+
+1. `write_target(pose, command)`: interlock and workspace check, registers 0-13 in one
+   write request, register 14 (the next sequence, which the client allocates) in a
+   second; returns the sequence. The target is out once this returns.
+2. `wait_acknowledged(sequence)`: poll 20-22 until register 20 equals it.
+3. `wait_arrival(sequence)`: poll until the program reports ARRIVED and the telegram's
+   pose confirms it.
+
+A sequence counts as *pending* from the moment its write of register 14 is sent until
+the robot acknowledges it; while one is pending no new target is written
+(`TargetUnacknowledged`), even across a dropped link, because the robot may already be
+acting on it. `abandon_pending()` is the explicit way out, for the caller that has seen
+the robot idle (interfaces §14: a stuck handshake ends).
 """
 
 from __future__ import annotations
@@ -35,6 +43,7 @@ from pymodbus.client import AsyncModbusTcpClient
 from pymodbus.exceptions import ModbusException
 from pymodbus.pdu import ModbusPDU
 
+from compensation.limits import workspace_violations
 from compensation.rotations import matrix_from_zyz_deg, rotation_angle_deg
 from config.schema import RobotConfig
 from drivers.efort import (
@@ -48,6 +57,7 @@ from drivers.efort import (
     RobotProtocolError,
     RobotTimeoutError,
     TargetUnacknowledged,
+    UnsafeTarget,
 )
 from drivers.efort.telegram import Pose
 
@@ -396,26 +406,39 @@ class MailboxClient:
         await self.connect()
         return decode_reply_registers(await self._read(REG_ACK, REPLY_REGISTER_COUNT))
 
-    async def send_target(
-        self,
-        pose: Pose,
-        command: Command,
-        sequence: int,
-        *,
-        on_written: Callable[[], None] | None = None,
-    ) -> Literal["accepted"]:
-        """Write a target and wait until the robot program acknowledges `sequence`.
+    def _refuse_if_unsafe(self, pose: Pose) -> None:
+        problem = workspace_violations(
+            np.array(pose.as_tuple()), self._config.workspace_min_mm, self._config.workspace_max_mm
+        )[0]
+        if problem is not None:
+            raise UnsafeTarget(problem)
 
-        `on_written` is called once the sequence register is written (the target is
-        out), before the wait for the acknowledgement.
+    async def settle_pending(self) -> bool:
+        """Read register 20 once: clear the pending sequence if the robot acknowledged it
+        meanwhile. True when nothing is pending (any more)."""
+        if self._pending is None:
+            return True
+        async with self._lock:
+            await self.connect()
+            if self._pending is not None:
+                reply = decode_reply_registers(await self._read(REG_ACK, REPLY_REGISTER_COUNT))
+                if reply.acknowledged_sequence == self._pending:
+                    self._pending = None
+        return self._pending is None
 
-        Raises `RobotNotReady` (interlock; nothing written), `TargetUnacknowledged` (an
-        earlier sequence is pending; nothing written), `HandshakeTimeout`, `RobotLinkError`
-        (the sequence stays pending if register 14 may have been written),
-        `RobotProtocolError`, `ValueError` (bad pose/sequence, or a sequence equal to the
-        one in register 14, which the robot would ignore).
+    async def write_target(self, pose: Pose, command: Command, sequence: int | None = None) -> int:
+        """Write a target: registers 0-13, then the sequence in register 14. Returns the
+        sequence written (the next one after register 14 unless `sequence` is given).
+
+        Raises `UnsafeTarget` (not finite or outside the workspace; nothing written),
+        `RobotNotReady` (interlock; nothing written), `TargetUnacknowledged` (an earlier
+        sequence is pending; nothing written), `RobotLinkError` (the sequence stays
+        pending if register 14 may have been written), `RobotProtocolError`, `ValueError`
+        (a sequence equal to the one in register 14, which the robot would ignore).
         """
-        _check_u16(sequence, "sequence")
+        if sequence is not None:
+            _check_u16(sequence, "sequence")
+        self._refuse_if_unsafe(pose)
         registers = encode_target_registers(
             pose, self._config.configuration_flags, command, self._word_order
         )
@@ -427,7 +450,10 @@ class MailboxClient:
                 if reply.acknowledged_sequence != self._pending:
                     raise TargetUnacknowledged(self._pending)
                 self._pending = None
-            if sequence == self._last_sequence:
+            if sequence is None:
+                # 0 is skipped: it is what a register that was never written reads.
+                sequence = next_sequence(self._last_sequence or 0) or 1
+            elif sequence == self._last_sequence:
                 raise ValueError(
                     f"sequence {sequence} is already in register {REG_SEQUENCE}; "
                     "the robot acts only when it changes"
@@ -441,24 +467,35 @@ class MailboxClient:
             self._pending = sequence
             await self._write(REG_SEQUENCE, [sequence])
             self._last_sequence = sequence
-            if on_written is not None:
-                on_written()
-            await self._await_acknowledge(sequence)
-            self._pending = None
-            return "accepted"
+            return sequence
 
-    async def _await_acknowledge(self, sequence: int) -> None:
+    async def wait_acknowledged(self, sequence: int) -> None:
+        """Poll register 20 until it holds `sequence`; `HandshakeTimeout` after the
+        configured acknowledgement timeout (the sequence then stays pending). A link
+        that drops meanwhile is a `RobotLinkError`: the handshake is not resumed on
+        another connection, whose robot program may have seen the old one die."""
         timeout_s = self._config.acknowledge_timeout_ms / 1e3
         deadline = self._clock() + timeout_s
         poll_s = self._config.poll_period_ms / 1e3
-        while True:
-            reply = decode_reply_registers(await self._read(REG_ACK, REPLY_REGISTER_COUNT))
-            if reply.acknowledged_sequence == sequence:
-                return
-            remaining = deadline - self._clock()
-            if remaining <= 0:
-                raise HandshakeTimeout(sequence, timeout_s)
-            await asyncio.sleep(min(poll_s, remaining))
+        async with self._lock:
+            while True:
+                reply = decode_reply_registers(await self._read(REG_ACK, REPLY_REGISTER_COUNT))
+                if reply.acknowledged_sequence == sequence:
+                    if self._pending == sequence:
+                        self._pending = None
+                    return
+                remaining = deadline - self._clock()
+                if remaining <= 0:
+                    raise HandshakeTimeout(sequence, timeout_s)
+                await asyncio.sleep(min(poll_s, remaining))
+
+    async def send_target(
+        self, pose: Pose, command: Command, sequence: int | None = None
+    ) -> Literal["accepted"]:
+        """`write_target`, then `wait_acknowledged`: one target, acknowledged."""
+        written = await self.write_target(pose, command, sequence)
+        await self.wait_acknowledged(written)
+        return "accepted"
 
     async def wait_arrival(self, sequence: int, *, timeout_s: float | None = None) -> Pose:
         """Poll until the robot reports ARRIVED for `sequence` and the telegram's pose is
