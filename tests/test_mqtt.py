@@ -26,6 +26,13 @@ from drivers.mqtt import (
     MqttLink,
     backoff_delay_s,
 )
+from drivers.mqtt.commands import (
+    AbortFields,
+    MotionFields,
+    ReloadFields,
+    TeachFields,
+    ZeroFields,
+)
 from tests import broker as broker_module
 from tests.broker import (
     Broker,
@@ -40,6 +47,8 @@ from tests.broker import (
 __all__ = ["broker", "broker_factory"]  # fixtures, re-exported for pytest
 
 RIG = "rig-test"
+# teach, zero, refit and reload are refused unless the configuration enables them.
+COMMISSIONING = {"allow_commissioning_commands": True}
 BASE = f"rodfeed/{RIG}"
 STATUS = f"{BASE}/status"
 REPO = Path(__file__).resolve().parents[1]
@@ -296,23 +305,24 @@ def test_valid_commands_come_out_and_answers_carry_the_id(broker: Broker) -> Non
         ("teach", {"id": 5}),
     ]
     expected = [
-        Command("teach", "t1", {"label": "rod 3", "refit": True}),
-        Command("zero", 2, {"sensor": "angle", "value": -1.5}),
-        Command("zero", 2.5, {"sensor": "lift", "value": 0.0}),
-        Command("abort", 3, {}),
-        Command("reload", "r", {}),
-        Command("teach", 5, {"label": None, "refit": None}),
+        Command("teach", "t1", TeachFields(label="rod 3", refit=True)),
+        Command("zero", 2, ZeroFields(sensor="angle", value=-1.5)),
+        Command("zero", 2.5, ZeroFields(sensor="lift", value=0.0)),
+        Command("abort", 3, AbortFields()),
+        Command("reload", "r", ReloadFields()),
+        Command("teach", 5, TeachFields(label=None, refit=None)),
     ]
 
     async def main() -> None:
-        async with make_link(broker) as link:
+        async with make_link(broker, COMMISSIONING) as link:
             await wait_until(lambda: link.connected, what="connected")
             with Observer(broker).connect(f"{BASE}/cmd/+/result") as obs:
                 for name, body in sent:
                     obs.publish(f"{BASE}/cmd/{name}", json.dumps(body))
                 got = [await next_command(link) for _ in sent]
                 assert got == expected
-                assert isinstance(got[2].payload["value"], float)
+                assert isinstance(got[2].fields, ZeroFields)
+                assert isinstance(got[2].fields.value, float)
                 await link.answer(got[0], ok=True, result={"point": 17})
                 await link.answer(got[3], ok=False, error="nothing to abort")
                 results = await obs.wait_for(lambda ms: len(ms) >= 2, what="answers")
@@ -358,14 +368,14 @@ def test_bad_payloads_get_an_error_result_and_never_come_out(broker: Broker) -> 
         with Observer(broker).connect(f"{BASE}/cmd/+/result") as obs:
             # Left retained by some dashboard: re-delivered on every subscribe, so refused.
             obs.publish(f"{BASE}/cmd/abort", b'{"id": "stale"}', retain=True)
-            async with make_link(broker) as link:
+            async with make_link(broker, COMMISSIONING) as link:
                 await wait_until(lambda: link.connected, what="connected")
                 await obs.wait_for(lambda ms: len(ms) >= 1, what="retained refusal")
                 for name, payload, _, _ in BAD:
                     obs.publish(f"{BASE}/cmd/{name}", payload)
                 obs.publish(f"{BASE}/cmd/reload", b'{"id": "sentinel"}')
                 first = await next_command(link)
-                assert first == Command("reload", "sentinel", {})
+                assert first == Command("reload", "sentinel", ReloadFields())
                 results = await obs.wait_for(lambda ms: len(ms) >= len(BAD) + 1, what="results")
             expected = [("abort", "stale", "retained")] + [(n, i, e) for n, _, i, e in BAD]
             assert len(results) == len(expected)
@@ -429,7 +439,10 @@ def test_motion_accepted_with_credentials_and_allowed(broker_factory: BrokerFact
         ("unload", b'{"id": 6, "speed": 1}'),
     ]
     commands, results = _motion_roundtrip(b, {"allow_motion_commands": True}, sent)
-    assert commands == [Command("feed", 1, {"rod": 3}), Command("unload", 2, {"rod": None})]
+    assert commands == [
+        Command("feed", 1, MotionFields(rod=3)),
+        Command("unload", 2, MotionFields(rod=None)),
+    ]
     assert [r["id"] for r in results] == [3, 4, 5, 6]
     assert all(not r["ok"] for r in results)
     assert "rod" in results[0]["error"]
@@ -479,7 +492,7 @@ def test_publishing_while_the_broker_is_away_never_raises() -> None:
             for n in range(5):
                 link.publish_event({"n": n})
             assert link.events_dropped == 2
-            command = Command("abort", 1, {})
+            command = Command("abort", 1, AbortFields())
             for _ in range(3):
                 await link.answer(command, ok=True)
             assert link.dropped == 3  # results are kept, up to queue_size

@@ -1,0 +1,71 @@
+"""`send_command`: one command on ``rodfeed/<rig>/cmd/<name>``, and its result.
+
+For operators and scripts (`rodfeed command`): connect with the configured broker
+settings, subscribe to ``cmd/<name>/result`` before publishing (so the answer cannot be
+missed), publish the payload at QoS 1 (never retained: a retained command is refused),
+and return the first result that carries the request's id. Broker trouble is
+`MqttConnectError` / `MqttConnectionLostError`; no answer in time is
+`MqttCommandTimeout`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import ssl
+import uuid
+from typing import Any
+
+from config.schema import MqttConfig
+from drivers.mqtt import transport
+from drivers.mqtt.errors import MqttCommandTimeout, MqttConnectError, MqttConnectionLostError
+
+
+async def send_command(
+    config: MqttConfig,
+    rig_id: str,
+    name: str,
+    payload: dict[str, Any],
+    *,
+    timeout_s: float = 60.0,
+    tls_context: ssl.SSLContext | None = None,
+) -> dict[str, Any]:
+    """Publish `payload` on ``cmd/<name>`` and return the result with its id."""
+    base = f"rodfeed/{rig_id}"
+    where = f"mqtt://{config.host}:{config.port}"
+    client = transport.make_client(
+        config, f"rodfeed-command-{uuid.uuid4().hex[:8]}", tls_context=tls_context
+    )
+    with transport.mqtt_errors(MqttConnectError, f"cannot connect to {where}"):
+        await client.__aenter__()
+    try:
+        with transport.mqtt_errors(MqttConnectionLostError, f"connection to {where} lost"):
+            await client.subscribe(f"{base}/cmd/{name}/result", qos=1)
+            await client.publish(f"{base}/cmd/{name}", json.dumps(payload).encode(), qos=1)
+            try:
+                async with asyncio.timeout(timeout_s):
+                    async for message in client.messages:
+                        result = _result(message.payload)
+                        if result is not None and result.get("id") == payload.get("id"):
+                            return result
+            except TimeoutError:
+                raise MqttCommandTimeout(
+                    f"no result on {base}/cmd/{name}/result within {timeout_s:g} s "
+                    f"(is rodfeed run serving rig {rig_id!r} on {where}?)"
+                ) from None
+            raise MqttConnectionLostError(f"connection to {where} lost: message stream ended")
+    finally:
+        # A failing disconnect must not hide the answer or the error before it.
+        with contextlib.suppress(transport.MqttError, OSError):
+            await client.__aexit__(None, None, None)
+
+
+def _result(raw: object) -> dict[str, Any] | None:
+    if not isinstance(raw, bytes | bytearray):
+        return None
+    try:
+        body = json.loads(raw)
+    except (ValueError, RecursionError):
+        return None
+    return body if isinstance(body, dict) else None
