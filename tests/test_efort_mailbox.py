@@ -5,6 +5,7 @@ never with the driver's own codec."""
 from __future__ import annotations
 
 import asyncio
+import math
 import struct
 import time
 from collections.abc import Awaitable, Callable, Coroutine
@@ -15,6 +16,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 from pymodbus.client import AsyncModbusTcpClient
+from pymodbus.constants import ExcCodes
+from pymodbus.exceptions import ConnectionException
 
 from config.schema import RobotConfig
 from drivers.efort import (
@@ -26,6 +29,7 @@ from drivers.efort import (
     RobotProgramError,
     RobotProtocolError,
     TargetUnacknowledged,
+    UnsafeTarget,
 )
 from drivers.efort.fake_robot import (
     DEFAULT_HOME,
@@ -451,3 +455,124 @@ def test_arrival_timeout_when_the_robot_is_too_slow() -> None:
             assert robot.moving
 
     run(with_robot(body, speed_mm_s=100.0))
+
+
+# -- the envelope at the mailbox's edge (interfaces §14) ------------------------------
+
+
+class FlakyRobot(FakeRobot):
+    """A fake whose next read of one register answers a Modbus exception."""
+
+    fail_read_of: int | None = None
+
+    async def _on_modbus_access(
+        self,
+        function_code: int,
+        start_address: int,
+        address: int,
+        count: int,
+        current_registers: list[int],
+        set_values: list[int] | list[bool] | None,
+    ) -> ExcCodes | None:
+        if set_values is None and address - start_address == self.fail_read_of:
+            self.fail_read_of = None
+            return ExcCodes.DEVICE_BUSY
+        return await super()._on_modbus_access(
+            function_code, start_address, address, count, current_registers, set_values
+        )
+
+
+def test_a_failed_read_of_the_sequence_on_connect_is_read_again() -> None:
+    async def body() -> None:
+        async with FlakyRobot() as robot:
+            # A previous gateway run left sequence 1, acknowledged and arrived.
+            robot.registers[14] = robot.registers[20] = 1
+            robot.registers[21] = int(ProgramState.ARRIVED)
+            robot.fail_read_of = 14
+            async with MailboxClient(config_for(robot), StubStatus()) as mailbox:
+                with pytest.raises(RobotProtocolError, match="exception"):
+                    await mailbox.write_target(NEAR_HOME, Command.FEED)
+                assert robot.modbus_writes == []
+                # Not sequence 1 again: the robot would not act, and its old
+                # acknowledgement would pass for a new one.
+                assert await mailbox.send_target(NEAR_HOME, Command.FEED) == "accepted"
+                assert [t.sequence for t in robot.received] == [2]
+
+    run(body())
+
+
+def test_a_sequence_already_in_the_acknowledgement_register_is_never_written() -> None:
+    async def body(robot: FakeRobot) -> None:
+        # Register 20 ahead of 14 (a robot program restarted with stale registers): an
+        # allocated 5 would look acknowledged before the robot had read the target.
+        robot.registers[14], robot.registers[20] = 4, 5
+        cfg = config_for(robot, acknowledge_timeout_ms=100.0)
+        async with MailboxClient(cfg, StubStatus()) as mailbox:
+            with pytest.raises(RobotProtocolError, match="register 20 already holds"):
+                await mailbox.write_target(NEAR_HOME, Command.FEED, 5)
+            assert robot.modbus_writes == []
+            with pytest.raises(HandshakeTimeout):
+                await mailbox.send_target(NEAR_HOME, Command.FEED)
+            assert [t.sequence for t in robot.received] == [6]
+            assert mailbox.pending_sequence == 6
+
+    run(with_robot(body, Faults(never_acknowledge=True)))
+
+
+def test_the_workspace_is_checked_on_the_float32_that_is_sent() -> None:
+    async def body(robot: FakeRobot) -> None:
+        # 850.00004 is inside this box, but as a float32 it is 850.000061, outside it.
+        cfg = config_for(robot, workspace_max_mm=(850.00004, 5000.0, 5000.0))
+        target = Pose(850.00004, 20.0, 1180.0, 5.0, 85.0, -5.0)
+        assert struct.unpack(">f", struct.pack(">f", target.x_mm))[0] > 850.00004
+        async with MailboxClient(cfg, StubStatus()) as mailbox:
+            with pytest.raises(UnsafeTarget, match="outside"):
+                await mailbox.write_target(target, Command.FEED)
+        assert robot.modbus_writes == []
+
+    run(with_robot(body))
+
+
+def test_wait_arrival_refuses_a_sequence_it_did_not_write() -> None:
+    async def body(robot: FakeRobot) -> None:
+        robot.registers[14] = robot.registers[20] = 3
+        robot.registers[21] = int(ProgramState.ARRIVED)
+        async with MailboxClient(config_for(robot), StubStatus(pose=DEFAULT_HOME)) as mailbox:
+            # No target to hold the telegram's pose against: nothing to confirm.
+            with pytest.raises(ValueError, match="sequence 3"):
+                await mailbox.wait_arrival(3)
+
+    run(with_robot(body))
+
+
+def test_wait_arrival_does_not_take_a_non_finite_pose() -> None:
+    async def body(robot: FakeRobot) -> None:
+        cfg = config_for(robot, arrival_timeout_ms=150.0)
+        broken = Pose(math.nan, 20.0, 1180.0, math.inf, 85.0, -5.0)
+        async with MailboxClient(cfg, StubStatus(pose=broken)) as mailbox:
+            sequence = await mailbox.send_target(NEAR_HOME, Command.FEED, 1)
+            assert sequence == "accepted"
+            with pytest.raises(ArrivalTimeout, match="not finite"):
+                await mailbox.wait_arrival(1)
+
+    run(with_robot(body, speed_mm_s=5000.0))
+
+
+def test_a_pymodbus_error_raised_at_the_call_is_translated() -> None:
+    async def body(robot: FakeRobot) -> None:
+        async with MailboxClient(config_for(robot), StubStatus()) as mailbox:
+            await mailbox.connect()
+            client = mailbox._client
+            assert client is not None
+
+            def not_connected(*args: Any, **kwargs: Any) -> Any:
+                # What pymodbus does when its transport is gone: raise, not return.
+                raise ConnectionException("Not connected")
+
+            client.read_holding_registers = not_connected  # type: ignore[method-assign]
+            with pytest.raises(RobotLinkError) as info:
+                await mailbox.read_reply()
+            assert isinstance(info.value.__cause__, ConnectionException)
+            assert not mailbox.connected
+
+    run(with_robot(body))

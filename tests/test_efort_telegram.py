@@ -172,6 +172,23 @@ def test_decode_rejects_unknown_mode(mode: int) -> None:
         decode_status_reply(bytes(b))
 
 
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), float("-inf")])
+@pytest.mark.parametrize("index", range(6), ids=list("XYZABC"))
+def test_decode_rejects_a_non_finite_pose(index: int, value: float) -> None:
+    # No controller sends one: it is corruption, and must never be taught or compared.
+    b = hand_reply()
+    struct.pack_into("<f", b, 576 + 4 * index, value)
+    with pytest.raises(RobotProtocolError, match="pose"):
+        decode_status_reply(bytes(b))
+
+
+def test_decode_accepts_an_absurd_but_finite_pose() -> None:
+    # Plausibility (1e30 mm) is the teaching code's business, not the codec's.
+    b = hand_reply()
+    struct.pack_into("<f", b, 576, 1e30)
+    assert decode_status_reply(bytes(b)).x_mm == pytest.approx(1e30, rel=1e-6)
+
+
 def test_safety_flags_are_read_conservatively() -> None:
     b = hand_reply()
     b[22] = 5  # any non-zero alarm byte is an alarm

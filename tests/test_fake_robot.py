@@ -5,21 +5,23 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import random
 import struct
 import time
 from collections.abc import Callable, Coroutine
-from typing import Any, TypeVar
+from types import TracebackType
+from typing import Any, Self, TypeVar
 
 import pytest
 from pymodbus.client import AsyncModbusTcpClient
 
 from config.schema import RobotConfig
-from drivers.efort import RobotConnectError, RobotError, RobotTimeoutError
+from drivers.efort import RobotConnectError, RobotError, RobotProtocolError, RobotTimeoutError
 from drivers.efort.fake_robot import DEFAULT_HOME, FakeRobot, Faults, serve_fake_robot
 from drivers.efort.mailbox import Command, MailboxClient
 from drivers.efort.status_client import StatusClient
-from drivers.efort.telegram import Pose, RobotMode
+from drivers.efort.telegram import Pose, RobotMode, RobotStatus, encode_status_reply
 
 T = TypeVar("T")
 
@@ -463,3 +465,166 @@ def test_the_judge_tells_whether_a_placement_would_succeed() -> None:
         assert verdicts == [(pytest.approx(500.5), 1), (520.0, 2)]
 
     run(body())
+
+
+# -- StatusClient against a scripted telegram server ----------------------------------
+
+
+class ScriptedTelegrams:
+    """A status-telegram server whose answer to each request the test chooses.
+
+    `answer(n, heartbeat)` is called for the n-th request (counted over all connections)
+    and returns the bytes to send, or None to close the connection without answering.
+    It runs in the event loop of the client under test, so it can look at the client
+    synchronously: by the time a request arrives, the client has dealt with every
+    earlier answer.
+    """
+
+    def __init__(self, answer: Callable[[int, int], bytes | None]) -> None:
+        self._answer = answer
+        self.requests = 0
+        self.connections = 0
+        self._writers: set[asyncio.StreamWriter] = set()
+        self._server: asyncio.Server | None = None
+        self.port = 0
+
+    async def __aenter__(self) -> Self:
+        self._server = await asyncio.start_server(self._serve, "127.0.0.1", 0)
+        self.port = self._server.sockets[0].getsockname()[1]
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        assert self._server is not None
+        self._server.close()
+        for writer in list(self._writers):
+            writer.close()
+        await self._server.wait_closed()
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self.connections += 1
+        self._writers.add(writer)
+        try:
+            while True:
+                request = await reader.readexactly(38)
+                n, self.requests = self.requests, self.requests + 1
+                reply = self._answer(n, struct.unpack_from("<H", request, 20)[0])
+                if reply is None:
+                    return
+                writer.write(reply)
+                await writer.drain()
+        except (asyncio.IncompleteReadError, ConnectionError, asyncio.CancelledError):
+            return
+        finally:
+            self._writers.discard(writer)
+            writer.close()
+
+
+READY = RobotStatus(estop_clear=True, servo_enabled=True, mode=RobotMode.REMOTE, x_mm=800.0)
+
+
+def scripted_config(port: int) -> RobotConfig:
+    return RobotConfig(
+        host="127.0.0.1",
+        status_port=port,
+        status_period_ms=10.0,
+        status_timeout_ms=150.0,
+        connect_timeout_ms=500.0,
+        reconnect_initial_ms=20.0,
+        reconnect_max_ms=40.0,
+    )
+
+
+def test_a_reply_with_another_heartbeat_is_a_protocol_error_and_is_not_taken() -> None:
+    def answer(n: int, heartbeat: int) -> bytes:
+        if n == 3:  # a stale reply, or another client's: not the answer to this request
+            return encode_status_reply(dataclasses.replace(READY, x_mm=999.0), heartbeat ^ 0x5555)
+        return encode_status_reply(READY, heartbeat)
+
+    async def body() -> list[Any]:
+        async with ScriptedTelegrams(answer) as server:
+            client = StatusClient(scripted_config(server.port))
+            seen = []
+            async with client:
+
+                async def watch() -> None:
+                    async for snap in client.updates():
+                        seen.append(snap)
+
+                watcher = asyncio.create_task(watch())
+                await until(lambda: server.requests >= 6)
+                await until(lambda: client.interlock_reason() is None)
+                watcher.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await watcher
+            assert server.connections == 2  # dropped, then reconnected
+            return seen
+
+    seen = run(body())
+    assert all(s.status is None or s.status.x_mm == 800.0 for s in seen)
+    errors = [s for s in seen if s.last_error is not None]
+    assert errors
+    assert isinstance(errors[0].last_error, RobotProtocolError)
+    assert "heartbeat" in str(errors[0].last_error)
+    assert not errors[0].connected
+
+
+def test_after_a_reconnect_the_old_status_is_not_taken_as_fresh() -> None:
+    reasons: list[str | None] = []
+    client: StatusClient | None = None
+
+    def answer(n: int, heartbeat: int) -> bytes | None:
+        if n == 2:
+            return None  # the link dies without an answer
+        if n == 3:  # the first request on the new connection: nothing fresh yet
+            assert client is not None
+            reasons.append(client.interlock_reason())
+        return encode_status_reply(READY, heartbeat)
+
+    async def body() -> None:
+        nonlocal client
+        async with ScriptedTelegrams(answer) as server:
+            # Staleness by age must not hide it: the last status is young.
+            client = StatusClient(scripted_config(server.port), stale_after_s=30.0)
+            async with client:
+                await until(lambda: server.requests >= 5)
+                assert client.interlock_reason() is None
+            assert server.connections == 2
+
+    run(body())
+    assert len(reasons) == 1
+    assert reasons[0] is not None
+    assert "no status telegram" in reasons[0]
+
+
+def test_a_broken_link_is_reported_before_it_is_closed(monkeypatch: pytest.MonkeyPatch) -> None:
+    server: ScriptedTelegrams | None = None
+    client: StatusClient | None = None
+    while_closing: list[str | None] = []
+    wait_closed = asyncio.StreamWriter.wait_closed
+
+    async def spy(self: asyncio.StreamWriter) -> None:
+        # Closing can wait up to the reply timeout for a peer that stopped reading.
+        if server is not None and client is not None and server.requests == 4:
+            while_closing.append(client.interlock_reason())
+        await wait_closed(self)
+
+    monkeypatch.setattr(asyncio.StreamWriter, "wait_closed", spy)
+
+    def answer(n: int, heartbeat: int) -> bytes:
+        return b"\0" * 788 if n == 3 else encode_status_reply(READY, heartbeat)
+
+    async def body() -> None:
+        nonlocal server, client
+        async with ScriptedTelegrams(answer) as server:
+            client = StatusClient(scripted_config(server.port), stale_after_s=30.0)
+            async with client:
+                await until(lambda: server is not None and server.requests >= 6)
+
+    run(body())
+    assert while_closing
+    assert all(reason is not None for reason in while_closing)

@@ -24,6 +24,11 @@ the robot acknowledges it; while one is pending no new target is written
 (`TargetUnacknowledged`), even across a dropped link, because the robot may already be
 acting on it. `abandon_pending()` is the explicit way out, for the caller that has seen
 the robot idle (interfaces §14: a stuck handshake ends).
+
+A sequence is never written while register 20 already holds it, and never one the client
+has not read register 14 for on this connection: either would make a stale
+acknowledgement pass for a new one. The workspace is checked on the float32 values that
+are sent, not on the float64 that was asked for.
 """
 
 from __future__ import annotations
@@ -75,6 +80,8 @@ REPLY_REGISTER_COUNT = 3
 MAILBOX_SPAN = 23
 
 _FLOAT32_MAX = 3.4028234663852886e38
+_READ_HOLDING_REGISTERS = 3
+_WRITE_MULTIPLE_REGISTERS = 16
 
 
 class Command(IntEnum):
@@ -277,7 +284,7 @@ class MailboxClient:
 
     @property
     def last_sequence(self) -> int | None:
-        """Register 14 as last written or read back on connect."""
+        """Register 14 as last written (or sent to be written) or read back on connect."""
         return self._last_sequence
 
     def abandon_pending(self) -> None:
@@ -331,7 +338,13 @@ class MailboxClient:
             )
         self._client = client
         # Learn the robot's current sequence so that a restarted gateway never reuses it.
-        regs = await self._read(REG_SEQUENCE, 1)
+        # Until that read succeeds the link does not count as up: a later call must not
+        # skip it and allocate from a sequence it never saw.
+        try:
+            regs = await self._read(REG_SEQUENCE, 1)
+        except BaseException:
+            self._drop_link()
+            raise
         self._last_sequence = regs[0]
 
     async def _request(self, what: str, make: Callable[[], Awaitable[_T]]) -> _T:
@@ -339,7 +352,13 @@ class MailboxClient:
         if client is None or not client.connected or self._lost.is_set():
             self._drop_link()
             raise RobotClosedError(f"Modbus link closed before {what}")
-        request = asyncio.ensure_future(make())
+        try:
+            # pymodbus raises ConnectionException at the call, not in the awaitable, when
+            # its transport is gone.
+            request = asyncio.ensure_future(make())
+        except (ModbusException, OSError) as exc:
+            self._drop_link()
+            raise RobotLinkError(f"Modbus {what} failed: {exc}") from exc
         lost = asyncio.ensure_future(self._lost.wait())
         try:
             done, _ = await asyncio.wait(
@@ -349,12 +368,20 @@ class MailboxClient:
             )
         finally:
             lost.cancel()
+            if not request.done():
+                # Timed out, or the caller was cancelled: a late reply would be handed to
+                # the next request on this link, so the link goes with the request.
+                request.cancel()
+                self._drop_link()
         if request not in done:
-            request.cancel()
-            self._drop_link()
             if lost in done:
                 raise RobotClosedError(f"Modbus link dropped during {what}")
             raise RobotTimeoutError(f"no Modbus reply to {what} within {self._request_timeout_s} s")
+        if request.cancelled():
+            # Not our cancellation (that would have ended the wait above): pymodbus gave
+            # up on it. Raising CancelledError here would cancel the caller instead.
+            self._drop_link()
+            raise RobotClosedError(f"Modbus {what} was abandoned by the client library")
         try:
             return request.result()
         except (ModbusException, OSError, TimeoutError) as exc:
@@ -362,10 +389,14 @@ class MailboxClient:
             raise RobotLinkError(f"Modbus {what} failed: {exc}") from exc
 
     @staticmethod
-    def _check_pdu(pdu: ModbusPDU, what: str) -> ModbusPDU:
+    def _check_pdu(pdu: ModbusPDU, what: str, function_code: int) -> ModbusPDU:
         if pdu.isError():
             code = getattr(pdu, "exception_code", "?")
             raise RobotProtocolError(f"Modbus exception {code} answering {what}")
+        if pdu.function_code != function_code:
+            raise RobotProtocolError(
+                f"Modbus function {pdu.function_code} answering {what} (expected {function_code})"
+            )
         return pdu
 
     async def _read(self, offset: int, count: int) -> list[int]:
@@ -378,8 +409,8 @@ class MailboxClient:
                 self._base + offset, count=count, device_id=unit
             )
 
-        pdu = self._check_pdu(await self._request(what, make), what)
-        registers = list(pdu.registers)
+        pdu = await self._request(what, make)
+        registers = list(self._check_pdu(pdu, what, _READ_HOLDING_REGISTERS).registers)
         if len(registers) != count:
             raise RobotProtocolError(f"{what} returned {len(registers)} registers")
         return registers
@@ -392,7 +423,12 @@ class MailboxClient:
             assert self._client is not None
             return self._client.write_registers(self._base + offset, values, device_id=unit)
 
-        self._check_pdu(await self._request(what, make), what)
+        pdu = self._check_pdu(await self._request(what, make), what, _WRITE_MULTIPLE_REGISTERS)
+        # The reply echoes what was written; another block means another write happened.
+        if (pdu.address, pdu.count) != (self._base + offset, len(values)):
+            raise RobotProtocolError(
+                f"{what} was answered for {pdu.count} registers at {pdu.address}"
+            )
 
     # -- handshake -------------------------------------------------------------------
 
@@ -413,6 +449,16 @@ class MailboxClient:
         if problem is not None:
             raise UnsafeTarget(problem)
 
+    def _target_registers(self, pose: Pose, command: Command) -> list[int]:
+        """Registers 0-13 for `pose`, checked as the robot will read them: rounding to
+        float32 can carry a coordinate on the box's edge outside it."""
+        self._refuse_if_unsafe(pose)
+        registers = encode_target_registers(
+            pose, self._config.configuration_flags, command, self._word_order
+        )
+        self._refuse_if_unsafe(decode_target_registers(registers, self._word_order).pose)
+        return registers
+
     async def settle_pending(self) -> bool:
         """Read register 20 once: clear the pending sequence if the robot acknowledged it
         meanwhile. True when nothing is pending (any more)."""
@@ -430,43 +476,55 @@ class MailboxClient:
         """Write a target: registers 0-13, then the sequence in register 14. Returns the
         sequence written (the next one after register 14 unless `sequence` is given).
 
-        Raises `UnsafeTarget` (not finite or outside the workspace; nothing written),
-        `RobotNotReady` (interlock; nothing written), `TargetUnacknowledged` (an earlier
-        sequence is pending; nothing written), `RobotLinkError` (the sequence stays
-        pending if register 14 may have been written), `RobotProtocolError`, `ValueError`
-        (a sequence equal to the one in register 14, which the robot would ignore).
+        Raises `UnsafeTarget` (not finite or outside the workspace, also once rounded to
+        float32; nothing written), `RobotNotReady` (interlock; nothing written),
+        `TargetUnacknowledged` (an earlier sequence is pending; nothing written),
+        `RobotLinkError` (the sequence stays pending if register 14 may have been
+        written), `RobotProtocolError` (also: register 20 already holds `sequence`, so its
+        acknowledgement could not be told from a stale one; nothing written),
+        `ValueError` (a sequence equal to the one in register 14, which the robot would
+        ignore).
         """
         if sequence is not None:
             _check_u16(sequence, "sequence")
-        self._refuse_if_unsafe(pose)
-        registers = encode_target_registers(
-            pose, self._config.configuration_flags, command, self._word_order
-        )
+        registers = self._target_registers(pose, command)
         self._refuse_if_interlocked()
         async with self._lock:
             await self.connect()
+            # Read every time, not only when something is pending: the new sequence must
+            # differ from what register 20 holds now.
+            reply = decode_reply_registers(await self._read(REG_ACK, REPLY_REGISTER_COUNT))
             if self._pending is not None:
-                reply = decode_reply_registers(await self._read(REG_ACK, REPLY_REGISTER_COUNT))
                 if reply.acknowledged_sequence != self._pending:
                     raise TargetUnacknowledged(self._pending)
                 self._pending = None
+            acknowledged = reply.acknowledged_sequence
             if sequence is None:
                 # 0 is skipped: it is what a register that was never written reads.
                 sequence = next_sequence(self._last_sequence or 0) or 1
+                if sequence == acknowledged:
+                    sequence = next_sequence(sequence) or 1
             elif sequence == self._last_sequence:
                 raise ValueError(
                     f"sequence {sequence} is already in register {REG_SEQUENCE}; "
                     "the robot acts only when it changes"
+                )
+            elif sequence == acknowledged:
+                raise RobotProtocolError(
+                    f"register {REG_ACK} already holds sequence {sequence} (register "
+                    f"{REG_SEQUENCE} holds {self._last_sequence}): an acknowledgement of it "
+                    "could not be told from a stale one"
                 )
             # The status may have changed while we waited for the link.
             self._refuse_if_interlocked()
             await self._write(REG_POSE, registers)
             self._refuse_if_interlocked()
             self._targets = {sequence: pose}
-            # Pending from before the write: if its reply is lost the robot may still act.
+            # Pending, and register 14's value, from before the write: if its reply is lost
+            # the robot may still act on it, and the next sequence must differ from it.
             self._pending = sequence
-            await self._write(REG_SEQUENCE, [sequence])
             self._last_sequence = sequence
+            await self._write(REG_SEQUENCE, [sequence])
             return sequence
 
     async def wait_acknowledged(self, sequence: int) -> None:
@@ -503,11 +561,17 @@ class MailboxClient:
 
         Raises `RobotProgramError` (state ERROR, with its code), `RobotNotReady` (an
         interlock appeared during the motion), `ArrivalTimeout`, `RobotLinkError`,
-        `RobotProtocolError` (register 20 moved to another sequence).
+        `RobotProtocolError` (register 20 moved to another sequence), `ValueError` (not
+        the sequence this client last wrote: there is no target to confirm it against).
         """
         if timeout_s is None:
             timeout_s = self._config.arrival_timeout_ms / 1e3
         target = self._targets.get(sequence)
+        if target is None:
+            raise ValueError(
+                f"sequence {sequence} is not the target this client last wrote; "
+                "its arrival cannot be confirmed"
+            )
         deadline = self._clock() + timeout_s
         poll_s = self._config.poll_period_ms / 1e3
         detail = "robot never reported arrival"
@@ -530,8 +594,9 @@ class MailboxClient:
                     actual = self._status.current_pose()
                     if actual is None:
                         detail = "arrived, but there is no fresh status telegram to confirm it"
-                    elif target is None:
-                        return actual
+                    elif not all(math.isfinite(v) for v in actual.as_tuple()):
+                        # The StatusView is a protocol: do not trust it to have checked.
+                        detail = "arrived, but the telegram pose is not finite"
                     else:
                         # The telegram may lag the register by a period: keep polling.
                         err_mm, err_deg = pose_error(target, actual)

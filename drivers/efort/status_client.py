@@ -2,11 +2,14 @@
 
 One background task owns the TCP connection: every `status_period_ms` it sends the
 38-byte request with a wrapping uint16 heartbeat and reads exactly 788 bytes back
-within `status_timeout_ms`. Any failure (refused, timeout, closed, bad telegram) drops
-the connection, is recorded as `last_error`, and the task reconnects after an
+within `status_timeout_ms`. Any failure (refused, timeout, closed, bad telegram, a reply
+whose heartbeat is not the request's) drops the connection, is recorded as `last_error`
+before the connection is closed, and the task reconnects after an
 exponential backoff with jitter (`reconnect_initial_ms` doubling up to
 `reconnect_max_ms`, each wait drawn uniformly from [½, 1] of the current step); the step
 resets only after a good reply, so a peer that accepts and then hangs up is not hammered.
+A status counts as fresh only if it arrived on the connection that is up now: after a
+reconnect, nothing is ready until the new link has answered.
 
 Reading it, errors as data (no callbacks)::
 
@@ -41,6 +44,7 @@ from drivers.efort import (
     RobotConnectError,
     RobotError,
     RobotLinkError,
+    RobotProtocolError,
     RobotTimeoutError,
 )
 from drivers.efort.telegram import (
@@ -92,6 +96,9 @@ class StatusClient:
         )
         self._heartbeat = 0
         self._snapshot = StatusSnapshot(None, None, False, None, 0)
+        # The snapshot's status came on the connection that is up now. A status from before
+        # a reconnect says nothing about the robot since the link broke.
+        self._status_current = False
         self._changed = asyncio.Event()
         self._task: asyncio.Task[None] | None = None
         self._crash: BaseException | None = None
@@ -146,6 +153,8 @@ class StatusClient:
         snap = self._snapshot
         if self._crash is not None or not snap.connected or snap.status is None:
             return None
+        if not self._status_current:
+            return None
         if snap.received_s is None or self._clock() - snap.received_s > self._stale_after_s:
             return None
         return snap.status
@@ -158,6 +167,9 @@ class StatusClient:
         if not snap.connected or snap.status is None:
             why = f" ({snap.last_error})" if snap.last_error is not None else ""
             return f"no status telegram from the robot{why}"
+        if not self._status_current:
+            why = f" (last error: {snap.last_error})" if snap.last_error is not None else ""
+            return f"no status telegram from the robot since reconnecting{why}"
         if snap.received_s is None or self._clock() - snap.received_s > self._stale_after_s:
             age_ms = (self._clock() - (snap.received_s or 0.0)) * 1e3
             return f"status telegram is stale ({age_ms:.0f} ms old)"
@@ -217,7 +229,12 @@ class StatusClient:
         connected: bool,
         status: RobotStatus | None = None,
         error: RobotError | None = None,
+        new_link: bool = False,
     ) -> None:
+        if status is not None:
+            self._status_current = True
+        elif new_link or not connected:
+            self._status_current = False
         old = self._snapshot
         self._snapshot = StatusSnapshot(
             status=status if status is not None else old.status,
@@ -241,8 +258,11 @@ class StatusClient:
             while True:
                 try:
                     reader, writer = await self._connect()
+                except RobotError as exc:
+                    self._publish(connected=False, error=exc)
+                else:
                     try:
-                        self._publish(connected=True)
+                        self._publish(connected=True, new_link=True)
                         while True:
                             started_s = self._clock()
                             status = await self._exchange(reader, writer)
@@ -250,16 +270,12 @@ class StatusClient:
                             self._publish(connected=True, status=status)
                             elapsed_s = self._clock() - started_s
                             await asyncio.sleep(max(0.0, self._period_s - elapsed_s))
+                    except RobotError as exc:
+                        # Said before closing: closing can wait up to the reply timeout,
+                        # and meanwhile the last good status would still look fresh.
+                        self._publish(connected=False, error=exc)
                     finally:
-                        writer.close()
-                        # A peer that stopped reading must not hold up the reconnect.
-                        # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow a
-                        # cancellation that races its timeout, and the task never ends.
-                        with contextlib.suppress(OSError, TimeoutError):
-                            async with asyncio.timeout(self._reply_timeout_s):
-                                await writer.wait_closed()
-                except RobotError as exc:
-                    self._publish(connected=False, error=exc)
+                        await self._close(writer)
                 wait_s = backoff_s * self._rng.uniform(0.5, 1.0)
                 self.recent_backoffs_s.append(wait_s)
                 await asyncio.sleep(wait_s)
@@ -270,6 +286,15 @@ class StatusClient:
             self._crash = exc
             self._publish(connected=False)
             raise
+
+    async def _close(self, writer: asyncio.StreamWriter) -> None:
+        writer.close()
+        # A peer that stopped reading must not hold up the reconnect. asyncio.timeout, not
+        # wait_for: on 3.11 wait_for can swallow a cancellation that races its timeout, and
+        # the task never ends.
+        with contextlib.suppress(OSError, TimeoutError):
+            async with asyncio.timeout(self._reply_timeout_s):
+                await writer.wait_closed()
 
     async def _connect(self) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
         host, port = self._config.host, self._config.status_port
@@ -303,4 +328,11 @@ class StatusClient:
             ) from exc
         except OSError as exc:
             raise RobotLinkError(f"status link failed: {exc}") from exc
-        return decode_status_reply(data)
+        status = decode_status_reply(data)
+        if status.heartbeat != heartbeat:
+            # A stale reply, another client's, or a confused controller: whichever, it does
+            # not describe the robot now, and the stream is out of step; reconnect.
+            raise RobotProtocolError(
+                f"status reply carries heartbeat {status.heartbeat}, the request {heartbeat}"
+            )
+        return status

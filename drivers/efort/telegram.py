@@ -235,7 +235,8 @@ def _put_text(out: bytearray, offset: int, length: int, text: str, what: str) ->
 
 
 def decode_status_reply(data: bytes) -> RobotStatus:
-    """Decode one 788-byte reply; `RobotProtocolError` when it breaks §5."""
+    """Decode one 788-byte reply; `RobotProtocolError` when it breaks §5 or its Cartesian
+    pose is not finite. Whether its heartbeat answers a request is the caller's check."""
     if len(data) != REPLY_LEN:
         raise RobotProtocolError(f"status reply is {len(data)} bytes, expected {REPLY_LEN}")
     _check_marker(data, 0, _HEAD_FIELD, "head")
@@ -250,7 +251,12 @@ def decode_status_reply(data: bytes) -> RobotStatus:
     alarm, estop, authority, servo, moving, running, loaded, paused = _FLAGS.unpack_from(
         data, OFF_FLAGS
     )
-    x_mm, y_mm, z_mm, a_deg, b_deg, c_deg = _F32x6.unpack_from(data, OFF_POSE)
+    pose = _F32x6.unpack_from(data, OFF_POSE)
+    if not all(math.isfinite(v) for v in pose):
+        # No controller reports a NaN or infinite pose: it is corruption, and must never
+        # be taught, nor confirm an arrival. Absurd finite values are the teacher's call.
+        raise RobotProtocolError(f"pose at byte {OFF_POSE} is not finite: {pose}")
+    x_mm, y_mm, z_mm, a_deg, b_deg, c_deg = pose
     return RobotStatus(
         heartbeat=_U16.unpack_from(data, OFF_HEARTBEAT)[0],
         alarm_active=alarm != 0,
