@@ -232,21 +232,23 @@ def parse_model_text(text: str, source: str = "model") -> ModelFile | FittedMode
             f"{source}: model format version {raw.get('version')!r}, this rodfeed reads "
             f"{VERSION}{hint}"
         )
-    recorded = raw.get(CHECKSUM_KEY)
-    if not isinstance(recorded, str):
-        raise ModelFileError(f"{source}: no {CHECKSUM_KEY}: not a file rodfeed wrote")
-    if recorded != content_checksum(raw):
-        raise ModelFileError(
-            f"{source}: {CHECKSUM_KEY} does not match the content: the file was changed "
-            "or damaged after it was written; fit it again"
-        )
     schema: type[ModelFile] | type[FittedModelFile] = (
         FittedModelFile if raw.get("method") in ("kinematic", "kinematic+gp") else ModelFile
     )
     try:
-        return schema.model_validate(raw)
+        document = schema.model_validate(raw)
     except ValidationError as exc:
         raise ModelFileError(f"{source}: {_first_error(exc)}") from exc
+    # After the schema, so that an incomplete file names what it lacks; before any number
+    # of it is used.
+    if not document.content_sha256:
+        raise ModelFileError(f"{source}: no {CHECKSUM_KEY}: not a file rodfeed wrote")
+    if document.content_sha256 != content_checksum(raw):
+        raise ModelFileError(
+            f"{source}: {CHECKSUM_KEY} does not match the content: the file was changed "
+            "or damaged after it was written; fit it again"
+        )
+    return document
 
 
 def _check_rig(document: ModelFile | FittedModelFile, rig: RigConfig, source: str) -> None:

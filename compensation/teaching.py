@@ -14,7 +14,7 @@ from __future__ import annotations
 import csv
 import io
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -134,6 +134,77 @@ def _check_sensor(
         )
 
 
+def check_taught_pose(
+    sensors: Sequence[float],
+    pose: Sequence[float],
+    sensors_cfg: SensorsConfig | None = None,
+    *,
+    line: int | None = None,
+    source: str = "teaching data",
+) -> None:
+    """One taught pose as a teaching file may hold it: every value finite, sensors in
+    their plausible range, the pose within what a feed position can be."""
+    for value, column in zip(sensors, SENSOR_COLUMNS, strict=True):
+        if not math.isfinite(value):
+            raise TeachingDataError(
+                f"column {column!r}: {value} is not finite", line=line, source=source
+            )
+        _check_sensor(value, column, sensors_cfg, line or 0, source)
+    for value, column in zip(pose, POSE_COLUMNS, strict=True):
+        limit = MAX_ABS_POSITION_MM if column.endswith("_mm") else MAX_ABS_ANGLE_DEG
+        if not math.isfinite(value):
+            raise TeachingDataError(
+                f"column {column!r}: {value} is not finite", line=line, source=source
+            )
+        if abs(value) > limit:
+            raise TeachingDataError(
+                f"column {column!r}: {value:g} is beyond ±{limit:g}", line=line, source=source
+            )
+
+
+def teaching_append_text(
+    existing: str | None,
+    sensors: Sequence[float],
+    pose: Sequence[float],
+    extra: Mapping[str, str],
+    default_extra_columns: Sequence[str],
+    *,
+    source: str = "teaching data",
+    sensors_cfg: SensorsConfig | None = None,
+) -> str:
+    """The text to append to a teaching file so that it stays valid with one more row.
+
+    `existing` is the file's text (None or empty: a new file, which starts with the
+    header of TEACHING_COLUMNS + `default_extra_columns`). The file must parse, and its
+    header decides the row: `extra` fills the columns it names, any other column stays
+    empty, an extra value without a column is not stored. A missing final newline is
+    added first. Raises TeachingDataError (naming the file and line) when the file does
+    not parse or the pose is not one a teaching file may hold; nothing is to be written
+    then."""
+    check_taught_pose(sensors, pose, sensors_cfg, source=source)
+    for key, value in extra.items():
+        if any(ord(c) < 0x20 or ord(c) == 0x7F for c in value):
+            raise TeachingDataError(f"{key!r} holds a control character", source=source)
+    body = existing.removeprefix("\ufeff") if existing else ""
+    prefix = ""
+    if body.strip():
+        rows = _rows(body, source)
+        names, _ = _header(rows, TEACHING_COLUMNS, source)
+        if next(rows, None) is not None:  # a header alone is a valid empty file
+            parse_teaching_csv(body, source, sensors_cfg)
+        if not body.endswith(("\n", "\r")):
+            prefix = "\n"
+    else:
+        names = [*TEACHING_COLUMNS, *default_extra_columns]
+        prefix = ",".join(names) + "\n" if not existing else "\n" + ",".join(names) + "\n"
+    values = dict(zip(TEACHING_COLUMNS, (repr(float(v)) for v in (*sensors, *pose)), strict=True))
+    out = io.StringIO()
+    csv.writer(out, lineterminator="\n").writerow(
+        [values.get(name, extra.get(name, "")) for name in names]
+    )
+    return prefix + out.getvalue()
+
+
 def parse_teaching_csv(
     text: str, source: str = "teaching data", sensors: SensorsConfig | None = None
 ) -> TeachingSet:
@@ -151,15 +222,8 @@ def parse_teaching_csv(
                 f"{len(row)} fields, the header has {len(names)}", line=line, source=source
             )
         s = [_number(row[index[c]], c, line, source) for c in SENSOR_COLUMNS]
-        for value, column in zip(s, SENSOR_COLUMNS, strict=True):
-            _check_sensor(value, column, sensors, line, source)
         p = [_number(row[index[c]], c, line, source) for c in POSE_COLUMNS]
-        for value, column in zip(p, POSE_COLUMNS, strict=True):
-            limit = MAX_ABS_POSITION_MM if column.endswith("_mm") else MAX_ABS_ANGLE_DEG
-            if abs(value) > limit:
-                raise TeachingDataError(
-                    f"column {column!r}: {value:g} is beyond ±{limit:g}", line=line, source=source
-                )
+        check_taught_pose(s, p, sensors, line=line, source=source)
         sensor_rows.append(s)
         pose_rows.append(p)
         extra_rows.append(tuple(row[index[c]] for c in extra_columns))

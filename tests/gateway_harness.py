@@ -42,6 +42,9 @@ def write_config(
 [can]
 interface = "{interface}"
 channel = "{channel}"
+# The rig runs in the gateway's own event loop here: on a loaded CI machine a PDO can
+# come a little late, and 200 ms instead of 100 keeps that from looking like a fault.
+stale_after_cycles = 10
 [robot]
 host = "127.0.0.1"
 status_port = {robot.status_port}

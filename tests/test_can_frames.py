@@ -107,6 +107,8 @@ def test_outcome_codes_are_those_of_the_spec() -> None:
         "IMPLAUSIBLE": 0x85,
         "ROBOT_TIMEOUT": 0x86,
         "ABORTED": 0x87,
+        # rodfeed's documented extension (docs/interfaces.md §4): the request queue is full.
+        "BUSY": 0x88,
     }
     assert [o for o in Outcome if o.is_failure] == [o for o in Outcome if o >= 0x81]
 
@@ -120,6 +122,7 @@ def test_layout_from_config_uses_configured_ids() -> None:
             max_value=1.0,
             node_id=node_id,
             unit="mm",
+            max_rate_per_s=100.0,
         )
 
     sensors = SensorsConfig(lift=sensor(0x21), translation=sensor(0x22), angle=sensor(0x23))

@@ -32,6 +32,7 @@ def sensors(*, lift_zero_count: int = 0, lift_zero_value: float = 0.0) -> Sensor
             min_value=-10.0,
             max_value=410.0,
             node_id=LIFT,
+            max_rate_per_s=250.0,
         ),
         translation=SensorConfig(
             unit="mm",
@@ -40,6 +41,7 @@ def sensors(*, lift_zero_count: int = 0, lift_zero_value: float = 0.0) -> Sensor
             min_value=-450.0,
             max_value=450.0,
             node_id=TRANSLATION,
+            max_rate_per_s=250.0,
         ),
         angle=SensorConfig(
             unit="deg",
@@ -48,6 +50,7 @@ def sensors(*, lift_zero_count: int = 0, lift_zero_value: float = 0.0) -> Sensor
             min_value=-95.0,
             max_value=95.0,
             node_id=ANGLE,
+            max_rate_per_s=50.0,
         ),
     )
 

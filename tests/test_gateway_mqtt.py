@@ -148,7 +148,7 @@ def test_motion_commands_are_refused_without_credentials(
 
 def test_teach_and_zero_commands(tmp_path: Path, model: Path, broker: Broker) -> None:
     async def body() -> None:
-        link = MqttLink(broker.mqtt_config(), RIG)
+        link = MqttLink(broker.mqtt_config(allow_commissioning_commands=True), RIG)
         with Observer(broker).connect(f"{BASE}/cmd/+/result", f"{BASE}/events") as observer:
             async with running_system(tmp_path, model=model, mqtt=link) as system:
                 await asyncio.sleep(0.3)
@@ -302,7 +302,10 @@ from config.schema import MqttConfig
 
 async def main():
     tmp, host, port = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3])
-    link = MqttLink(MqttConfig(enabled=True, host=host, port=port), "zdy4500lk-01")
+    link = MqttLink(
+        MqttConfig(enabled=True, host=host, port=port, allow_commissioning_commands=True),
+        "zdy4500lk-01",
+    )
     async with running_system(tmp, model=None, mqtt=link):
         print("ready", flush=True)
         await asyncio.sleep(3600)

@@ -35,7 +35,9 @@ def test_a_small_correction_passes(limits: TargetLimits) -> None:
         ((0, 0, 0, 0, 4.0, 0), "4.000° from the theoretical pose"),
     ],
 )
-def test_each_limit_is_named(limits: TargetLimits, change: tuple[float, ...], fragment: str) -> None:
+def test_each_limit_is_named(
+    limits: TargetLimits, change: tuple[float, ...], fragment: str
+) -> None:
     problem = violation(THEORETICAL, THEORETICAL + np.array(change), limits)
     assert problem is not None
     assert fragment in problem

@@ -9,10 +9,18 @@ Staleness comes from PDOs alone: many devices send no heartbeat (producer time 0
 is 0) apart from the boot-up message. A PDO received after a non-operational heartbeat
 means the node is operational now (CANopen nodes send PDOs only when operational), so a
 device that announced boot-up once and then was started is not held NOT_OPERATIONAL.
+
+Jumps (interfaces §14): a PDO whose count moved further since the previous one than the
+axis can move (`max_rate_per_s` times the time between them, that time taken as at
+least one PDO cycle, because frames can arrive in bursts, plus two counts of
+quantisation) makes the sensor IMPLAUSIBLE, until `stale_after_cycles` PDOs in a row
+agree with each other again. The rate is taken on counts times the coefficient, so a
+new zero point is never a jump.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import Enum
 from typing import TYPE_CHECKING
@@ -107,10 +115,20 @@ class SensorSnapshot:
         return Refusal(outcome, first.name, message)
 
 
+# Counts of quantisation a PDO may move beyond the axis's rate without being a jump.
+JUMP_SLACK_COUNTS = 2
+
+
 @dataclass(slots=True)
 class _NodeState:
     count: int | None = None
     pdo_s: float | None = None
+    jump: str | None = None  # why the last readings are not believed, while they are not
+    agreeing: int = 0
+    # The last reading inside min..max and its time: what a jump is measured from (a
+    # reading out of range is no position to move from).
+    baseline_count: int | None = None
+    baseline_s: float = 0.0
     heartbeat_state: NmtState | None = None
     heartbeat_s: float | None = None
     pdo_since_heartbeat: bool = False
@@ -144,6 +162,8 @@ class EncoderTracker:
             cfg.node_id: name for name, cfg in self._sensors.items()
         }
         self._nodes: dict[int, _NodeState] = {node: _NodeState() for node in self._by_node}
+        self._cycle_s = can.pdo_cycle_ms / 1000.0
+        self._agree_after = math.ceil(can.stale_after_cycles)
 
     def set_calibration(self, name: SensorName, sensor: SensorConfig) -> None:
         """Use a new coefficient or zero point for a sensor (after zeroing); same node."""
@@ -178,6 +198,7 @@ class EncoderTracker:
         if isinstance(event, TpdoPosition):
             tpdo_state = self._nodes.get(event.node_id)
             if tpdo_state is not None:
+                self._check_jump(self._by_node[event.node_id], tpdo_state, event.count, now_s)
                 tpdo_state.count = event.count
                 tpdo_state.pdo_s = now_s
                 tpdo_state.pdo_since_heartbeat = True
@@ -197,6 +218,32 @@ class EncoderTracker:
                 state.last_start_s = now_s
                 return (NmtStart(event.node_id, "pre-operational"),)
         return ()
+
+    def _check_jump(self, name: SensorName, state: _NodeState, count: int, now_s: float) -> None:
+        cfg = self._sensors[name]
+        if not cfg.min_value <= float(corrected_value(count, cfg)) <= cfg.max_value:
+            return  # implausible by its value already
+        previous, previous_s = state.baseline_count, state.baseline_s
+        state.baseline_count, state.baseline_s = count, now_s
+        if previous is None:
+            return
+        dt_s = max(now_s - previous_s, self._cycle_s)
+        moved = abs(count - previous) * abs(cfg.coefficient)
+        allowed = cfg.max_rate_per_s * dt_s + JUMP_SLACK_COUNTS * abs(cfg.coefficient)
+        if moved > allowed:
+            before = float(corrected_value(previous, cfg))
+            after = float(corrected_value(count, cfg))
+            state.jump = (
+                f"jumped from {before:.3f} to {after:.3f} {cfg.unit} in "
+                f"{(now_s - previous_s) * 1000:.0f} ms, faster than the axis can move "
+                f"(max_rate_per_s {cfg.max_rate_per_s:g}); not believed until "
+                f"{self._agree_after} readings agree"
+            )
+            state.agreeing = 0
+        elif state.jump is not None:
+            state.agreeing += 1
+            if state.agreeing >= self._agree_after:
+                state.jump, state.agreeing = None, 0
 
     def poll(self, now_s: float) -> tuple[NmtStart, ...]:
         """Call periodically: start again nodes that send no PDOs and say nothing why.
@@ -299,4 +346,6 @@ class EncoderTracker:
                 SensorHealth.IMPLAUSIBLE,
                 f"value {value:.3f} {cfg.unit} outside {cfg.min_value}..{cfg.max_value}",
             )
+        if state.jump is not None:
+            return SensorHealth.IMPLAUSIBLE, state.jump
         return SensorHealth.OK, "ok"

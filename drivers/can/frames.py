@@ -74,6 +74,8 @@ class Outcome(IntEnum):
     IMPLAUSIBLE = Reason.IMPLAUSIBLE.value
     ROBOT_TIMEOUT = Reason.ROBOT_TIMEOUT.value
     ABORTED = Reason.ABORTED.value
+    # Not a reason of the core: the gateway's queue of waiting requests is full.
+    BUSY = 0x88
 
     @property
     def is_failure(self) -> bool:

@@ -1,0 +1,214 @@
+"""The gateway's commands: teach, zero, refit, reload, and the MQTT command dispatch.
+
+What may arrive is decided before anything here runs (`drivers.mqtt.commands.
+CommandGate`: sizes, fields, what the configuration enables, signatures). Each handler
+takes a typed command and returns the JSON-ready result, or raises `CommandError`
+(answered with the error; nothing changed). `DISPATCH` is the one table from a command
+name to its handler; `feed` and `unload` are answered when their cycle ends, `abort` at
+once.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+from collections.abc import Awaitable, Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol, TypeVar
+
+from compensation.errors import CompensationError
+from config.schema import RodfeedConfig, SensorName
+from drivers.can.encoders import EncoderTracker, SensorHealth
+from drivers.can.frames import PlcCommand
+from drivers.efort.status_client import StatusClient
+from drivers.files import FileStoreError
+from drivers.mqtt.commands import Command, MotionFields, TeachFields, ZeroFields
+from gateway.cycle import FeedCycle
+from gateway.errors import CommandError
+from gateway.offline import fit, pose_json
+from gateway.store import StateStore, ZeroRecord
+
+log = logging.getLogger("rodfeed.gateway")
+
+_T = TypeVar("_T")
+
+SENSOR_VALUE_KEYS = ("height_mm", "translation_mm", "angle_deg")
+
+
+class Persist(Protocol):
+    """Runs blocking file I/O on the gateway's persistence task, in order."""
+
+    def __call__(self, job: Callable[[], _T]) -> Awaitable[_T]: ...
+
+
+@dataclass
+class CommandContext:
+    """The parts of the gateway that commands act on."""
+
+    config: RodfeedConfig
+    tracker: EncoderTracker
+    status: StatusClient
+    store: StateStore
+    cycle: FeedCycle
+    persist: Persist
+    event: Callable[..., None]
+    publish_state: Callable[[], None]
+    reload: Callable[[], Awaitable[dict[str, Any]]]
+    zeroed: Callable[[SensorName, ZeroRecord], None]
+    clock: Callable[[], float]
+    wall: Callable[[], dt.datetime]
+
+
+class Commands:
+    def __init__(self, context: CommandContext) -> None:
+        self._c = context
+
+    # -- teach -------------------------------------------------------------------------
+
+    async def teach(self, label: str = "", refit: bool = False) -> dict[str, Any]:
+        """Record the corrected sensors and the robot's reported pose as a taught pose."""
+        c = self._c
+        snapshot = c.tracker.snapshot(c.clock())
+        refusal = snapshot.refusal()
+        if refusal is not None:
+            raise CommandError(f"cannot teach: {refusal.message}")
+        status = c.status.latest
+        if c.status.current_pose() is None or status is None:
+            raise CommandError("cannot teach: no fresh status telegram from the robot")
+        if status.axes_moving:
+            raise CommandError("cannot teach: the robot is moving")
+        pose = status.pose
+        sensors = [float(r.value) for r in snapshot.readings if r.value is not None]
+        taught_at = c.wall().isoformat(timespec="seconds")
+        path = c.store.teaching_path
+        await c.persist(
+            lambda: c.store.append_taught(
+                sensors, pose.as_tuple(), label=label, taught_at=taught_at
+            )
+        )
+        point: dict[str, Any] = {
+            "sensors": dict(zip(SENSOR_VALUE_KEYS, sensors, strict=True)),
+            "pose": pose_json(pose.as_tuple()),
+            "label": label,
+            "taught_at": taught_at,
+            "file": str(path),
+        }
+        c.event("taught", **point)
+        if refit:
+            point["refit"] = await self.refit()
+        return point
+
+    # -- refit, reload -----------------------------------------------------------------
+
+    async def refit(self) -> dict[str, Any]:
+        c = self._c
+        teach_path = c.store.teaching_path
+        model_path = Path(c.config.compensation.model)
+
+        def job() -> dict[str, Any]:
+            return fit(c.config, teach_path, model_path, c.config.compensation.default_method)
+
+        try:
+            summary = await c.persist(job)
+        except CompensationError as exc:
+            raise CommandError(f"refit failed: {exc}") from exc
+        loaded = await c.reload()
+        c.event("model", action="refit", **summary)
+        return {**summary, "loaded": loaded}
+
+    # -- zero --------------------------------------------------------------------------
+
+    async def zero(self, sensor: SensorName, value: float) -> dict[str, Any]:
+        """Take the sensor's current count as the zero point for `value` (method §2)."""
+        c = self._c
+        reading = getattr(c.tracker.snapshot(c.clock()), sensor)
+        if (
+            reading.health not in (SensorHealth.OK, SensorHealth.IMPLAUSIBLE)
+            or reading.count is None
+        ):
+            raise CommandError(f"cannot zero {sensor}: {reading.detail or reading.health}")
+        old = c.tracker.calibration(sensor)
+        if not old.min_value <= value <= old.max_value:
+            raise CommandError(
+                f"cannot zero {sensor} at {value:g} {old.unit}: outside its plausible range "
+                f"{old.min_value:g}..{old.max_value:g}"
+            )
+        record = ZeroRecord(
+            zero_count=reading.count,
+            zero_value=float(value),
+            zeroed_at=c.wall().isoformat(timespec="seconds"),
+            previous_zero_count=old.zero_count,
+            previous_zero_value=old.zero_value,
+        )
+        await c.persist(lambda: c.store.record_zero(sensor, record))
+        c.zeroed(sensor, record)
+        fields = record.model_dump()
+        c.event("zeroed", sensor=sensor, **fields)
+        c.publish_state()
+        return {"sensor": sensor, **fields}
+
+    # -- the MQTT dispatch -------------------------------------------------------------
+
+    async def _motion(self, command: Command) -> dict[str, Any] | None:
+        assert isinstance(command.fields, MotionFields)
+        kind = PlcCommand.FEED if command.name == "feed" else PlcCommand.UNLOAD
+        request = self._c.cycle.submit(
+            kind, command.fields.rod or 0, received_s=self._c.clock(), mqtt=command
+        )
+        if request is None:
+            raise CommandError("gateway busy: too many requests queued")
+        return None  # answered when the cycle ends
+
+    async def _abort(self, command: Command) -> dict[str, Any] | None:
+        self._c.event("abort", source="mqtt")
+        ended = await self._c.cycle.abort("mqtt")
+        return {"aborted": ended}
+
+    async def _teach(self, command: Command) -> dict[str, Any] | None:
+        assert isinstance(command.fields, TeachFields)
+        return await self.teach(command.fields.label or "", bool(command.fields.refit))
+
+    async def _zero(self, command: Command) -> dict[str, Any] | None:
+        assert isinstance(command.fields, ZeroFields)
+        return await self.zero(command.fields.sensor, command.fields.value)
+
+    async def _refit(self, command: Command) -> dict[str, Any] | None:
+        return await self.refit()
+
+    async def _reload(self, command: Command) -> dict[str, Any] | None:
+        result = await self._c.reload()
+        self._c.publish_state()
+        return result
+
+    @property
+    def dispatch(self) -> Mapping[str, Callable[[Command], Awaitable[dict[str, Any] | None]]]:
+        return {
+            "feed": self._motion,
+            "unload": self._motion,
+            "abort": self._abort,
+            "teach": self._teach,
+            "zero": self._zero,
+            "refit": self._refit,
+            "reload": self._reload,
+        }
+
+    async def handle(self, command: Command) -> Answer | None:
+        """The answer to send now, or None when the feed cycle answers it later."""
+        handler = self.dispatch.get(command.name)
+        if handler is None:
+            return Answer(False, error=f"unknown command {command.name!r}")
+        try:
+            result = await handler(command)
+        except (CommandError, FileStoreError) as exc:
+            return Answer(False, error=str(exc))
+        if result is None:
+            return None
+        return Answer(True, result)
+
+
+@dataclass(frozen=True)
+class Answer:
+    ok: bool
+    result: dict[str, Any] | None = None
+    error: str | None = None

@@ -1,0 +1,122 @@
+"""The gateway's state and why, as pure functions of what it knows (no links, no clock).
+
+    starting → ready ⇄ feeding
+                ↘ degraded (something a feed needs is missing)
+    fault (the CAN link failed: the service exits and systemd restarts it), stopping
+
+`derive_state(conditions)` gives the state and, when it is not `ready` or `feeding`,
+the reasons (what the retained `state` topic, the systemd STATUS= line and the
+dashboards say). `state_document` builds the JSON of the retained `state` topic.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+from drivers.can.encoders import SensorSnapshot
+from drivers.efort.telegram import RobotStatus
+
+
+class GatewayState(StrEnum):
+    STARTING = "starting"
+    READY = "ready"
+    FEEDING = "feeding"
+    DEGRADED = "degraded"
+    FAULT = "fault"
+    STOPPING = "stopping"
+
+
+@dataclass(frozen=True)
+class Conditions:
+    """Everything the state depends on, at one moment."""
+
+    started: bool = True
+    stopping: bool = False
+    can_failure: str | None = None
+    bus_off: bool = False
+    feeding: bool = False
+    sensors: str | None = None  # why the sensors cannot be used, or None
+    robot: str | None = None  # why the robot must not move, or None
+    model: str | None = None  # why there is no compensation, or None
+    calibration: tuple[str, ...] = ()  # zero points that block feeds
+    handshake: str | None = None  # an unacknowledged target still held
+
+
+def derive_state(c: Conditions) -> tuple[GatewayState, tuple[str, ...]]:
+    """The state, and the reasons it is not ready (empty when ready or feeding)."""
+    if c.stopping:
+        return GatewayState.STOPPING, ("stopping",)
+    if c.can_failure is not None:
+        return GatewayState.FAULT, (f"CAN link failed: {c.can_failure}",)
+    if c.bus_off:
+        return GatewayState.FAULT, ("CAN controller is bus-off",)
+    if not c.started:
+        return GatewayState.STARTING, ("starting",)
+    if c.feeding:
+        return GatewayState.FEEDING, ()
+    reasons = tuple(
+        r for r in (c.sensors, c.robot, c.model, *c.calibration, c.handshake) if r is not None
+    )
+    if reasons:
+        return GatewayState.DEGRADED, reasons
+    return GatewayState.READY, ()
+
+
+@dataclass(frozen=True)
+class RobotView:
+    connected: bool
+    status: RobotStatus | None
+    not_ready: str | None
+
+
+@dataclass(frozen=True)
+class StateView:
+    """What the `state` document shows, gathered by the gateway."""
+
+    state: GatewayState
+    why: tuple[str, ...]
+    time: str
+    snapshot: SensorSnapshot
+    zeroed_at: Mapping[str, str]
+    robot: RobotView
+    can: Mapping[str, Any]
+    model: Mapping[str, Any] | None
+    warnings: Mapping[str, str]
+    last_feed: Mapping[str, Any] | None
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+
+def state_document(view: StateView) -> dict[str, Any]:
+    status = view.robot.status
+    return {
+        "state": view.state.value,
+        "why": list(view.why),
+        "time": view.time,
+        "sensors": {
+            r.name: {
+                "count": r.count,
+                "value": r.value,
+                "age_ms": None if r.age_ms is None else round(r.age_ms, 1),
+                "health": r.health.value,
+                "detail": r.detail,
+                "zeroed_at": view.zeroed_at.get(r.name),
+            }
+            for r in view.snapshot.readings
+        },
+        "robot": {
+            "connected": view.robot.connected,
+            "mode": None if status is None else status.mode.name.lower(),
+            "servo": None if status is None else status.servo_enabled,
+            "estop": None if status is None else not status.estop_clear,
+            "alarm": None if status is None else status.alarm_active,
+            "not_ready": view.robot.not_ready,
+        },
+        "can": dict(view.can),
+        "model": None if view.model is None else dict(view.model),
+        "warnings": dict(view.warnings),
+        "last_feed": None if view.last_feed is None else dict(view.last_feed),
+        **view.extra,
+    }

@@ -1,0 +1,179 @@
+"""The gateway's durable state in `[paths] state_dir`: zero points, taught poses, health.
+
+* ``calibration.json``: the zero point each `zero` command recorded, per sensor;
+* ``teach.csv``: every taught pose, appended (interfaces §3);
+* ``health.json``: what `rodfeed health` (the container's health check) reads.
+
+Read defensively (interfaces §14): a corrupt or malformed file never raises out of a
+read. It is reported (`CalibrationRecords.problem`, naming the file and what is wrong),
+left exactly as it is, and what needs it is refused by the caller. Writes keep the files
+valid: the calibration records are replaced atomically (temporary file, fsync, rename),
+a taught pose is appended only as a row that keeps the teaching file valid (its header
+checked, a missing final newline added first, every value finite) and is fsynced before
+`append_taught` returns. A write that cannot keep a file valid raises `CommandError` and
+writes nothing.
+
+All of this is blocking file I/O: the gateway runs it on its persistence task, in a
+thread, one job at a time.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, Field, RootModel, ValidationError
+
+from compensation.errors import TeachingDataError
+from compensation.teaching import teaching_append_text
+from config.schema import SensorName, SensorsConfig
+from drivers.files import FileStoreError, append_durable, read_text, write_atomic
+from gateway.errors import CommandError
+
+CALIBRATION_FILE = "calibration.json"
+TEACHING_FILE = "teach.csv"
+HEALTH_FILE = "health.json"
+TEACH_EXTRA_COLUMNS = ("label", "taught_at")
+
+Count = Annotated[int, Field(ge=-(2**31), le=2**31 - 1, strict=True)]
+Value = Annotated[float, Field(allow_inf_nan=False, ge=-1e6, le=1e6)]
+
+
+class ZeroRecord(BaseModel):
+    """One sensor's zero point as the `zero` command recorded it."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    zero_count: Count
+    zero_value: Value
+    zeroed_at: Annotated[str, Field(min_length=10, max_length=64)]
+    previous_zero_count: Count | None = None
+    previous_zero_value: Value | None = None
+
+
+class _CalibrationFile(RootModel[dict[SensorName, ZeroRecord]]):
+    pass
+
+
+@dataclass(frozen=True)
+class CalibrationRecords:
+    """The records that could be read, and why the file cannot be used, if it cannot."""
+
+    records: dict[SensorName, ZeroRecord]
+    problem: str | None = None
+
+
+def _first_error(exc: ValidationError) -> str:
+    first = exc.errors()[0]
+    where = ".".join(str(p) for p in first["loc"]) or "(top level)"
+    return f"{where}: {first['msg']}"
+
+
+class StateStore:
+    """The files of `state_dir`; every method is blocking I/O."""
+
+    def __init__(self, state_dir: Path | str, sensors: SensorsConfig | None = None) -> None:
+        self.state_dir = Path(state_dir)
+        self._sensors = sensors
+
+    @property
+    def calibration_path(self) -> Path:
+        return self.state_dir / CALIBRATION_FILE
+
+    @property
+    def teaching_path(self) -> Path:
+        return self.state_dir / TEACHING_FILE
+
+    @property
+    def health_path(self) -> Path:
+        return self.state_dir / HEALTH_FILE
+
+    def prepare(self) -> None:
+        self.state_dir.mkdir(parents=True, exist_ok=True)
+
+    # -- zero points -------------------------------------------------------------------
+
+    def read_calibration(self) -> CalibrationRecords:
+        path = self.calibration_path
+        if not path.exists():
+            return CalibrationRecords({})
+        try:
+            text = read_text(path)
+        except FileStoreError as exc:
+            return CalibrationRecords({}, f"{exc}; the zero points recorded there are unknown")
+        try:
+            records = _CalibrationFile.model_validate_json(text).root
+        except ValidationError as exc:
+            return CalibrationRecords(
+                {},
+                f"{path} is not a valid calibration record ({_first_error(exc)}); the zero "
+                "points recorded there are unknown. Fix the file or move it away, then reload",
+            )
+        return CalibrationRecords(dict(records))
+
+    def record_zero(self, sensor: SensorName, record: ZeroRecord) -> None:
+        """Replace `sensor`'s record atomically; refused while the file is unusable."""
+        current = self.read_calibration()
+        if current.problem is not None:
+            raise CommandError(f"cannot record the zero point: {current.problem}")
+        records = {**current.records, sensor: record}
+        text = _CalibrationFile(records).model_dump_json(indent=2) + "\n"
+        write_atomic(self.calibration_path, text)
+
+    # -- taught poses ------------------------------------------------------------------
+
+    def append_taught(
+        self, sensors: Sequence[float], pose: Sequence[float], *, label: str, taught_at: str
+    ) -> None:
+        """Append one taught pose as a row that keeps the teaching file valid, fsynced."""
+        path = self.teaching_path
+        try:
+            existing = read_text(path) if path.exists() else None
+        except FileStoreError as exc:
+            raise CommandError(f"cannot teach: {exc}") from exc
+        try:
+            text = teaching_append_text(
+                existing,
+                sensors,
+                pose,
+                {"label": label, "taught_at": taught_at},
+                TEACH_EXTRA_COLUMNS,
+                source=str(path),
+                sensors_cfg=self._sensors,
+            )
+        except TeachingDataError as exc:
+            raise CommandError(f"cannot teach: {exc}; nothing was written") from exc
+        append_durable(path, text)
+
+    # -- health ------------------------------------------------------------------------
+
+    def write_health(self, state: str, why: str | None = None) -> None:
+        """For `rodfeed health`: the state and that the loop is alive (not fsynced: it is
+        rewritten every period, and flash wears)."""
+        path = self.health_path
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(
+            json.dumps({"state": state, "why": why, "pid": os.getpid(), "time": time.time()})
+        )
+        os.replace(tmp, path)
+
+
+def read_health(path: Path) -> dict[str, Any]:
+    """The health file, checked: a dict with a finite `time`; ValueError otherwise."""
+    try:
+        health = json.loads(path.read_text())
+    except OSError as exc:
+        raise ValueError(f"{path}: {exc.strerror or exc}") from exc
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise ValueError(f"{path}: not a health file: {exc}") from exc
+    if not isinstance(health, dict) or not isinstance(health.get("time"), int | float):
+        raise ValueError(f"{path}: not a health file")
+    if not math.isfinite(float(health["time"])):
+        raise ValueError(f"{path}: not a health file")
+    return health
