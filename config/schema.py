@@ -5,13 +5,16 @@ constructors that need a part of it. Units are in the key names.
 
 Error tree: validation errors are pydantic's `ValidationError`; the loader
 translates them into `config.loader.ConfigError` naming the key and the file.
+A check across sections raises `KeysError`, which names the keys it involves, so
+that the loader can say which file or variable set them.
 """
 
 from __future__ import annotations
 
 import datetime as dt
 import math
-from typing import Annotated, Literal
+import re
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -26,15 +29,49 @@ Finite = Annotated[float, Field(allow_inf_nan=False)]
 Millis = Annotated[float, Field(gt=0, le=3_600_000, allow_inf_nan=False)]
 # Periods of polling loops: at least 1 ms.
 PeriodMillis = Annotated[float, Field(ge=1, le=3_600_000, allow_inf_nan=False)]
+# A rig is metres across: a length (or an angle range) beyond a kilometre is a typo, and
+# would overflow the chain's arithmetic (a link offset of 1e308 makes every pose infinite).
+Length = Annotated[float, Field(ge=-1e6, le=1e6, allow_inf_nan=False)]
 # Larger grids than this are a typo (a step of 1e-9), not a rig: the sector tables would
 # exhaust memory.
 MAX_GRID_NODES_PER_AXIS = 1000
 # rig_id is one MQTT topic level: no separators or wildcards, not empty.
 RIG_ID_PATTERN = r"^[^/+#\x00-\x1f\x7f]{1,64}$"
+# The encoders' position count is a signed 32-bit TPDO field (interfaces §4).
+COUNT_MIN = -(2**31)
+COUNT_MAX = 2**31 - 1
+# The predefined connection set of CiA 301 the gateway uses beyond the configured bases:
+# emergencies and SDO transfers of the encoders (interfaces §9).
+EMCY_BASE = 0x080
+SDO_RESPONSE_BASE = 0x580
+SDO_REQUEST_BASE = 0x600
+
+
+class KeysError(ValueError):
+    """A check across keys failed; `keys` are the dotted keys it involves."""
+
+    def __init__(self, message: str, keys: tuple[str, ...]) -> None:
+        super().__init__(message)
+        self.keys = keys
 
 
 class Frozen(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
+
+    @field_validator("*")
+    @classmethod
+    def _usable_text(cls, value: Any) -> Any:
+        # Every string ends up in a path, a host or interface name, a C library or UTF-8
+        # (MQTT, JSON, files): NUL cannot pass any of them, and a lone surrogate (JSON's
+        # "\ud800", a variable that is not UTF-8) cannot be encoded at all.
+        if isinstance(value, str):
+            if "\x00" in value:
+                raise ValueError("a NUL character cannot be used in a string")
+            try:
+                value.encode("utf-8")
+            except UnicodeEncodeError:
+                raise ValueError("not valid Unicode text (a lone surrogate)") from None
+        return value
 
 
 class Link(Frozen):
@@ -46,7 +83,7 @@ class Link(Frozen):
     """
 
     name: str
-    offset_mm: tuple[Finite, Finite, Finite]
+    offset_mm: tuple[Length, Length, Length]
     prismatic: JointVariable | None = None
     prismatic_axis: Axis = "z"
     revolute: JointVariable | None = None
@@ -64,14 +101,16 @@ class RigConfig(Frozen):
 
     model: str = "ZDY4500LK"
     links: tuple[Link, ...]
-    feed_point_mm: tuple[Finite, Finite, Finite]
+    feed_point_mm: tuple[Length, Length, Length]
     angle_sign: Literal[-1, 1] = -1
     gripper_c0_deg: Finite = -90.0
 
-    @model_validator(mode="after")
-    def _each_variable_once(self) -> RigConfig:
+    # A field validator, so that the error's key is rig.links rather than rig.
+    @field_validator("links")
+    @classmethod
+    def _each_variable_once(cls, links: tuple[Link, ...]) -> tuple[Link, ...]:
         seen: list[str] = []
-        for link in self.links:
+        for link in links:
             for var in (link.prismatic, link.revolute):
                 if var is None:
                     continue
@@ -82,9 +121,9 @@ class RigConfig(Frozen):
         if missing:
             # A table without a joint gives every query of that axis the same pose.
             raise ValueError(f"the link table drives no joint by {', '.join(missing)}")
-        if not any(link.revolute == "angle" for link in self.links):
+        if not any(link.revolute == "angle" for link in links):
             raise ValueError("the angle must drive a revolute joint")
-        return self
+        return links
 
 
 class SensorConfig(Frozen):
@@ -92,7 +131,7 @@ class SensorConfig(Frozen):
 
     coefficient: Finite
     factory_coefficient: Finite
-    zero_count: int = 0
+    zero_count: int = Field(default=0, ge=COUNT_MIN, le=COUNT_MAX)
     zero_value: Finite = 0.0
     min_value: Finite
     max_value: Finite
@@ -116,6 +155,15 @@ class SensorConfig(Frozen):
     def _range_ordered(self) -> SensorConfig:
         if not self.min_value < self.max_value:
             raise ValueError("min_value must be below max_value")
+        # A healthy value the encoder cannot report as a count would overflow the count
+        # arithmetic (simulated rig, zeroing) instead of being refused.
+        for name, value in (("min_value", self.min_value), ("max_value", self.max_value)):
+            count = (value - self.zero_value) / self.coefficient + self.zero_count
+            if not COUNT_MIN <= count <= COUNT_MAX:
+                raise ValueError(
+                    f"{name} = {value:g} {self.unit} is count {count:.3g} with this "
+                    "coefficient and zero, beyond the encoder's signed 32-bit count"
+                )
         return self
 
 
@@ -133,8 +181,8 @@ class SensorsConfig(Frozen):
 
 
 class Interval(Frozen):
-    min: Finite
-    max: Finite
+    min: Length
+    max: Length
 
     @model_validator(mode="after")
     def _ordered(self) -> Interval:
@@ -308,7 +356,7 @@ class ServiceConfig(Frozen):
 
 
 class RodfeedConfig(Frozen):
-    rig_id: str = Field(default="zdy4500lk-01", pattern=RIG_ID_PATTERN)
+    rig_id: str = "zdy4500lk-01"
     rig: RigConfig
     sensors: SensorsConfig
     working_range: WorkingRangeConfig
@@ -321,37 +369,76 @@ class RodfeedConfig(Frozen):
     maintenance: MaintenanceConfig = MaintenanceConfig()
     service: ServiceConfig = ServiceConfig()
 
+    @field_validator("rig_id")
+    @classmethod
+    def _one_topic_level(cls, value: str) -> str:
+        if re.fullmatch(RIG_ID_PATTERN, value) is None:
+            raise ValueError(
+                "must be one MQTT topic level: 1 to 64 characters, none of them "
+                "'/', '+', '#' or a control character"
+            )
+        return value
+
     @model_validator(mode="after")
     def _grid_fits_in_memory(self) -> RodfeedConfig:
-        for name, interval, step in (
-            ("height_step_mm", self.working_range.height_mm, self.sectors.height_step_mm),
-            ("angle_step_deg", self.working_range.angle_deg, self.sectors.angle_step_deg),
+        for step_key, range_key in (
+            ("height_step_mm", "height_mm"),
+            ("angle_step_deg", "angle_deg"),
         ):
+            step: float = getattr(self.sectors, step_key)
+            interval: Interval = getattr(self.working_range, range_key)
+            # Inf when the range's width overflows: refused as well.
             nodes = (interval.max - interval.min) / step + 1
-            if nodes > MAX_GRID_NODES_PER_AXIS:
-                raise ValueError(
-                    f"sectors.{name} = {step:g} makes {nodes:.3g} grid nodes over the "
-                    f"working range; at most {MAX_GRID_NODES_PER_AXIS}"
+            if not nodes <= MAX_GRID_NODES_PER_AXIS:
+                raise KeysError(
+                    f"a step of {step:g} over {interval.min:g} to {interval.max:g} makes "
+                    f"{nodes:.3g} grid nodes (sectors.{step_key} over "
+                    f"working_range.{range_key}); at most {MAX_GRID_NODES_PER_AXIS}",
+                    (f"sectors.{step_key}", f"working_range.{range_key}"),
                 )
         return self
 
     @model_validator(mode="after")
     def _can_ids_distinct(self) -> RodfeedConfig:
-        owners: dict[int, str] = {}
+        owners: dict[int, tuple[str, tuple[str, ...]]] = {}
 
-        def claim(can_id: int, what: str) -> None:
+        def claim(can_id: int, what: str, keys: tuple[str, ...], sum_text: str) -> None:
+            described = f"{what} ({sum_text})"
             if not 0 <= can_id <= 0x7FF:
-                raise ValueError(f"CAN id of {what} is {can_id:#x}, beyond 11 bits")
+                raise KeysError(f"CAN id of {described} is {can_id:#x}, beyond 11 bits", keys)
             if can_id in owners:
-                raise ValueError(f"CAN id {can_id:#05x} is both {owners[can_id]} and {what}")
-            owners[can_id] = what
+                other, other_keys = owners[can_id]
+                raise KeysError(
+                    f"CAN id {can_id:#05x} is both {other} and {described}", other_keys + keys
+                )
+            owners[can_id] = (described, keys)
 
         can = self.can
-        claim(can.nmt_id, "the NMT command")
-        claim(can.plc_request_id, "the PLC request")
-        claim(can.plc_answer_id, "the PLC answer")
+        for key, what in (
+            ("nmt_id", "the NMT command"),
+            ("plc_request_id", "the PLC request"),
+            ("plc_answer_id", "the PLC answer"),
+        ):
+            claim(getattr(can, key), what, (f"can.{key}",), f"can.{key}")
         for name in ("lift", "translation", "angle"):
-            node = getattr(self.sensors, name).node_id
-            claim(can.tpdo1_base + node, f"the {name} sensor's TPDO1")
-            claim(can.heartbeat_base + node, f"the {name} sensor's heartbeat")
+            node: int = getattr(self.sensors, name).node_id
+            node_key = f"sensors.{name}.node_id"
+            for base_key, what in (("tpdo1_base", "TPDO1"), ("heartbeat_base", "heartbeat")):
+                claim(
+                    getattr(can, base_key) + node,
+                    f"the {name} sensor's {what}",
+                    (f"can.{base_key}", node_key),
+                    f"can.{base_key} + {node_key}",
+                )
+            for base, what in (
+                (EMCY_BASE, "EMCY"),
+                (SDO_RESPONSE_BASE, "SDO response"),
+                (SDO_REQUEST_BASE, "SDO request"),
+            ):
+                claim(
+                    base + node,
+                    f"the {name} sensor's {what}",
+                    (node_key,),
+                    f"{base:#05x} + {node_key}",
+                )
         return self
