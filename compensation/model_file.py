@@ -40,6 +40,8 @@ VERSION = 2
 CHECKSUM_KEY = "content_sha256"
 # Deeper than this is no model of ours; refusing it keeps json's recursion in bounds.
 MAX_NESTING = 32
+# No number in a model is larger; beyond float64 it would overflow wherever it is used.
+MAX_INTEGER = 2**53
 
 Matrix3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
 Vector3 = tuple[float, float, float]
@@ -138,6 +140,8 @@ def _check_structure(raw: Any, source: str) -> None:
             raise ModelFileError(f"{source}: nested deeper than {MAX_NESTING} levels")
         if isinstance(node, float) and not math.isfinite(node):
             raise ModelFileError(f"{source}: {where or '(top level)'}: {node} is not finite")
+        if isinstance(node, int) and not isinstance(node, bool) and abs(node) > MAX_INTEGER:
+            raise ModelFileError(f"{source}: {where or '(top level)'}: an integer too large")
         if isinstance(node, dict):
             stack.extend(
                 (v, depth + 1, f"{where}.{k}" if where else str(k)) for k, v in node.items()
@@ -171,6 +175,9 @@ def _rigid_from_file(data: RigidFitFile, where: str) -> RigidFit:
     rotation = np.array(data.rotation, dtype=np.float64)
     if not np.all(np.isfinite(rotation)) or not np.all(np.isfinite(data.translation)):
         raise ModelFileError(f"{where}: non-finite fit parameters")
+    # A rotation's entries are within ±1: checked before any product can overflow.
+    if np.abs(rotation).max() > 1.0 + 1e-6:
+        raise ModelFileError(f"{where}: the rotation is not a proper rotation matrix")
     if np.abs(rotation @ rotation.T - np.eye(3)).max() > 1e-6 or np.linalg.det(rotation) < 0:
         raise ModelFileError(f"{where}: the rotation is not a proper rotation matrix")
     return RigidFit(rotation, np.array(data.translation), data.rank, data.reflection_corrected)

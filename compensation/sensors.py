@@ -7,6 +7,7 @@ Pure array functions; a `SensorConfig` supplies k, n0 and v0.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,6 +15,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from compensation.errors import InputError
 from config.schema import SensorConfig
+
+# An encoder count is a signed 32-bit integer on the bus (TPDO1, interfaces §4).
+COUNT_MIN = -(2**31)
+COUNT_MAX = 2**31 - 1
 
 
 def corrected_value(count: ArrayLike, sensor: SensorConfig) -> NDArray[np.float64]:
@@ -43,11 +48,24 @@ class TwoPointCalibration:
 
 def two_point_calibration(count_1: int, count_2: int, span: float) -> TwoPointCalibration:
     """Validated two-point calibration; raises InputError for a degenerate one."""
+    for count in (count_1, count_2):
+        # Beyond 32 bits a count cannot come from the encoder, and n2 − n1 may not
+        # even convert to a float.
+        if not COUNT_MIN <= count <= COUNT_MAX:
+            raise InputError(
+                f"count {count} is not an encoder count (signed 32-bit, {COUNT_MIN} to {COUNT_MAX})"
+            )
     if count_1 == count_2:
         raise InputError(f"the two counts must differ (both are {count_1})")
     if not np.isfinite(span) or span == 0.0:
         raise InputError(f"the measured span must be a nonzero finite number, got {span}")
-    return TwoPointCalibration(count_1, count_2, float(span))
+    calibration = TwoPointCalibration(count_1, count_2, float(span))
+    # A subnormal k loses its digits, and the factory error against it overflows.
+    if abs(calibration.coefficient) < sys.float_info.min:
+        raise InputError(
+            f"span {span:g} over {count_2 - count_1} counts gives a coefficient too small to use"
+        )
+    return calibration
 
 
 def factory_error_percent(factory_coefficient: float, coefficient: float) -> float:

@@ -16,6 +16,7 @@ import logging
 import logging.handlers
 import math
 import os
+import re
 import signal
 import sys
 import time
@@ -26,6 +27,7 @@ from typing import Any, NoReturn
 import numpy as np
 
 from compensation.errors import CompensationError, InputError
+from compensation.sensors import COUNT_MAX, COUNT_MIN
 from config import ConfigError, RodfeedConfig, load_config
 from drivers.files import FileStoreError
 from gateway import offline, replay
@@ -33,6 +35,15 @@ from gateway import offline, replay
 EXIT_OK = 0
 EXIT_RUNTIME = 1
 EXIT_BAD_INPUT = 2
+
+# Argument bounds: what the commands can take, refused by argparse before anything runs.
+SPAN_MIN, SPAN_MAX = 1e-3, 1e6
+# Each pose of a plan is a greedy step over the ~2000 candidates (compensation.planning).
+MAX_BUDGET = 10_000
+# A held-out set is drawn and written in memory: a million poses is ~100 MB of CSV.
+MAX_RANDOM_POSES = 1_000_000
+# The demo builds its whole motion script up front.
+MAX_DEMO_S = 86_400.0
 
 
 class _UsageError(Exception):
@@ -46,32 +57,106 @@ class _Parser(argparse.ArgumentParser):
         raise _UsageError(f"{self.prog}: {message}")
 
 
+# What ends a line for a reader of stderr (str.splitlines): written escaped, so that an
+# error stays one line when it quotes a file name, an argument or a file's content.
+_ONE_LINE = str.maketrans({c: repr(c)[1:-1] for c in "\n\r\v\f\x1c\x1d\x1e\x85\u2028\u2029"})
+
+
+def _fail(message: object) -> None:
+    """The one line on stderr of a command that failed."""
+    print(str(message).translate(_ONE_LINE), file=sys.stderr)
+
+
+# A lone surrogate: a file name that is not UTF-8, as Python decodes it from argv.
+_SURROGATE = re.compile("[\ud800-\udfff]")
+
+
 def _emit(obj: dict[str, Any]) -> None:
-    sys.stdout.write(json.dumps(obj, ensure_ascii=False, allow_nan=False) + "\n")
+    text = json.dumps(obj, ensure_ascii=False, allow_nan=False)
+    # UTF-8 cannot carry a lone surrogate: it goes out as its JSON escape, which a
+    # reader decodes back to the same string.
+    sys.stdout.write(_SURROGATE.sub(lambda m: f"\\u{ord(m.group()):04x}", text) + "\n")
+
+
+def _shown(text: str) -> str:
+    """An argument as an error message quotes it: repr, and not the whole of a long one."""
+    return repr(text) if len(text) <= 40 else repr(text[:37]) + "…"
 
 
 def _float(text: str) -> float:
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        raise argparse.ArgumentTypeError(f"{_shown(text)} is not a number") from None
     if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+        raise argparse.ArgumentTypeError(f"{_shown(text)} is not a finite number")
     return value
 
 
 def _int(text: str) -> int:
-    try:
-        return int(text, 0)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    # Decimal first, so that a count such as 0100 is 100; then 0x…, 0o…, 0b….
+    for base in (10, 0):
+        try:
+            return int(text, base)
+        except ValueError:
+            continue
+    raise argparse.ArgumentTypeError(f"{_shown(text)} is not a whole number")
+
+
+def _float_in(
+    low: float | None = None, high: float | None = None, *, above: bool = False
+) -> Callable[[str], float]:
+    """A finite number in [low, high] (above: greater than low)."""
+
+    def parse(text: str) -> float:
+        value = _float(text)
+        if low is not None and (value <= low if above else value < low):
+            bound = "greater than" if above else "at least"
+            raise argparse.ArgumentTypeError(f"{_shown(text)} must be {bound} {low:g}")
+        if high is not None and value > high:
+            raise argparse.ArgumentTypeError(f"{_shown(text)} must be at most {high:g}")
+        return value
+
+    return parse
+
+
+def _int_in(low: int, high: int | None, what: str) -> Callable[[str], int]:
+    """A whole number in [low, high]; `what` says what it is when it is not."""
+
+    def parse(text: str) -> int:
+        value = _int(text)
+        if value < low or (high is not None and value > high):
+            span = f"{low} to {high}" if high is not None else f"{low} or more"
+            raise argparse.ArgumentTypeError(f"{_shown(text)} is not {what}: {span}")
+        return value
+
+    return parse
+
+
+def _span(text: str) -> float:
+    """A travel measured with a tape between the two positions: a micrometre to a
+    kilometre (or as many degrees). Beyond, k' = S / (n2 − n1) and the factory error
+    against it stop being numbers a report can print."""
+    value = _float(text)
+    if not SPAN_MIN <= abs(value) <= SPAN_MAX:
+        raise argparse.ArgumentTypeError(
+            f"{_shown(text)} is not a measured travel ({SPAN_MIN:g} to {SPAN_MAX:g} in magnitude)"
+        )
+    return value
 
 
 def _port(text: str) -> int:
     value = _int(text)
     if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a TCP port (0-65535, 0: any free)")
+        raise argparse.ArgumentTypeError(f"{_shown(text)} is not a TCP port (0-65535, 0: any free)")
     return value
+
+
+_count = _int_in(COUNT_MIN, COUNT_MAX, "an encoder count, a signed 32-bit integer")
+# numpy takes any whole number of 0 or more as a seed, and refuses the rest.
+_seed = _int_in(0, None, "a seed")
+_positive = _float_in(0.0, above=True)
+_non_negative = _float_in(0.0)
 
 
 def _cmd_pose(config: RodfeedConfig, args: argparse.Namespace) -> int:
@@ -178,6 +263,14 @@ def _cmd_methods(config: RodfeedConfig, args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_command(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    from gateway.operator import run_command  # noqa: PLC0415 - paho only for this command
+
+    status, result = run_command(config, args)
+    _emit(result)
+    return status
+
+
 def _cmd_replay(config: RodfeedConfig, args: argparse.Namespace) -> int:
     predictor = replay.load_predictor(config, args.model)
     for line in replay.replay(config, replay.read_log(args.log), predictor):
@@ -199,23 +292,33 @@ def _cmd_run(config: RodfeedConfig, args: argparse.Namespace) -> int:
         await Gateway(config, Links.from_config(config)).run(stop)
 
     from drivers.can import CanError  # noqa: PLC0415
+    from drivers.mqtt.link import CommandKeyError  # noqa: PLC0415
 
     try:
         asyncio.run(serve())
+    except CommandKeyError as exc:
+        # A configuration error: systemd must not restart it (RestartPreventExitStatus=2).
+        _fail(f"rodfeed run: {exc}")
+        return EXIT_BAD_INPUT
     except (GatewayFault, CanError, OSError) as exc:
-        print(f"rodfeed run: {exc}", file=sys.stderr)
+        _fail(f"rodfeed run: {exc}")
         return EXIT_RUNTIME
     return EXIT_OK
 
 
 def _cmd_health(config: RodfeedConfig, args: argparse.Namespace) -> int:
     """Exit 0 when a running gateway rewrote its health file recently and is not faulted."""
-    path = Path(config.paths.state_dir) / "health.json"
+    from gateway.store import StateStore, read_health  # noqa: PLC0415
+
+    path = StateStore(config.paths.state_dir).health_path
     try:
-        health = json.loads(path.read_text())
-        age_s = time.time() - float(health["time"])
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        _emit({"healthy": False, "reason": f"{path}: {exc}"})
+        health = read_health(path)
+    except ValueError as exc:
+        _emit({"healthy": False, "reason": str(exc)})
+        return EXIT_RUNTIME
+    age_s = time.time() - float(health["time"])
+    if not math.isfinite(age_s):
+        _emit({"healthy": False, "reason": f"{path}: time {health['time']!r} is not a time"})
         return EXIT_RUNTIME
     healthy = age_s <= args.max_age and health.get("state") not in ("fault", "stopping")
     _emit({"healthy": healthy, "state": health.get("state"), "age_s": round(age_s, 3)})
@@ -291,7 +394,7 @@ def _cmd_fake_robot(config: RodfeedConfig, args: argparse.Namespace) -> int:
     try:
         asyncio.run(serve())
     except OSError as exc:
-        print(f"rodfeed fake-robot: cannot serve on {host}: {exc.strerror or exc}", file=sys.stderr)
+        _fail(f"rodfeed fake-robot: cannot serve on {host}: {exc.strerror or exc}")
         return EXIT_RUNTIME
     return EXIT_OK
 
@@ -333,10 +436,10 @@ def build_parser() -> _Parser:
     p.set_defaults(run=_cmd_pose)
 
     p = sub.add_parser("calibrate", parents=[common], help="two-point sensor coefficient")
-    p.add_argument("--counts", type=_int, nargs=2, required=True, metavar=("N1", "N2"))
+    p.add_argument("--counts", type=_count, nargs=2, required=True, metavar=("N1", "N2"))
     p.add_argument(
         "--span",
-        type=_float,
+        type=_span,
         required=True,
         metavar="S",
         help="travel measured between the two positions (mm or degrees)",
@@ -348,7 +451,7 @@ def build_parser() -> _Parser:
     )
     p.add_argument(
         "--read",
-        type=_int,
+        type=_count,
         action="append",
         metavar="N",
         help="a count to read with the factory and corrected k (repeatable)",
@@ -386,7 +489,7 @@ def build_parser() -> _Parser:
     p = sub.add_parser("health", parents=[common], help="is the running gateway healthy?")
     p.add_argument(
         "--max-age",
-        type=_float,
+        type=_non_negative,
         default=10.0,
         metavar="S",
         help="seconds since its last heartbeat (default 10)",
@@ -405,17 +508,17 @@ def build_parser() -> _Parser:
         help=f"misbehave (repeatable): {', '.join(sorted(FAULT_FLAGS))}",
     )
     p.add_argument("--alarm", metavar="TEXT", help="raise an alarm with this error text")
-    p.add_argument("--status-delay-ms", type=_float, default=0.0, metavar="MS")
-    p.add_argument("--ack-delay-ms", type=_float, default=0.0, metavar="MS")
-    p.add_argument("--speed-mm-s", type=_float, default=500.0, metavar="V")
-    p.add_argument("--speed-deg-s", type=_float, default=90.0, metavar="W")
+    p.add_argument("--status-delay-ms", type=_non_negative, default=0.0, metavar="MS")
+    p.add_argument("--ack-delay-ms", type=_non_negative, default=0.0, metavar="MS")
+    p.add_argument("--speed-mm-s", type=_positive, default=500.0, metavar="V")
+    p.add_argument("--speed-deg-s", type=_positive, default=90.0, metavar="W")
     p.set_defaults(run=_cmd_fake_robot)
 
     p = sub.add_parser("demo", parents=[common], help="the method on a simulated rig")
-    p.add_argument("--seed", type=_int, default=1, metavar="N", help="simulated rig (default 1)")
+    p.add_argument("--seed", type=_seed, default=1, metavar="N", help="simulated rig (default 1)")
     p.add_argument(
         "--duration",
-        type=_float,
+        type=_float_in(0.0, MAX_DEMO_S, above=True),
         default=30.0,
         metavar="S",
         help="seconds of rig motion (default 30)",
@@ -445,15 +548,20 @@ def build_parser() -> _Parser:
     p.set_defaults(run=_cmd_evaluate)
 
     p = sub.add_parser("plan", parents=[common], help="sensor positions worth teaching")
-    p.add_argument("--budget", type=_int, metavar="N", help="how many poses to teach")
+    p.add_argument(
+        "--budget",
+        type=_int_in(1, MAX_BUDGET, "a number of poses"),
+        metavar="N",
+        help="how many poses to teach",
+    )
     p.add_argument("--grid", action="store_true", help="the paper's full grid instead")
     p.add_argument(
         "--random",
-        type=_int,
+        type=_int_in(1, MAX_RANDOM_POSES, "a number of poses"),
         metavar="N",
         help="N uniformly random positions instead (a held-out set)",
     )
-    p.add_argument("--seed", type=_int, default=0, metavar="N")
+    p.add_argument("--seed", type=_seed, default=0, metavar="N")
     p.add_argument("--out", type=Path, metavar="PLAN.csv", help="(default: stdout)")
     p.set_defaults(run=_cmd_plan)
 
@@ -462,7 +570,7 @@ def build_parser() -> _Parser:
     )
     p.add_argument("queries", type=Path, metavar="QUERIES.csv", help="true sensor positions")
     p.add_argument("--out", type=Path, required=True, metavar="TEACH.csv")
-    p.add_argument("--seed", type=_int, default=1, metavar="N", help="which simulated rig")
+    p.add_argument("--seed", type=_seed, default=1, metavar="N", help="which simulated rig")
     p.add_argument("--structure", choices=("geometric", "compliant"), default="geometric")
     p.add_argument(
         "--exact", action="store_true", help="no teaching noise: the true poses (a held-out set)"
@@ -471,6 +579,21 @@ def build_parser() -> _Parser:
 
     p = sub.add_parser("methods", parents=[common], help="list the compensation methods")
     p.set_defaults(run=_cmd_methods)
+
+    p = sub.add_parser(
+        "command", parents=[common], help="send one MQTT command to the gateway, print its result"
+    )
+    p.add_argument("name", metavar="NAME", help="feed, unload, abort, teach, zero, refit, reload")
+    p.add_argument("fields", nargs="*", metavar="FIELD=VALUE", help="e.g. sensor=lift value=150")
+    p.add_argument("--key-file", type=Path, metavar="K", help="sign with this command key")
+    p.add_argument(
+        "--timeout",
+        type=_float_in(0.0, 3600.0, above=True),
+        default=60.0,
+        metavar="S",
+        help="seconds to wait for the result (default 60)",
+    )
+    p.set_defaults(run=_cmd_command)
     return parser
 
 
@@ -481,13 +604,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         run: Command = args.run
         return run(config, args)
     except _UsageError as exc:
-        print(exc, file=sys.stderr)
+        _fail(exc)
         return EXIT_BAD_INPUT
     except (ConfigError, CompensationError) as exc:
-        print(f"rodfeed: {exc}", file=sys.stderr)
+        _fail(f"rodfeed: {exc}")
         return EXIT_BAD_INPUT
     except FileStoreError as exc:
-        print(f"rodfeed: {exc}", file=sys.stderr)
+        _fail(f"rodfeed: {exc}")
         return EXIT_RUNTIME
     except KeyboardInterrupt:
         return 130
@@ -499,10 +622,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         # A bug of ours: still one line for the operator; the traceback on request.
         if os.environ.get("RODFEED_DEBUG"):
             raise
-        print(
+        _fail(
             f"rodfeed: internal error: {type(exc).__name__}: {exc} "
-            "(set RODFEED_DEBUG=1 for the traceback)",
-            file=sys.stderr,
+            "(set RODFEED_DEBUG=1 for the traceback)"
         )
         return EXIT_RUNTIME
 

@@ -19,18 +19,22 @@ from typing import Any
 import numpy as np
 
 from compensation import methods
+from compensation.errors import TeachingDataError
 from compensation.evaluation import point_errors, pose_errors
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
 from compensation.planning import plan_poses
 from compensation.teaching import (
+    SENSOR_COLUMNS,
+    SENSOR_FOR_COLUMN,
+    QuerySet,
     TeachingSet,
     format_query_csv,
     parse_query_csv,
     parse_teaching_csv,
 )
 from config.schema import RodfeedConfig
-from drivers.files import write_atomic
+from drivers.files import FileStoreError, write_atomic
 from drivers.sim.rig import SensorTruth, teach_positions
 from drivers.sim.truth import GroundTruth
 from gateway import offline
@@ -103,11 +107,29 @@ def simulate(
     zero errors, corrected with the configured calibration); the poses are the truth,
     plus teaching noise unless `exact` (then it is a held-out set: its poses ARE truth).
     """
-    true_values = parse_query_csv(offline.read_input(queries_path), str(queries_path)).sensors
+    queries = parse_query_csv(offline.read_input(queries_path), str(queries_path))
+    _check_reachable(queries, config, str(queries_path))
+    true_values = queries.sensors
     truth = GroundTruth.from_seed(config.rig, seed, structure)  # type: ignore[arg-type]
     sensors = SensorTruth.from_config(config.sensors, seed)
     rng = np.random.default_rng(seed + 1)
     return teach_positions(true_values, truth, sensors, config.sensors, rng, exact=exact)
+
+
+def _check_reachable(queries: QuerySet, config: RodfeedConfig, source: str) -> None:
+    """The simulated rig goes only where its encoders can read: a position beyond a
+    sensor's plausible range has no count (and would make a teaching file that no
+    command reads back)."""
+    for values, line in zip(queries.sensors, queries.source_lines, strict=True):
+        for value, column in zip(values, SENSOR_COLUMNS, strict=True):
+            sensor = getattr(config.sensors, SENSOR_FOR_COLUMN[column])
+            if not sensor.min_value <= value <= sensor.max_value:
+                raise TeachingDataError(
+                    f"column {column!r}: {value:g} is outside the sensor's plausible range "
+                    f"[{sensor.min_value:g}, {sensor.max_value:g}]",
+                    line=line,
+                    source=source,
+                )
 
 
 # --- evaluate -------------------------------------------------------------------------
@@ -192,6 +214,17 @@ def _fmt(value: float | None) -> str:
     return "—" if value is None else f"{value:.3f}"
 
 
+def _save(fig: Any, path: Path) -> None:
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    try:
+        fig.savefig(path, dpi=90)
+    except OSError as exc:
+        raise FileStoreError(f"cannot write {path}: {exc.strerror or exc}") from exc
+    finally:
+        plt.close(fig)
+
+
 def write_report(
     config: RodfeedConfig,
     directory: Path,
@@ -206,7 +239,10 @@ def write_report(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # noqa: PLC0415
 
-    directory.mkdir(parents=True, exist_ok=True)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise FileStoreError(f"cannot write {directory}: {exc.strerror or exc}") from exc
     heldout, teaching = data["heldout"], data["teaching"]
     truth = heldout.poses
     sensors = heldout.sensors
@@ -247,8 +283,7 @@ def write_report(
         fig.suptitle(f"{label}: position error over θ and H")
         name = f"map-{label.replace(' ', '').replace('(', '-').replace(')', '')}.png"
         name = name.replace("+", "_")
-        fig.savefig(directory / name, dpi=90)
-        plt.close(fig)
+        _save(fig, directory / name)
         images.append((label, name))
 
     scale = methods.SUPPORT_SCALE
@@ -266,9 +301,9 @@ def write_report(
         ax.scatter(distance, position, s=5, alpha=0.5, label=label)
     ax.set_xlabel("distance to the nearest taught pose (grid steps of 100 mm, 100 mm, 10°)")
     ax.set_ylabel("position error (mm)")
-    ax.legend()
-    fig.savefig(directory / "error-vs-distance.png", dpi=90)
-    plt.close(fig)
+    if len(predicted) > 1:  # no method answered: no legend (matplotlib would warn)
+        ax.legend()
+    _save(fig, directory / "error-vs-distance.png")
 
     rows = []
     for line in lines:

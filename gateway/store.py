@@ -170,10 +170,15 @@ def read_health(path: Path) -> dict[str, Any]:
         health = json.loads(path.read_text())
     except OSError as exc:
         raise ValueError(f"{path}: {exc.strerror or exc}") from exc
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+    except (ValueError, RecursionError) as exc:  # not UTF-8, not JSON, nested, 5000 digits
         raise ValueError(f"{path}: not a health file: {exc}") from exc
-    if not isinstance(health, dict) or not isinstance(health.get("time"), int | float):
+    stamp = health.get("time") if isinstance(health, dict) else None
+    if not isinstance(stamp, int | float) or isinstance(stamp, bool):
         raise ValueError(f"{path}: not a health file")
-    if not math.isfinite(float(health["time"])):
-        raise ValueError(f"{path}: not a health file")
-    return health
+    try:
+        finite = math.isfinite(float(stamp))
+    except OverflowError:
+        finite = False
+    if not finite:
+        raise ValueError(f"{path}: its time is not a finite number")
+    return dict(health)

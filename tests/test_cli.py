@@ -14,16 +14,27 @@ import pytest
 
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
+from compensation.model_file import content_checksum
 from compensation.teaching import format_query_csv, format_teaching_csv
 from tests.conftest import make_teaching, rigid_error
 
 RODFEED = shutil.which("rodfeed", path=str(Path(sys.executable).parent)) or "rodfeed"
 
 
-def rodfeed(*args: str | Path, check: bool = True) -> subprocess.CompletedProcess[str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("RODFEED_")}
+def rodfeed(
+    *args: str | Path,
+    check: bool = True,
+    timeout: float = 60,
+    env: dict[str, str] | None = None,
+) -> subprocess.CompletedProcess[str]:
+    environ = {k: v for k, v in os.environ.items() if not k.startswith("RODFEED_")}
     result = subprocess.run(
-        [RODFEED, *map(str, args)], capture_output=True, text=True, timeout=60, env=env, check=False
+        [RODFEED, *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=environ | (env or {}),
+        check=False,
     )
     if check:
         assert result.returncode == 0, result.stderr
@@ -237,6 +248,8 @@ def _bad_inputs(files: dict) -> list[tuple[list[str | Path], str]]:  # type: ign
     (root / "q.csv").write_text("height_mm,translation_mm,angle_deg\n1,2,oops\n")
     other = json.loads(files["model"].read_text())
     other["rig"]["fingerprint"] = "0" * 64
+    # Signed again: what is refused here is the other rig, not the edit.
+    other["content_sha256"] = content_checksum(other)
     (root / "other.json").write_text(json.dumps(other))
     model = files["model"]
     return [
@@ -394,3 +407,307 @@ def test_demo_runs_the_whole_system() -> None:
     assert compensated["rms_mm"] < theoretical["rms_mm"] / 5
     assert compensated["success_rate"] == 1.0
     assert theoretical["success_rate"] == 0.0
+
+
+# --- regressions: bad input that ended in "internal error" (exit 1) -----------------------------
+
+
+def assert_bad_input(result: subprocess.CompletedProcess[str], *fragments: str) -> None:
+    """Exit 2 and one line on stderr that says what and where (interfaces §2)."""
+    assert result.returncode == 2, (result.returncode, result.stderr)
+    assert len(result.stderr.splitlines()) == 1, result.stderr
+    assert result.stderr.startswith("rodfeed"), result.stderr
+    assert "internal error" not in result.stderr
+    assert "Traceback" not in result.stderr
+    for fragment in fragments:
+        assert fragment in result.stderr, (fragment, result.stderr)
+
+
+def test_nested_json_model_file_is_bad_input(files: dict) -> None:  # type: ignore[type-arg]
+    model = files["root"] / "nested.json"
+    model.write_text("[" * 60000)
+    result = rodfeed(
+        "predict", model, "--height", "1", "--translation", "0", "--angle", "0", check=False
+    )
+    assert_bad_input(result, "nested.json")
+
+
+@pytest.mark.parametrize(
+    "text",
+    ["a = " + "[" * 60000 + "]" * 60000 + "\n", "a = " + "{b = " * 5000 + "1" + "}" * 5000 + "\n"],
+    ids=["arrays", "inline-tables"],
+)
+def test_nested_toml_config_is_bad_input(files: dict, text: str) -> None:  # type: ignore[type-arg]
+    config = files["root"] / "nested.toml"
+    config.write_text(text)
+    assert_bad_input(rodfeed("methods", "--config", config, check=False), "nested.toml")
+
+
+@pytest.mark.parametrize(
+    ("counts", "span", "fragment"),
+    [
+        (("1", str(10**400)), "1", "--counts: "),  # OverflowError: int too large for a float
+        (("-2147483649", "0"), "1", "--counts: "),
+        (("0", "1"), "2.225073858507e-311", "--span: "),  # k subnormal, factory error inf
+        (("0", "1"), "1e300", "--span: "),  # k = 1e300: the reading of 2**31 - 1 is inf
+    ],
+    ids=["count-10**400", "count-beyond-int32", "span-subnormal", "span-1e300"],
+)
+def test_calibrate_refuses_numbers_that_overflow(
+    counts: tuple[str, str], span: str, fragment: str
+) -> None:
+    result = rodfeed(
+        "calibrate",
+        "--counts",
+        *counts,
+        "--span",
+        span,
+        "--sensor",
+        "lift",
+        "--read",
+        "2147483647",
+        check=False,
+    )
+    assert_bad_input(result, fragment)
+
+
+def test_calibrate_reads_a_count_with_a_leading_zero_as_decimal() -> None:
+    out = lines(rodfeed("calibrate", "--counts", "0001", "8282", "--span", "400"))[0]
+    assert out["counts"] == [1, 8282]
+
+
+FIXTURES = Path(__file__).parent / "fixtures" / "can"
+
+
+@pytest.fixture(scope="module")
+def garbage_logs(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Logs of every format python-can reads that are not logs: garbage, and a real
+    candump log cut in the middle of its gzip stream or its BLF container."""
+    import can  # noqa: PLC0415
+
+    root = tmp_path_factory.mktemp("garbage-logs")
+    garbage = bytes(range(256)) * 8
+    for suffix in (".asc", ".blf", ".csv", ".db", ".log", ".mf4", ".trc", ".log.gz"):
+        (root / f"garbage{suffix}").write_bytes(garbage)
+    messages = list(can.LogReader(str(FIXTURES / "feed_ok.log")))
+    for suffix in (".blf", ".log.gz"):
+        whole = root / f"whole{suffix}"
+        with can.Logger(str(whole)) as logger:
+            for message in messages:
+                logger.on_message_received(message)
+        content = whole.read_bytes()
+        (root / f"truncated{suffix}").write_bytes(content[: len(content) // 2])
+    blf = (root / "whole.blf").read_bytes()
+    # Cut in its file header, and in its first object's header (python-can reads a BLF
+    # cut between two objects as a shorter log).
+    (root / "truncated-header.blf").write_bytes(blf[:60])
+    (root / "truncated-object.blf").write_bytes(blf[:150])
+    return root
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        "garbage.blf",  # BLFParseError
+        "garbage.db",  # sqlite3.DatabaseError
+        "garbage.mf4",  # NotImplementedError: asammdf is not installed
+        "garbage.asc",
+        "garbage.csv",
+        "garbage.log",
+        "garbage.trc",
+        "garbage.log.gz",
+        "truncated-header.blf",  # struct.error
+        "truncated-object.blf",
+        "truncated.log.gz",  # EOFError
+    ],
+)
+def test_replay_of_a_damaged_log_is_bad_input(garbage_logs: Path, name: str) -> None:
+    assert_bad_input(rodfeed("replay", garbage_logs / name, check=False), name)
+
+
+def test_replay_refuses_a_sqlite_log_whose_data_would_allocate_exabytes(tmp_path: Path) -> None:
+    import sqlite3  # noqa: PLC0415
+
+    log = tmp_path / "huge.db"
+    with sqlite3.connect(log) as db:
+        db.execute("CREATE TABLE messages (ts, id, ext, rem, err, dlc, data)")
+        # python-can makes the data with bytearray(2**62): a MemoryError, or worse.
+        db.execute("INSERT INTO messages VALUES (1.0, 401, 0, 0, 0, 4, ?)", (2**62,))
+    db.close()
+    assert_bad_input(rodfeed("replay", log, check=False), "huge.db", "row 1")
+
+
+@pytest.mark.parametrize(
+    ("suffix", "line", "fragment"),
+    [
+        # The timestamp becomes the line's "time": NaN is no JSON.
+        (".log", "(nan) vcan0 210#01010100", "not finite"),
+        (".log", "(1700000001.0) vcan0 210#" + "00" * 65, "at most 64"),
+        # python-can skips the line with a warning on stderr (exit 0, two streams mixed).
+        (".trc", "garbage", "Failed to parse"),
+    ],
+    ids=["nan-timestamp", "oversized-frame", "trc-unparsable-line"],
+)
+def test_replay_refuses_a_log_line_that_is_no_frame(
+    tmp_path: Path, suffix: str, line: str, fragment: str
+) -> None:
+    log = tmp_path / f"odd{suffix}"
+    head = (FIXTURES / "feed_ok.log").read_text().splitlines()[:3] if suffix == ".log" else []
+    log.write_text("\n".join([*head, line]) + "\n")
+    result = rodfeed("replay", log, check=False)
+    assert_bad_input(result, f"odd{suffix}", fragment)
+    assert result.stdout == ""
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["fake-robot", "--speed-mm-s", "0"],  # ValueError in FakeRobot: internal error
+        ["fake-robot", "--speed-deg-s", "-90"],
+        ["fake-robot", "--status-delay-ms", "-1"],  # was accepted: the robot started
+        ["fake-robot", "--ack-delay-ms", "-5"],
+        ["demo", "--seed", "-1"],  # numpy: expected non-negative integer
+        ["demo", "--worked-example", "--seed", "-1"],
+        ["demo", "--duration", "0"],  # was accepted: the demo started
+        ["demo", "--duration", "1e9"],  # its motion script would fill the memory
+        ["plan", "--budget", "3", "--seed", "-1"],
+        ["plan", "--random", "3", "--seed", "-1"],
+        ["plan", "--random", "2147483647"],  # MemoryError (32 GiB)
+        ["health", "--max-age", "-1"],
+    ],
+    ids=lambda args: "-".join(a.lstrip("-") for a in args),
+)
+def test_bad_arguments_are_refused_before_anything_starts(args: list[str]) -> None:
+    # Before the fix some of these started a server or the demo: a short timeout.
+    result = rodfeed(*args, check=False, timeout=20)
+    assert_bad_input(result, f"argument {next(a for a in args[::-1] if a.startswith('--'))}: ")
+    assert result.stdout == ""
+
+
+def test_simulate_refuses_queries_the_rig_cannot_reach(files: dict) -> None:  # type: ignore[type-arg]
+    queries = files["root"] / "far.csv"
+    queries.write_text("height_mm,translation_mm,angle_deg\n100,0,0\n2.5e32,0,0\n")
+    result = rodfeed(
+        "simulate", queries, "--out", files["root"] / "far-teach.csv", "--seed", "-1", check=False
+    )
+    assert_bad_input(result, "--seed")
+    result = rodfeed("simulate", queries, "--out", files["root"] / "far-teach.csv", check=False)
+    assert_bad_input(result, "far.csv:3: column 'height_mm'", "plausible range")
+
+
+@pytest.mark.parametrize(
+    "health",
+    ['{"time": 1e400, "state": "idle"}', f'{{"time": {10**400}}}', "[" * 60000],
+    ids=["inf", "int-10**400", "nested"],
+)
+def test_a_broken_health_file_is_unhealthy_not_an_internal_error(
+    tmp_path: Path, health: str
+) -> None:
+    (tmp_path / "health.json").write_text(health)
+    config = tmp_path / "rig.toml"
+    config.write_text(f'[paths]\nstate_dir = "{tmp_path}"\n')
+    result = rodfeed("health", "--config", config, check=False)
+    assert result.returncode == 1, result.stderr
+    assert result.stderr == ""
+    assert lines(result)[0]["healthy"] is False
+
+
+@pytest.mark.parametrize(
+    ("args", "fragment"),
+    [
+        (["fit", "dir\nwith newline/teach.csv", "--out", "m.json"], "dir\\nwith newline"),
+        (["methods", "--\x85"], "unrecognized arguments"),
+        (["methods", "--\u2028"], "unrecognized arguments"),
+    ],
+    ids=["newline-in-path", "next-line-in-option", "line-separator-in-option"],
+)
+def test_an_error_is_one_line_whatever_it_quotes(args: list[str], fragment: str) -> None:
+    assert_bad_input(rodfeed(*args, check=False), fragment)
+
+
+def test_a_file_name_that_is_not_utf8_is_printed_as_json(files: dict) -> None:  # type: ignore[type-arg]
+    # "\udcff" is how Python hands over the byte 0xff of a file name that is not UTF-8;
+    # a strict UTF-8 stdout (a UTF-8 locale) cannot write it: UnicodeEncodeError, an
+    # internal error (and in the C locale, a byte that is no UTF-8 in the JSON).
+    out = files["root"] / "model-\udcff.json"
+    result = rodfeed("fit", files["teach"], "--out", out, env={"PYTHONIOENCODING": "utf-8:strict"})
+    assert lines(result)[0]["model"] == str(out)
+    assert out.exists()
+
+
+def test_fit_never_overwrites_its_input(files: dict, tmp_path: Path) -> None:  # type: ignore[type-arg]
+    teach = tmp_path / "teach.csv"
+    teach.write_bytes(files["teach"].read_bytes())
+    link = tmp_path / "link.csv"
+    link.symlink_to(teach)
+    before = teach.read_bytes()
+    for out in (teach, tmp_path / "." / "teach.csv", link):
+        assert_bad_input(
+            rodfeed("fit", teach, "--out", out, check=False), "is the teaching file itself"
+        )
+    assert teach.read_bytes() == before
+
+
+def test_a_report_that_cannot_be_written_is_a_runtime_failure(files: dict) -> None:  # type: ignore[type-arg]
+    occupied = files["root"] / "occupied"
+    occupied.write_text("a file, not a directory")
+    result = rodfeed(
+        "evaluate",
+        files["teach"],
+        files["teach"],
+        "--method",
+        "paper",
+        "--report",
+        occupied,
+        check=False,
+    )
+    assert result.returncode == 1, result.stderr  # FileExistsError was an internal error
+    assert len(result.stderr.splitlines()) == 1, result.stderr
+    assert "cannot write" in result.stderr
+
+
+# --- the entry point: interrupts, a closed pipe, and our own bugs -------------------------------
+
+
+def _raising(exc: BaseException) -> object:
+    def run(config: object, args: object) -> int:
+        raise exc
+
+    return run
+
+
+def test_an_interrupt_exits_130(monkeypatch: pytest.MonkeyPatch) -> None:
+    from gateway import cli  # noqa: PLC0415
+
+    monkeypatch.setattr(cli, "_cmd_methods", _raising(KeyboardInterrupt()))
+    assert cli.main(["methods"]) == 130
+
+
+def test_a_closed_pipe_exits_0(monkeypatch: pytest.MonkeyPatch) -> None:
+    import io  # noqa: PLC0415
+
+    from gateway import cli  # noqa: PLC0415
+
+    stderr = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", stderr)
+    monkeypatch.setattr(cli, "_cmd_methods", _raising(BrokenPipeError()))
+    assert cli.main(["methods"]) == 0
+    assert stderr.closed  # nothing more to say to a reader that went away
+
+
+def test_a_bug_is_an_internal_error_in_one_line(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from gateway import cli  # noqa: PLC0415
+
+    monkeypatch.delenv("RODFEED_DEBUG", raising=False)
+    monkeypatch.setattr(cli, "_cmd_methods", _raising(ZeroDivisionError("a bug\nof ours")))
+    assert cli.main(["methods"]) == 1
+    err = capsys.readouterr().err
+    assert err.splitlines() == [
+        "rodfeed: internal error: ZeroDivisionError: a bug\\nof ours "
+        "(set RODFEED_DEBUG=1 for the traceback)"
+    ]
+    monkeypatch.setenv("RODFEED_DEBUG", "1")
+    with pytest.raises(ZeroDivisionError):
+        cli.main(["methods"])

@@ -191,3 +191,37 @@ def test_the_nesting_scan_agrees_with_the_parser(raw: bytes) -> None:
         return 0
 
     assert depth == deepest(data)
+
+
+pair_keys = st.sampled_from(["rod", "label", "refit", "sensor", "value", "id", "x", "", "a=b"])
+pair_values = st.one_of(
+    st.text(max_size=20),
+    st.sampled_from(["lift", "angle", "150", "-1", "1e400", "true", "null", '"q"', "[1]", "NaN"]),
+)
+
+
+@envelope(examples=600)
+@given(
+    name=NAMES,
+    pairs=st.lists(st.tuples(pair_keys, pair_values).map("=".join), max_size=4),
+    signed=st.booleans(),
+)
+def test_what_rodfeed_command_sends_the_gateway_accepts(
+    name: str, pairs: list[str], signed: bool
+) -> None:
+    from gateway.offline import BadInputError  # noqa: PLC0415
+    from gateway.operator import build_payload  # noqa: PLC0415
+
+    key = KEY if signed else None
+    refused: BadInputError | None = None
+    try:
+        payload = build_payload(name, pairs, key, NOW)
+    except BadInputError as exc:
+        refused = exc
+    if refused is not None:
+        assert str(refused).startswith("command")
+        return
+    gate = CommandGate(allow_motion=True, allow_commissioning=True, has_credentials=True, key=key)
+    parsed = gate.parse(name, json.dumps(payload).encode(), now=NOW)
+    assert isinstance(parsed, Command), parsed
+    assert parsed.id == payload["id"]

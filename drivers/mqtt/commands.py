@@ -230,7 +230,7 @@ def _describe(error: ValidationError) -> str:
     return "; ".join(parts)
 
 
-def _valid_id(command_id: object) -> bool:
+def valid_id(command_id: object) -> bool:
     # bool is an int to Python but not an id to anyone; a huge int is fine (no float()).
     return (
         (isinstance(command_id, str) and len(command_id) <= MAX_ID_CHARS)
@@ -283,7 +283,7 @@ class CommandGate:
         if "id" not in data:
             return CommandRefusal(name, None, "missing field 'id'")
         command_id = data["id"]
-        if not _valid_id(command_id):
+        if not valid_id(command_id):
             return CommandRefusal(
                 name, None, f"id must be a string of at most {MAX_ID_CHARS} chars or a number"
             )
