@@ -21,12 +21,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from compensation.errors import TeachingDataError
-from config.schema import SensorsConfig
+from config.schema import SENSOR_OF_VALUE_KEY, SENSOR_VALUE_KEYS, SensorsConfig
 
-SENSOR_COLUMNS = ("height_mm", "translation_mm", "angle_deg")
+SENSOR_COLUMNS = SENSOR_VALUE_KEYS
 POSE_COLUMNS = ("x_mm", "y_mm", "z_mm", "a_deg", "b_deg", "c_deg")
 TEACHING_COLUMNS = SENSOR_COLUMNS + POSE_COLUMNS
-SENSOR_FOR_COLUMN = {"height_mm": "lift", "translation_mm": "translation", "angle_deg": "angle"}
+SENSOR_FOR_COLUMN = SENSOR_OF_VALUE_KEY
 # Robot poses beyond these cannot be a feed position of this kind of rig.
 MAX_ABS_POSITION_MM = 1.0e5
 MAX_ABS_ANGLE_DEG = 360.0

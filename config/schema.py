@@ -20,9 +20,14 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 Vec3 = tuple[float, float, float]
 Axis = Literal["x", "y", "z"]
+# The rig's three axes, in one order everywhere: the sensor that reads each, the joint
+# variable it drives in the link table, and the key of its corrected value (with unit).
+SensorName = Literal["lift", "translation", "angle"]
+SENSOR_NAMES: tuple[SensorName, ...] = ("lift", "translation", "angle")
 JointVariable = Literal["height", "translation", "angle"]
 JOINT_VARIABLES: tuple[JointVariable, ...] = ("height", "translation", "angle")
-SensorName = Literal["lift", "translation", "angle"]
+SENSOR_VALUE_KEYS = ("height_mm", "translation_mm", "angle_deg")
+SENSOR_OF_VALUE_KEY: dict[str, SensorName] = dict(zip(SENSOR_VALUE_KEYS, SENSOR_NAMES, strict=True))
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 # Durations that drive timers and loops: positive and at most an hour, so that no value
 # can overflow a timer or turn a loop into a busy wait of its own.

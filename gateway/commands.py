@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
 from compensation.errors import CompensationError
-from config.schema import RodfeedConfig, SensorName
+from config.schema import SENSOR_VALUE_KEYS, RodfeedConfig, SensorName
 from drivers.can.encoders import EncoderTracker, SensorHealth
 from drivers.can.frames import PlcCommand
 from drivers.efort.status_client import StatusClient
@@ -32,8 +32,6 @@ from gateway.store import StateStore, ZeroRecord
 log = logging.getLogger("rodfeed.gateway")
 
 _T = TypeVar("_T")
-
-SENSOR_VALUE_KEYS = ("height_mm", "translation_mm", "angle_deg")
 
 
 class Persist(Protocol):

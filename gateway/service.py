@@ -36,10 +36,10 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from compensation.errors import CompensationError
-from config.schema import RodfeedConfig, SensorConfig, SensorName
+from config.schema import SENSOR_NAMES, RodfeedConfig, SensorConfig, SensorName
 from drivers.can import CanError
 from drivers.can.bus import CanPort, PythonCanPort
-from drivers.can.encoders import SENSOR_NAMES, EncoderTracker
+from drivers.can.encoders import EncoderTracker
 from drivers.can.frames import (
     BusErrorInfo,
     BusState,

@@ -26,13 +26,12 @@ from enum import Enum
 from typing import TYPE_CHECKING
 
 from compensation.sensors import corrected_value
+from config.schema import SENSOR_NAMES
 from drivers.can.frames import Heartbeat, NmtState, Outcome, TpdoPosition
 
 if TYPE_CHECKING:
     from config.schema import CanConfig, SensorConfig, SensorName, SensorsConfig
     from drivers.can.frames import Event
-
-SENSOR_NAMES: tuple[SensorName, ...] = ("lift", "translation", "angle")
 
 
 class SensorHealth(Enum):
