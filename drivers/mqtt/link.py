@@ -73,6 +73,17 @@ STATUS_OFFLINE = "offline"
 _log = logging.getLogger(__name__)
 
 
+async def _cancel_all(tasks: tuple[asyncio.Task[Any], ...]) -> None:
+    """Cancel until done: aiomqtt's publish waits with `asyncio.wait_for`, which on
+    Python 3.11 can swallow a cancellation that races the broker's PUBACK; the task
+    then goes on waiting in the outbox, and one cancel is not enough."""
+    pending = {task for task in tasks if not task.done()}
+    while pending:
+        for task in pending:
+            task.cancel()
+        _, pending = await asyncio.wait(pending, timeout=0.1)
+
+
 class CommandKeyError(MqttLinkError):
     """The configured command key file cannot be used (a configuration error)."""
 
@@ -331,10 +342,7 @@ class MqttLink:
         with contextlib.suppress(TimeoutError):
             async with asyncio.timeout(limit):
                 await self._stopped.wait()
-        if not task.done():
-            task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await asyncio.wait((task,))
+        await _cancel_all((task,))
         own, self._own_task = self._own_task, None
         if own is not None:
             with contextlib.suppress(asyncio.CancelledError):
@@ -427,9 +435,7 @@ class MqttLink:
         try:
             await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
         finally:
-            for task in tasks:
-                task.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
+            await _cancel_all(tasks)
         for task in (publisher, reader):
             if task.done() and not task.cancelled() and (exc := task.exception()) is not None:
                 raise exc
