@@ -31,7 +31,9 @@ from config import load_config
 from drivers.can.bus import PythonCanPort
 from drivers.can.frames import PlcCommand
 from drivers.efort.fake_robot import FakeRobot
-from drivers.sim.rig import Hold, Motion, SensorTruth, SimulatedRig
+from drivers.sim.motion import Hold, Motion
+from drivers.sim.sensors import SensorTruth
+from drivers.sim.traffic import SimulatedRig
 from gateway import offline
 from tests.conftest import make_teaching, rigid_error
 from tests.gateway_harness import FEED_AT, finished, running_system, write_config

@@ -1,16 +1,14 @@
-"""`rodfeed demo`: the method on the embedded default, from counts to compensated poses.
+"""`rodfeed demo --worked-example`: the method alone, from counts to compensated poses.
 
-For now (before the gateway service exists) the demo is a worked example on a
-simulated ZDY4500LK: the paper's sensor correction, the theoretical poses of its
-Table 4, then a simulated rig (ground truth with geometric errors, gripper sag,
-column play and teaching noise) taught on every boundary line, fitted with the
-`paper` method through a real model file, and checked on held-out poses.
+No live system (that is `gateway/live_demo.py`, plain `rodfeed demo`), a worked
+example on a simulated ZDY4500LK: the paper's sensor correction, the theoretical
+poses of its Table 4, then a simulated rig (ground truth with geometric errors,
+gripper sag, column play and teaching noise) taught on every boundary line, fitted
+with the `paper` method in memory (with the checks of a model file on load), and
+checked on held-out poses.
 """
 
 from __future__ import annotations
-
-import tempfile
-from pathlib import Path
 
 import numpy as np
 from rich.console import Console
@@ -18,10 +16,9 @@ from rich.table import Table
 
 from compensation.evaluation import point_errors
 from compensation.sensors import corrected_value, two_point_calibration
-from compensation.teaching import TeachingSet, format_teaching_csv
+from compensation.teaching import TeachingSet
 from config.schema import RodfeedConfig
-from drivers.files import write_atomic
-from drivers.sim.truth import GroundTruth
+from drivers.sim.truth import GroundTruth, operator_stops
 from gateway import offline
 from gateway.commissioning import plan
 
@@ -75,20 +72,17 @@ def run_demo(config: RodfeedConfig, seed: int, interactive: bool, held_out: int 
 
     truth = GroundTruth.from_seed(config.rig, seed)
     rng = np.random.default_rng(seed)
-    sensors = plan(config, None, seed, grid=True)
-    sensors[:, 0] += rng.uniform(-0.3, 0.3, len(sensors))
-    sensors[:, 2] += rng.uniform(-0.2, 0.2, len(sensors))
+    sensors = operator_stops(plan(config, None, seed, grid=True), rng)
     teaching = TeachingSet(sensors, truth.teach(sensors, rng))
 
-    with tempfile.TemporaryDirectory(prefix="rodfeed-demo-") as tmp:
-        teach_path, model_path = Path(tmp) / "teach.csv", Path(tmp) / "model.json"
-        write_atomic(teach_path, format_teaching_csv(teaching))
-        fitted = offline.fit(config, teach_path, model_path, "paper")
-        predictor = offline.load_predictor(config, model_path)
+    # In memory, through the method registry, with the checks a model file gets on load.
+    model = offline.fit_model(config, teaching, "paper", "the simulated teaching")
+    predictor = offline.checked_predictor(config, model, "the demo's paper model")
+    fitted = model.summary("paper", len(teaching), offline.number)
     console.print(
         f"Taught {fitted['rows']} poses on {fitted['lines']} boundary lines "
         f"(teaching noise {truth.teaching_noise_mm} mm, "
-        f"{truth.teaching_noise_deg}° per axis); model file written and read back."
+        f"{truth.teaching_noise_deg}° per axis); model fitted and checked."
     )
 
     working = config.working_range

@@ -24,6 +24,7 @@ from compensation.kinematics import Chain
 from compensation.rotations import matrix_from_zyz_deg, zyz_deg_from_matrix
 from compensation.teaching import TeachingSet, format_teaching_csv
 from config import RodfeedConfig, load_config
+from drivers.sim.truth import TEACHING_JITTER
 
 PAPER_TEACH_L_MM = (-110.0, 0.0, 220.0, 440.0)
 
@@ -163,7 +164,7 @@ def make_teaching(
     error: PoseError,
     *,
     translations_mm: tuple[float, ...] = PAPER_TEACH_L_MM,
-    jitter: tuple[float, float] = (0.3, 0.2),
+    jitter: tuple[float, float] = TEACHING_JITTER,
     seed: int = 0,
     skip: set[tuple[float, float]] | None = None,
 ) -> TeachingSet:

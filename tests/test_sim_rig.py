@@ -34,27 +34,20 @@ from drivers.can.frames import (
     classify,
     encode_nmt_start,
 )
-from drivers.sim.rig import (
-    DEFAULT_EPOCH_S,
-    Hold,
+from drivers.sim.candump import frames_to_messages, read_candump_log, write_candump_log
+from drivers.sim.faults import (
     ImplausibleValue,
     MalformedFrame,
-    Motion,
-    MoveTo,
     NmtStartScript,
     PlcRequestScript,
     PreOperationalDrop,
-    SensorTruth,
-    SimulatedRig,
     StalePdo,
     WaterDrift,
-    frames_to_messages,
-    judge_placement,
-    random_motion,
-    read_candump_log,
-    write_candump_log,
 )
-from drivers.sim.truth import GroundTruth
+from drivers.sim.motion import Hold, Motion, MoveTo, random_motion
+from drivers.sim.sensors import SensorTruth
+from drivers.sim.traffic import DEFAULT_EPOCH_S, SimulatedRig
+from drivers.sim.truth import GroundTruth, judge_placement
 
 FIXTURES = Path(__file__).parent / "fixtures" / "can"
 LIFT, TRANSLATION, ANGLE = 0x11, 0x12, 0x13
@@ -97,6 +90,24 @@ def _pdo_times(frames: list[Frame], layout: CanLayout, node_id: int) -> list[flo
         if isinstance(classify(f, layout), TpdoPosition)
         if f.arbitration_id == layout.tpdo1_id(node_id)
     ]
+
+
+async def _receive_until(
+    port: PythonCanPort,
+    layout: CanLayout,
+    started_s: float,
+    until_s: float,
+    received: list[tuple[float, object]],
+) -> None:
+    """Take frames from `port` until `until_s` after `started_s` (monotonic) into
+    `received`, classified, with their arrival time since `started_s`."""
+    while (left_s := until_s - (time.monotonic() - started_s)) > 0:
+        try:
+            async with asyncio.timeout(left_s):
+                frame = await port.recv()
+        except TimeoutError:
+            return
+        received.append((time.monotonic() - started_s, classify(frame, layout)))
 
 
 def test_traffic_decodes_into_the_expected_events(config: RodfeedConfig, layout: CanLayout) -> None:
@@ -353,19 +364,10 @@ def test_live_rig_answers_an_nmt_start(config: RodfeedConfig, layout: CanLayout)
         async with PythonCanPort(can_config) as rig_port, PythonCanPort(can_config) as gateway:
             started = time.monotonic()
             task = asyncio.create_task(rig.run(rig_port, duration_s=1.2, on_event=answers.append))
-
-            async def collect(until_s: float) -> None:
-                while (left_s := until_s - (time.monotonic() - started)) > 0:
-                    try:
-                        frame = await asyncio.wait_for(gateway.recv(), timeout=left_s)
-                    except TimeoutError:
-                        return
-                    received.append((time.monotonic() - started, classify(frame, layout)))
-
-            await collect(0.3)
+            await _receive_until(gateway, layout, started, 0.3, received)
             start_sent_s = time.monotonic() - started
             await gateway.send(encode_nmt_start(0, layout))
-            await collect(1.0)
+            await _receive_until(gateway, layout, started, 1.0, received)
             await asyncio.wait_for(task, timeout=3.0)
         return received, start_sent_s
 
@@ -486,12 +488,7 @@ def test_live_preop_drop_ignores_starts_until_restart_time(
             started = time.monotonic()
             task = asyncio.create_task(rig.run(rig_port, duration_s=1.0))
             for at_s, node in ((0.1, 0), (0.45, ANGLE), (0.7, ANGLE), (1.05, -1)):
-                while (left_s := at_s - (time.monotonic() - started)) > 0:
-                    try:
-                        frame = await asyncio.wait_for(gateway.recv(), timeout=left_s)
-                    except TimeoutError:
-                        break
-                    received.append((time.monotonic() - started, classify(frame, layout)))
+                await _receive_until(gateway, layout, started, at_s, received)
                 if node >= 0:
                     await gateway.send(encode_nmt_start(node, layout))
             await asyncio.wait_for(task, timeout=3.0)

@@ -125,15 +125,20 @@ def frame_from_message(msg: Any) -> Frame:
     )
 
 
-def _to_message(frame: Frame, timestamp_s: float) -> can.Message:
+def message_from_frame(
+    frame: Frame, timestamp_s: float | None = None, channel: str | None = None
+) -> can.Message:
+    """A `Frame` as a `can.Message` (what a bus sends and python-can's log writers take);
+    `timestamp_s` replaces the frame's own timestamp when given."""
     return can.Message(
-        timestamp=timestamp_s,
+        timestamp=frame.timestamp_s if timestamp_s is None else timestamp_s,
         arbitration_id=frame.arbitration_id,
         is_extended_id=frame.is_extended_id,
         is_remote_frame=frame.is_remote,
         is_error_frame=frame.is_error_frame,
         dlc=len(frame.data),
         data=b"" if frame.is_remote else frame.data,
+        channel=channel,
     )
 
 
@@ -405,7 +410,7 @@ class PythonCanPort:
         loop = asyncio.get_running_loop()
         timestamp_s = frame.timestamp_s if self._preserve_timestamps else 0.0
         try:
-            msg = _to_message(frame, timestamp_s)
+            msg = message_from_frame(frame, timestamp_s)
         except (ValueError, TypeError) as exc:
             raise CanSendError(f"cannot build a CAN frame from {frame}: {exc}") from exc
         deadline = loop.time() + self._send_timeout_s

@@ -48,8 +48,8 @@ from pymodbus.client import AsyncModbusTcpClient
 from pymodbus.exceptions import ModbusException
 from pymodbus.pdu import ModbusPDU
 
+from compensation.evaluation import point_errors
 from compensation.limits import workspace_violations
-from compensation.rotations import matrix_from_zyz_deg, rotation_angle_deg
 from config.schema import RobotConfig
 from drivers.efort import (
     ArrivalTimeout,
@@ -202,10 +202,10 @@ def pose_error(target: Pose, actual: Pose) -> tuple[float, float]:
     Orientations are compared as rotations: the Z-Y-Z triplets are singular at B = 0,
     where equal orientations can differ by tens of degrees in A and C.
     """
-    position_mm = math.dist(target.as_tuple()[:3], actual.as_tuple()[:3])
-    r_target = matrix_from_zyz_deg(np.array(target.as_tuple()[3:]))
-    r_actual = matrix_from_zyz_deg(np.array(actual.as_tuple()[3:]))
-    return position_mm, float(rotation_angle_deg(r_target, r_actual))
+    position_mm, angle_deg = point_errors(
+        np.array([actual.as_tuple()]), np.array([target.as_tuple()])
+    )
+    return float(position_mm[0]), float(angle_deg[0])
 
 
 class StatusView(Protocol):

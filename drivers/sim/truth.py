@@ -8,25 +8,51 @@ column has some play that is not geometric at all. Teaching adds the operator's
 repeatability on top. `GroundTruth.from_seed` draws such a rig; two named
 `structure`s give different mixes of those errors.
 
-Pure: numpy in, numpy out; used by the demo, the simulated rig, the evaluation
-and the tests.
+Against that truth, `judge_placement` says whether a target pose would have put the
+rod where it really must go (its errors are the project's one pose-error function,
+`compensation.evaluation.point_errors`), and the simulated operator teaches:
+`operator_stops` is where they stop near a node (`TEACHING_JITTER`), `teach_positions`
+what the gateway reads there and what the robot reports.
+
+Pure: numpy in, numpy out; used by the demos, the commissioning commands, the
+evaluation and the tests.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from compensation.evaluation import point_errors
 from compensation.kinematics import Chain
 from compensation.rotations import matrix_from_zyz_deg, zyz_deg_from_matrix
-from config.schema import RigConfig
+from compensation.sensors import corrected_value
+from compensation.teaching import TeachingSet
+from config.schema import SENSOR_NAMES, RigConfig
+from drivers.sim.motion import SensorValues
+
+if TYPE_CHECKING:
+    from config.schema import SensorsConfig
+    from drivers.sim.sensors import SensorTruth
 
 FloatArray = NDArray[np.float64]
 Structure = Literal["geometric", "compliant"]
+
+
+class TeachingJitter(NamedTuple):
+    """How far from a node an operator stops when teaching it: uniform within ±."""
+
+    height_mm: float
+    angle_deg: float
+
+
+# The paper's operator stops within ±0.3 mm and ±0.2° of a node.
+TEACHING_JITTER = TeachingJitter(height_mm=0.3, angle_deg=0.2)
 
 
 @dataclass(frozen=True)
@@ -108,3 +134,80 @@ class GroundTruth:
         ).as_matrix()
         noisy[:, 3:] = zyz_deg_from_matrix(matrix_from_zyz_deg(truth[:, 3:]) @ wobble, truth[:, 3:])
         return noisy
+
+
+@dataclass(frozen=True, slots=True)
+class PlacementVerdict:
+    """Would the rod go in, and how far the target is from where it really must go."""
+
+    success: bool
+    position_error_mm: float
+    angle_error_deg: float
+
+
+def judge_placement(
+    target_pose: Sequence[float] | FloatArray,
+    true_values: SensorValues | Sequence[float],
+    truth: GroundTruth,
+    *,
+    position_tolerance_mm: float = 2.0,
+    angle_tolerance_deg: float = 1.0,
+) -> PlacementVerdict:
+    """Would the rod go in if the robot went to `target_pose` (x, y, z mm; A, B, C deg
+    Z-Y-Z) while the rig truly stands at `true_values`? The orientation error is the
+    angle of the relative rotation: Euler differences mislead near B = 0."""
+    target = np.asarray(target_pose, dtype=np.float64).reshape(1, 6)
+    true_pose = truth.pose(np.asarray(true_values, dtype=np.float64).reshape(1, 3))
+    position_mm, angle_deg = point_errors(target, true_pose)
+    position_error_mm, angle_error_deg = float(position_mm[0]), float(angle_deg[0])
+    return PlacementVerdict(
+        success=position_error_mm <= position_tolerance_mm
+        and angle_error_deg <= angle_tolerance_deg,
+        position_error_mm=position_error_mm,
+        angle_error_deg=angle_error_deg,
+    )
+
+
+def operator_stops(
+    nodes: FloatArray, rng: np.random.Generator, jitter: TeachingJitter = TEACHING_JITTER
+) -> FloatArray:
+    """Where an operator told to teach at these true sensor positions (N, 3) h, l, θ
+    really stops: each height and angle uniformly within ±`jitter` of its node."""
+    stops = np.array(nodes, dtype=np.float64)
+    stops[:, 0] += rng.uniform(-jitter.height_mm, jitter.height_mm, len(stops))
+    stops[:, 2] += rng.uniform(-jitter.angle_deg, jitter.angle_deg, len(stops))
+    return stops
+
+
+def read_values(
+    true_values: FloatArray, encoders: SensorTruth, sensors: SensorsConfig
+) -> FloatArray:
+    """What the gateway reads (N, 3) at true sensor values (N, 3): the encoders' counts,
+    with their true coefficient and zero errors, corrected with the configured ones."""
+    rows = []
+    for row in np.atleast_2d(np.asarray(true_values, dtype=np.float64)):
+        counts = encoders.counts_for(SensorValues(*(float(v) for v in row)))
+        rows.append(
+            [
+                float(corrected_value(count, getattr(sensors, name)))
+                for name, count in zip(SENSOR_NAMES, counts, strict=True)
+            ]
+        )
+    return np.array(rows, dtype=np.float64)
+
+
+def teach_positions(
+    true_values: FloatArray,
+    truth: GroundTruth,
+    encoders: SensorTruth,
+    sensors: SensorsConfig,
+    rng: np.random.Generator,
+    *,
+    exact: bool = False,
+) -> TeachingSet:
+    """An operator teaching the rod at these true sensor positions: the sensor columns
+    are what the gateway reads, the poses what the robot reports (the truth, plus
+    teaching noise unless `exact`, which makes a held-out set whose poses ARE truth)."""
+    values = np.atleast_2d(np.asarray(true_values, dtype=np.float64))
+    poses = truth.pose(values) if exact else truth.teach(values, rng)
+    return TeachingSet(read_values(values, encoders, sensors), poses)
