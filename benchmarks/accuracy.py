@@ -32,11 +32,11 @@ from compensation import paper
 from compensation.evaluation import pose_errors
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
-from compensation.methods import fit_method
+from compensation.methods import RigScales, fit_method
 from compensation.planning import plan_poses
 from compensation.teaching import TeachingSet
 from config import load_config
-from drivers.sim.truth import GroundTruth
+from drivers.sim.truth import TEACHING_JITTER, GroundTruth
 
 PAPER_L_MM = (-110.0, 0.0, 220.0, 440.0)
 BUDGETS = (12, 24, 48)
@@ -44,8 +44,9 @@ STRUCTURES = ("geometric", "compliant")
 
 
 def grid_sensors(grid: SectorGrid, rng: np.random.Generator) -> np.ndarray:
+    dh, dt = TEACHING_JITTER
     rows = [
-        (h + rng.uniform(-0.3, 0.3), tr, t + rng.uniform(-0.2, 0.2))
+        (h + rng.uniform(-dh, dh), tr, t + rng.uniform(-dt, dt))
         for h in grid.height_nodes_mm
         for t in grid.angle_nodes_deg
         for tr in PAPER_L_MM
@@ -141,6 +142,7 @@ def main() -> None:
                     working,
                     restarts=args.restarts,
                     seed=args.seed,
+                    scales=RigScales.from_config(config.compensation),
                 )
                 elapsed = time.perf_counter() - start
                 err = pose_errors(fitted.predict(held).corrected, held_truth)

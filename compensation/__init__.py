@@ -3,15 +3,19 @@
 Sensor correction (`sensors`), the kinematic chain (`kinematics`), rotations
 and Z-Y-Z Euler angles (`rotations`), teaching data (`teaching`), the sector
 grid (`grid`), the Kabsch fit (`kabsch`), the paper's compensation method
-(`paper`) and the model file format (`model_file`). Files and sockets are the
-callers' business: this package takes and returns text, arrays and models.
+(`paper`), the kinematic identification (`identification`) with its residual GP
+(`residual`) and the methods built on them (`methods`), the table of all methods and
+the `Predictor` every one compiles into (`registry`), and the model file format
+(`model_file`). Files and sockets are the callers' business: this package takes and
+returns text, arrays and models, and a rig's constants come in with its configuration.
 
 Error tree::
 
     CompensationError
     ├── InputError (ValueError)      an argument or value that cannot be used
     │   ├── TeachingDataError        a CSV row or header, with its line number
-    │   └── ModelFileError           a model file that is broken or for another rig
+    │   ├── ModelFileError           a model file that is broken or for another rig
+    │   └── UnfittableError          a teaching set that gives a method nothing to fit
     └── Refusal                      a query that cannot be answered, with a Reason
                                      (0x82 out of range, 0x84 no compensation, ...)
 """
@@ -23,6 +27,7 @@ from compensation.errors import (
     Reason,
     Refusal,
     TeachingDataError,
+    UnfittableError,
 )
 
 __all__ = [
@@ -32,4 +37,5 @@ __all__ = [
     "Reason",
     "Refusal",
     "TeachingDataError",
+    "UnfittableError",
 ]

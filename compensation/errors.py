@@ -41,6 +41,11 @@ class ModelFileError(InputError):
     """A compensation model that cannot be read or does not fit this rig."""
 
 
+class UnfittableError(InputError):
+    """A teaching set that gives a method nothing to fit (the paper's method: no boundary
+    line with enough taught poses). A caller comparing methods reports it and goes on."""
+
+
 class Refusal(CompensationError):  # noqa: N818 - a refusal is an answer, not a fault
     """A query that cannot be answered, with the reason code of interfaces §4."""
 

@@ -15,7 +15,8 @@ The forward model is the configured link table (method §3) with corrections:
 
 Rotation vectors are in degrees. Residuals are positions in mm and orientations
 as the rotation vector of R_model · R_taughtᵀ (world frame, degrees) times
-`mm_per_deg`, so that 1° weighs like that many mm.
+`mm_per_deg`, so that 1° weighs like that many mm. That weight is the rig's, not this
+module's: callers pass `[compensation] identification_mm_per_deg`.
 
 Many of these corrections cannot be told apart by any data (a translation before
 the first rotation is the base translation; a rotation after a constant link is
@@ -44,7 +45,7 @@ from compensation.errors import InputError
 from compensation.kinematics import VARIABLES, Chain
 from compensation.rotations import axis_rotation, matrix_from_zyz_deg, zyz_deg_from_matrix
 from compensation.teaching import TeachingSet
-from config.schema import RigConfig
+from config.schema import IDENTIFICATION_MM_PER_DEG, RigConfig
 
 FloatArray = NDArray[np.float64]
 Loss = Literal["linear", "soft_l1", "huber", "cauchy"]
@@ -53,8 +54,6 @@ METHOD = "kinematic"
 _AXES = ("x", "y", "z")
 _AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
 SENSOR_FOR_VARIABLE = {"height": "lift", "translation": "translation", "angle": "angle"}
-# Default weight of orientation residuals: 1° of rotation counts like 10 mm.
-MM_PER_DEG = 10.0
 # A column whose part not explained by the preferred columns is below this fraction
 # of its norm is a linear combination of them: the data cannot separate it.
 DEPENDENT_TOL = 1e-6
@@ -335,13 +334,14 @@ def identify(
     teaching: TeachingSet,
     rig: RigConfig,
     *,
-    mm_per_deg: float = MM_PER_DEG,
+    mm_per_deg: float,
     loss: Loss = "linear",
     prior_weight_mm: float = 1.0,
     initial: FloatArray | None = None,
 ) -> KinematicModel:
     """Fit the corrections to a teaching set (any taught poses) by nonlinear least squares.
 
+    `mm_per_deg`: how many mm of position residual 1° of orientation residual weighs.
     `prior_weight_mm`: the weight of the Tikhonov prior on weakly determined
     parameters, as the residual (mm) a correction of one prior sigma costs.
     `initial`: start values (natural units, layout order), e.g. for a warm start.
@@ -459,16 +459,20 @@ def rig_from_chain(chain: Chain) -> RigConfig:
     )
 
 
-def jacobian_for_planning(rig: RigConfig, sensors: FloatArray) -> tuple[FloatArray, list[str]]:
+def jacobian_for_planning(
+    rig: RigConfig, sensors: FloatArray, *, mm_per_deg: float = IDENTIFICATION_MM_PER_DEG
+) -> tuple[FloatArray, list[str]]:
     """The identification Jacobian at the nominal rig, (6N, P') over the parameters that
-    a rich set of poses can separate, and their names; rows are pose-major (6 per pose)."""
+    a rich set of poses can separate, and their names; rows are pose-major (6 per pose),
+    orientation rows weighted by `mm_per_deg` as in `identify` (by default the shipped
+    `[compensation] identification_mm_per_deg`)."""
     layout = Layout.from_rig(rig)
     s = _as_sensors(sensors)
     position, rotation = forward(layout, np.zeros(layout.size), s)
 
     def per_pose(values: FloatArray) -> FloatArray:
         p, r = forward(layout, values, s)
-        d = orientation_residual_deg(r, rotation) * MM_PER_DEG
+        d = orientation_residual_deg(r, rotation) * mm_per_deg
         return np.concatenate([p - position, d], axis=1).ravel()
 
     jac = _jacobian(per_pose, np.zeros(layout.size), layout.steps())

@@ -28,6 +28,8 @@ from config.schema import RigConfig
 
 _AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
 VARIABLES = ("height", "translation", "angle")
+# The six columns of a pose, as every JSON and table of rodfeed names them.
+POSE_KEYS = ("x", "y", "z", "a", "b", "c")
 
 
 @dataclass(frozen=True)

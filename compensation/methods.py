@@ -1,4 +1,5 @@
-"""The compensation methods beside the paper's, behind one protocol (issue 5).
+"""The compensation methods beside the paper's (issue 5); `compensation.registry` lists
+them all, by name.
 
 * `kinematic`: kinematic identification only (`compensation.identification`);
 * `kinematic+gp`: identification, plus a Gaussian process on what it leaves
@@ -13,15 +14,20 @@ as `Chain.poses`).
 
 Validity: each fitted model keeps its support, the taught sensor positions.
 `support_distance` is the Euclidean distance to the nearest of them in sensor
-space normalised by `SUPPORT_SCALE` = (100 mm, 100 mm, 10°), i.e. in steps of the
-default sector grid; a caller refuses (reason 0x84) beyond its configured threshold
-(`validity_reasons`).
+space divided by the rig's support scale (`RigScales.support`; by default
+(100 mm, 100 mm, 10°), one step of the default sector grid); a caller refuses
+(reason 0x84) beyond its configured threshold (`validity_reasons`).
+
+The rig's units of sensor space (that support scale, the residual GP's input spans and
+the identification's weight of degrees against mm) come from the configuration, in
+`RigScales`: this module holds no rig's numbers.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import Literal, get_args
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,23 +35,27 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from compensation.errors import InputError, Reason
-from compensation.identification import (
-    MM_PER_DEG,
-    KinematicModel,
-    identify,
-    orientation_residual_deg,
-)
+from compensation.grid import out_of_range
+from compensation.identification import KinematicModel, identify, orientation_residual_deg
 from compensation.kinematics import Chain
-from compensation.residual import HYPER_MAX_POINTS, ResidualModel, normalise
+from compensation.paper import METHOD as PAPER
+from compensation.residual import HYPER_MAX_POINTS, ResidualModel
 from compensation.rotations import matrix_from_zyz_deg, zyz_deg_from_matrix
 from compensation.teaching import TeachingSet
-from config.schema import RigConfig, SensorsConfig, WorkingRangeConfig
+from config.schema import (
+    METHOD_NAMES,
+    CompensationConfig,
+    RigConfig,
+    SensorsConfig,
+    WorkingRangeConfig,
+)
 
 FloatArray = NDArray[np.float64]
 
-METHODS = ("kinematic", "kinematic+gp", "auto")
-# Normalisation of sensor space for the support distance: one default grid step.
-SUPPORT_SCALE = np.array([100.0, 100.0, 10.0])
+# What a fitted model of this module is (and what its model file says): `auto` is a
+# request, answered with one of these.
+FittedName = Literal["kinematic", "kinematic+gp"]
+FITTED_NAMES: tuple[FittedName, ...] = get_args(FittedName)
 # `auto` uses the GP from this many taught poses on ...
 AUTO_MIN_POSES = 30
 # ... if it lowers the cross-validated error by at least this fraction.
@@ -56,16 +66,33 @@ CV_MAX_POINTS = 120
 
 
 @dataclass(frozen=True)
+class RigScales:
+    """The rig's units of sensor space that the generic methods need."""
+
+    support: FloatArray  # (3,) H mm, L mm, θ degrees: one step of the support distance
+    gp_input: FloatArray  # (3,) H mm, L mm, θ degrees: the residual GP's input spans
+    mm_per_deg: float  # identification: 1° of orientation residual weighs like this
+
+    @classmethod
+    def from_config(cls, compensation: CompensationConfig) -> RigScales:
+        return cls(
+            np.array(compensation.support_scale.as_tuple()),
+            np.array(compensation.gp_input_scale.as_tuple()),
+            compensation.identification_mm_per_deg,
+        )
+
+
+@dataclass(frozen=True)
 class MethodPrediction:
     corrected: FloatArray  # (N, 6) canonical x, y, z mm, a, b, c degrees
     uncertainty_mm: FloatArray | None  # (N,) predictive std of the position, when known
-    support_distance: FloatArray  # (N,) in grid steps, see SUPPORT_SCALE
+    support_distance: FloatArray  # (N,) in steps of the support scale
 
 
-def support_distance(support: FloatArray, sensors: FloatArray) -> FloatArray:
-    """Distance (N,) from each query to the nearest taught pose, in grid steps."""
-    tree = cKDTree(np.asarray(support) / SUPPORT_SCALE)
-    q = np.atleast_2d(np.asarray(sensors, dtype=np.float64)) / SUPPORT_SCALE
+def support_distance(support: FloatArray, sensors: FloatArray, scale: FloatArray) -> FloatArray:
+    """Distance (N,) from each query to the nearest taught pose, in steps of `scale` (3,)."""
+    tree = cKDTree(np.asarray(support) / scale)
+    q = np.atleast_2d(np.asarray(sensors, dtype=np.float64)) / scale
     distance, _ = tree.query(q)
     return np.asarray(distance, dtype=np.float64)
 
@@ -82,10 +109,11 @@ def validity_reasons(
 class FittedMethod:
     """A fitted model of one concrete method, ready to predict."""
 
-    method: str  # "kinematic" or "kinematic+gp"
+    method: FittedName
     kinematic: KinematicModel
     residual: ResidualModel | None
     support: FloatArray  # (N, 3) taught sensor positions
+    support_scale: FloatArray  # (3,) one step of the support distance, see RigScales
     choice: Mapping[str, object] = field(default_factory=dict)  # what `auto` decided, why
 
     def predict(self, sensors: FloatArray) -> MethodPrediction:
@@ -101,11 +129,11 @@ class FittedMethod:
         return MethodPrediction(
             np.concatenate([position, euler], axis=-1),
             uncertainty,
-            support_distance(self.support, s),
+            support_distance(self.support, s, self.support_scale),
         )
 
     def support_distance(self, sensors: FloatArray) -> FloatArray:
-        return support_distance(self.support, sensors)
+        return support_distance(self.support, sensors, self.support_scale)
 
     def to_parameters(self) -> dict[str, object]:
         return {
@@ -113,15 +141,19 @@ class FittedMethod:
             "kinematic": self.kinematic.to_parameters(),
             "residual": None if self.residual is None else self.residual.to_parameters(),
             "support": self.support.tolist(),
-            "support_scale": SUPPORT_SCALE.tolist(),
+            "support_scale": self.support_scale.tolist(),
             "choice": dict(self.choice),
         }
 
     @classmethod
-    def from_parameters(cls, data: Mapping[str, object], rig: RigConfig) -> FittedMethod:
-        method = data.get("method")
-        if method not in ("kinematic", "kinematic+gp"):
-            raise InputError(f"unknown fitted method {method!r}")
+    def from_parameters(
+        cls, data: Mapping[str, object], rig: RigConfig, support_scale: FloatArray
+    ) -> FittedMethod:
+        """The model of `to_parameters`; validity is judged in steps of today's
+        `support_scale`, as the threshold it goes with is today's configuration."""
+        method = next((m for m in FITTED_NAMES if m == data.get("method")), None)
+        if method is None:
+            raise InputError(f"unknown fitted method {data.get('method')!r}")
         kin, res = data.get("kinematic"), data.get("residual")
         if not isinstance(kin, Mapping):
             raise InputError("fitted method: 'kinematic' must be a mapping")
@@ -131,40 +163,13 @@ class FittedMethod:
         support = np.asarray(data.get("support"), dtype=np.float64).reshape(-1, 3)
         choice = data.get("choice", {})
         return cls(
-            str(method),
+            method,
             KinematicModel.from_parameters(kin, rig),
             residual,
             support,
+            np.asarray(support_scale, dtype=np.float64),
             dict(choice) if isinstance(choice, Mapping) else {},
         )
-
-
-def describe_methods() -> list[dict[str, str]]:
-    return [
-        {
-            "name": "paper",
-            "summary": "the paper's method: per boundary-line Kabsch fits of positions and "
-            "Euler triplets, blended inside a sector by distance/direction weights; needs "
-            "every line taught (compensation.paper)",
-        },
-        {
-            "name": "kinematic",
-            "summary": "kinematic identification by nonlinear least squares: base transform, "
-            "link offsets, feed point, axis and tool rotations, sensor scales and zeros, "
-            "from any taught poses; unidentifiable parameters fixed or regularised",
-        },
-        {
-            "name": "kinematic+gp",
-            "summary": "kinematic identification plus a Gaussian process (Matérn 5/2) on the "
-            "residual positions and rotation vectors, with a predictive uncertainty",
-        },
-        {
-            "name": "auto",
-            "summary": f"kinematic below {AUTO_MIN_POSES} taught poses or when the GP does "
-            f"not lower the {AUTO_FOLDS}-fold cross-validated error by "
-            f"{AUTO_MIN_GAIN:.0%}; kinematic+gp otherwise (the model records the choice)",
-        },
-    ]
 
 
 def kinematic_residuals(
@@ -185,7 +190,7 @@ def _cross_validate(
     rig: RigConfig,
     *,
     full: KinematicModel,
-    mm_per_deg: float,
+    scales: RigScales,
     seed: int,
     max_points: int = CV_MAX_POINTS,
 ) -> dict[str, float]:
@@ -201,11 +206,17 @@ def _cross_validate(
         test = np.sort(order[fold::AUTO_FOLDS])
         train = np.setdiff1d(np.arange(n), test)
         train_set, test_set = _subset(teaching, train), _subset(teaching, test)
-        kin = identify(train_set, rig, mm_per_deg=mm_per_deg, initial=full.values)
+        kin = identify(train_set, rig, mm_per_deg=scales.mm_per_deg, initial=full.values)
         rp, rr = kinematic_residuals(kin, train_set)
         tp, tr = kinematic_residuals(kin, test_set)
         gp = ResidualModel.fit(
-            train_set.sensors, rp, rr, restarts=1, seed=seed + fold, max_points=max_points
+            train_set.sensors,
+            rp,
+            rr,
+            input_scale=scales.gp_input,
+            restarts=1,
+            seed=seed + fold,
+            max_points=max_points,
         )
         gp_p, gp_r, _, _ = gp.predict(test_set.sensors)
         sq["kp"].append(np.sum(tp**2, axis=1))
@@ -229,7 +240,7 @@ def fit_method(  # noqa: PLR0917 - the common protocol of every method
     sensors_cfg: SensorsConfig | None = None,
     working: WorkingRangeConfig | None = None,
     *,
-    mm_per_deg: float = MM_PER_DEG,
+    scales: RigScales,
     restarts: int = 3,
     seed: int = 0,
     gp_max_points: int = HYPER_MAX_POINTS,
@@ -238,12 +249,13 @@ def fit_method(  # noqa: PLR0917 - the common protocol of every method
 
     `chain` must be the nominal chain of `rig` (it only checks that); `sensors_cfg`
     bounds the plausible sensor values of the teaching set; `working` is accepted for
-    the common protocol (the support, not the range, limits these models).
+    the common protocol (the support, not the range, limits these models); `scales`
+    are the rig's units of sensor space (`RigScales.from_config`).
     `restarts` and `gp_max_points` trade the GP's hyperparameter fit against time."""
-    if name == "paper":
+    if name == PAPER:
         raise InputError("the paper's method is fitted by compensation.paper.fit")
-    if name not in METHODS:
-        raise InputError(f"unknown method {name!r}; known: paper, {', '.join(METHODS)}")
+    if name not in METHOD_NAMES:
+        raise InputError(f"unknown method {name!r}; known: {', '.join(METHOD_NAMES)}")
     if not np.allclose(chain.feed_point_mm, rig.feed_point_mm):
         raise InputError("the chain does not belong to this rig configuration")
     if sensors_cfg is not None:
@@ -256,9 +268,10 @@ def fit_method(  # noqa: PLR0917 - the common protocol of every method
                 )
     del working
     support = np.asarray(teaching.sensors, dtype=np.float64).copy()
-    kin = identify(teaching, rig, mm_per_deg=mm_per_deg)
+    support_scale = np.asarray(scales.support, dtype=np.float64)
+    kin = identify(teaching, rig, mm_per_deg=scales.mm_per_deg)
     if name == "kinematic":
-        return FittedMethod("kinematic", kin, None, support)
+        return FittedMethod("kinematic", kin, None, support, support_scale)
     n = len(teaching)
     if name == "auto" and n < AUTO_MIN_POSES:
         return FittedMethod(
@@ -266,6 +279,7 @@ def fit_method(  # noqa: PLR0917 - the common protocol of every method
             kin,
             None,
             support,
+            support_scale,
             {
                 "requested": "auto",
                 "picked": "kinematic",
@@ -275,15 +289,21 @@ def fit_method(  # noqa: PLR0917 - the common protocol of every method
         )
     rp, rr = kinematic_residuals(kin, teaching)
     residual = ResidualModel.fit(
-        teaching.sensors, rp, rr, restarts=restarts, seed=seed, max_points=gp_max_points
+        teaching.sensors,
+        rp,
+        rr,
+        input_scale=scales.gp_input,
+        restarts=restarts,
+        seed=seed,
+        max_points=gp_max_points,
     )
     if name == "kinematic+gp":
-        return FittedMethod("kinematic+gp", kin, residual, support)
+        return FittedMethod("kinematic+gp", kin, residual, support, support_scale)
     cv = _cross_validate(
         teaching,
         rig,
         full=kin,
-        mm_per_deg=mm_per_deg,
+        scales=scales,
         seed=seed,
         max_points=min(gp_max_points, CV_MAX_POINTS),
     )
@@ -291,7 +311,7 @@ def fit_method(  # noqa: PLR0917 - the common protocol of every method
     use_rotation = (
         cv["orientation_gp_deg"] < (1.0 - AUTO_MIN_GAIN) * cv["orientation_kinematic_deg"]
     )
-    picked = "kinematic+gp" if use_position or use_rotation else "kinematic"
+    picked: FittedName = "kinematic+gp" if use_position or use_rotation else "kinematic"
     verdict = {True: "used", False: f"not used (less than {AUTO_MIN_GAIN:.0%} better)"}
     choice: dict[str, object] = {
         "requested": "auto",
@@ -307,18 +327,19 @@ def fit_method(  # noqa: PLR0917 - the common protocol of every method
         ),
     }
     if picked == "kinematic":
-        return FittedMethod("kinematic", kin, None, support, choice)
+        return FittedMethod("kinematic", kin, None, support, support_scale, choice)
     if not use_position:
         # Only the orientation GP helps: the position group is kept with zero weights
         # (no position correction), its predictive std still describes the support.
         residual = ResidualModel(
             residual.sensors,
-            residual.position.refit_weights(normalise(teaching.sensors), np.zeros_like(rp)),
+            residual.input_scale,
+            residual.position.refit_weights(residual.inputs(teaching.sensors), np.zeros_like(rp)),
             residual.rotation,
         )
     elif not use_rotation:
-        residual = ResidualModel(residual.sensors, residual.position, None)
-    return FittedMethod("kinematic+gp", kin, residual, support, choice)
+        residual = ResidualModel(residual.sensors, residual.input_scale, residual.position, None)
+    return FittedMethod("kinematic+gp", kin, residual, support, support_scale, choice)
 
 
 @dataclass(frozen=True)
@@ -330,19 +351,31 @@ class FittedPrediction:
     reason: NDArray[np.int64]  # 0 answered, else a Reason code
     message: list[str | None]
     uncertainty_mm: FloatArray | None
-    support_distance: FloatArray  # (N,) grid steps
+    support_distance: FloatArray  # (N,) in steps of the support scale
+    max_support_distance: float  # beyond it the queries were refused (0x84)
+    choice: Mapping[str, object]  # what `auto` decided and why, if it was asked
 
     @property
     def answered(self) -> NDArray[np.bool_]:
         return np.asarray(self.reason == 0)
+
+    def detail(self, i: int, number: Callable[[float], float]) -> dict[str, object]:
+        """How answer `i` came about, JSON-ready; `number` rounds the computed values."""
+        uncertainty = self.uncertainty_mm
+        return {
+            "support_distance": number(self.support_distance[i]),
+            "max_support_distance": self.max_support_distance,
+            "uncertainty_mm": None if uncertainty is None else number(uncertainty[i]),
+            "choice": dict(self.choice) or None,
+        }
 
 
 @dataclass(frozen=True)
 class FittedPredictor:
     """A fitted method with the checks every answer needs: working range, then support.
 
-    `max_support_distance` (grid steps, see `SUPPORT_SCALE`) is where the model stops
-    answering: beyond it, a query is refused with 0x84 instead of extrapolated."""
+    `max_support_distance` (in steps of the model's support scale) is where the model
+    stops answering: beyond it, a query is refused with 0x84 instead of extrapolated."""
 
     fitted: FittedMethod
     chain: Chain
@@ -355,8 +388,6 @@ class FittedPredictor:
 
     def predict(self, sensors: FloatArray, params: object = None) -> FittedPrediction:
         """Answers for queries (N, 3); `params` is unused (the paper's weights)."""
-        from compensation.grid import out_of_range  # noqa: PLC0415 - a sibling, no cycle
-
         del params
         q = np.atleast_2d(np.asarray(sensors, dtype=np.float64))
         if q.ndim != 2 or q.shape[1] != 3:
@@ -384,4 +415,6 @@ class FittedPredictor:
             messages,
             result.uncertainty_mm,
             result.support_distance,
+            self.max_support_distance,
+            self.fitted.choice,
         )

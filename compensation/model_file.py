@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from collections.abc import Mapping
 from typing import Any, Literal
 
 import numpy as np
@@ -31,7 +32,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from compensation.errors import ModelFileError
 from compensation.grid import SectorGrid
 from compensation.kabsch import RigidFit
-from compensation.methods import FittedMethod
+from compensation.methods import FITTED_NAMES, FittedMethod, FittedName
+from compensation.paper import METHOD as PAPER
 from compensation.paper import LineFit, PaperModel
 from config.schema import RigConfig, SectorGridConfig
 
@@ -105,13 +107,17 @@ class FittedModelFile(_Strict):
 
     format: Literal["rodfeed-compensation-model"]
     version: Literal[2]
-    method: Literal["kinematic", "kinematic+gp"]
+    method: FittedName
     requested_method: str
     created_at: str
     rig: RigStamp
     provenance: Provenance
     parameters: dict[str, Any]
     content_sha256: str = ""
+
+
+# A model file's document: the paper's layout, or the one of the fitted methods.
+ModelDocument = ModelFile | FittedModelFile
 
 
 def canonical_json(document: dict[str, Any]) -> str:
@@ -125,7 +131,7 @@ def content_checksum(document: dict[str, Any]) -> str:
     return hashlib.sha256(canonical_json(body).encode("utf-8")).hexdigest()
 
 
-def _signed_text(document: ModelFile | FittedModelFile, indent: int) -> str:
+def _signed_text(document: ModelDocument, indent: int) -> str:
     data = document.model_dump(mode="json", exclude={"content_sha256"})
     data[CHECKSUM_KEY] = content_checksum(data)
     return json.dumps(data, indent=indent, allow_nan=False) + "\n"
@@ -183,9 +189,50 @@ def _rigid_from_file(data: RigidFitFile, where: str) -> RigidFit:
     return RigidFit(rotation, np.array(data.translation), data.rank, data.reflection_corrected)
 
 
-def paper_model_to_text(
-    model: PaperModel, rig: RigConfig, provenance: Provenance, created_at: str
+def model_to_text(
+    method: str,
+    parameters: Mapping[str, Any],
+    rig: RigConfig,
+    *,
+    provenance: Provenance,
+    created_at: str,
+    requested_method: str,
 ) -> str:
+    """The signed model file of a fitted model's parameters (its `to_parameters`).
+
+    The paper's models keep their own layout: parameters validated field by field, two
+    spaces of indent, no requested method (it is always itself). The fitted methods'
+    record what was asked for (`auto` answers with one of them), one space of indent:
+    their GP weights make them long."""
+    stamp = RigStamp(model=rig.model, fingerprint=rig_fingerprint(rig))
+    if method == PAPER:
+        paper_document = ModelFile(
+            format=FORMAT,
+            version=VERSION,
+            method=PAPER,
+            created_at=created_at,
+            rig=stamp,
+            provenance=provenance,
+            parameters=PaperParameters.model_validate(dict(parameters)),
+        )
+        return _signed_text(paper_document, indent=2)
+    fitted_document = FittedModelFile.model_validate(
+        {
+            "format": FORMAT,
+            "version": VERSION,
+            "method": method,
+            "requested_method": requested_method,
+            "created_at": created_at,
+            "rig": stamp,
+            "provenance": provenance,
+            "parameters": dict(parameters),
+        }
+    )
+    return _signed_text(fitted_document, indent=1)
+
+
+def paper_parameters(model: PaperModel) -> PaperParameters:
+    """The parameters of a paper model, as its model file holds them."""
     hn, an = model.grid.height_nodes_mm, model.grid.angle_nodes_deg
     lines = tuple(
         LineFile(
@@ -198,20 +245,20 @@ def paper_model_to_text(
         )
         for (k, j), fit in sorted(model.lines.items())
     )
-    document = ModelFile(
-        format=FORMAT,
-        version=VERSION,
-        method="paper",
-        created_at=created_at,
-        rig=RigStamp(model=rig.model, fingerprint=rig_fingerprint(rig)),
-        provenance=provenance,
-        parameters=PaperParameters(
-            height_nodes_mm=tuple(float(v) for v in hn),
-            angle_nodes_deg=tuple(float(v) for v in an),
-            lines=lines,
-        ),
+    return PaperParameters(
+        height_nodes_mm=tuple(float(v) for v in hn),
+        angle_nodes_deg=tuple(float(v) for v in an),
+        lines=lines,
     )
-    return _signed_text(document, indent=2)
+
+
+def paper_model_to_text(
+    model: PaperModel, rig: RigConfig, provenance: Provenance, created_at: str
+) -> str:
+    parameters = paper_parameters(model).model_dump(mode="json")
+    return model_to_text(
+        PAPER, parameters, rig, provenance=provenance, created_at=created_at, requested_method=PAPER
+    )
 
 
 def _first_error(exc: ValidationError) -> str:
@@ -220,7 +267,7 @@ def _first_error(exc: ValidationError) -> str:
     return f"{loc}: {first['msg']}"
 
 
-def parse_model_text(text: str, source: str = "model") -> ModelFile | FittedModelFile:
+def parse_model_text(text: str, source: str = "model") -> ModelDocument:
     """The validated model document; ModelFileError names what is wrong."""
     try:
         raw: Any = json.loads(text, parse_constant=_reject_constant)
@@ -240,7 +287,7 @@ def parse_model_text(text: str, source: str = "model") -> ModelFile | FittedMode
             f"{VERSION}{hint}"
         )
     schema: type[ModelFile] | type[FittedModelFile] = (
-        FittedModelFile if raw.get("method") in ("kinematic", "kinematic+gp") else ModelFile
+        FittedModelFile if raw.get("method") in FITTED_NAMES else ModelFile
     )
     try:
         document = schema.model_validate(raw)
@@ -258,7 +305,7 @@ def parse_model_text(text: str, source: str = "model") -> ModelFile | FittedMode
     return document
 
 
-def _check_rig(document: ModelFile | FittedModelFile, rig: RigConfig, source: str) -> None:
+def _check_rig(document: ModelDocument, rig: RigConfig, source: str) -> None:
     if document.rig.fingerprint != rig_fingerprint(rig):
         raise ModelFileError(
             f"{source}: fitted for other rig geometry ({document.rig.model}, fingerprint "
@@ -274,26 +321,27 @@ def fitted_model_to_text(
     created_at: str,
     requested_method: str,
 ) -> str:
-    document = FittedModelFile(
-        format=FORMAT,
-        version=VERSION,
-        method=fitted.method,
-        requested_method=requested_method,
-        created_at=created_at,
-        rig=RigStamp(model=rig.model, fingerprint=rig_fingerprint(rig)),
+    return model_to_text(
+        fitted.method,
+        fitted.to_parameters(),
+        rig,
         provenance=provenance,
-        parameters=fitted.to_parameters(),
+        created_at=created_at,
+        requested_method=requested_method,
     )
-    return _signed_text(document, indent=1)
 
 
 def fitted_from_file(
-    document: FittedModelFile, rig: RigConfig, source: str = "model"
+    document: FittedModelFile,
+    rig: RigConfig,
+    support_scale: np.ndarray,
+    source: str = "model",
 ) -> FittedMethod:
-    """The FittedMethod of a validated document, checked against this rig."""
+    """The FittedMethod of a validated document, checked against this rig; its validity
+    is judged in steps of `support_scale` (see `FittedMethod.from_parameters`)."""
     _check_rig(document, rig, source)
     try:
-        fitted = FittedMethod.from_parameters(document.parameters, rig)
+        fitted = FittedMethod.from_parameters(document.parameters, rig, support_scale)
     except (ValueError, KeyError, TypeError, IndexError) as exc:
         raise ModelFileError(f"{source}: parameters: {exc}") from exc
     if fitted.method != document.method:

@@ -21,6 +21,7 @@ cylinder slice of radius |L|. The singular cases are defined in `weights`.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,7 +30,7 @@ from numpy.typing import NDArray
 from compensation.errors import InputError, Reason
 from compensation.grid import SectorGrid, out_of_range
 from compensation.kabsch import RigidFit, kabsch
-from compensation.kinematics import Chain
+from compensation.kinematics import POSE_KEYS, Chain
 from compensation.rotations import angle_diff_deg, fold_zyz_deg, nearest_equivalent_zyz_deg
 from compensation.teaching import TeachingSet
 from config.schema import PaperWeights, WorkingRangeConfig
@@ -212,6 +213,42 @@ class Prediction:
     def answered(self) -> NDArray[np.bool_]:
         return np.asarray(self.reason == 0)
 
+    def detail(self, i: int, number: Callable[[float], float]) -> dict[str, object]:
+        """How answer `i` came about, JSON-ready: its sector and either the line it is on
+        or the four vertices with their weights and errors. `number` rounds the computed
+        values (node coordinates are the grid's own)."""
+        sector = self.sector[i]
+        detail: dict[str, object] = {
+            "sector": {
+                "height_mm": [float(sector[0]), float(sector[1])],
+                "angle_deg": [float(sector[2]), float(sector[3])],
+            },
+            "on_line": None,
+        }
+        if not np.isnan(self.on_line[i, 0]):
+            detail["on_line"] = {
+                "height_mm": float(self.on_line[i, 0]),
+                "angle_deg": float(self.on_line[i, 1]),
+            }
+            return detail
+        w = self.weights
+        detail["vertices"] = [
+            {
+                "name": name,
+                "height_mm": float(self.vertex_nodes[i, v, 0]),
+                "angle_deg": float(self.vertex_nodes[i, v, 1]),
+                "distance": number(w.distance[i, v]),
+                "distance_weight": number(w.distance_weight[i, v]),
+                "direction_weight": number(w.direction_weight[i, v]),
+                "weight": number(w.weight[i, v]),
+                "error": dict(
+                    zip(POSE_KEYS, (number(e) for e in self.vertex_error[i, v]), strict=True)
+                ),
+            }
+            for v, name in enumerate(VERTEX_NAMES)
+        ]
+        return detail
+
 
 @dataclass(frozen=True)
 class Predictor:
@@ -252,6 +289,10 @@ class Predictor:
         abc = np.einsum("kjab,kjb->kja", rot_a - np.eye(3), at_0[..., 3:]) + tr_a
         at_zero = np.concatenate([a, abc], axis=-1)
         return cls(model, chain, working, model.taught, rot_p, tr_p, rot_a, tr_a, at_zero, b)
+
+    @property
+    def method(self) -> str:
+        return METHOD
 
     def _complete(self, k: IntArray, j: IntArray) -> NDArray[np.bool_]:
         """Whether all four boundary lines of sectors (k, j) are taught."""

@@ -26,7 +26,7 @@ from compensation.errors import InputError
 from compensation.grid import out_of_range
 from compensation.identification import jacobian_for_planning, rig_from_chain
 from compensation.kinematics import Chain
-from config.schema import RigConfig, WorkingRangeConfig
+from config.schema import IDENTIFICATION_MM_PER_DEG, RigConfig, WorkingRangeConfig
 
 FloatArray = NDArray[np.float64]
 
@@ -47,10 +47,13 @@ def plan_poses(
     seed: int = 0,
     *,
     coverage_weight: float = COVERAGE_WEIGHT,
+    mm_per_deg: float = IDENTIFICATION_MM_PER_DEG,
 ) -> FloatArray:
     """`budget` sensor positions (N, 3) height mm, translation mm, angle degrees to teach.
 
-    `chain`: the nominal chain (or the rig configuration it comes from)."""
+    `chain`: the nominal chain (or the rig configuration it comes from); `mm_per_deg`:
+    the identification's weight of orientation (`[compensation]
+    identification_mm_per_deg`; the shipped value when a caller has no configuration)."""
     rig = chain if isinstance(chain, RigConfig) else rig_from_chain(chain)
     if budget < 1:
         raise InputError(f"a plan needs a budget of at least 1 pose, got {budget}")
@@ -67,7 +70,7 @@ def plan_poses(
     candidates, unit = candidates[~bad], unit[~bad]
     if len(candidates) < budget:
         raise InputError("the working range leaves too few reachable candidate poses")
-    jac, _ = jacobian_for_planning(rig, candidates)
+    jac, _ = jacobian_for_planning(rig, candidates, mm_per_deg=mm_per_deg)
     p = jac.shape[1]
     blocks = jac.reshape(len(candidates), 6, p)
     blocks_t = np.ascontiguousarray(blocks.transpose(0, 2, 1))

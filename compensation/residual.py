@@ -1,8 +1,10 @@
 """A smooth model of what the kinematic model leaves: Gaussian-process regression.
 
-Inputs are sensor values normalised by the nominal working range,
-u = (H / 400 mm, L / 880 mm, θ / 180°), so that one unit is the whole span of each
-axis; the kernel's length scales (one per axis, ARD) are fitted on top of that.
+Inputs are sensor values divided by the rig's nominal span of each axis, e.g.
+u = (H / 400 mm, L / 880 mm, θ / 180°) for the ZDY4500LK, so that one unit is the
+whole span of each axis; the kernel's length scales (one per axis, ARD) are fitted on
+top of that. The spans are the caller's (`[compensation] gp_input_scale`), and a
+fitted model keeps the ones it was fitted with: its length scales are in their units.
 Kernel: Matérn 5/2 (smooth, but less over-confident than the RBF far from data),
 k(u, u') = σ² (1 + √5 r + 5 r²/3) exp(−√5 r), r = |diag(1/ℓ)(u − u')|, plus a
 noise variance on the diagonal. Zero prior mean: far from the data the correction
@@ -40,8 +42,6 @@ from compensation.errors import InputError
 
 FloatArray = NDArray[np.float64]
 
-# Sensor normalisation: the nominal span of each axis (mm, mm, degrees).
-INPUT_SCALE = np.array([400.0, 880.0, 180.0])
 # Bounds of the hyperparameters (log space): length scales in units of the span,
 # noise as a fraction of the output RMS.
 LENGTH_BOUNDS = (0.05, 20.0)
@@ -286,11 +286,23 @@ def _number(value: object) -> float:
     return float(value)
 
 
-def normalise(sensors: FloatArray) -> FloatArray:
+def as_input_scale(value: object) -> FloatArray:
+    """(3,) positive finite spans of height mm, translation mm, angle degrees."""
+    try:
+        scale = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError("residual model: the input scale must be three numbers") from None
+    if scale.shape != (3,) or not np.all(np.isfinite(scale)) or not np.all(scale > 0):
+        raise InputError("residual model: the input scale must be three positive numbers")
+    return scale
+
+
+def normalise(sensors: FloatArray, scale: FloatArray) -> FloatArray:
+    """Sensor rows (N, 3) divided by the spans `scale` (3,): the GP's inputs."""
     s = np.atleast_2d(np.asarray(sensors, dtype=np.float64))
     if s.ndim != 2 or s.shape[1] != 3:
         raise InputError(f"sensors must be (N, 3) height, translation, angle; got {s.shape}")
-    return np.asarray(s / INPUT_SCALE)
+    return np.asarray(s / scale)
 
 
 @dataclass(frozen=True)
@@ -298,6 +310,7 @@ class ResidualModel:
     """GP corrections of position (mm) and orientation (rotation vector, degrees)."""
 
     sensors: FloatArray  # (N, 3) training inputs, sensor units
+    input_scale: FloatArray  # (3,) spans the inputs are divided by, mm, mm, degrees
     position: GroupGP
     rotation: GroupGP | None  # None: the orientation is not corrected
 
@@ -308,6 +321,7 @@ class ResidualModel:
         delta_position_mm: FloatArray,
         delta_rotvec_deg: FloatArray,
         *,
+        input_scale: FloatArray,
         restarts: int = 3,
         seed: int = 0,
         rotation: bool = True,
@@ -315,9 +329,11 @@ class ResidualModel:
     ) -> ResidualModel:
         """Fit to residuals taught − kinematic: positions (N, 3) and δ = log(R_t R_kᵀ) (N, 3).
 
+        `input_scale`: the spans (3,) the sensor values are divided by (see the module).
         `max_points`: hyperparameters are fitted on a deterministic subset of at most
         this many poses (the cost grows as N³); the model itself uses them all."""
-        u = normalise(sensors)
+        scale = as_input_scale(input_scale)
+        u = normalise(sensors, scale)
         if len(u) < 3:
             raise InputError("the residual model needs at least 3 taught poses")
         rng = np.random.default_rng(seed)
@@ -331,13 +347,17 @@ class ResidualModel:
             if rotation
             else None
         )
-        return cls(np.asarray(sensors, dtype=np.float64), pos, rot)
+        return cls(np.asarray(sensors, dtype=np.float64), scale, pos, rot)
+
+    def inputs(self, sensors: FloatArray) -> FloatArray:
+        """Sensor rows (N, 3) in this model's input units."""
+        return normalise(sensors, self.input_scale)
 
     def predict(self, sensors: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """delta_position (N, 3) mm, delta_rotvec_deg (N, 3), std_position_mm (N,),
         std_angle_deg (N,) (NaN without an orientation group).
         Apply as p = p_kin + Δp, R = exp(δ) · R_kin."""
-        u = normalise(sensors)
+        u = self.inputs(sensors)
         dp, sp = self.position.predict(u)
         if self.rotation is None:
             dr, sr = np.zeros_like(dp), np.full(len(u), np.nan)
@@ -348,7 +368,7 @@ class ResidualModel:
     def to_parameters(self) -> dict[str, object]:
         return {
             "kernel": "matern52",
-            "input_scale": INPUT_SCALE.tolist(),
+            "input_scale": self.input_scale.tolist(),
             "sensors": self.sensors.tolist(),
             "position": self.position.to_parameters(),
             "rotation": None if self.rotation is None else self.rotation.to_parameters(),
@@ -356,13 +376,17 @@ class ResidualModel:
 
     @classmethod
     def from_parameters(cls, data: Mapping[str, object]) -> ResidualModel:
+        # The scales it was fitted with, not today's configuration: its length scales and
+        # weights are in those units.
+        scale = as_input_scale(data["input_scale"])
         sensors = _array(data["sensors"]).reshape(-1, 3)
-        u = normalise(sensors)
+        u = normalise(sensors, scale)
         pos, rot = data["position"], data["rotation"]
         if not isinstance(pos, Mapping) or not (rot is None or isinstance(rot, Mapping)):
             raise InputError("residual model: 'position' and 'rotation' must be mappings")
         return cls(
             sensors,
+            scale,
             GroupGP.from_parameters(pos, u),
             None if rot is None else GroupGP.from_parameters(rot, u),
         )

@@ -14,7 +14,7 @@ from __future__ import annotations
 import datetime as dt
 import math
 import re
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -28,6 +28,11 @@ JointVariable = Literal["height", "translation", "angle"]
 JOINT_VARIABLES: tuple[JointVariable, ...] = ("height", "translation", "angle")
 SENSOR_VALUE_KEYS = ("height_mm", "translation_mm", "angle_deg")
 SENSOR_OF_VALUE_KEY: dict[str, SensorName] = dict(zip(SENSOR_VALUE_KEYS, SENSOR_NAMES, strict=True))
+# The compensation methods, in the order `rodfeed methods` lists them: the one list of
+# names. `compensation.registry` has one entry per name and checks so when it is imported
+# (config is the bottom layer: it cannot ask the registry).
+MethodName = Literal["paper", "kinematic", "kinematic+gp", "auto"]
+METHOD_NAMES: tuple[MethodName, ...] = get_args(MethodName)
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 # Durations that drive timers and loops: positive and at most an hour, so that no value
 # can overflow a timer or turn a loop into a busy wait of its own.
@@ -244,13 +249,44 @@ class PaperWeights(Frozen):
         return self
 
 
+# A unit of sensor space per axis: positive, and no smaller than a micrometre (or a
+# micro-degree), so that sensor values divided by it stay finite.
+AxisUnit = Annotated[float, Field(ge=1e-3, le=1e6, allow_inf_nan=False)]
+
+
+class AxisScale(Frozen):
+    """One length or angle per axis of sensor space, named as the corrected values are."""
+
+    height_mm: AxisUnit
+    translation_mm: AxisUnit
+    angle_deg: AxisUnit
+
+    def as_tuple(self) -> Vec3:
+        """In the axis order of a sensor row: height, translation, angle."""
+        return (self.height_mm, self.translation_mm, self.angle_deg)
+
+
+# The kinematic identification's weight of orientation against position; the plan of
+# poses to teach (`compensation.planning`) weighs its Jacobian the same way by default.
+IDENTIFICATION_MM_PER_DEG = 10.0
+
+
 class CompensationConfig(Frozen):
     model: str = "/var/lib/rodfeed/model.json"
-    default_method: Literal["paper", "kinematic", "kinematic+gp", "auto"] = "paper"
+    default_method: MethodName = "paper"
     paper: PaperWeights = PaperWeights()
     # A fitted model (kinematic, kinematic+gp) answers only this close to a taught pose,
-    # in steps of (100 mm, 100 mm, 10°); farther, it refuses (0x84) instead of guessing.
+    # in steps of `support_scale`; farther, it refuses (0x84) instead of guessing.
     max_support_distance: float = Field(default=5.0, gt=0, le=1e3, allow_inf_nan=False)
+    # One step of that distance: by default one step of the default sector grid.
+    support_scale: AxisScale = AxisScale(height_mm=100.0, translation_mm=100.0, angle_deg=10.0)
+    # The residual GP divides sensor values by these before its kernel sees them: the
+    # nominal span of each axis, so that its length scales are fractions of the range.
+    gp_input_scale: AxisScale = AxisScale(height_mm=400.0, translation_mm=880.0, angle_deg=180.0)
+    # In the kinematic identification 1° of orientation residual weighs like this many mm.
+    identification_mm_per_deg: float = Field(
+        default=IDENTIFICATION_MM_PER_DEG, ge=1e-3, le=1e6, allow_inf_nan=False
+    )
     # Before any mailbox write the target must be this close to the theoretical pose
     # (position distance, and the angle of the rotation between them): a correction
     # beyond it is a broken model, not a rig (interfaces §14).

@@ -11,7 +11,6 @@ atomic; the numbers come from `compensation.evaluation`.
 from __future__ import annotations
 
 import datetime as dt
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -33,15 +32,15 @@ from compensation.teaching import (
     parse_query_csv,
     parse_teaching_csv,
 )
-from config.schema import RodfeedConfig
+from config.schema import METHOD_NAMES, RodfeedConfig
 from drivers.files import FileStoreError, write_atomic
-from drivers.sim.rig import SensorTruth, teach_positions
-from drivers.sim.truth import GroundTruth
+from drivers.sim.sensors import SensorTruth
+from drivers.sim.truth import GroundTruth, teach_positions
 from gateway import offline
 from gateway.offline import BadInputError, number
 
 PAPER_TEACH_L_MM = (-110.0, 0.0, 220.0, 440.0)
-DEFAULT_METHODS = ("paper", "kinematic", "kinematic+gp", "auto")
+DEFAULT_METHODS = METHOD_NAMES
 
 
 # --- plan -----------------------------------------------------------------------------
@@ -84,7 +83,13 @@ def plan(
         return np.column_stack([h.ravel(), length.ravel(), t.ravel()])
     if budget is None:
         raise BadInputError("plan: give --budget N (or --grid for the paper's full grid)")
-    return plan_poses(budget, Chain.from_config(config.rig), config.working_range, seed)
+    return plan_poses(
+        budget,
+        Chain.from_config(config.rig),
+        config.working_range,
+        seed,
+        mm_per_deg=config.compensation.identification_mm_per_deg,
+    )
 
 
 def write_plan(sensors: np.ndarray, out: Path | None) -> str | None:
@@ -135,14 +140,6 @@ def _check_reachable(queries: QuerySet, config: RodfeedConfig, source: str) -> N
 # --- evaluate -------------------------------------------------------------------------
 
 
-def _fit_predictor(
-    config: RodfeedConfig, method: str, teach_path: Path, tmp: Path
-) -> tuple[offline.Predictor, dict[str, Any]]:
-    model_path = tmp / f"{method.replace('+', '_')}.json"
-    summary = offline.fit(config, teach_path, model_path, method)
-    return offline.load_predictor(config, model_path), summary
-
-
 def evaluate(
     config: RodfeedConfig, teach_path: Path, heldout_path: Path, method_names: list[str]
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
@@ -166,29 +163,28 @@ def evaluate(
             raise BadInputError(
                 f"--method: unknown method {name!r} (known: {', '.join(offline.METHODS)})"
             )
-    with tempfile.TemporaryDirectory(prefix="rodfeed-evaluate-") as tmp_name:
-        for name in method_names:
-            started = time.perf_counter()
-            try:
-                predictor, summary = _fit_predictor(config, name, teach_path, Path(tmp_name))
-            except BadInputError as exc:
-                lines.append({"method": name, "error": str(exc)})
-                continue
-            fit_s = time.perf_counter() - started
-            result = predictor.predict(heldout.sensors, config.compensation.paper)
-            picked = summary.get("method", name)
-            label = name if picked == name else f"{name} ({picked})"
-            data["predicted"][label] = result.corrected
-            extra: dict[str, Any] = {"taught_poses": len(teaching), "fit_s": round(fit_s, 2)}
-            if name == "auto":
-                extra["picked"] = picked
-                extra["choice"] = summary.get("choice")
-            refused = {
-                int(r): int(np.sum(result.reason == r)) for r in np.unique(result.reason) if r
-            }
-            if refused:
-                extra["refused_by_reason"] = refused
-            lines.append(_line(name, result.corrected, heldout.poses, extra))
+    for name in method_names:
+        started = time.perf_counter()
+        # In memory, with the checks a model file gets on load (interfaces §14).
+        try:
+            fitted = offline.fit_model(config, teaching, name, str(teach_path))
+        except BadInputError as exc:
+            lines.append({"method": name, "error": str(exc)})
+            continue
+        predictor = offline.checked_predictor(config, fitted, f"the {name} model of {teach_path}")
+        fit_s = time.perf_counter() - started
+        result = predictor.predict(heldout.sensors, config.compensation.paper)
+        picked = fitted.method
+        label = name if picked == name else f"{name} ({picked})"
+        data["predicted"][label] = result.corrected
+        extra: dict[str, Any] = {"taught_poses": len(teaching), "fit_s": round(fit_s, 2)}
+        if picked != name:  # `auto`: which model it picked, and why
+            extra["picked"] = picked
+            extra["choice"] = fitted.summary(name, len(teaching), number).get("choice")
+        refused = {int(r): int(np.sum(result.reason == r)) for r in np.unique(result.reason) if r}
+        if refused:
+            extra["refused_by_reason"] = refused
+        lines.append(_line(name, result.corrected, heldout.poses, extra))
     return lines, data
 
 
@@ -286,11 +282,9 @@ def write_report(
         _save(fig, directory / name)
         images.append((label, name))
 
-    scale = methods.SUPPORT_SCALE
+    scale = config.compensation.support_scale
     if len(teaching):
-        from scipy.spatial import cKDTree  # noqa: PLC0415
-
-        distance, _ = cKDTree(teaching.sensors / scale).query(sensors / scale)
+        distance = methods.support_distance(teaching.sensors, sensors, np.array(scale.as_tuple()))
     else:
         distance = np.zeros(len(sensors))
     fig, ax = plt.subplots(figsize=(7, 4), constrained_layout=True)
@@ -299,7 +293,10 @@ def write_report(
             continue
         position, _ = point_errors(poses, truth)
         ax.scatter(distance, position, s=5, alpha=0.5, label=label)
-    ax.set_xlabel("distance to the nearest taught pose (grid steps of 100 mm, 100 mm, 10°)")
+    ax.set_xlabel(
+        "distance to the nearest taught pose (grid steps of "
+        f"{scale.height_mm:g} mm, {scale.translation_mm:g} mm, {scale.angle_deg:g}°)"
+    )
     ax.set_ylabel("position error (mm)")
     if len(predicted) > 1:  # no method answered: no legend (matplotlib would warn)
         ax.legend()

@@ -21,12 +21,11 @@ from typing import Any
 
 import numpy as np
 
-from compensation import paper
 from compensation.errors import Reason
 from compensation.grid import out_of_range
 from compensation.kinematics import Chain
 from compensation.limits import TargetLimits, refuse_beyond_limits
-from compensation.methods import FittedPredictor
+from compensation.registry import Predictor
 from config.schema import PaperWeights, RodfeedConfig, WorkingRangeConfig
 from drivers.can.encoders import SensorSnapshot
 
@@ -84,7 +83,7 @@ class FeedPlanner:
     working: WorkingRangeConfig
     weights: PaperWeights
     limits: TargetLimits
-    predictor: paper.Predictor | FittedPredictor | None = None
+    predictor: Predictor | None = None
     # Only an analysis (replay without a model) may hand out theoretical targets;
     # the live gateway without a model refuses every feed (0x84).
     allow_uncompensated: bool = False
@@ -93,7 +92,7 @@ class FeedPlanner:
     def from_config(
         cls,
         config: RodfeedConfig,
-        predictor: paper.Predictor | FittedPredictor | None,
+        predictor: Predictor | None,
         *,
         allow_uncompensated: bool = False,
     ) -> FeedPlanner:
@@ -147,5 +146,5 @@ class FeedPlanner:
             "compensated",
             result.theoretical[0],
             result.corrected[0],
-            paper.METHOD if isinstance(self.predictor, paper.Predictor) else self.predictor.method,
+            self.predictor.method,
         )

@@ -32,17 +32,17 @@ from config.schema import RodfeedConfig
 from drivers.can.frames import PlcCommand
 from drivers.efort.fake_robot import FakeRobot
 from drivers.efort.telegram import Pose
-from drivers.files import write_atomic
-from drivers.sim.rig import (
+from drivers.sim.faults import PlcRequestScript
+from drivers.sim.motion import random_motion
+from drivers.sim.sensors import SensorTruth
+from drivers.sim.traffic import SimulatedRig
+from drivers.sim.truth import (
+    GroundTruth,
     PlacementVerdict,
-    PlcRequestScript,
-    SensorTruth,
-    SimulatedRig,
     judge_placement,
-    random_motion,
+    operator_stops,
     teach_positions,
 )
-from drivers.sim.truth import GroundTruth
 from gateway import offline
 from gateway.commissioning import plan
 from gateway.service import FeedRecord, Gateway, Links
@@ -92,10 +92,7 @@ def _teach_full_grid(
     """What an operator would record on every boundary line: the corrected sensor values
     the gateway reads, and the pose the robot reports for the rod placed right."""
     rng = np.random.default_rng(seed)
-    true_values = plan(config, None, seed, grid=True)
-    # The paper's operator stops within ±0.3 mm and ±0.2° of a node.
-    true_values[:, 0] += rng.uniform(-0.3, 0.3, len(true_values))
-    true_values[:, 2] += rng.uniform(-0.2, 0.2, len(true_values))
+    true_values = operator_stops(plan(config, None, seed, grid=True), rng)
     return teach_positions(true_values, truth, sensors, config.sensors, rng)
 
 
@@ -146,11 +143,18 @@ async def _run(
 ) -> DemoResult:
     truth = GroundTruth.from_seed(config.rig, seed)
     sensor_truth = SensorTruth.from_config(config.sensors, seed)
-    teach_path, model_path = state_dir / "demo-teach.csv", state_dir / "model.json"
-    write_atomic(
-        teach_path, format_teaching_csv(_teach_full_grid(config, truth, sensor_truth, seed))
+    model_path = state_dir / "model.json"
+    teaching = _teach_full_grid(config, truth, sensor_truth, seed)
+    # Fitted in memory, no teaching file in between; the model is written because the
+    # gateway loads its configured model itself, with every check of interfaces §14.
+    fitted = offline.save_fit(
+        config,
+        teaching,
+        model_path,
+        "paper",
+        source=f"simulated teaching (seed {seed})",
+        text=format_teaching_csv(teaching),
     )
-    fitted = offline.fit(config, teach_path, model_path, "paper")
     console.print(
         f"taught {fitted['rows']} poses on {fitted['lines']} boundary lines of a "
         f"simulated rig (seed {seed}); model {model_path.name} fitted"

@@ -2,7 +2,9 @@
 
 Each returns JSON-ready objects and raises `compensation` or `config` errors
 for bad input; `gateway.cli` turns those into exit status 2 and one line.
-File access goes through `drivers.files`.
+File access goes through `drivers.files`: `fit` is reading and writing around
+`compensation.registry`, which fits in memory (as `rodfeed evaluate` and the demos
+do, without files).
 """
 
 from __future__ import annotations
@@ -12,33 +14,26 @@ import hashlib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeAlias
 
 import numpy as np
 from pydantic import ValidationError
 
-from compensation import methods, paper
-from compensation.errors import InputError, ModelFileError, Reason
-from compensation.grid import SectorGrid, out_of_range
-from compensation.kinematics import Chain
+from compensation import registry
+from compensation.errors import InputError, ModelFileError, Reason, UnfittableError
+from compensation.grid import out_of_range
+from compensation.kinematics import POSE_KEYS, Chain
 from compensation.limits import TargetLimits, refuse_beyond_limits
-from compensation.methods import FittedMethod
-from compensation.model_file import (
-    FittedModelFile,
-    Provenance,
-    fitted_from_file,
-    fitted_model_to_text,
-    paper_model_from_file,
-    paper_model_to_text,
-    parse_model_text,
-)
+from compensation.model_file import Provenance, model_to_text, parse_model_text
+from compensation.registry import FittedModel, MethodSetup
 from compensation.sensors import corrected_value, factory_error_percent, two_point_calibration
-from compensation.teaching import parse_query_csv, parse_teaching_csv
+from compensation.teaching import TeachingSet, parse_query_csv, parse_teaching_csv
 from config.schema import PaperWeights, RodfeedConfig
 from drivers.files import FileStoreError, read_text, write_atomic
 
-POSE_KEYS = ("x", "y", "z", "a", "b", "c")
-METHODS = {m["name"]: m["summary"] for m in methods.describe_methods()}
+# Every method's compiled model; the gateway's modules (service, replay) take it from here.
+Predictor: TypeAlias = registry.Predictor
+METHODS = {m["name"]: m["summary"] for m in registry.describe_methods()}
 SENSOR_ALIASES = {"lift": "lift", "height": "lift", "translation": "translation", "angle": "angle"}
 # JSON carries 9 decimals: far below a micrometre or a micro-degree, and free of
 # round-off noise such as 179.99999999999997 for −180.
@@ -131,17 +126,56 @@ def calibrate(
 # --- fit --------------------------------------------------------------------
 
 
-def _provenance(
-    path: Path, text: str, *, rows: int, used: int, unassigned: tuple[int, ...], stamp: str
-) -> Provenance:
-    return Provenance(
-        teaching_file=str(path),
+def _known_method(method: str) -> None:
+    if method not in METHODS:
+        raise BadInputError(f"--method: unknown method {method!r} (known: {', '.join(METHODS)})")
+
+
+def fit_model(
+    config: RodfeedConfig, teaching: TeachingSet, method: str, source: str
+) -> FittedModel:
+    """`method` fitted to a teaching set, in memory; `source` names the set in errors."""
+    _known_method(method)
+    try:
+        return registry.fit(method, teaching, MethodSetup.from_config(config))
+    except UnfittableError as exc:
+        raise BadInputError(f"{source}: {exc}") from exc
+
+
+def save_fit(
+    config: RodfeedConfig,
+    teaching: TeachingSet,
+    out_path: Path,
+    method: str,
+    *,
+    source: str,
+    text: str,
+    now: dt.datetime | None = None,
+) -> dict[str, Any]:
+    """Fit in memory and write the model file atomically; what `rodfeed fit` reports.
+
+    `text` is what `teaching` was parsed from and `source` where it came from: the
+    model's provenance."""
+    stamp = (now or dt.datetime.now(dt.UTC)).isoformat(timespec="seconds")
+    fitted = fit_model(config, teaching, method, source)
+    provenance = Provenance(
+        teaching_file=source,
         sha256=hashlib.sha256(text.encode("utf-8")).hexdigest(),
-        rows=rows,
-        rows_used=used,
-        unassigned_lines=unassigned,
+        rows=len(teaching),
+        rows_used=fitted.rows_used,
+        unassigned_lines=fitted.unassigned_lines,
         created_at=stamp,
     )
+    document = model_to_text(
+        fitted.method,
+        fitted.to_parameters(),
+        config.rig,
+        provenance=provenance,
+        created_at=stamp,
+        requested_method=method,
+    )
+    write_atomic(out_path, document)
+    return {"model": str(out_path), **fitted.summary(method, len(teaching), number)}
 
 
 def fit(
@@ -151,51 +185,17 @@ def fit(
     method: str,
     now: dt.datetime | None = None,
 ) -> dict[str, Any]:
-    if method not in METHODS:
-        raise BadInputError(f"--method: unknown method {method!r} (known: {', '.join(METHODS)})")
+    """`rodfeed fit`: read and parse the teaching file once, fit, write the model."""
+    _known_method(method)
     if _same_file(teaching_path, out_path):
         raise BadInputError(
             f"--out {out_path} is the teaching file itself; fit never overwrites its input"
         )
     text = read_input(teaching_path)
     teaching = parse_teaching_csv(text, str(teaching_path), config.sensors)
-    stamp = (now or dt.datetime.now(dt.UTC)).isoformat(timespec="seconds")
-    if method != paper.METHOD:
-        return _fit_method(config, teaching_path, out_path, method=method, text=text, stamp=stamp)
-    chain = Chain.from_config(config.rig)
-    grid = SectorGrid.from_config(config.sectors, config.working_range)
-    model = paper.fit(teaching, chain, grid, config.sectors.min_points_per_line)
-    if not model.lines:
-        raise BadInputError(
-            f"{teaching_path}: no boundary line has {config.sectors.min_points_per_line} or more "
-            "taught poses within the on-line tolerance of its node"
-        )
-    used = sum(f.points for f in model.lines.values())
-    provenance = _provenance(
-        teaching_path,
-        text,
-        rows=len(teaching),
-        used=used,
-        unassigned=model.unassigned_rows,
-        stamp=stamp,
+    return save_fit(
+        config, teaching, out_path, method, source=str(teaching_path), text=text, now=now
     )
-    write_atomic(out_path, paper_model_to_text(model, config.rig, provenance, stamp))
-    hn, an = grid.height_nodes_mm, grid.angle_nodes_deg
-    return {
-        "model": str(out_path),
-        "method": method,
-        "rows": len(teaching),
-        "rows_used": used,
-        "lines": len(model.lines),
-        "lines_possible": int(np.prod(grid.shape)),
-        "unassigned_lines": list(model.unassigned_rows),
-        "undersized_lines": [
-            {"height_mm": float(hn[k]), "angle_deg": float(an[j])}
-            for k, j in model.undersized_lines
-        ],
-        "position_rms_mm": number(max(f.position_rms_mm for f in model.lines.values())),
-        "orientation_rms_deg": number(max(f.orientation_rms_deg for f in model.lines.values())),
-    }
 
 
 def _same_file(a: Path, b: Path) -> bool:
@@ -203,36 +203,6 @@ def _same_file(a: Path, b: Path) -> bool:
         return a.resolve() == b.resolve() or (b.exists() and a.exists() and a.samefile(b))
     except OSError:
         return False
-
-
-def _fit_method(
-    config: RodfeedConfig,
-    teaching_path: Path,
-    out_path: Path,
-    *,
-    method: str,
-    text: str,
-    stamp: str,
-) -> dict[str, Any]:
-    teaching = parse_teaching_csv(text, str(teaching_path), config.sensors)
-    chain = Chain.from_config(config.rig)
-    fitted = methods.fit_method(
-        method, teaching, chain, config.rig, config.sensors, config.working_range
-    )
-    provenance = _provenance(
-        teaching_path, text, rows=len(teaching), used=len(teaching), unassigned=(), stamp=stamp
-    )
-    write_atomic(out_path, fitted_model_to_text(fitted, config.rig, provenance, stamp, method))
-    report = fitted.kinematic.report
-    return {
-        "model": str(out_path),
-        "method": fitted.method,
-        "requested_method": method,
-        "rows": len(teaching),
-        "rows_used": len(teaching),
-        "choice": dict(fitted.choice) or None,
-        "identification": report,
-    }
 
 
 # --- predict ----------------------------------------------------------------
@@ -245,50 +215,24 @@ class Answer:
     message: str | None
 
 
-Predictor = paper.Predictor | methods.FittedPredictor
-
-
-def load_model(config: RodfeedConfig, model_path: Path) -> paper.PaperModel | FittedMethod:
+def load_model(config: RodfeedConfig, model_path: Path) -> FittedModel:
     document = parse_model_text(read_input(model_path), str(model_path))
-    if isinstance(document, FittedModelFile):
-        return fitted_from_file(document, config.rig, str(model_path))
-    return paper_model_from_file(document, config.rig, config.sectors, str(model_path))
+    return registry.load(document, MethodSetup.from_config(config), str(model_path))
 
 
-def build_predictor(config: RodfeedConfig, model: paper.PaperModel | FittedMethod) -> Predictor:
-    chain = Chain.from_config(config.rig)
-    if isinstance(model, paper.PaperModel):
-        return paper.Predictor.build(model, chain, config.working_range)
-    return methods.FittedPredictor(
-        model, chain, config.working_range, config.compensation.max_support_distance
-    )
+def build_predictor(config: RodfeedConfig, model: FittedModel) -> Predictor:
+    return model.compile(MethodSetup.from_config(config))
 
 
 def target_limits(config: RodfeedConfig) -> TargetLimits:
     return TargetLimits.from_config(config.robot, config.compensation)
 
 
-def _taught_queries(model: paper.PaperModel | FittedMethod) -> np.ndarray:
-    """Where the model was taught: each line's node at the ends and middle of its
-    taught translations, or a fitted model's support."""
-    if isinstance(model, FittedMethod):
-        return np.asarray(model.support, dtype=np.float64).reshape(-1, 3)
-    hn, an = model.grid.height_nodes_mm, model.grid.angle_nodes_deg
-    rows = []
-    for (k, j), line in model.lines.items():
-        lo, hi = line.translation_range_mm
-        rows += [(hn[k], t, an[j]) for t in (lo, 0.5 * (lo + hi), hi)]
-    return np.array(rows, dtype=np.float64).reshape(-1, 3)
-
-
 def check_model_limits(
-    config: RodfeedConfig,
-    model: paper.PaperModel | FittedMethod,
-    predictor: Predictor,
-    source: str,
+    config: RodfeedConfig, model: FittedModel, predictor: Predictor, source: str
 ) -> None:
     """Interfaces §14: at its own taught poses a model's corrections keep the limits."""
-    queries = _taught_queries(model)
+    queries = model.taught_queries()
     if not len(queries):
         return
     result = predictor.predict(queries, config.compensation.paper)
@@ -303,12 +247,17 @@ def check_model_limits(
         )
 
 
+def checked_predictor(config: RodfeedConfig, model: FittedModel, source: str) -> Predictor:
+    """The model's predictor, once its corrections keep the limits (`check_model_limits`):
+    for a model fitted in memory as for one read from a file."""
+    predictor = build_predictor(config, model)
+    check_model_limits(config, model, predictor, source)
+    return predictor
+
+
 def load_predictor(config: RodfeedConfig, model_path: Path) -> Predictor:
     """The model's predictor, after every check of interfaces §14 on load."""
-    model = load_model(config, model_path)
-    predictor = build_predictor(config, model)
-    check_model_limits(config, model, predictor, str(model_path))
-    return predictor
+    return checked_predictor(config, load_model(config, model_path), str(model_path))
 
 
 def weights_with_eta(config: RodfeedConfig, eta: str | None) -> PaperWeights:
@@ -325,53 +274,6 @@ def weights_with_eta(config: RodfeedConfig, eta: str | None) -> PaperWeights:
         raise BadInputError(f"--eta: {exc.errors()[0]['msg']}") from None
 
 
-def _paper_detail(result: paper.Prediction, i: int) -> dict[str, Any]:
-    sector = result.sector[i]
-    detail: dict[str, Any] = {
-        "sector": {
-            "height_mm": [float(sector[0]), float(sector[1])],
-            "angle_deg": [float(sector[2]), float(sector[3])],
-        },
-        "on_line": None,
-    }
-    if not np.isnan(result.on_line[i, 0]):
-        detail["on_line"] = {
-            "height_mm": float(result.on_line[i, 0]),
-            "angle_deg": float(result.on_line[i, 1]),
-        }
-        return detail
-    w = result.weights
-    detail["vertices"] = [
-        {
-            "name": name,
-            "height_mm": float(result.vertex_nodes[i, v, 0]),
-            "angle_deg": float(result.vertex_nodes[i, v, 1]),
-            "distance": number(w.distance[i, v]),
-            "distance_weight": number(w.distance_weight[i, v]),
-            "direction_weight": number(w.direction_weight[i, v]),
-            "weight": number(w.weight[i, v]),
-            "error": dict(
-                zip(POSE_KEYS, (number(e) for e in result.vertex_error[i, v]), strict=True)
-            ),
-        }
-        for v, name in enumerate(paper.VERTEX_NAMES)
-    ]
-    return detail
-
-
-def _fitted_detail(
-    result: methods.FittedPrediction, i: int, predictor: methods.FittedPredictor
-) -> dict[str, Any]:
-    return {
-        "support_distance": number(result.support_distance[i]),
-        "max_support_distance": predictor.max_support_distance,
-        "uncertainty_mm": None
-        if result.uncertainty_mm is None
-        else number(result.uncertainty_mm[i]),
-        "choice": dict(predictor.fitted.choice) or None,
-    }
-
-
 def predict(
     config: RodfeedConfig, predictor: Predictor, sensors: np.ndarray, params: PaperWeights
 ) -> Iterator[Answer]:
@@ -379,7 +281,7 @@ def predict(
     reasons, messages = refuse_beyond_limits(
         result.theoretical, result.corrected, result.reason, result.message, target_limits(config)
     )
-    method = paper.METHOD if isinstance(predictor, paper.Predictor) else predictor.method
+    method = predictor.method
     for i, query in enumerate(np.atleast_2d(sensors)):
         line: dict[str, Any] = {
             "query": {
@@ -399,11 +301,7 @@ def predict(
             continue
         line["corrected"] = pose_json(result.corrected[i])
         line["method"] = method
-        if isinstance(result, paper.Prediction):
-            line["detail"] = _paper_detail(result, i)
-        else:
-            assert isinstance(predictor, methods.FittedPredictor)
-            line["detail"] = _fitted_detail(result, i, predictor)
+        line["detail"] = result.detail(i, number)
         yield Answer(line, 0, None)
 
 

@@ -169,6 +169,16 @@ def test_reading_calibration_records_never_raises(
 # -- models ---------------------------------------------------------------------------------
 
 
+def _numbers(node: Any) -> list[float]:
+    if isinstance(node, dict):
+        return [v for value in node.values() for v in _numbers(value)]
+    if isinstance(node, list):
+        return [v for value in node for v in _numbers(value)]
+    if isinstance(node, int | float) and not isinstance(node, bool):
+        return [float(node)]
+    return []
+
+
 def _numeric_paths(node: Any, path: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
     if isinstance(node, dict):
         return [p for k, v in node.items() for p in _numeric_paths(v, (*path, k))]
@@ -233,10 +243,13 @@ def test_a_model_that_loads_keeps_the_limits(
             node = node[key]
         value = node[last]
         node[last] = float(value) * factor if factor != 0.0 else 0.0
-    if resign:
+    finite = all(
+        math.isfinite(value) for value in _numbers(document["parameters"])
+    )  # ×1e300 twice is inf: no checksum can be taken, and JSON says Infinity
+    if resign and finite:
         document["content_sha256"] = content_checksum(document)
     path = tmp_path_factory.mktemp("model") / "model.json"
-    path.write_text(json.dumps(document))
+    path.write_text(json.dumps(document, allow_nan=True))
     try:
         predictor = offline.load_predictor(config, path)
     except (CompensationError, FileStoreError):

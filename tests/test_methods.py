@@ -16,17 +16,23 @@ from compensation.kinematics import Chain
 from compensation.methods import (
     AUTO_MIN_POSES,
     FittedMethod,
-    describe_methods,
+    RigScales,
     fit_method,
     support_distance,
     validity_reasons,
 )
 from compensation.planning import plan_poses
+from compensation.registry import describe_methods
 from compensation.rotations import matrix_from_zyz_deg, rotation_angle_deg, zyz_deg_from_matrix
 from compensation.teaching import TeachingSet
 from config import RodfeedConfig
-from drivers.sim.truth import GroundTruth
+from drivers.sim.truth import TEACHING_JITTER, GroundTruth
 from tests.conftest import PAPER_TEACH_L_MM
+
+
+def _scales(config: RodfeedConfig) -> RigScales:
+    """The rig's units of sensor space, from the configuration as the gateway takes them."""
+    return RigScales.from_config(config.compensation)
 
 
 def _held_out(n: int, seed: int) -> np.ndarray:
@@ -39,8 +45,9 @@ def _held_out(n: int, seed: int) -> np.ndarray:
 def _grid_sensors(grid: SectorGrid, seed: int) -> np.ndarray:
     """Every node of the sector grid at the paper's four translations, near the node."""
     rng = np.random.default_rng(seed)
+    dh, dt = TEACHING_JITTER
     rows = [
-        (h + rng.uniform(-0.3, 0.3), tr, t + rng.uniform(-0.2, 0.2))
+        (h + rng.uniform(-dh, dh), tr, t + rng.uniform(-dt, dt))
         for h in grid.height_nodes_mm
         for t in grid.angle_nodes_deg
         for tr in PAPER_TEACH_L_MM
@@ -57,9 +64,25 @@ def test_describe_lists_every_method() -> None:
 def test_paper_and_unknown_names_are_refused(config: RodfeedConfig, chain: Chain) -> None:
     teaching = TeachingSet(np.zeros((3, 3)), np.zeros((3, 6)))
     with pytest.raises(InputError, match=r"compensation\.paper"):
-        fit_method("paper", teaching, chain, config.rig, config.sensors, config.working_range)
+        fit_method(
+            "paper",
+            teaching,
+            chain,
+            config.rig,
+            config.sensors,
+            config.working_range,
+            scales=_scales(config),
+        )
     with pytest.raises(InputError, match="unknown method"):
-        fit_method("magic", teaching, chain, config.rig, config.sensors, config.working_range)
+        fit_method(
+            "magic",
+            teaching,
+            chain,
+            config.rig,
+            config.sensors,
+            config.working_range,
+            scales=_scales(config),
+        )
 
 
 def test_gp_beats_kinematic_on_the_compliant_rig(config: RodfeedConfig, chain: Chain) -> None:
@@ -70,7 +93,9 @@ def test_gp_beats_kinematic_on_the_compliant_rig(config: RodfeedConfig, chain: C
     true_poses = truth.pose(held)
     errors = {}
     for name in ("kinematic", "kinematic+gp"):
-        fitted = fit_method(name, teaching, chain, config.rig, restarts=1, gp_max_points=100)
+        fitted = fit_method(
+            name, teaching, chain, config.rig, scales=_scales(config), restarts=1, gp_max_points=100
+        )
         assert fitted.method == name
         prediction = fitted.predict(held)
         errors[name] = pose_errors(prediction.corrected, true_poses)["position_mm"]["rms"]  # type: ignore[index]
@@ -88,7 +113,11 @@ def test_auto_with_few_poses_picks_kinematic_and_says_why(
     truth = GroundTruth.from_seed(config.rig, 2, structure="compliant")
     plan = plan_poses(12, chain, config.working_range, seed=0)
     fitted = fit_method(
-        "auto", TeachingSet(plan, truth.teach(plan, np.random.default_rng(0))), chain, config.rig
+        "auto",
+        TeachingSet(plan, truth.teach(plan, np.random.default_rng(0))),
+        chain,
+        config.rig,
+        scales=_scales(config),
     )
     assert fitted.method == "kinematic"
     assert fitted.choice["picked"] == "kinematic"
@@ -105,7 +134,9 @@ def test_auto_never_worse_than_paper_on_the_full_grid(
     held = _held_out(1500, 21)
     true_poses = truth.pose(held)
     predictor = paper.Predictor.build(paper.fit(teaching, chain, grid), chain, config.working_range)
-    auto = fit_method("auto", teaching, chain, config.rig, restarts=1, gp_max_points=60)
+    auto = fit_method(
+        "auto", teaching, chain, config.rig, scales=_scales(config), restarts=1, gp_max_points=60
+    )
     assert auto.choice["picked"] == auto.method
     results = evaluate(
         {
@@ -130,10 +161,16 @@ def test_support_distance_and_refusal(config: RodfeedConfig, chain: Chain) -> No
             [400.0, 440.0, 90.0],
         ]
     )
-    distance = support_distance(taught, queries)
+    distance = support_distance(taught, queries, _scales(config).support)
     np.testing.assert_allclose(distance[:3], [0.0, 3.0, 4.0])
     truth = GroundTruth.from_seed(config.rig, 0, structure="geometric")
-    fitted = fit_method("kinematic", TeachingSet(taught, truth.pose(taught)), chain, config.rig)
+    fitted = fit_method(
+        "kinematic",
+        TeachingSet(taught, truth.pose(taught)),
+        chain,
+        config.rig,
+        scales=_scales(config),
+    )
     prediction = fitted.predict(queries)
     np.testing.assert_allclose(prediction.support_distance, distance)
     np.testing.assert_allclose(fitted.support_distance(queries), distance)
@@ -150,8 +187,12 @@ def test_round_trip_predictions_equal(config: RodfeedConfig, chain: Chain, metho
     truth = GroundTruth.from_seed(config.rig, 3, structure="compliant")
     sensors = _held_out(40, 5)
     teaching = TeachingSet(sensors, truth.teach(sensors, np.random.default_rng(1)))
-    fitted = fit_method(method, teaching, chain, config.rig, restarts=1, gp_max_points=100)
-    again = FittedMethod.from_parameters(json.loads(json.dumps(fitted.to_parameters())), config.rig)
+    fitted = fit_method(
+        method, teaching, chain, config.rig, scales=_scales(config), restarts=1, gp_max_points=100
+    )
+    again = FittedMethod.from_parameters(
+        json.loads(json.dumps(fitted.to_parameters())), config.rig, _scales(config).support
+    )
     queries = _held_out(300, 6)
     a, b = fitted.predict(queries), again.predict(queries)
     np.testing.assert_array_equal(a.corrected, b.corrected)
@@ -163,7 +204,15 @@ def test_orientation_is_continuous_through_zero_angle(config: RodfeedConfig, cha
     truth = GroundTruth.from_seed(config.rig, 0, structure="compliant")
     sensors = _held_out(40, 9)
     teaching = TeachingSet(sensors, truth.teach(sensors, np.random.default_rng(0)))
-    fitted = fit_method("kinematic+gp", teaching, chain, config.rig, restarts=1, gp_max_points=100)
+    fitted = fit_method(
+        "kinematic+gp",
+        teaching,
+        chain,
+        config.rig,
+        scales=_scales(config),
+        restarts=1,
+        gp_max_points=100,
+    )
     queries = np.array([[200.0, 100.0, -1e-7], [200.0, 100.0, 0.0], [200.0, 100.0, 1e-7]])
     matrices = matrix_from_zyz_deg(fitted.predict(queries).corrected[:, 3:])
     assert rotation_angle_deg(matrices[0], matrices[2]) < 1e-5

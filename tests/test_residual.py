@@ -7,6 +7,10 @@ import json
 import numpy as np
 
 from compensation.residual import ResidualModel
+from config import load_config
+
+# The shipped rig's input spans (H, L, θ): the GP's normalisation comes from the config.
+INPUT_SCALE = np.array(load_config(environ={}).compensation.gp_input_scale.as_tuple())
 
 
 def _field(sensors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -34,7 +38,7 @@ def _sensors(n: int, seed: int, height_max: float = 400.0) -> np.ndarray:
 def test_reproduces_a_smooth_residual() -> None:
     train = _sensors(120, 0)
     dp, dr = _field(train)
-    model = ResidualModel.fit(train, dp, dr, restarts=1)
+    model = ResidualModel.fit(train, dp, dr, input_scale=INPUT_SCALE, restarts=1)
     test = _sensors(500, 1)
     tp, tr = _field(test)
     mp, mr, sp, sr = model.predict(test)
@@ -48,7 +52,7 @@ def test_reproduces_a_smooth_residual() -> None:
 def test_std_grows_away_from_the_data() -> None:
     train = _sensors(80, 2, height_max=150.0)  # taught only low on the column
     dp, dr = _field(train)
-    model = ResidualModel.fit(train, dp, dr, restarts=1)
+    model = ResidualModel.fit(train, dp, dr, input_scale=INPUT_SCALE, restarts=1)
     near = _sensors(200, 3, height_max=150.0)
     far = near.copy()
     far[:, 0] = 400.0
@@ -65,7 +69,7 @@ def test_round_trip_gives_equal_predictions() -> None:
     train = _sensors(40, 4)
     dp, dr = _field(train)
     dp = dp + np.random.default_rng(5).normal(0, 0.3, dp.shape)
-    model = ResidualModel.fit(train, dp, dr, restarts=2, seed=3)
+    model = ResidualModel.fit(train, dp, dr, input_scale=INPUT_SCALE, restarts=2, seed=3)
     again = ResidualModel.from_parameters(json.loads(json.dumps(model.to_parameters())))
     test = _sensors(100, 6)
     for a, b in zip(model.predict(test), again.predict(test), strict=True):
@@ -75,7 +79,7 @@ def test_round_trip_gives_equal_predictions() -> None:
 def test_without_an_orientation_group() -> None:
     train = _sensors(30, 7)
     dp, dr = _field(train)
-    model = ResidualModel.fit(train, dp, dr, restarts=1, rotation=False)
+    model = ResidualModel.fit(train, dp, dr, input_scale=INPUT_SCALE, restarts=1, rotation=False)
     _, rot, _, std = model.predict(_sensors(10, 8))
     assert np.all(rot == 0.0)
     assert np.all(np.isnan(std))
