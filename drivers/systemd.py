@@ -11,8 +11,10 @@ misses a watchdog ping restarts the service, which is the right outcome).
 
 from __future__ import annotations
 
+import asyncio
 import os
 import socket
+import time
 from collections.abc import Mapping
 
 
@@ -56,3 +58,17 @@ class Notifier:
 
     def stopping(self) -> bool:
         return self.notify(STOPPING=1, STATUS="stopping")
+
+    async def keep_watchdog(self, max_lag_s: float) -> None:
+        """Ping the watchdog at a third of its interval, but only while the event loop
+        keeps its own timers within `max_lag_s`: a loop that cannot, gets no ping, and
+        systemd restarts the service. Returns at once when there is no watchdog."""
+        interval_s = self.watchdog_interval_s
+        if interval_s is None:
+            return
+        period_s = interval_s / 3.0
+        while True:
+            before = time.monotonic()
+            await asyncio.sleep(period_s)
+            if time.monotonic() - before - period_s < max_lag_s:
+                self.watchdog()

@@ -56,6 +56,13 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
         raise _UsageError(f"{self.prog}: {message}")
 
+    def _get_values(self, action: argparse.Action, arg_strings: list[str]) -> Any:
+        # Python 3.11's argparse drops a lone "--" given as an option's value
+        # (`--angle=--`) and hands the command an empty list instead of refusing it.
+        if action.option_strings and action.nargs is None and arg_strings == ["--"]:
+            self.error(f"argument {'/'.join(action.option_strings)}: expected one argument")
+        return super()._get_values(action, arg_strings)
+
 
 # What ends a line for a reader of stderr (str.splitlines): written escaped, so that an
 # error stays one line when it quotes a file name, an argument or a file's content.

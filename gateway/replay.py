@@ -1,10 +1,10 @@
 """`rodfeed replay LOG [--model MODEL.json]`: a recorded CAN log through the live path.
 
 Frames are read with python-can's `LogReader` (candump `-L` `.log`, `.asc`,
-`.blf`, …), decoded by `drivers.can.frames`, tracked by the same
-`EncoderTracker` and `PlcRequestTracker` as the gateway, with each frame's
-timestamp as the clock, and every feed or unload request is judged by
-`gateway.feed.FeedPlanner`. One JSON line per request:
+`.blf`, …) and run through the live gateway's own `drivers.can.reducer.CanReducer`
+(classification, encoder tracker, request tracker, bus state) with each frame's
+timestamp as the clock; every feed or unload request it serves is judged by the live
+gateway's `gateway.feed.FeedPlanner`. One JSON line per request:
 
     {"time": …, "command": "feed", "sequence": 7, "rod": 3, "retransmission": false,
      "sensors": {"height_mm": …, "translation_mm": …, "angle_deg": …,
@@ -34,18 +34,8 @@ from can.io.blf import BLFParseError
 
 from config.schema import RodfeedConfig
 from drivers.can.bus import frame_from_message
-from drivers.can.encoders import EncoderTracker
-from drivers.can.frames import (
-    CanLayout,
-    Frame,
-    Heartbeat,
-    Malformed,
-    PlcCommand,
-    PlcRequest,
-    TpdoPosition,
-    classify,
-)
-from drivers.can.plc import PlcRequestTracker, RequestKind
+from drivers.can.frames import Frame, PlcCommand, PlcRequest
+from drivers.can.reducer import CanReducer, Repeat, Serve
 from gateway.feed import Decision, FeedPlanner
 from gateway.offline import BadInputError, Predictor, pose_json
 from gateway.offline import load_predictor as load_predictor_from_file
@@ -229,43 +219,50 @@ def replay(
     predictor: Predictor | None,
     stats: ReplayStats | None = None,
 ) -> Iterator[dict[str, Any]]:
-    """One JSON-ready object per feed or unload request in `frames`."""
+    """One JSON-ready object per feed or unload request in `frames`: the live gateway's
+    `CanReducer`, driven by the log's timestamps, and the live gateway's planner."""
     stats = stats if stats is not None else ReplayStats()
-    layout = CanLayout.from_config(config.can, config.sensors)
-    tracker = EncoderTracker(config.can, config.sensors)
-    requests = PlcRequestTracker.from_config(config.can)
+    reducer = CanReducer(
+        config.can, config.sensors, nmt_poll_period_s=config.service.nmt_poll_period_ms / 1e3
+    )
     planner = FeedPlanner.from_config(config, predictor, allow_uncompensated=predictor is None)
     judged: dict[int, dict[str, Any]] = {}
-    observe = tracker.observe
-    tracked = (TpdoPosition, Heartbeat)
+    started = False
     for frame in frames:
         stats.frames += 1
         now_s = frame.timestamp_s
-        event = classify(frame, layout)
-        if isinstance(event, tracked):
-            observe(event, now_s)
-        elif isinstance(event, Malformed):
-            stats.malformed += 1
-            if len(stats.malformed_reasons) < 20:
-                stats.malformed_reasons.append(event.reason)
-        elif isinstance(event, PlcRequest) and event.command is not PlcCommand.ABORT:
-            stats.requests += 1
-            decision = requests.decide(event, now_s)
-            line: dict[str, Any] = {
-                "time": now_s,
-                "command": event.command.name.lower(),
-                "sequence": event.sequence,
-                "rod": event.rod_index,
-            }
-            if decision.kind is RequestKind.RETRANSMISSION and event.sequence in judged:
+        if not started:
+            reducer.start(now_s)
+            started = True
+        for output in reducer.step(frame, now_s):
+            if isinstance(output, Serve):
+                request = output.request
+                judged[request.sequence] = _decision_json(planner.decide(reducer.snapshot(now_s)))
+                stats.requests += 1
+                yield {
+                    **_request_json(request, now_s, retransmission=False),
+                    **judged[request.sequence],
+                }
+            elif isinstance(output, Repeat) and output.request.command is not PlcCommand.ABORT:
+                request = output.request
+                stats.requests += 1
                 stats.retransmissions += 1
-                line["retransmission"] = True
-                line.update(judged[event.sequence])
-            else:
-                line["retransmission"] = False
-                judged[event.sequence] = _decision_json(planner.decide(tracker.snapshot(now_s)))
-                line.update(judged[event.sequence])
-            yield line
+                first = judged.get(request.sequence)
+                if first is None:  # its first was judged before this log began
+                    first = _decision_json(planner.decide(reducer.snapshot(now_s)))
+                yield {**_request_json(request, now_s, retransmission=True), **first}
+        stats.malformed = reducer.malformed
+        stats.malformed_reasons = list(reducer.malformed_reasons)
+
+
+def _request_json(request: PlcRequest, now_s: float, *, retransmission: bool) -> dict[str, Any]:
+    return {
+        "time": now_s,
+        "command": request.command.name.lower(),
+        "sequence": request.sequence,
+        "rod": request.rod_index,
+        "retransmission": retransmission,
+    }
 
 
 def load_predictor(config: RodfeedConfig, model_path: Path | None) -> Predictor | None:

@@ -2,23 +2,25 @@
 validated configuration and the links it is given, and owns one TaskGroup.
 
 `Links.from_config` builds the real links (tests and the demo pass a virtual CAN port
-or point the robot at the fake). `run()` owns one TaskGroup of named tasks:
+or point the robot at the fake). They are async context managers on one exit stack:
+the CAN port, the robot's status client and mailbox, the MQTT link. `run()` owns one
+TaskGroup of named tasks:
 
-    can            frames in: encoders, heartbeats, PLC requests, bus errors
-    can-watch      NMT restarts of silent nodes
-    robot-status   telegram updates → interlocks, pose, a stuck handshake settled
-    mqtt           the MQTT connection (drivers.mqtt.MqttLink.run)
+    can            frames in, through the CAN reducer (drivers.can.reducer)
+    can-watch      time passes on a silent bus: NMT restarts of silent nodes
+    robot-status   telegram updates: interlocks, pose, a stuck handshake settled
     mqtt-commands  commands from dashboards and operators (gateway.commands)
     feed-cycle     one request at a time (gateway.cycle)
     publisher      state (retained), health file and rate-limited sensors
     persistence    teaching rows, calibration records and refits, in order, durably
     watchdog       systemd watchdog, fed only while the loop keeps time
 
-The state and why are derived by `gateway.state` from what the parts report. Errors:
-every driver error becomes an answer to the PLC, an event and a state; only a CAN port
-failure ends `run()` (with `GatewayFault`), so that systemd restarts the service. A
-state file that cannot be read never stops it (interfaces §14): the service runs
-degraded and refuses what needs the file.
+The rooms: the state and why are derived by `gateway.state` from what the parts report;
+what the service says is `gateway.publish`; the model and the zero points in use are
+`gateway.knowledge`; the files are `gateway.store`. Errors: every driver error becomes
+an answer to the PLC, an event and a state; only a CAN port failure ends `run()` (with
+`GatewayFault`), so that systemd restarts the service. A state file that cannot be read
+never stops it (interfaces §14): the service runs degraded and refuses what needs it.
 """
 
 from __future__ import annotations
@@ -26,46 +28,29 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import datetime as dt
-import json
 import logging
 import time
 from collections import deque
-from collections.abc import Callable
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, TypeVar
+from collections.abc import Awaitable, Callable, Coroutine
+from dataclasses import dataclass
+from typing import Any
 
-from compensation.errors import CompensationError
-from config.schema import SENSOR_NAMES, RodfeedConfig, SensorConfig, SensorName
+from config.schema import RodfeedConfig, SensorName
 from drivers.can import CanError
 from drivers.can.bus import CanPort, PythonCanPort
-from drivers.can.encoders import EncoderTracker
-from drivers.can.frames import (
-    BusErrorInfo,
-    BusState,
-    CanLayout,
-    Frame,
-    Heartbeat,
-    Malformed,
-    Outcome,
-    PlcCommand,
-    PlcRequest,
-    TpdoPosition,
-    classify,
-    encode_nmt_start,
-)
-from drivers.can.plc import PlcRequestTracker, RequestKind, answer, answer_frame
+from drivers.can.frames import BusState, Frame, Outcome, PlcRequest
+from drivers.can.reducer import Abort, BusChanged, CanReducer, Output, Repeat, Send, Serve
 from drivers.efort.mailbox import MailboxClient
 from drivers.efort.status_client import StatusClient
-from drivers.files import FileStoreError, read_text
 from drivers.mqtt import MqttLink
-from drivers.mqtt.commands import Command
 from drivers.systemd import Notifier
 from gateway.commands import CommandContext, Commands
 from gateway.cycle import FeedCycle, FeedRecord, FeedRequest
 from gateway.errors import CommandError, GatewayFault
 from gateway.feed import Decision, FeedPlanner, SensorValues
-from gateway.offline import Predictor, load_predictor, pose_json, target_limits
+from gateway.knowledge import LoadedModel, ZeroPoints, read_model
+from gateway.offline import pose_json, target_limits
+from gateway.publish import Publisher, status_line
 from gateway.state import (
     Conditions,
     GatewayState,
@@ -74,11 +59,9 @@ from gateway.state import (
     derive_state,
     state_document,
 )
-from gateway.store import CalibrationRecords, StateStore, ZeroRecord
+from gateway.store import Persistence, StateStore
 
 log = logging.getLogger("rodfeed.gateway")
-
-_T = TypeVar("_T")
 
 # Kept for callers of the first version (tests, the demo): the names moved to their rooms.
 GatewayCommandError = CommandError
@@ -109,16 +92,6 @@ class Links:
         return cls(PythonCanPort(config.can), status, MailboxClient(config.robot, status), mqtt)
 
 
-@dataclass
-class _Health:
-    can_state: BusState = BusState.ACTIVE
-    can_failure: str | None = None
-    malformed_frames: int = 0
-    warnings: dict[str, str] = field(default_factory=dict)
-    model_problem: str | None = "no compensation model loaded yet"
-    calibration_problem: str | None = None
-
-
 class Gateway:
     def __init__(
         self,
@@ -134,22 +107,20 @@ class Gateway:
         self._clock = clock
         self._wall = wall_clock
         self._notifier = notifier or Notifier()
-        self._layout = CanLayout.from_config(config.can, config.sensors)
-        self.tracker = EncoderTracker(config.can, config.sensors)
-        self._requests = PlcRequestTracker.from_config(config.can)
+        self.reducer = CanReducer(
+            config.can, config.sensors, nmt_poll_period_s=config.service.nmt_poll_period_ms / 1e3
+        )
+        self.tracker = self.reducer.tracker
         self.store = StateStore(config.paths.state_dir, config.sensors)
         self.state_dir = self.store.state_dir
-        self._model_path = Path(config.compensation.model)
-        self._predictor: Predictor | None = None
+        self.publisher = Publisher(links.mqtt, self._notifier, wall_clock)
+        self.persist = Persistence()
+        self.zeros = ZeroPoints(config, self.tracker)
+        self.model = LoadedModel.none_yet()
         self._planner = FeedPlanner.from_config(config, None)
-        self.model_info: dict[str, Any] | None = None
-        self._writes: asyncio.Queue[tuple[Callable[[], Any], asyncio.Future[Any]]] = asyncio.Queue()
+        self._can_failure: str | None = None
         self._stopping = False
         self._started = False
-        self._health = _Health()
-        self._zeroed_at: dict[str, str] = {}
-        self._last_state: GatewayState | None = None
-        self._last_why: tuple[str, ...] = ()
         self.cycle = FeedCycle(
             decide=self._decide,
             mailbox=links.mailbox,
@@ -167,17 +138,17 @@ class Gateway:
                 status=links.status,
                 store=self.store,
                 cycle=self.cycle,
-                persist=self._durably,
-                event=self._event,
-                publish_state=self._publish_state,
+                persist=self.persist,
+                event=self.event,
+                publish_state=self.state_changed,
                 reload=self.reload,
-                zeroed=self._zeroed,
+                zeroed=self.zeros.apply,
                 clock=clock,
                 wall=wall_clock,
             )
         )
 
-    # --- what the cycle and the tests read ------------------------------------------------
+    # --- what the cycle, the commands and the tests read ------------------------------------
 
     @property
     def history(self) -> deque[FeedRecord]:
@@ -187,106 +158,39 @@ class Gateway:
     def latencies_s(self) -> deque[float]:
         return self.cycle.latencies_s
 
+    @property
+    def model_info(self) -> dict[str, Any] | None:
+        return self.model.info
+
     async def teach(self, label: str = "", refit: bool = False) -> dict[str, Any]:
         return await self.commands.teach(label, refit)
 
     async def zero(self, sensor: SensorName, value: float) -> dict[str, Any]:
         return await self.commands.zero(sensor, value)
 
-    async def refit(self) -> dict[str, Any]:
-        return await self.commands.refit()
+    def robot_ready_reason(self) -> str | None:
+        return self.cycle.robot_ready_reason()
 
-    # --- model and calibration --------------------------------------------------------------
+    def calibration_problems(self) -> tuple[dict[str, str], dict[str, str]]:
+        """(warnings, blocking) per sensor (see `gateway.knowledge.ZeroPoints`)."""
+        return self.zeros.problems(self._wall().date())
 
-    def _read_model(self) -> tuple[Predictor | None, dict[str, Any] | None, str | None]:
-        """(predictor, info, problem) of the configured model: blocking, no state changed."""
-        if not self._model_path.exists():
-            return None, None, f"no compensation model at {self._model_path}"
-        try:
-            predictor = load_predictor(self.config, self._model_path)
-            document = json.loads(read_text(self._model_path))
-        except (CompensationError, FileStoreError, ValueError) as exc:
-            return None, None, f"compensation model not used: {exc}"
-        info = {
-            "path": str(self._model_path),
-            "method": document.get("method"),
-            "id": str(document.get("content_sha256", ""))[:12],
-            "created_at": document.get("created_at"),
-        }
-        return predictor, info, None
+    # --- the model and the zero points ------------------------------------------------------
 
-    def _use_model(
-        self, predictor: Predictor | None, info: dict[str, Any] | None, problem: str | None
-    ) -> None:
-        self._predictor, self.model_info = predictor, info
-        self._planner = FeedPlanner.from_config(self.config, predictor)
-        self._health.model_problem = problem
-
-    def _use_calibration(self, loaded: CalibrationRecords) -> None:
-        """Zero points recorded by earlier `zero` commands override the configuration. A
-        file that cannot be read blocks feeds (its zero points are unknown) and stays."""
-        self._health.calibration_problem = loaded.problem
-        if loaded.problem is not None:
-            return
-        for name, record in loaded.records.items():
-            self._apply_zero(name, record)
-
-    def load_model(self) -> None:
-        """(Re)load the configured model; without a usable one every feed is refused (0x84)."""
-        self._use_model(*self._read_model())
-
-    def load_calibration(self) -> None:
-        self._use_calibration(self.store.read_calibration())
-
-    def _apply_zero(self, name: SensorName, record: ZeroRecord) -> None:
-        sensor = self.tracker.calibration(name).model_copy(
-            update={"zero_count": record.zero_count, "zero_value": record.zero_value}
-        )
-        self.tracker.set_calibration(name, sensor)
-        self._zeroed_at[name] = record.zeroed_at
-
-    def _zeroed(self, name: SensorName, record: ZeroRecord) -> None:
-        self._apply_zero(name, record)
+    def _use_model(self, model: LoadedModel) -> None:
+        self.model = model
+        self._planner = FeedPlanner.from_config(self.config, model.predictor)
 
     async def reload(self) -> dict[str, Any]:
         """Read the model and the calibration records again, off the event loop (a large
         model takes a while to check, and CAN frames keep coming meanwhile)."""
-        self._use_model(*await asyncio.to_thread(self._read_model))
-        self._use_calibration(await asyncio.to_thread(self.store.read_calibration))
+        self._use_model(await asyncio.to_thread(read_model, self.config))
+        self.zeros.use(await asyncio.to_thread(self.store.read_calibration))
         return {
-            "model": self.model_info,
-            "model_problem": self._health.model_problem,
-            "calibration_problem": self._health.calibration_problem,
+            "model": self.model.info,
+            "model_problem": self.model.problem,
+            "calibration_problem": self.zeros.problem,
         }
-
-    def calibration_problems(self) -> tuple[dict[str, str], dict[str, str]]:
-        """(warnings, blocking) per sensor: old zero points; replaced and never zeroed; an
-        unreadable calibration file blocks every sensor."""
-        warnings: dict[str, str] = {}
-        blocking: dict[str, str] = {}
-        if self._health.calibration_problem is not None:
-            blocking["calibration"] = self._health.calibration_problem
-        today = self._wall().date()
-        maintenance = self.config.maintenance
-        for name in SENSOR_NAMES:
-            sensor: SensorConfig = getattr(self.config.sensors, name)
-            zeroed = self._zeroed_at.get(name)
-            last = _date_of(zeroed) or sensor.last_calibrated
-            if sensor.replaced_at is not None and (last is None or last < sensor.replaced_at):
-                blocking[name] = (
-                    f"{name} sensor was replaced on {sensor.replaced_at} and has "
-                    "not been zeroed since"
-                )
-            elif last is None:
-                warnings[name] = f"{name} sensor: no calibration date recorded"
-            elif maintenance.last_reassembly is not None and last < maintenance.last_reassembly:
-                warnings[name] = (
-                    f"{name} sensor zeroed {last}, before the rig was reassembled "
-                    f"on {maintenance.last_reassembly}: zero it again"
-                )
-            elif (today - last).days > maintenance.calibration_max_age_days:
-                warnings[name] = f"{name} sensor calibration is {(today - last).days} days old"
-        return warnings, blocking
 
     def _decide(self) -> Decision:
         snapshot = self.tracker.snapshot(self._clock())
@@ -296,10 +200,7 @@ class Gateway:
             return Decision(values, int(Outcome.IMPLAUSIBLE), "; ".join(blocking.values()))
         return self._planner.decide(snapshot)
 
-    # --- state --------------------------------------------------------------------------------
-
-    def robot_ready_reason(self) -> str | None:
-        return self.cycle.robot_ready_reason()
+    # --- state ------------------------------------------------------------------------------
 
     def _conditions(self) -> Conditions:
         refusal = self.tracker.snapshot(self._clock()).refusal()
@@ -308,12 +209,12 @@ class Gateway:
         return Conditions(
             started=self._started,
             stopping=self._stopping,
-            can_failure=self._health.can_failure,
-            bus_off=self._health.can_state is BusState.BUS_OFF,
+            can_failure=self._can_failure,
+            bus_off=self.reducer.bus_state is BusState.BUS_OFF,
             feeding=self.cycle.current is not None,
             sensors=None if refusal is None else refusal.message,
             robot=self.robot_ready_reason(),
-            model=self._health.model_problem,
+            model=self.model.problem,
             calibration=tuple(blocking.values()),
             handshake=None
             if stuck is None
@@ -329,23 +230,22 @@ class Gateway:
         state, why = derive_state(self._conditions())
         warnings, blocking = self.calibration_problems()
         last = self.history[-1] if self.history else None
+        status = self.links.status
         return state_document(
             StateView(
                 state=state,
                 why=why,
-                time=self._now_text(),
+                time=self.publisher.now_text(),
                 snapshot=self.tracker.snapshot(self._clock()),
-                zeroed_at=self._zeroed_at,
-                robot=RobotView(
-                    self.links.status.connected, self.links.status.latest, self.robot_ready_reason()
-                ),
+                zeroed_at=self.zeros.zeroed_at,
+                robot=RobotView(status.connected, status.latest, self.robot_ready_reason()),
                 can={
-                    "bus": self._health.can_state.name.lower(),
-                    "failure": self._health.can_failure,
-                    "malformed_frames": self._health.malformed_frames,
+                    "bus": self.reducer.bus_state.name.lower(),
+                    "failure": self._can_failure,
+                    "malformed_frames": self.reducer.malformed,
                 },
-                model=self.model_info,
-                warnings={**self._health.warnings, **warnings, **blocking},
+                model=self.model.info,
+                warnings={**warnings, **blocking},
                 last_feed=None if last is None else self.record_json(last),
             )
         )
@@ -361,48 +261,27 @@ class Gateway:
             "target": None if record.target is None else pose_json(record.target.as_tuple()),
         }
 
-    def _now_text(self) -> str:
-        return self._wall().isoformat(timespec="milliseconds")
-
-    # --- publishing (the cycle's Reporter) ------------------------------------------------------
+    # --- what the cycle reports (gateway.cycle.Reporter) -------------------------------------
 
     def event(self, kind: str, **fields: Any) -> None:
-        self._event(kind, **fields)
-
-    def _event(self, kind: str, **fields: Any) -> None:
-        payload = {"event": kind, "time": self._now_text(), **fields}
-        text = json.dumps(payload, default=str)
-        log.info("%s", text)
-        if self.links.mqtt is not None:
-            self.links.mqtt.publish_event(text)
+        self.publisher.event(kind, **fields)
 
     def state_changed(self) -> None:
-        self._publish_state()
-
-    def _publish_state(self) -> None:
         state, why = derive_state(self._conditions())
-        if state is not self._last_state or why != self._last_why:
-            if state is not self._last_state and self._last_state is not None:
-                self._event("state", previous=self._last_state.value, state=state.value, why=why)
-            self._last_state, self._last_why = state, why
-            self._notifier.status(_status_line(state, why))
-        if self.links.mqtt is not None:
-            self.links.mqtt.publish_retained("state", json.dumps(self.state_json(), default=str))
+        self.publisher.state(state, why, self.state_json())
 
     def target_chosen(self, record: FeedRecord, decision: Decision) -> None:
-        if self.links.mqtt is None:
-            return
         assert decision.theoretical is not None
         assert decision.target is not None
-        payload = {
-            "time": self._now_text(),
-            "query": decision.sensors.as_json(),
-            "theoretical": pose_json(decision.theoretical),
-            "corrected": pose_json(decision.target),
-            "method": decision.method,
-            **record.request.fields(),
-        }
-        self.links.mqtt.publish_retained("target", json.dumps(payload))
+        self.publisher.target(
+            {
+                "query": decision.sensors.as_json(),
+                "theoretical": pose_json(decision.theoretical),
+                "corrected": pose_json(decision.target),
+                "method": decision.method,
+                **record.request.fields(),
+            }
+        )
 
     async def answer(self, record: FeedRecord, outcome: Outcome, message: str = "") -> None:
         record.outcome, record.message = outcome, message or record.message
@@ -420,90 +299,63 @@ class Gateway:
             command, ok=ok, result=self.record_json(record), error=None if ok else record.message
         )
 
-    def _publish_sensors(self) -> None:
-        if self.links.mqtt is None:
-            return
-        snapshot = self.tracker.snapshot(self._clock())
-        payload: dict[str, Any] = {
-            "time": self._now_text(),
-            **{
-                r.name: {
-                    "value": r.value,
-                    "count": r.count,
-                    "age_ms": r.age_ms,
-                    "health": r.health.value,
-                }
-                for r in snapshot.readings
-            },
-        }
-        self.links.mqtt.publish("sensors", json.dumps(payload))
-
     # --- CAN ----------------------------------------------------------------------------------
 
-    async def _send_answer(self, request: PlcRequest, outcome: Outcome) -> None:
-        self._requests.record_answer(answer(request, outcome), self._clock())
+    async def _send(self, frame: Frame, what: str) -> None:
         try:
-            await self.links.can.send(answer_frame(request, outcome, self._layout))
+            await self.links.can.send(frame)
         except CanError as exc:  # never lose the cycle for a frame that did not go out
-            self._event("fault", what="can-send", message=str(exc))
+            self.event("fault", what=what, message=str(exc))
 
-    async def _send_nmt(self, node_id: int) -> None:
-        try:
-            await self.links.can.send(encode_nmt_start(node_id, self._layout))
-        except CanError as exc:
-            self._event("fault", what="nmt", node=node_id, message=str(exc))
+    async def _send_answer(self, request: PlcRequest, outcome: Outcome) -> None:
+        await self._send(self.reducer.answer(request, outcome, self._clock()), "can-send")
 
     async def _can_task(self) -> None:
-        for action in self.tracker.initial_actions(self._clock()):
-            await self._send_nmt(action.node_id)
+        await self._act(self.reducer.start(self._clock()))
         try:
             async for frame in self.links.can.frames():
-                await self._on_frame(frame)
+                await self._act(self.reducer.step(frame, self._clock()))
         except CanError as exc:
-            self._health.can_failure = f"{type(exc).__name__}: {exc}"
-            self._event("fault", what="can", message=self._health.can_failure)
-            self._publish_state()
+            self._can_failure = f"{type(exc).__name__}: {exc}"
+            self.event("fault", what="can", message=self._can_failure)
+            self.state_changed()
             raise GatewayFault(f"CAN link failed: {exc}") from exc
 
-    async def _on_frame(self, frame: Frame) -> None:
-        now = self._clock()
-        event = classify(frame, self._layout)
-        if isinstance(event, TpdoPosition | Heartbeat):
-            for action in self.tracker.observe(event, now):
-                await self._send_nmt(action.node_id)
-        elif isinstance(event, PlcRequest):
-            await self._on_plc_request(event, now)
-        elif isinstance(event, BusErrorInfo):
-            state = event.state
-            if state is not None and state is not self._health.can_state:
-                self._health.can_state = state
-                self._event("can-bus", state=state.name.lower(), detail=event.describe())
-                self._publish_state()
-        elif isinstance(event, Malformed):
-            self._health.malformed_frames += 1
+    async def _can_watch_task(self) -> None:
+        """Time passes on a silent bus too: nodes that send nothing get started again."""
+        period_s = self.config.service.nmt_poll_period_ms / 1e3
+        while True:
+            await asyncio.sleep(period_s)
+            await self._act(self.reducer.tick(self._clock()))
 
-    async def _on_plc_request(self, request: PlcRequest, now: float) -> None:
-        decision = self._requests.decide(request, now)
-        if decision.kind is RequestKind.RETRANSMISSION:
-            for previous in decision.answers:
-                await self._send_answer(request, previous.outcome)
-            self._event(
-                "retransmission",
-                sequence=request.sequence,
-                answers=[int(a.outcome) for a in decision.answers],
-            )
-            return
-        if request.command is PlcCommand.ABORT:
-            self._event("abort", source="plc", sequence=request.sequence)
-            await self.cycle.abort("plc")
-            await self._send_answer(request, Outcome.ABORTED)
-            return
+    async def _act(self, outputs: list[Output]) -> None:
+        for output in outputs:
+            await self._handlers[type(output)](output)
+
+    @property
+    def _handlers(self) -> dict[type, Callable[[Any], Awaitable[None]]]:
+        return {
+            Send: self._on_send,
+            Serve: self._on_serve,
+            Abort: self._on_abort,
+            Repeat: self._on_repeat,
+            BusChanged: self._on_bus_changed,
+        }
+
+    async def _on_send(self, output: Send) -> None:
+        await self._send(output.frame, "nmt")
+
+    async def _on_serve(self, output: Serve) -> None:
+        request = output.request
         queued = self.cycle.submit(
-            request.command, request.rod_index, received_s=now, plc_sequence=request.sequence
+            request.command,
+            request.rod_index,
+            received_s=self._clock(),
+            plc_sequence=request.sequence,
         )
         if queued is None:
             await self._send_answer(request, Outcome.BUSY)
-            self._event(
+            self.event(
                 "refused",
                 reason=int(Outcome.BUSY),
                 reason_name=Outcome.BUSY.name.lower(),
@@ -513,55 +365,38 @@ class Gateway:
                 source="plc",
             )
 
-    async def _can_watch_task(self) -> None:
-        period_s = self.config.service.nmt_poll_period_ms / 1e3
-        while True:
-            await asyncio.sleep(period_s)
-            for action in self.tracker.poll(self._clock()):
-                await self._send_nmt(action.node_id)
+    async def _on_abort(self, output: Abort) -> None:
+        self.event("abort", source="plc", sequence=output.request.sequence)
+        await self.cycle.abort("plc")
+        await self._send_answer(output.request, Outcome.ABORTED)
 
-    # --- persistence --------------------------------------------------------------------------
+    async def _on_repeat(self, output: Repeat) -> None:
+        for previous in output.answers:
+            await self._send_answer(output.request, previous.outcome)
+        self.event(
+            "retransmission",
+            sequence=output.request.sequence,
+            answers=[int(a.outcome) for a in output.answers],
+        )
 
-    async def _durably(self, job: Callable[[], _T]) -> _T:
-        done: asyncio.Future[Any] = asyncio.get_running_loop().create_future()
-        await self._writes.put((job, done))
-        result: _T = await done
-        return result
+    async def _on_bus_changed(self, output: BusChanged) -> None:
+        self.event("can-bus", state=output.state.name.lower(), detail=output.detail)
+        self.state_changed()
 
-    async def _persistence_task(self) -> None:
-        while True:
-            job, done = await self._writes.get()
-            try:
-                result = await asyncio.to_thread(job)
-            except Exception as exc:  # handed to the waiting command, which answers it
-                if not done.done():
-                    done.set_exception(exc)
-            else:
-                if not done.done():
-                    done.set_result(result)
-            finally:
-                self._writes.task_done()
-
-    # --- MQTT commands ------------------------------------------------------------------------
+    # --- the other tasks ------------------------------------------------------------------------
 
     async def _mqtt_commands_task(self) -> None:
-        assert self.links.mqtt is not None
-        async for command in self.links.mqtt.commands():
-            await self._on_mqtt_command(command)
-
-    async def _on_mqtt_command(self, command: Command) -> None:
         link = self.links.mqtt
         assert link is not None
-        reply = await self.commands.handle(command)
-        if reply is not None:
-            await link.answer(command, ok=reply.ok, result=reply.result, error=reply.error)
+        async for command in link.commands():
+            reply = await self.commands.handle(command)
+            if reply is not None:
+                await link.answer(command, ok=reply.ok, result=reply.result, error=reply.error)
 
-    # --- the rest -----------------------------------------------------------------------------
-
-    def _write_health(self) -> None:
-        state, why = derive_state(self._conditions())
+    def _write_health(self, state: str | None = None) -> None:
+        derived, why = derive_state(self._conditions())
         with contextlib.suppress(OSError):
-            self.store.write_health(state.value, "; ".join(why) or None)
+            self.store.write_health(state or derived.value, "; ".join(why) or None)
 
     async def _publisher_task(self) -> None:
         sensors_period_s = 1.0 / self.config.service.sensors_rate_hz
@@ -570,10 +405,11 @@ class Gateway:
         while True:
             now = self._clock()
             if now >= next_state:
-                self._publish_state()
+                self.state_changed()
                 self._write_health()
                 next_state = now + state_period_s
-            self._publish_sensors()
+            if self.links.mqtt is not None:
+                self.publisher.sensors(self.tracker.snapshot(self._clock()))
             await asyncio.sleep(sensors_period_s)
 
     async def _robot_status_task(self) -> None:
@@ -584,83 +420,65 @@ class Gateway:
             reason = self.robot_ready_reason()
             if snap.connected != connected or reason != interlock:
                 connected, interlock = snap.connected, reason
-                self._event("robot", connected=snap.connected, not_ready=reason)
-                self._publish_state()
+                self.event("robot", connected=snap.connected, not_ready=reason)
+                self.state_changed()
 
-    async def _watchdog_task(self) -> None:
-        interval_s = self._notifier.watchdog_interval_s
-        if interval_s is None:
-            return
-        period_s = interval_s / 3.0
-        max_lag_s = self.config.service.max_loop_lag_ms / 1e3
-        while True:
-            before = time.monotonic()
-            await asyncio.sleep(period_s)
-            lag_s = time.monotonic() - before - period_s
-            # A loop that cannot keep its own timers gets no ping: systemd restarts it.
-            if lag_s < max_lag_s:
-                self._notifier.watchdog()
+    def _start_up(self) -> None:
+        """Before serving: the state directory, the zero points, the model (blocking; the
+        links are not open yet)."""
+        self.store.prepare()
+        self.zeros.use(self.store.read_calibration())
+        self._use_model(read_model(self.config))
+        warnings, blocking = self.calibration_problems()
+        for name, message in {**warnings, **blocking}.items():
+            self.event("calibration-warning", sensor=name, message=message)
+        if self.model.problem is not None:
+            self.event("model-warning", message=self.model.problem)
 
     async def run(self, stop: asyncio.Event) -> None:
         """Serve until `stop` is set (SIGTERM); raise GatewayFault if CAN fails."""
-        self.store.prepare()
-        self.load_calibration()
-        self.load_model()
-        warnings, blocking = self.calibration_problems()
-        for name, message in {**warnings, **blocking}.items():
-            self._event("calibration-warning", sensor=name, message=message)
-        if self._health.model_problem is not None:
-            self._event("model-warning", message=self._health.model_problem)
+        self._start_up()
         async with contextlib.AsyncExitStack() as stack:
             await stack.enter_async_context(self.links.can)
             await stack.enter_async_context(self.links.status)
             await stack.enter_async_context(self.links.mailbox)
+            if self.links.mqtt is not None:
+                # Left first: `offline` goes out after the last events of the stop.
+                await stack.enter_async_context(self.links.mqtt)
             try:
                 async with asyncio.TaskGroup() as group:
-                    tasks: list[asyncio.Task[Any]] = [
-                        group.create_task(self._can_task(), name="can"),
-                        group.create_task(self._can_watch_task(), name="can-watch"),
-                        group.create_task(self._robot_status_task(), name="robot-status"),
-                        group.create_task(self.cycle.run(), name="feed-cycle"),
-                        group.create_task(self._publisher_task(), name="publisher"),
-                        group.create_task(self._persistence_task(), name="persistence"),
-                        group.create_task(self._watchdog_task(), name="watchdog"),
-                    ]
-                    if self.links.mqtt is not None:
-                        tasks.append(group.create_task(self.links.mqtt.run(), name="mqtt"))
-                        tasks.append(
-                            group.create_task(self._mqtt_commands_task(), name="mqtt-commands")
-                        )
+                    tasks = self._start_tasks(group)
                     self._started = True
-                    self._publish_state()
-                    state, why = derive_state(self._conditions())
-                    self._notifier.ready(_status_line(state, why))
-                    stopper = group.create_task(stop.wait(), name="stop")
-                    tasks.append(stopper)
-                    await stopper
-                    self._stopping = True
-                    self._notifier.stopping()
-                    self._event("stopping")
-                    # Let queued teaching rows and calibration records reach the disk.
-                    async with asyncio.timeout(5.0):
-                        await self._writes.join()
-                    self._write_health()
-                    if self.links.mqtt is not None:
-                        await self.links.mqtt.close()
+                    self.state_changed()
+                    self._notifier.ready(status_line(*derive_state(self._conditions())))
+                    await stop.wait()
+                    await self._stop()
                     for task in tasks:
                         task.cancel()
             except* GatewayFault as group_error:
                 raise group_error.exceptions[0] from None
 
+    def _start_tasks(self, group: asyncio.TaskGroup) -> list[asyncio.Task[Any]]:
+        named: dict[str, Callable[[], Coroutine[Any, Any, None]]] = {
+            "can": self._can_task,
+            "can-watch": self._can_watch_task,
+            "robot-status": self._robot_status_task,
+            "feed-cycle": self.cycle.run,
+            "publisher": self._publisher_task,
+            "persistence": self.persist.run,
+            "watchdog": lambda: self._notifier.keep_watchdog(
+                self.config.service.max_loop_lag_ms / 1e3
+            ),
+        }
+        if self.links.mqtt is not None:
+            named["mqtt-commands"] = self._mqtt_commands_task
+        return [group.create_task(start(), name=name) for name, start in named.items()]
 
-def _status_line(state: GatewayState, why: tuple[str, ...]) -> str:
-    return f"rodfeed {state.value}" + (f": {'; '.join(why)}" if why else "")
-
-
-def _date_of(text: str | None) -> dt.date | None:
-    if not text:
-        return None
-    try:
-        return dt.date.fromisoformat(text[:10])
-    except ValueError:
-        return None
+    async def _stop(self) -> None:
+        self._stopping = True
+        self._notifier.stopping()
+        self.event("stopping")
+        self.state_changed()
+        # Let queued teaching rows and calibration records reach the disk.
+        await self.persist.drain(5.0)
+        self._write_health()

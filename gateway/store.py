@@ -19,14 +19,15 @@ thread, one job at a time.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import math
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, RootModel, ValidationError
 
@@ -40,6 +41,7 @@ CALIBRATION_FILE = "calibration.json"
 TEACHING_FILE = "teach.csv"
 HEALTH_FILE = "health.json"
 TEACH_EXTRA_COLUMNS = ("label", "taught_at")
+_T = TypeVar("_T")
 
 Count = Annotated[int, Field(ge=-(2**31), le=2**31 - 1, strict=True)]
 Value = Annotated[float, Field(allow_inf_nan=False, ge=-1e6, le=1e6)]
@@ -182,3 +184,38 @@ def read_health(path: Path) -> dict[str, Any]:
     if not finite:
         raise ValueError(f"{path}: its time is not a finite number")
     return dict(health)
+
+
+class Persistence:
+    """The persistence task: blocking file jobs run one at a time, in order, in a thread,
+    so that a taught pose and a zero point reach the disk in the order they were asked
+    for, and the event loop never waits on the disk."""
+
+    def __init__(self) -> None:
+        self._jobs: asyncio.Queue[tuple[Callable[[], Any], asyncio.Future[Any]]] = asyncio.Queue()
+
+    async def __call__(self, job: Callable[[], _T]) -> _T:
+        """Run `job` on the persistence task; its result, or its exception."""
+        done: asyncio.Future[Any] = asyncio.get_running_loop().create_future()
+        await self._jobs.put((job, done))
+        result: _T = await done
+        return result
+
+    async def run(self) -> None:
+        while True:
+            job, done = await self._jobs.get()
+            try:
+                result = await asyncio.to_thread(job)
+            except Exception as exc:  # handed to the waiting command, which answers it
+                if not done.done():
+                    done.set_exception(exc)
+            else:
+                if not done.done():
+                    done.set_result(result)
+            finally:
+                self._jobs.task_done()
+
+    async def drain(self, timeout_s: float) -> None:
+        """Wait until every job asked for so far is done (at a clean stop)."""
+        async with asyncio.timeout(timeout_s):
+            await self._jobs.join()

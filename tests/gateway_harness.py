@@ -7,7 +7,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import itertools
-import sys
 import time
 from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass, field
@@ -19,8 +18,12 @@ from config.schema import CanConfig
 from drivers.can.bus import PythonCanPort
 from drivers.can.frames import CanLayout, PlcAnswer, PlcCommand, encode_plc_request
 from drivers.efort.fake_robot import FakeRobot, Faults
-from drivers.sim.rig import Fault, Hold, Motion, SensorTruth, SimulatedRig
+from drivers.sim.faults import Fault
+from drivers.sim.motion import Hold, Motion
+from drivers.sim.sensors import SensorTruth
+from drivers.sim.traffic import SimulatedRig
 from gateway.service import Gateway, GatewayState, Links
+from tests import deadline
 
 _channels = itertools.count()
 FEED_AT = (150.0, 120.0, 25.0)
@@ -123,11 +126,7 @@ def finished(answers: list[int]) -> bool:
 
 
 async def wait_for(predicate: Callable[[], bool], timeout_s: float = 5.0, what: str = "") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what or predicate}")
-        await asyncio.sleep(0.01)
+    await deadline.eventually(predicate, timeout_s, what, poll_s=0.01)
 
 
 @contextlib.asynccontextmanager
@@ -205,20 +204,7 @@ async def running_system(
                     await rig_task
 
 
-def run(coro: Any, timeout_s: float = 60.0) -> Any:
-    async def bounded() -> Any:
-        main = asyncio.ensure_future(coro)
-        done, _ = await asyncio.wait({main}, timeout=timeout_s)
-        if not done:
-            # Say where it hung, before cancelling: every task's stack, for the CI log.
-            for task in asyncio.all_tasks():
-                print(f"--- task {task.get_name()}", file=sys.stderr)
-                task.print_stack(file=sys.stderr)
-            main.cancel()
-            raise TimeoutError(f"end-to-end test still running after {timeout_s} s")
-        return main.result()
-
-    return asyncio.run(bounded())
+run = deadline.run
 
 
 __all__ = ["FEED_AT", "GatewayState", "System", "finished", "run", "running_system", "wait_for"]

@@ -10,7 +10,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Callable, Coroutine
 from typing import Any
 
 import can
@@ -44,6 +44,7 @@ from drivers.can.frames import (
     encode_tpdo,
 )
 from drivers.can.vcan import vcan_available
+from tests import deadline
 
 DEADLINE_S = 5.0
 _channels = itertools.count()
@@ -72,13 +73,9 @@ def config(request: pytest.FixtureRequest) -> CanConfig:
     return CanConfig(interface=interface, channel=channel, receive_queue_frames=4096)
 
 
-def run(scenario: Callable[[], Awaitable[None]]) -> None:
+def run(scenario: Callable[[], Coroutine[Any, Any, None]]) -> None:
     """Run a scenario with a hard deadline: a hang is a failure, not a stuck CI job."""
-
-    async def bounded() -> None:
-        await asyncio.wait_for(scenario(), DEADLINE_S)
-
-    asyncio.run(bounded())
+    deadline.run(scenario(), DEADLINE_S)
 
 
 def real_bus(config: CanConfig) -> Any:
@@ -86,11 +83,7 @@ def real_bus(config: CanConfig) -> Any:
 
 
 async def wait_until(condition: Callable[[], bool], timeout_s: float = 2.0) -> None:
-    end_s = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > end_s:
-            raise AssertionError("condition not reached in time")
-        await asyncio.sleep(0.005)
+    await deadline.eventually(condition, timeout_s, "condition")
 
 
 def same_frame(received: Frame, sent: Frame) -> bool:

@@ -711,3 +711,11 @@ def test_a_bug_is_an_internal_error_in_one_line(
     monkeypatch.setenv("RODFEED_DEBUG", "1")
     with pytest.raises(ZeroDivisionError):
         cli.main(["methods"])
+
+
+def test_a_lone_double_dash_as_an_option_value_is_refused() -> None:
+    # Python 3.11's argparse hands `--angle=--` to the command as an empty list.
+    result = rodfeed("pose", "--height", "0", "--translation", "0", "--angle=--", check=False)
+    assert result.returncode == 2
+    assert "--angle: expected one argument" in result.stderr
+    assert "internal error" not in result.stderr

@@ -59,17 +59,14 @@ from drivers.efort.telegram import (
     encode_status_request,
     interlock_reason,
 )
+from tests import deadline
 from tests.envelope import envelope
 
 T = TypeVar("T")
 
 
 def run(coro: Coroutine[Any, Any, T], timeout_s: float = 20.0) -> T:
-    async def bounded() -> T:
-        async with asyncio.timeout(timeout_s):
-            return await coro
-
-    return asyncio.run(bounded())
+    return deadline.run(coro, timeout_s)
 
 
 # == the codecs ===========================================================================

@@ -51,6 +51,7 @@ from drivers.efort.mailbox import (
 )
 from drivers.efort.status_client import StatusClient
 from drivers.efort.telegram import Pose
+from tests import deadline
 
 T = TypeVar("T")
 
@@ -59,10 +60,7 @@ NEAR_HOME = Pose(850.0, 20.0, 1180.0, 5.0, 85.0, -5.0)
 
 
 def run(coro: Coroutine[Any, Any, T], timeout_s: float = 20.0) -> T:
-    async def bounded() -> T:
-        return await asyncio.wait_for(coro, timeout_s)
-
-    return asyncio.run(bounded())
+    return deadline.run(coro, timeout_s)
 
 
 def words(value: float) -> tuple[int, int]:
@@ -201,10 +199,7 @@ async def raw_registers(robot: FakeRobot, address: int, count: int) -> list[int]
 
 
 async def until(predicate: Callable[[], bool], timeout_s: float = 2.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        assert time.monotonic() < deadline, "condition not reached in time"
-        await asyncio.sleep(0.005)
+    await deadline.eventually(predicate, timeout_s, "condition")
 
 
 async def with_robot(

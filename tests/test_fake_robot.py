@@ -22,6 +22,7 @@ from drivers.efort.fake_robot import DEFAULT_HOME, FakeRobot, Faults, serve_fake
 from drivers.efort.mailbox import Command, MailboxClient
 from drivers.efort.status_client import StatusClient
 from drivers.efort.telegram import Pose, RobotMode, RobotStatus, encode_status_reply
+from tests import deadline
 
 T = TypeVar("T")
 
@@ -30,10 +31,7 @@ TAIL16 = b"MessageTail\0\0\0\0\0"
 
 
 def run(coro: Coroutine[Any, Any, T], timeout_s: float = 20.0) -> T:
-    async def bounded() -> T:
-        return await asyncio.wait_for(coro, timeout_s)
-
-    return asyncio.run(bounded())
+    return deadline.run(coro, timeout_s)
 
 
 def request(heartbeat: int) -> bytes:
@@ -57,10 +55,7 @@ def pose_at_576(reply: bytes) -> tuple[float, ...]:
 
 
 async def until(predicate: Callable[[], bool], timeout_s: float = 3.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        assert time.monotonic() < deadline, "condition not reached in time"
-        await asyncio.sleep(0.005)
+    await deadline.eventually(predicate, timeout_s, "condition")
 
 
 def config_for(robot: FakeRobot, **overrides: Any) -> RobotConfig:

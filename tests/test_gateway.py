@@ -14,7 +14,7 @@ import pytest
 from compensation.rotations import matrix_from_zyz_deg, rotation_angle_deg
 from drivers.can.frames import PlcCommand
 from drivers.efort.fake_robot import Faults
-from drivers.sim.rig import ImplausibleValue, StalePdo
+from drivers.sim.faults import ImplausibleValue, StalePdo
 from tests.gateway_harness import finished, run, running_system, wait_for
 from tests.test_cli import lines, rodfeed
 

@@ -12,7 +12,6 @@ import random
 import ssl
 import subprocess
 import sys
-import time
 from collections.abc import Callable, Coroutine
 from pathlib import Path
 from typing import Any
@@ -34,6 +33,7 @@ from drivers.mqtt.commands import (
     ZeroFields,
 )
 from tests import broker as broker_module
+from tests import deadline
 from tests.broker import (
     Broker,
     BrokerFactory,
@@ -55,11 +55,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def run(coro: Coroutine[Any, Any, None], timeout_s: float = 20.0) -> None:
-    async def bounded() -> None:
-        async with asyncio.timeout(timeout_s):
-            await coro
-
-    asyncio.run(bounded())
+    deadline.run(coro, timeout_s)
 
 
 def make_link(b: Broker | None = None, config: dict[str, Any] | None = None, **kw: Any) -> MqttLink:
@@ -75,11 +71,7 @@ def make_link(b: Broker | None = None, config: dict[str, Any] | None = None, **k
 
 
 async def wait_until(predicate: Callable[[], bool], timeout_s: float = 5.0, what: str = "") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what or predicate}")
-        await asyncio.sleep(0.01)
+    await deadline.eventually(predicate, timeout_s, what, poll_s=0.01)
 
 
 async def next_command(link: MqttLink, timeout_s: float = 5.0) -> Command:

@@ -1,0 +1,45 @@
+"""Deadlines for async tests: a hang is a failure with a stack, never a stuck CI job.
+
+`run(coro, timeout_s)` runs a coroutine to completion within a deadline; when it runs
+out it prints every task's stack (for the CI log) and raises TimeoutError. It uses
+`asyncio.timeout`, not `asyncio.wait_for`, which on Python 3.11 can swallow a
+cancellation that races its timeout (see CHANGELOG, 0.1.0).
+
+`eventually(predicate, timeout_s, what)` polls a condition from inside the loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import sys
+import time
+from collections.abc import Callable, Coroutine
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+
+
+def run(coro: Coroutine[Any, Any, T], timeout_s: float = 60.0) -> T:
+    async def bounded() -> T:
+        try:
+            async with asyncio.timeout(timeout_s):
+                return await coro
+        except TimeoutError:
+            # Say where it hung: every task's stack, for the CI log.
+            for task in asyncio.all_tasks():
+                print(f"--- task {task.get_name()}", file=sys.stderr)
+                task.print_stack(file=sys.stderr)
+            raise TimeoutError(f"test still running after {timeout_s} s") from None
+
+    return asyncio.run(bounded())
+
+
+async def eventually(
+    predicate: Callable[[], bool], timeout_s: float = 5.0, what: str = "", poll_s: float = 0.005
+) -> None:
+    """Return once `predicate()` holds; AssertionError naming `what` after `timeout_s`."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what or predicate}")
+        await asyncio.sleep(poll_s)
