@@ -20,49 +20,21 @@ import re
 import signal
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
 import numpy as np
 
 from compensation.errors import CompensationError, InputError
-from compensation.sensors import COUNT_MAX, COUNT_MIN
 from config import ConfigError, RodfeedConfig, load_config
 from drivers.files import FileStoreError
-from gateway import offline, replay
+from gateway import cli_parser, offline, replay
+from gateway.cli_parser import FAULT_FLAGS, Command, Parser, UsageError
 
 EXIT_OK = 0
 EXIT_RUNTIME = 1
 EXIT_BAD_INPUT = 2
-
-# Argument bounds: what the commands can take, refused by argparse before anything runs.
-SPAN_MIN, SPAN_MAX = 1e-3, 1e6
-# Each pose of a plan is a greedy step over the ~2000 candidates (compensation.planning).
-MAX_BUDGET = 10_000
-# A held-out set is drawn and written in memory: a million poses is ~100 MB of CSV.
-MAX_RANDOM_POSES = 1_000_000
-# The demo builds its whole motion script up front.
-MAX_DEMO_S = 86_400.0
-
-
-class _UsageError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse, but a usage error is one line and exit 2 without the usage dump."""
-
-    def error(self, message: str) -> NoReturn:
-        raise _UsageError(f"{self.prog}: {message}")
-
-    def _get_values(self, action: argparse.Action, arg_strings: list[str]) -> Any:
-        # Python 3.11's argparse drops a lone "--" given as an option's value
-        # (`--angle=--`) and hands the command an empty list instead of refusing it.
-        if action.option_strings and action.nargs is None and arg_strings == ["--"]:
-            self.error(f"argument {'/'.join(action.option_strings)}: expected one argument")
-        return super()._get_values(action, arg_strings)
-
 
 # What ends a line for a reader of stderr (str.splitlines): written escaped, so that an
 # error stays one line when it quotes a file name, an argument or a file's content.
@@ -83,87 +55,6 @@ def _emit(obj: dict[str, Any]) -> None:
     # UTF-8 cannot carry a lone surrogate: it goes out as its JSON escape, which a
     # reader decodes back to the same string.
     sys.stdout.write(_SURROGATE.sub(lambda m: f"\\u{ord(m.group()):04x}", text) + "\n")
-
-
-def _shown(text: str) -> str:
-    """An argument as an error message quotes it: repr, and not the whole of a long one."""
-    return repr(text) if len(text) <= 40 else repr(text[:37]) + "…"
-
-
-def _float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{_shown(text)} is not a number") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"{_shown(text)} is not a finite number")
-    return value
-
-
-def _int(text: str) -> int:
-    # Decimal first, so that a count such as 0100 is 100; then 0x…, 0o…, 0b….
-    for base in (10, 0):
-        try:
-            return int(text, base)
-        except ValueError:
-            continue
-    raise argparse.ArgumentTypeError(f"{_shown(text)} is not a whole number")
-
-
-def _float_in(
-    low: float | None = None, high: float | None = None, *, above: bool = False
-) -> Callable[[str], float]:
-    """A finite number in [low, high] (above: greater than low)."""
-
-    def parse(text: str) -> float:
-        value = _float(text)
-        if low is not None and (value <= low if above else value < low):
-            bound = "greater than" if above else "at least"
-            raise argparse.ArgumentTypeError(f"{_shown(text)} must be {bound} {low:g}")
-        if high is not None and value > high:
-            raise argparse.ArgumentTypeError(f"{_shown(text)} must be at most {high:g}")
-        return value
-
-    return parse
-
-
-def _int_in(low: int, high: int | None, what: str) -> Callable[[str], int]:
-    """A whole number in [low, high]; `what` says what it is when it is not."""
-
-    def parse(text: str) -> int:
-        value = _int(text)
-        if value < low or (high is not None and value > high):
-            span = f"{low} to {high}" if high is not None else f"{low} or more"
-            raise argparse.ArgumentTypeError(f"{_shown(text)} is not {what}: {span}")
-        return value
-
-    return parse
-
-
-def _span(text: str) -> float:
-    """A travel measured with a tape between the two positions: a micrometre to a
-    kilometre (or as many degrees). Beyond, k' = S / (n2 − n1) and the factory error
-    against it stop being numbers a report can print."""
-    value = _float(text)
-    if not SPAN_MIN <= abs(value) <= SPAN_MAX:
-        raise argparse.ArgumentTypeError(
-            f"{_shown(text)} is not a measured travel ({SPAN_MIN:g} to {SPAN_MAX:g} in magnitude)"
-        )
-    return value
-
-
-def _port(text: str) -> int:
-    value = _int(text)
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"{_shown(text)} is not a TCP port (0-65535, 0: any free)")
-    return value
-
-
-_count = _int_in(COUNT_MIN, COUNT_MAX, "an encoder count, a signed 32-bit integer")
-# numpy takes any whole number of 0 or more as a seed, and refuses the rest.
-_seed = _int_in(0, None, "a seed")
-_positive = _float_in(0.0, above=True)
-_non_negative = _float_in(0.0)
 
 
 def _cmd_pose(config: RodfeedConfig, args: argparse.Namespace) -> int:
@@ -194,9 +85,9 @@ def _cmd_fit(config: RodfeedConfig, args: argparse.Namespace) -> int:
 def _cmd_predict(config: RodfeedConfig, args: argparse.Namespace) -> int:
     single = args.input is None
     if single and None in (args.height, args.translation, args.angle):
-        raise _UsageError("rodfeed predict: give --height, --translation and --angle, or --input")
+        raise UsageError("rodfeed predict: give --height, --translation and --angle, or --input")
     if not single and any(v is not None for v in (args.height, args.translation, args.angle)):
-        raise _UsageError("rodfeed predict: --input excludes --height/--translation/--angle")
+        raise UsageError("rodfeed predict: --input excludes --height/--translation/--angle")
     params = offline.weights_with_eta(config, args.eta)
     predictor = offline.load_predictor(config, args.model)
     if single:
@@ -345,17 +236,6 @@ def _setup_logging(config: RodfeedConfig) -> None:
     )
 
 
-FAULT_FLAGS = {
-    "refuse-status": "refuse_status",
-    "refuse-modbus": "refuse_modbus",
-    "drop-mid-handshake": "drop_mid_handshake",
-    "never-acknowledge": "never_acknowledge",
-    "estop": "estop",
-    "manual": "manual_mode",
-    "servo-off": "servo_off",
-}
-
-
 def _cmd_fake_robot(config: RodfeedConfig, args: argparse.Namespace) -> int:
     from drivers.efort.fake_robot import Faults, serve_fake_robot  # noqa: PLC0415
 
@@ -421,187 +301,25 @@ def _cmd_demo(config: RodfeedConfig, args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-Command = Callable[[RodfeedConfig, argparse.Namespace], int]
-
-
-def build_parser() -> _Parser:
-    common = _Parser(add_help=False)
-    common.add_argument(
-        "--config",
-        type=Path,
-        metavar="PATH",
-        help="TOML configuration (default: the shipped ZDY4500LK setup)",
-    )
-    parser = _Parser(prog="rodfeed", description="Drill-rod feed positioning for drilling rigs.")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    sub.required = True
-
-    p = sub.add_parser("pose", parents=[common], help="theoretical feed pose for sensor values")
-    p.add_argument("--height", type=_float, required=True, metavar="H", help="lift, mm")
-    p.add_argument("--translation", type=_float, required=True, metavar="L", help="feed, mm")
-    p.add_argument("--angle", type=_float, required=True, metavar="T", help="platform, degrees")
-    p.set_defaults(run=_cmd_pose)
-
-    p = sub.add_parser("calibrate", parents=[common], help="two-point sensor coefficient")
-    p.add_argument("--counts", type=_count, nargs=2, required=True, metavar=("N1", "N2"))
-    p.add_argument(
-        "--span",
-        type=_span,
-        required=True,
-        metavar="S",
-        help="travel measured between the two positions (mm or degrees)",
-    )
-    p.add_argument(
-        "--sensor",
-        metavar="NAME",
-        help="lift, translation or angle: compare with its factory coefficient",
-    )
-    p.add_argument(
-        "--read",
-        type=_count,
-        action="append",
-        metavar="N",
-        help="a count to read with the factory and corrected k (repeatable)",
-    )
-    p.set_defaults(run=_cmd_calibrate)
-
-    p = sub.add_parser("fit", parents=[common], help="build a compensation model")
-    p.add_argument("teaching", type=Path, metavar="TEACH.csv")
-    p.add_argument("--out", type=Path, required=True, metavar="MODEL.json")
-    p.add_argument("--method", metavar="NAME", help=f"one of: {', '.join(offline.METHODS)}")
-    p.set_defaults(run=_cmd_fit)
-
-    p = sub.add_parser("predict", parents=[common], help="compensated feed poses")
-    p.add_argument("model", type=Path, metavar="MODEL.json")
-    p.add_argument("--height", type=_float, metavar="H")
-    p.add_argument("--translation", type=_float, metavar="L")
-    p.add_argument("--angle", type=_float, metavar="T")
-    p.add_argument("--input", type=Path, metavar="QUERIES.csv")
-    p.add_argument("--eta", metavar="E1,E2", help="distance and direction weights, sum 1")
-    p.set_defaults(run=_cmd_predict)
-
-    p = sub.add_parser("replay", parents=[common], help="a recorded CAN log through the live path")
-    p.add_argument("log", type=Path, metavar="LOG", help="candump -L .log, .asc, .blf, …")
-    p.add_argument(
-        "--model",
-        type=Path,
-        metavar="MODEL.json",
-        help="compensate with this model (without: theoretical targets)",
-    )
-    p.set_defaults(run=_cmd_replay)
-
-    p = sub.add_parser("run", parents=[common], help="the gateway daemon")
-    p.set_defaults(run=_cmd_run)
-
-    p = sub.add_parser("health", parents=[common], help="is the running gateway healthy?")
-    p.add_argument(
-        "--max-age",
-        type=_non_negative,
-        default=10.0,
-        metavar="S",
-        help="seconds since its last heartbeat (default 10)",
-    )
-    p.set_defaults(run=_cmd_health)
-
-    p = sub.add_parser("fake-robot", parents=[common], help="the fake EFORT controller")
-    p.add_argument("--host", metavar="H", help="address to listen on (default: robot.host)")
-    p.add_argument("--status-port", type=_port, metavar="P", help="status telegram port")
-    p.add_argument("--modbus-port", type=_port, metavar="Q", help="Modbus TCP mailbox port")
-    p.add_argument(
-        "--fault",
-        action="append",
-        choices=sorted(FAULT_FLAGS),
-        metavar="NAME",
-        help=f"misbehave (repeatable): {', '.join(sorted(FAULT_FLAGS))}",
-    )
-    p.add_argument("--alarm", metavar="TEXT", help="raise an alarm with this error text")
-    p.add_argument("--status-delay-ms", type=_non_negative, default=0.0, metavar="MS")
-    p.add_argument("--ack-delay-ms", type=_non_negative, default=0.0, metavar="MS")
-    p.add_argument("--speed-mm-s", type=_positive, default=500.0, metavar="V")
-    p.add_argument("--speed-deg-s", type=_positive, default=90.0, metavar="W")
-    p.set_defaults(run=_cmd_fake_robot)
-
-    p = sub.add_parser("demo", parents=[common], help="the method on a simulated rig")
-    p.add_argument("--seed", type=_seed, default=1, metavar="N", help="simulated rig (default 1)")
-    p.add_argument(
-        "--duration",
-        type=_float_in(0.0, MAX_DEMO_S, above=True),
-        default=30.0,
-        metavar="S",
-        help="seconds of rig motion (default 30)",
-    )
-    p.add_argument(
-        "--non-interactive",
-        action="store_true",
-        help="plain lines and a JSON summary, no live view",
-    )
-    p.add_argument(
-        "--worked-example",
-        action="store_true",
-        help="only the worked numbers of the method, no live system",
-    )
-    p.set_defaults(run=_cmd_demo)
-
-    p = sub.add_parser("evaluate", parents=[common], help="errors of methods on held-out poses")
-    p.add_argument("teaching", type=Path, metavar="TEACH.csv")
-    p.add_argument("heldout", type=Path, metavar="HELDOUT.csv")
-    p.add_argument(
-        "--method",
-        action="append",
-        metavar="NAME",
-        help=f"repeatable (default: all): {', '.join(offline.METHODS)}",
-    )
-    p.add_argument("--report", type=Path, metavar="DIR", help="write report.md and plots here")
-    p.set_defaults(run=_cmd_evaluate)
-
-    p = sub.add_parser("plan", parents=[common], help="sensor positions worth teaching")
-    p.add_argument(
-        "--budget",
-        type=_int_in(1, MAX_BUDGET, "a number of poses"),
-        metavar="N",
-        help="how many poses to teach",
-    )
-    p.add_argument("--grid", action="store_true", help="the paper's full grid instead")
-    p.add_argument(
-        "--random",
-        type=_int_in(1, MAX_RANDOM_POSES, "a number of poses"),
-        metavar="N",
-        help="N uniformly random positions instead (a held-out set)",
-    )
-    p.add_argument("--seed", type=_seed, default=0, metavar="N")
-    p.add_argument("--out", type=Path, metavar="PLAN.csv", help="(default: stdout)")
-    p.set_defaults(run=_cmd_plan)
-
-    p = sub.add_parser(
-        "simulate", parents=[common], help="the simulated rig teaches a plan (or gives true poses)"
-    )
-    p.add_argument("queries", type=Path, metavar="QUERIES.csv", help="true sensor positions")
-    p.add_argument("--out", type=Path, required=True, metavar="TEACH.csv")
-    p.add_argument("--seed", type=_seed, default=1, metavar="N", help="which simulated rig")
-    p.add_argument("--structure", choices=("geometric", "compliant"), default="geometric")
-    p.add_argument(
-        "--exact", action="store_true", help="no teaching noise: the true poses (a held-out set)"
-    )
-    p.set_defaults(run=_cmd_simulate)
-
-    p = sub.add_parser("methods", parents=[common], help="list the compensation methods")
-    p.set_defaults(run=_cmd_methods)
-
-    p = sub.add_parser(
-        "command", parents=[common], help="send one MQTT command to the gateway, print its result"
-    )
-    p.add_argument("name", metavar="NAME", help="feed, unload, abort, teach, zero, refit, reload")
-    p.add_argument("fields", nargs="*", metavar="FIELD=VALUE", help="e.g. sensor=lift value=150")
-    p.add_argument("--key-file", type=Path, metavar="K", help="sign with this command key")
-    p.add_argument(
-        "--timeout",
-        type=_float_in(0.0, 3600.0, above=True),
-        default=60.0,
-        metavar="S",
-        help="seconds to wait for the result (default 60)",
-    )
-    p.set_defaults(run=_cmd_command)
-    return parser
+def build_parser() -> Parser:
+    """The parser over this module's commands, looked up when it is built."""
+    commands: dict[str, Command] = {
+        "pose": _cmd_pose,
+        "calibrate": _cmd_calibrate,
+        "fit": _cmd_fit,
+        "predict": _cmd_predict,
+        "replay": _cmd_replay,
+        "run": _cmd_run,
+        "health": _cmd_health,
+        "fake-robot": _cmd_fake_robot,
+        "demo": _cmd_demo,
+        "evaluate": _cmd_evaluate,
+        "plan": _cmd_plan,
+        "simulate": _cmd_simulate,
+        "methods": _cmd_methods,
+        "command": _cmd_command,
+    }
+    return cli_parser.build_parser(commands)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -610,7 +328,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         config = load_config(args.config)
         run: Command = args.run
         return run(config, args)
-    except _UsageError as exc:
+    except UsageError as exc:
         _fail(exc)
         return EXIT_BAD_INPUT
     except (ConfigError, CompensationError) as exc:

@@ -45,8 +45,8 @@ from drivers.efort import (
     TargetUnacknowledged,
     UnsafeTarget,
 )
-from drivers.efort.mailbox import Command as MailboxCommand
 from drivers.efort.mailbox import MailboxClient
+from drivers.efort.registers import Command as MailboxCommand
 from drivers.efort.status_client import StatusClient
 from drivers.efort.telegram import Pose
 from drivers.mqtt.commands import Command
