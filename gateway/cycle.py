@@ -171,6 +171,11 @@ class FeedCycle:
         self.aborted_s: deque[float] = deque(maxlen=1000)
         self._stuck_since_s: float | None = None
 
+    @property
+    def idle(self) -> bool:
+        """No request in progress and none waiting."""
+        return self.current is None and not self._queue
+
     # -- requests in -------------------------------------------------------------------
 
     def submit(
