@@ -1,7 +1,32 @@
-"""The rodfeed service: its command line (`gateway.cli`), the offline commands
-(`gateway.offline`) and, later, the composition root of the daemon.
+"""The rodfeed service and its command line.
 
-Errors raised here for the user are `gateway.offline.BadInputError`
-(a `compensation.InputError`); everything else is translated by `gateway.cli`
-into an exit status and one line on stderr.
+Rooms:
+
+* `cli`, `cli_parser` — the `rodfeed` command line (interfaces §2): the commands, and
+  their grammar with the argument types that refuse bad input before anything runs;
+* `offline` — pose, calibrate, fit, predict: file I/O around the core;
+* `replay` — a CAN log through the live path (the CAN reducer and the planner);
+* `commissioning`, `operator` — plan, simulate, evaluate; `rodfeed command`;
+* `service` — the daemon's composition root: builds every part from the configuration,
+  owns one TaskGroup of named tasks;
+* `feed` — the decision of a feed (pure): sensors in, a target or a refusal out;
+* `cycle` — the feed cycle: queue, abort, handshake with the robot;
+* `commands` — teach, zero, refit, reload and the MQTT command dispatch;
+* `state` — the gateway's state and why, and the `state` document (pure);
+* `publish` — events, retained topics, sensors, systemd's STATUS=;
+* `knowledge` — the compensation model and the zero points in use;
+* `store` — the state directory's files (calibration, teaching, health), durably;
+* `demo`, `live_demo` — `rodfeed demo --worked-example` and `rodfeed demo`.
+
+Error tree (everything the service raises derives from `GatewayError`; the command
+line's bad input is `offline.BadInputError`, a `compensation.InputError`)::
+
+    GatewayError
+    ├── GatewayFault        the CAN link failed: `rodfeed run` exits 1, systemd restarts it
+    └── CommandError        a command that cannot be carried out now: answered with the
+                            error, nothing changed
+
+Driver errors (`drivers.can.CanError`, `drivers.efort.RobotError`,
+`drivers.mqtt.MqttLinkError`) are answers, events and states here, never exceptions out
+of the service; `gateway.cli` turns what reaches it into an exit status and one line.
 """
