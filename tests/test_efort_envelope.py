@@ -31,13 +31,13 @@ from hypothesis import strategies as st
 
 from config.schema import RobotConfig
 from drivers.efort import RobotError, RobotProtocolError
-from drivers.efort.mailbox import (
+from drivers.efort.mailbox import MailboxClient
+from drivers.efort.registers import (
     REG_ACK,
     REG_ERROR,
     REG_SEQUENCE,
     REG_STATE,
     Command,
-    MailboxClient,
     WordOrder,
     pose_error,
     registers_to_float32,

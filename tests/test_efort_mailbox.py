@@ -37,9 +37,9 @@ from drivers.efort.fake_robot import (
     FakeRobot,
     Faults,
 )
-from drivers.efort.mailbox import (
+from drivers.efort.mailbox import MailboxClient
+from drivers.efort.registers import (
     Command,
-    MailboxClient,
     MailboxReply,
     ProgramState,
     decode_reply_registers,

@@ -19,7 +19,8 @@ from pymodbus.client import AsyncModbusTcpClient
 from config.schema import RobotConfig
 from drivers.efort import RobotConnectError, RobotError, RobotProtocolError, RobotTimeoutError
 from drivers.efort.fake_robot import DEFAULT_HOME, FakeRobot, Faults, serve_fake_robot
-from drivers.efort.mailbox import Command, MailboxClient
+from drivers.efort.mailbox import MailboxClient
+from drivers.efort.registers import Command
 from drivers.efort.status_client import StatusClient
 from drivers.efort.telegram import Pose, RobotMode, RobotStatus, encode_status_reply
 from tests import deadline

@@ -1,6 +1,6 @@
 """The CAN port (a Protocol) and its python-can adapter.
 
-`PythonCanPort` does not use `can.Notifier` (see shared/notes/library-pitfalls.md): with a
+`PythonCanPort` does not use `can.Notifier` (python-can issues 1865 and 1912): with a
 loop it swallows reader exceptions and leaves the awaiting side hanging, and its
 `AsyncBufferedReader` is unbounded and never ends. Instead the port reads the bus itself:
 
@@ -39,11 +39,23 @@ from drivers.can import (
     CanTxFullError,
 )
 from drivers.can.frames import BusErrorInfo, BusState, Frame
+from drivers.lifecycle import AsyncLifecycle
 
 if TYPE_CHECKING:
     from config.schema import CanConfig
 
 log = logging.getLogger(__name__)
+
+# What can.Bus(...) raises for a bad interface, channel or option: can.CanError and its
+# subclasses (the interface's own errors, CanInterfaceNotImplementedError for a missing
+# optional driver module), plain NotImplementedError for an interface name python-can
+# does not know, ImportError from a driver that imports its vendor module only when
+# opened (ics_neovi), OSError from the socket or device (SocketCAN's bind, a missing
+# vendor library), ValueError and TypeError for options the interface does not take.
+_BUS_OPEN_ERRORS = (can.CanError, NotImplementedError, ImportError, OSError, ValueError, TypeError)
+# What bus.shutdown() raises: the interface's own errors, or the OS closing its socket or
+# device (a serial or USB adapter already unplugged).
+_BUS_SHUTDOWN_ERRORS = (can.CanError, OSError)
 
 
 @dataclass(frozen=True, slots=True)
@@ -217,7 +229,7 @@ class _RxBuffer:
             await self._ready.wait()
 
 
-class PythonCanPort:
+class PythonCanPort(AsyncLifecycle):
     """A `CanPort` over any python-can interface, built from `CanConfig`.
 
     Keywords beyond the config (defaults suit the rig):
@@ -276,16 +288,10 @@ class PythonCanPort:
         )
         return bus
 
-    async def __aenter__(self) -> Self:
+    async def _on_enter(self) -> None:
         await self.open()
-        return self
 
-    async def __aexit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    async def _on_exit(self) -> None:
         await self.close()
 
     async def open(self) -> None:
@@ -294,7 +300,7 @@ class PythonCanPort:
         loop = asyncio.get_running_loop()
         try:
             bus = self._open_bus()
-        except Exception as exc:
+        except _BUS_OPEN_ERRORS as exc:
             raise CanOpenError(
                 f"cannot open CAN interface {self._config.interface!r} "
                 f"channel {self._config.channel!r}: {exc}"
@@ -377,11 +383,13 @@ class PythonCanPort:
         buffer.close()
         try:
             bus.shutdown()
-        except Exception:
+        except _BUS_SHUTDOWN_ERRORS:
             # Closing must not fail the caller's shutdown; the bus is gone either way.
             log.exception("CAN bus shutdown failed")
-        self._bus = None
-        self._health = replace(self.health, is_open=False)
+        finally:
+            # Also when shutdown() raised something else (a bug): the port is closed.
+            self._bus = None
+            self._health = replace(self.health, is_open=False)
 
     def _require_buffer(self) -> _RxBuffer:
         if self._buffer is None:

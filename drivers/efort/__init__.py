@@ -4,12 +4,15 @@ Layers, pure first:
 
 * `telegram`      — `RobotStatus`, `Pose`, the 38-byte request and 788-byte reply codecs,
                     `interlock_reason`; bytes in, values out, no sockets.
-* `mailbox`       — the register codec of the target mailbox (pure) and `MailboxClient`,
-                    the handshake over `pymodbus.client.AsyncModbusTcpClient`.
+* `registers`     — the register map and codec of the target mailbox; pure.
+* `mailbox`       — `MailboxClient`: the handshake over
+                    `pymodbus.client.AsyncModbusTcpClient`.
 * `status_client` — `StatusClient`: polls the telegram, keeps the latest status, reconnects
                     with backoff; link trouble is state (`StatusSnapshot`), not a callback.
-* `fake_robot`    — `FakeRobot` / `serve_fake_robot`: both channels of §5 with a robot
-                    program behind the mailbox, and switchable faults (`Faults`).
+* `fake_program`  — `RobotProgram`: the fake controller's robot program behind the
+                    mailbox (register image, acknowledgement, motion, status); no sockets.
+* `fake_robot`    — `FakeRobot` / `serve_fake_robot`: both channels of §5 around that
+                    program, and switchable faults (`Faults`).
 
 Error tree (everything this package raises derives from `RobotError`)::
 

@@ -4,20 +4,15 @@
   that echoes the request's heartbeat and reports the fake's live state (pose at byte
   576, axes moving, mode, flags, alarm text). A malformed request closes the connection.
 * Target mailbox on a real pymodbus Modbus TCP server (unit `modbus_unit`, holding
-  registers `base .. base + 40`), with the robot program behind it: when register 14
-  changes, read the target from 0-13, acknowledge (register 20 = sequence, 21 = MOVING),
-  move the Cartesian pose linearly to the target (position at `speed_mm_s`, each angle on
-  the circle at `speed_deg_s`, all finishing together), then set 21 = ARRIVED.
+  registers `base .. base + 40`), with the robot program behind it (`RobotProgram`,
+  drivers.efort.fake_program: the register image, the acknowledgement, the motion, the
+  error codes). `FakeRobot` is that program with the two listeners around it and a tick
+  task that moves it.
 
-The fake's own register image (`registers`) is the truth; the pymodbus datastore is
+The program's register image (`registers`) is the truth; the pymodbus datastore is
 synchronised to it by the device's `action` hook on every request, which is also where
 writes are observed. This keeps the fake independent of pymodbus internals and lets a
 restarted Modbus listener keep its registers.
-
-Robot-program error codes (register 22): `ERROR_NOT_READY` (a target came while an
-interlock was active; nothing moved), `ERROR_BAD_COMMAND` (command not 0, 1, 2),
-`ERROR_STOPPED` (an interlock appeared during the motion; the robot stopped). Command 0
-is acknowledged and leaves the program IDLE.
 
 Faults (`Faults`, a mutable dataclass; pass one at construction, change it at runtime):
 
@@ -31,6 +26,9 @@ Faults (`Faults`, a mutable dataclass; pass one at construction, change it at ru
 * `status_delay_ms` / `acknowledge_delay_ms`: answer slowly.
 * `alarm` (error text; alarm byte 1), `estop` (byte 23 = 0), `manual_mode` (mode 1),
   `servo_off` (byte 25 = 0).
+
+The listeners read `refuse_status`, `refuse_modbus` and `status_delay_ms`; the rest are
+the program's (`fake_program.ProgramFaults`).
 
 In-process use::
 
@@ -49,12 +47,10 @@ import asyncio
 import contextlib
 import dataclasses
 import logging
-import math
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from types import TracebackType
 from typing import Any, Self
 
 from pymodbus.constants import ExcCodes
@@ -62,38 +58,37 @@ from pymodbus.server import ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
 from drivers.efort import RobotProtocolError
-from drivers.efort.mailbox import (
-    REG_ACK,
-    REG_ERROR,
-    REG_SEQUENCE,
-    REG_STATE,
-    TARGET_REGISTER_COUNT,
-    Command,
-    ProgramState,
-    WordOrder,
-    decode_target_registers,
+from drivers.efort.fake_program import (
+    DEFAULT_HOME,
+    ERROR_BAD_COMMAND,
+    ERROR_NOT_READY,
+    ERROR_STOPPED,
+    REGISTER_COUNT,
+    ReceivedTarget,
+    RobotProgram,
 )
+from drivers.efort.registers import WordOrder
 from drivers.efort.telegram import (
-    ERROR_TEXT_LEN,
     REQUEST_LEN,
     Pose,
-    RobotMode,
-    RobotStatus,
     decode_status_request,
     encode_status_reply,
-    interlock_reason,
 )
+from drivers.lifecycle import AsyncLifecycle
+
+__all__ = [
+    "DEFAULT_HOME",
+    "ERROR_BAD_COMMAND",
+    "ERROR_NOT_READY",
+    "ERROR_STOPPED",
+    "REGISTER_COUNT",
+    "FakeRobot",
+    "Faults",
+    "ReceivedTarget",
+    "serve_fake_robot",
+]
 
 log = logging.getLogger(__name__)
-
-REGISTER_COUNT = 41
-
-ERROR_NOT_READY = 1
-ERROR_BAD_COMMAND = 2
-ERROR_STOPPED = 3
-
-DEFAULT_HOME = Pose(800.0, 0.0, 1200.0, 0.0, 90.0, 0.0)
-_HOME_JOINTS_DEG = (0.0, -90.0, 180.0, 0.0, 90.0, 0.0, 0.0)
 
 _READ_FUNCTIONS = frozenset({3})
 _WRITE_FUNCTIONS = frozenset({6, 16})
@@ -115,25 +110,8 @@ class Faults:
     servo_off: bool = False
 
 
-@dataclass(frozen=True)
-class ReceivedTarget:
-    """A target the robot program saw (register 14 changed), at monotonic `time_s`."""
-
-    pose: Pose
-    command: int
-    flags: int
-    sequence: int
-    time_s: float
-    # What the placement judge (the simulated rig's truth) said of this target, if any.
-    verdict: Any = None
-
-
-def _wrap_deg(angle_deg: float) -> float:
-    return (angle_deg + 180.0) % 360.0 - 180.0
-
-
-class FakeRobot:
-    """Both channels of §5 and a robot program; see the module docstring."""
+class FakeRobot(RobotProgram[Faults], AsyncLifecycle):
+    """Both channels of §5 around a robot program; see the module docstring."""
 
     def __init__(
         self,
@@ -156,27 +134,25 @@ class FakeRobot:
         would succeed (the simulated rig's `judge_placement` against its truth)."""
         if speed_mm_s <= 0 or speed_deg_s <= 0 or tick_s <= 0:
             raise ValueError("speeds and tick must be positive")
+        super().__init__(
+            faults if faults is not None else Faults(),
+            word_order=word_order,
+            home_pose=home_pose,
+            speed_mm_s=speed_mm_s,
+            speed_deg_s=speed_deg_s,
+            clock=clock,
+            judge=judge,
+        )
         self.host = host
         self._requested_status_port = status_port
         self._requested_modbus_port = modbus_port
         self._unit = modbus_unit
         self._base = base_register
-        self._word_order: WordOrder = word_order
-        self.faults = faults if faults is not None else Faults()
-        self.speed_mm_s = speed_mm_s
-        self.speed_deg_s = speed_deg_s
         self._tick_s = tick_s
-        self._clock = clock
-        self._judge = judge
 
-        self.pose = home_pose
-        self.received: list[ReceivedTarget] = []
         self.heartbeats_seen: deque[int] = deque(maxlen=1024)
         # (first register relative to the base, register count) of every Modbus write.
         self.modbus_writes: list[tuple[int, int]] = []
-        self.registers: list[int] = [0] * REGISTER_COUNT
-        self._motion_target: Pose | None = None
-        self._started_s = clock()
 
         self._status_server: asyncio.Server | None = None
         self._status_writers: set[asyncio.StreamWriter] = set()
@@ -184,21 +160,15 @@ class FakeRobot:
         self._modbus_server: ModbusTcpServer | None = None
         self._status_port: int | None = None
         self._modbus_port: int | None = None
-        self._tasks: set[asyncio.Task[Any]] = set()
         self._tick_task: asyncio.Task[None] | None = None
         self._running = False
 
     # -- lifecycle -------------------------------------------------------------------
 
-    async def __aenter__(self) -> Self:
-        return await self.start()
+    async def _on_enter(self) -> None:
+        await self.start()
 
-    async def __aexit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    async def _on_exit(self) -> None:
         await self.stop()
 
     async def start(self) -> Self:
@@ -216,7 +186,7 @@ class FakeRobot:
 
     async def stop(self) -> None:
         self._running = False
-        tasks = list(self._tasks)
+        tasks: list[asyncio.Task[Any]] = list(self._acknowledging)
         if self._tick_task is not None:
             tasks.append(self._tick_task)
             self._tick_task = None
@@ -266,51 +236,6 @@ class FakeRobot:
             await self._close_modbus()
         elif not self.faults.refuse_modbus and self._modbus_server is None:
             await self._open_modbus()
-
-    # -- the robot's state -----------------------------------------------------------
-
-    @property
-    def program_state(self) -> ProgramState:
-        return ProgramState(self.registers[REG_STATE])
-
-    @property
-    def acknowledged_sequence(self) -> int:
-        return self.registers[REG_ACK]
-
-    @property
-    def error_code(self) -> int:
-        return self.registers[REG_ERROR]
-
-    @property
-    def moving(self) -> bool:
-        return self._motion_target is not None
-
-    def status(self) -> RobotStatus:
-        """What the status telegram reports now."""
-        f = self.faults
-        return RobotStatus(
-            alarm_active=f.alarm is not None,
-            estop_clear=not f.estop,
-            authority_held=True,
-            servo_enabled=not f.servo_off,
-            axes_moving=self.moving,
-            program_running=True,
-            program_loaded=True,
-            program_paused=False,
-            mode=RobotMode.MANUAL if f.manual_mode else RobotMode.REMOTE,
-            speed_override_pct=100,
-            project_name="RODFEED",
-            program_name="MAILBOX",
-            error_text=(f.alarm or "").encode("ascii", "replace")[:ERROR_TEXT_LEN].decode(),
-            joint_positions=_HOME_JOINTS_DEG,
-            x_mm=self.pose.x_mm,
-            y_mm=self.pose.y_mm,
-            z_mm=self.pose.z_mm,
-            a_deg=self.pose.a_deg,
-            b_deg=self.pose.b_deg,
-            c_deg=self.pose.c_deg,
-            device_run_time=int(self._clock() - self._started_s),
-        )
 
     # -- status telegram channel -----------------------------------------------------
 
@@ -407,6 +332,10 @@ class FakeRobot:
             # listener and every accepted connection.
             server.close()
 
+    def _drop_link(self) -> None:
+        # After this request's reply is sent: the link dies before the acknowledgement.
+        asyncio.get_running_loop().call_soon(self._drop_modbus_connections)
+
     def _drop_modbus_connections(self) -> None:
         server = self._modbus_server
         if server is None:
@@ -430,57 +359,8 @@ class FakeRobot:
             return None
         offset = address - start_address
         self.modbus_writes.append((offset, count))
-        new = list(self.registers)
-        new[offset : offset + count] = [int(v) for v in set_values]
-        old_sequence = self.registers[REG_SEQUENCE]
-        self.registers = new
-        if offset <= REG_SEQUENCE < offset + count and new[REG_SEQUENCE] != old_sequence:
-            self._on_new_sequence(new[REG_SEQUENCE])
+        self.write(offset, set_values)
         return None
-
-    def _on_new_sequence(self, sequence: int) -> None:
-        target = decode_target_registers(self.registers[:TARGET_REGISTER_COUNT], self._word_order)
-        self.received.append(
-            ReceivedTarget(
-                pose=target.pose,
-                command=target.command,
-                flags=target.flags,
-                sequence=sequence,
-                time_s=self._clock(),
-                verdict=None if self._judge is None else self._judge(target.pose, target.command),
-            )
-        )
-        if self.faults.drop_mid_handshake:
-            # After this request's reply is sent: the link dies before the acknowledgement.
-            asyncio.get_running_loop().call_soon(self._drop_modbus_connections)
-            return
-        if self.faults.never_acknowledge:
-            return
-        task = asyncio.create_task(self._acknowledge(sequence, target.pose, target.command))
-        self._tasks.add(task)
-        task.add_done_callback(self._tasks.discard)
-
-    async def _acknowledge(self, sequence: int, pose: Pose, command: int) -> None:
-        if self.faults.acknowledge_delay_ms > 0:
-            await asyncio.sleep(self.faults.acknowledge_delay_ms / 1e3)
-        if self.registers[REG_SEQUENCE] != sequence:
-            return  # superseded while we waited; the newer sequence is handled on its own
-        self.registers[REG_ACK] = sequence
-        if interlock_reason(self.status()) is not None:
-            self._set_program(ProgramState.ERROR, ERROR_NOT_READY)
-        elif command == Command.NONE:
-            self._set_program(ProgramState.IDLE, 0)
-        elif command not in (Command.FEED, Command.UNLOAD):
-            self._set_program(ProgramState.ERROR, ERROR_BAD_COMMAND)
-        else:
-            self._motion_target = pose
-            self._set_program(ProgramState.MOVING, 0)
-
-    def _set_program(self, state: ProgramState, error_code: int) -> None:
-        self.registers[REG_STATE] = int(state)
-        self.registers[REG_ERROR] = error_code
-        if state is not ProgramState.MOVING:
-            self._motion_target = None
 
     # -- motion ----------------------------------------------------------------------
 
@@ -494,31 +374,8 @@ class FakeRobot:
             except OSError as exc:
                 # E.g. the port was taken while refused: keep the robot running, retry.
                 log.warning("fake robot: cannot reopen a listener: %s", exc)
-            self._step(now_s - last_s)
+            self.step(now_s - last_s)
             last_s = now_s
-
-    def _step(self, dt_s: float) -> None:
-        target = self._motion_target
-        if target is None:
-            return
-        if interlock_reason(self.status()) is not None:
-            self._set_program(ProgramState.ERROR, ERROR_STOPPED)
-            return
-        now, goal = self.pose.as_tuple(), target.as_tuple()
-        deltas = [g - n for g, n in zip(goal[:3], now[:3], strict=True)]
-        deltas += [_wrap_deg(g - n) for g, n in zip(goal[3:], now[3:], strict=True)]
-        distance_mm = math.hypot(*deltas[:3])
-        angle_deg = max(abs(d) for d in deltas[3:])
-        # Linear in all six coordinates together: every one arrives at the same time.
-        remaining_s = max(distance_mm / self.speed_mm_s, angle_deg / self.speed_deg_s)
-        if remaining_s <= dt_s:
-            self.pose = target
-            self._set_program(ProgramState.ARRIVED, 0)
-            return
-        fraction = dt_s / remaining_s
-        moved = [n + fraction * d for n, d in zip(now, deltas, strict=True)]
-        moved[3:] = [_wrap_deg(a) for a in moved[3:]]
-        self.pose = Pose(*moved)
 
 
 async def serve_fake_robot(

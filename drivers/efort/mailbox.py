@@ -1,14 +1,5 @@
-"""The Modbus TCP target mailbox of interfaces §5: a pure register codec and `MailboxClient`.
-
-Register map, relative to `RobotConfig.mailbox_base_register`::
-
-    0-11  X, Y, Z, A, B, C   float32, two registers each (word order configurable)
-    12    configuration flags (passed through)
-    13    command: 0 none, 1 feed (place a rod), 2 unload (pick a rod)
-    14    sequence number; the robot program acts when it changes
-    20    acknowledged sequence      (written by the robot program)
-    21    program state: 0 idle, 1 moving, 2 arrived, 3 error
-    22    program error code
+"""`MailboxClient`: the gateway's side of the Modbus TCP target mailbox (interfaces §5),
+on the register codec of `drivers.efort.registers`.
 
 Handshake, in three steps the feed cycle reads straight through:
 
@@ -35,20 +26,15 @@ from __future__ import annotations
 
 import asyncio
 import math
-import struct
 import time
-from collections.abc import Awaitable, Callable, Sequence
-from dataclasses import dataclass
-from enum import IntEnum
-from types import TracebackType
-from typing import Literal, Protocol, Self, TypeVar
+from collections.abc import Awaitable, Callable
+from typing import Literal, Protocol, TypeVar
 
 import numpy as np
 from pymodbus.client import AsyncModbusTcpClient
 from pymodbus.exceptions import ModbusException
 from pymodbus.pdu import ModbusPDU
 
-from compensation.evaluation import point_errors
 from compensation.limits import workspace_violations
 from config.schema import RobotConfig
 from drivers.efort import (
@@ -64,148 +50,27 @@ from drivers.efort import (
     TargetUnacknowledged,
     UnsafeTarget,
 )
+from drivers.efort.registers import (
+    REG_ACK,
+    REG_POSE,
+    REG_SEQUENCE,
+    REPLY_REGISTER_COUNT,
+    Command,
+    MailboxReply,
+    ProgramState,
+    WordOrder,
+    check_u16,
+    decode_reply_registers,
+    decode_target_registers,
+    encode_target_registers,
+    next_sequence,
+    pose_error,
+)
 from drivers.efort.telegram import Pose
+from drivers.lifecycle import AsyncLifecycle
 
-WordOrder = Literal["high_first", "low_first"]
-
-REG_POSE = 0
-REG_FLAGS = 12
-REG_COMMAND = 13
-REG_SEQUENCE = 14
-REG_ACK = 20
-REG_STATE = 21
-REG_ERROR = 22
-TARGET_REGISTER_COUNT = 14
-REPLY_REGISTER_COUNT = 3
-MAILBOX_SPAN = 23
-
-_FLOAT32_MAX = 3.4028234663852886e38
 _READ_HOLDING_REGISTERS = 3
 _WRITE_MULTIPLE_REGISTERS = 16
-
-
-class Command(IntEnum):
-    """Register 13."""
-
-    NONE = 0
-    FEED = 1
-    UNLOAD = 2
-
-
-class ProgramState(IntEnum):
-    """Register 21, written by the robot program."""
-
-    IDLE = 0
-    MOVING = 1
-    ARRIVED = 2
-    ERROR = 3
-
-
-@dataclass(frozen=True)
-class MailboxTarget:
-    """Registers 0-13 decoded. `command` stays a raw int: the robot side decides what an
-    unknown command means."""
-
-    pose: Pose
-    flags: int
-    command: int
-
-
-@dataclass(frozen=True)
-class MailboxReply:
-    """Registers 20-22 decoded."""
-
-    acknowledged_sequence: int
-    state: ProgramState
-    error_code: int
-
-
-def _check_u16(value: int, what: str) -> None:
-    if not 0 <= value <= 0xFFFF:
-        raise ValueError(f"{what} {value} is not a uint16")
-
-
-def float32_to_registers(value: float, word_order: WordOrder = "high_first") -> tuple[int, int]:
-    """The two registers of an IEEE-754 float32, in the mailbox's word order."""
-    if not math.isfinite(value) or abs(value) > _FLOAT32_MAX:
-        raise ValueError(f"{value} cannot be sent as a finite float32")
-    high, low = struct.unpack(">HH", struct.pack(">f", value))
-    return (high, low) if word_order == "high_first" else (low, high)
-
-
-def registers_to_float32(first: int, second: int, word_order: WordOrder = "high_first") -> float:
-    high, low = (first, second) if word_order == "high_first" else (second, first)
-    value: float = struct.unpack(">f", struct.pack(">HH", high, low))[0]
-    return value
-
-
-def encode_target_registers(
-    pose: Pose, flags: int, command: Command, word_order: WordOrder = "high_first"
-) -> list[int]:
-    """Registers 0-13: six float32 (X..C), the flags, the command."""
-    _check_u16(flags, "configuration flags")
-    registers: list[int] = []
-    for value in pose.as_tuple():
-        registers.extend(float32_to_registers(value, word_order))
-    registers.append(flags)
-    registers.append(int(Command(command)))
-    return registers
-
-
-def decode_target_registers(
-    registers: Sequence[int], word_order: WordOrder = "high_first"
-) -> MailboxTarget:
-    """Registers 0-13 back into a target (the fake robot's side)."""
-    if len(registers) != TARGET_REGISTER_COUNT:
-        raise RobotProtocolError(
-            f"target block has {len(registers)} registers, expected {TARGET_REGISTER_COUNT}"
-        )
-    values = [
-        registers_to_float32(registers[i], registers[i + 1], word_order) for i in range(0, 12, 2)
-    ]
-    return MailboxTarget(
-        pose=Pose(*values), flags=registers[REG_FLAGS], command=registers[REG_COMMAND]
-    )
-
-
-def decode_reply_registers(registers: Sequence[int]) -> MailboxReply:
-    """Registers 20-22."""
-    if len(registers) != REPLY_REGISTER_COUNT:
-        raise RobotProtocolError(
-            f"reply block has {len(registers)} registers, expected {REPLY_REGISTER_COUNT}"
-        )
-    ack, state_raw, code = registers
-    try:
-        state = ProgramState(state_raw)
-    except ValueError:
-        raise RobotProtocolError(
-            f"program state {state_raw} in register {REG_STATE} is not 0..3"
-        ) from None
-    return MailboxReply(acknowledged_sequence=ack, state=state, error_code=code)
-
-
-def encode_reply_registers(reply: MailboxReply) -> list[int]:
-    """Registers 20-22 (the fake robot's side)."""
-    _check_u16(reply.acknowledged_sequence, "acknowledged sequence")
-    _check_u16(reply.error_code, "error code")
-    return [reply.acknowledged_sequence, int(reply.state), reply.error_code]
-
-
-def next_sequence(sequence: int) -> int:
-    """The sequence after `sequence`, wrapping at 16 bits."""
-    return (sequence + 1) & 0xFFFF
-
-
-def pose_error(target: Pose, actual: Pose) -> tuple[float, float]:
-    """(position error in mm, orientation error in degrees as one rotation angle).
-
-    Orientations are compared as rotations: the Z-Y-Z triplets are singular at B = 0,
-    where equal orientations can differ by tens of degrees in A and C.
-    """
-    position_mm, angle_deg = point_errors(
-        np.array([actual.as_tuple()]), np.array([target.as_tuple()])
-    )
-    return float(position_mm[0]), float(angle_deg[0])
 
 
 class StatusView(Protocol):
@@ -223,7 +88,7 @@ class StatusView(Protocol):
 _T = TypeVar("_T")
 
 
-class MailboxClient:
+class MailboxClient(AsyncLifecycle):
     """The gateway's side of the mailbox, one handshake at a time.
 
     Use as ``async with MailboxClient(config, status_view) as mailbox: ...``. The link is
@@ -257,16 +122,10 @@ class MailboxClient:
         self._targets: dict[int, Pose] = {}
         self._open = False
 
-    async def __aenter__(self) -> Self:
+    async def _on_enter(self) -> None:
         self._open = True
-        return self
 
-    async def __aexit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    async def _on_exit(self) -> None:
         await self.aclose()
 
     async def aclose(self) -> None:
@@ -486,7 +345,7 @@ class MailboxClient:
         ignore).
         """
         if sequence is not None:
-            _check_u16(sequence, "sequence")
+            check_u16(sequence, "sequence")
         registers = self._target_registers(pose, command)
         self._refuse_if_interlocked()
         async with self._lock:

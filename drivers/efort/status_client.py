@@ -35,8 +35,6 @@ import time
 from collections import deque
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
-from types import TracebackType
-from typing import Self
 
 from config.schema import RobotConfig
 from drivers.efort import (
@@ -55,6 +53,7 @@ from drivers.efort.telegram import (
     encode_status_request,
     interlock_reason,
 )
+from drivers.lifecycle import AsyncLifecycle
 
 
 @dataclass(frozen=True)
@@ -69,7 +68,7 @@ class StatusSnapshot:
     version: int
 
 
-class StatusClient:
+class StatusClient(AsyncLifecycle):
     """Async context manager polling the status telegram in a background task."""
 
     def __init__(
@@ -105,18 +104,12 @@ class StatusClient:
         self.recent_backoffs_s: deque[float] = deque(maxlen=32)
         """The last waits before reconnecting, in seconds (for diagnostics and tests)."""
 
-    async def __aenter__(self) -> Self:
+    async def _on_enter(self) -> None:
         if self._task is not None:
             raise RuntimeError("StatusClient is already running")
         self._task = asyncio.create_task(self._run(), name="efort-status")
-        return self
 
-    async def __aexit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    async def _on_exit(self) -> None:
         await self.aclose()
 
     async def aclose(self) -> None:

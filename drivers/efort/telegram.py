@@ -184,27 +184,38 @@ def interlock_reason(status: RobotStatus) -> str | None:
     return None
 
 
-def encode_status_request(heartbeat: int) -> bytes:
-    """The 38-byte status request carrying `heartbeat` (uint16)."""
+def _new_telegram(length: int, tail_offset: int, heartbeat: int) -> bytearray:
+    """A telegram of `length` zero bytes but for its envelope: head, length, command,
+    `heartbeat` and tail (request and reply share it)."""
     if not 0 <= heartbeat <= 0xFFFF:
         raise ValueError(f"heartbeat {heartbeat} is not a uint16")
-    out = bytearray(REQUEST_LEN)
+    out = bytearray(length)
     out[0:MARKER_LEN] = _HEAD_FIELD
-    _U16.pack_into(out, OFF_LENGTH, REQUEST_LEN)
+    _U16.pack_into(out, OFF_LENGTH, length)
     _U16.pack_into(out, OFF_COMMAND, STATUS_COMMAND)
     _U16.pack_into(out, OFF_HEARTBEAT, heartbeat)
-    out[OFF_REQUEST_TAIL : OFF_REQUEST_TAIL + MARKER_LEN] = _TAIL_FIELD
-    return bytes(out)
+    out[tail_offset : tail_offset + MARKER_LEN] = _TAIL_FIELD
+    return out
+
+
+def _check_envelope(data: bytes, length: int, tail_offset: int, what: str) -> None:
+    """`RobotProtocolError` unless `data` is `length` bytes in the envelope of §5."""
+    if len(data) != length:
+        raise RobotProtocolError(f"{what} is {len(data)} bytes, expected {length}")
+    _check_marker(data, 0, _HEAD_FIELD, "head")
+    _check_marker(data, tail_offset, _TAIL_FIELD, "tail")
+    _check_u16(data, OFF_LENGTH, length, "length")
+    _check_u16(data, OFF_COMMAND, STATUS_COMMAND, "command")
+
+
+def encode_status_request(heartbeat: int) -> bytes:
+    """The 38-byte status request carrying `heartbeat` (uint16)."""
+    return bytes(_new_telegram(REQUEST_LEN, OFF_REQUEST_TAIL, heartbeat))
 
 
 def decode_status_request(data: bytes) -> int:
     """The heartbeat of a valid 38-byte request (used by the fake robot)."""
-    if len(data) != REQUEST_LEN:
-        raise RobotProtocolError(f"status request is {len(data)} bytes, expected {REQUEST_LEN}")
-    _check_marker(data, 0, _HEAD_FIELD, "head")
-    _check_marker(data, OFF_REQUEST_TAIL, _TAIL_FIELD, "tail")
-    _check_u16(data, OFF_LENGTH, REQUEST_LEN, "length")
-    _check_u16(data, OFF_COMMAND, STATUS_COMMAND, "command")
+    _check_envelope(data, REQUEST_LEN, OFF_REQUEST_TAIL, "status request")
     heartbeat: int = _U16.unpack_from(data, OFF_HEARTBEAT)[0]
     return heartbeat
 
@@ -237,12 +248,7 @@ def _put_text(out: bytearray, offset: int, length: int, text: str, what: str) ->
 def decode_status_reply(data: bytes) -> RobotStatus:
     """Decode one 788-byte reply; `RobotProtocolError` when it breaks §5 or its Cartesian
     pose is not finite. Whether its heartbeat answers a request is the caller's check."""
-    if len(data) != REPLY_LEN:
-        raise RobotProtocolError(f"status reply is {len(data)} bytes, expected {REPLY_LEN}")
-    _check_marker(data, 0, _HEAD_FIELD, "head")
-    _check_marker(data, OFF_REPLY_TAIL, _TAIL_FIELD, "tail")
-    _check_u16(data, OFF_LENGTH, REPLY_LEN, "length")
-    _check_u16(data, OFF_COMMAND, STATUS_COMMAND, "command")
+    _check_envelope(data, REPLY_LEN, OFF_REPLY_TAIL, "status reply")
     mode_raw = _U16.unpack_from(data, OFF_MODE)[0]
     try:
         mode = RobotMode(mode_raw)
@@ -311,13 +317,7 @@ def encode_status_reply(status: RobotStatus, heartbeat: int) -> bytes:
 
 
 def _encode_status_reply(status: RobotStatus, heartbeat: int) -> bytes:
-    if not 0 <= heartbeat <= 0xFFFF:
-        raise ValueError(f"heartbeat {heartbeat} is not a uint16")
-    out = bytearray(REPLY_LEN)
-    out[0:MARKER_LEN] = _HEAD_FIELD
-    _U16.pack_into(out, OFF_LENGTH, REPLY_LEN)
-    _U16.pack_into(out, OFF_COMMAND, STATUS_COMMAND)
-    _U16.pack_into(out, OFF_HEARTBEAT, heartbeat)
+    out = _new_telegram(REPLY_LEN, OFF_REPLY_TAIL, heartbeat)
     _FLAGS.pack_into(
         out,
         OFF_FLAGS,
@@ -350,5 +350,4 @@ def _encode_status_reply(status: RobotStatus, heartbeat: int) -> bytes:
     _I32x7.pack_into(out, OFF_DIRECTION_COUNTS, *status.direction_counts)
     _I32x7.pack_into(out, OFF_AXIS_RUN_TIMES, *status.axis_run_times)
     _I32.pack_into(out, OFF_DEVICE_RUN_TIME, status.device_run_time)
-    out[OFF_REPLY_TAIL : OFF_REPLY_TAIL + MARKER_LEN] = _TAIL_FIELD
     return bytes(out)

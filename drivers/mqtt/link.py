@@ -55,10 +55,10 @@ from collections import deque
 from collections.abc import AsyncIterator, Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from types import TracebackType
-from typing import Any, Self
+from typing import Any
 
 from config.schema import MqttConfig
+from drivers.lifecycle import AsyncLifecycle
 from drivers.mqtt import transport
 from drivers.mqtt.backoff import backoff_delay_s
 from drivers.mqtt.commands import Command, CommandGate, CommandRefusal, read_key
@@ -132,7 +132,7 @@ def _encode(payload: Payload) -> bytes:
         raise ValueError(f"payload is not JSON-serialisable: {exc}") from exc
 
 
-class MqttLink:
+class MqttLink(AsyncLifecycle):
     """The MQTT link; an async context manager, or `run()` in the caller's TaskGroup."""
 
     def __init__(
@@ -316,18 +316,12 @@ class MqttLink:
 
     # -- lifecycle -----------------------------------------------------------------------
 
-    async def __aenter__(self) -> Self:
+    async def _on_enter(self) -> None:
         if self._own_task is not None or self._run_task is not None:
             raise RuntimeError("MqttLink is already running")
         self._own_task = asyncio.create_task(self.run(), name="mqtt-link")
-        return self
 
-    async def __aexit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    async def _on_exit(self) -> None:
         await self.close()
 
     async def close(self) -> None:
