@@ -337,6 +337,9 @@ class RobotConfig(Frozen):
     poll_period_ms: PeriodMillis = 20.0
     reconnect_initial_ms: Millis = 200.0
     reconnect_max_ms: Millis = 5000.0
+    # The random part of each wait (drivers.backoff): at least half the step, so that a
+    # controller that accepts and hangs up is never hammered.
+    reconnect_jitter: float = Field(default=0.5, ge=0, le=1, allow_inf_nan=False)
     # Arrival is confirmed when the telegram's pose is this close to the target.
     arrival_position_tolerance_mm: float = Field(default=1.0, gt=0, le=1000, allow_inf_nan=False)
     arrival_angle_tolerance_deg: float = Field(default=0.5, gt=0, le=180, allow_inf_nan=False)
@@ -366,6 +369,11 @@ class MqttConfig(Frozen):
     password: str = ""
     tls: bool = False
     allow_motion_commands: bool = False
+    # Reconnection backoff (drivers.backoff): full jitter, so that a fleet of rigs behind
+    # one broker that restarts does not come back in lock step.
+    reconnect_initial_ms: Millis = 500.0
+    reconnect_max_ms: Millis = 30_000.0
+    reconnect_jitter: float = Field(default=1.0, ge=0, le=1, allow_inf_nan=False)
     # zero, teach, refit and reload change what later targets are (interfaces §14).
     allow_commissioning_commands: bool = False
     # Set: every command but abort must carry an HMAC-SHA256 made with this key.

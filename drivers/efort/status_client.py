@@ -4,10 +4,11 @@ One background task owns the TCP connection: every `status_period_ms` it sends t
 38-byte request with a wrapping uint16 heartbeat and reads exactly 788 bytes back
 within `status_timeout_ms`. Any failure (refused, timeout, closed, bad telegram, a reply
 whose heartbeat is not the request's) drops the connection, is recorded as `last_error`
-before the connection is closed, and the task reconnects after an
-exponential backoff with jitter (`reconnect_initial_ms` doubling up to
-`reconnect_max_ms`, each wait drawn uniformly from [½, 1] of the current step); the step
-resets only after a good reply, so a peer that accepts and then hangs up is not hammered.
+before the connection is closed, and the task reconnects after the backoff of
+`drivers.backoff` (`reconnect_initial_ms` doubling up to `reconnect_max_ms`, each wait
+drawn from [1 − `reconnect_jitter`, 1] of the current step, [½, 1] by default); the
+step resets only after a good reply, so a peer that accepts and then hangs up is not
+hammered.
 A status counts as fresh only if it arrived on the connection that is up now: after a
 reconnect, nothing is ready until the new link has answered.
 
@@ -37,6 +38,7 @@ from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 
 from config.schema import RobotConfig
+from drivers.backoff import Backoff
 from drivers.efort import (
     RobotClosedError,
     RobotConnectError,
@@ -85,8 +87,12 @@ class StatusClient(AsyncLifecycle):
         self._period_s = config.status_period_ms / 1e3
         self._reply_timeout_s = config.status_timeout_ms / 1e3
         self._connect_timeout_s = config.connect_timeout_ms / 1e3
-        self._initial_backoff_s = config.reconnect_initial_ms / 1e3
-        self._max_backoff_s = max(config.reconnect_max_ms, config.reconnect_initial_ms) / 1e3
+        self._backoff = Backoff(
+            config.reconnect_initial_ms / 1e3,
+            max(config.reconnect_max_ms, config.reconnect_initial_ms) / 1e3,
+            config.reconnect_jitter,
+            self._rng,
+        )
         # Older than one missed reply plus a period means the link is not keeping up.
         self._stale_after_s = (
             stale_after_s
@@ -101,7 +107,7 @@ class StatusClient(AsyncLifecycle):
         self._changed = asyncio.Event()
         self._task: asyncio.Task[None] | None = None
         self._crash: BaseException | None = None
-        self.recent_backoffs_s: deque[float] = deque(maxlen=32)
+        self.recent_backoffs_s: deque[float] = self._backoff.recent_s
         """The last waits before reconnecting, in seconds (for diagnostics and tests)."""
 
     async def _on_enter(self) -> None:
@@ -246,7 +252,6 @@ class StatusClient(AsyncLifecycle):
         return heartbeat
 
     async def _run(self) -> None:
-        backoff_s = self._initial_backoff_s
         try:
             while True:
                 try:
@@ -259,7 +264,7 @@ class StatusClient(AsyncLifecycle):
                         while True:
                             started_s = self._clock()
                             status = await self._exchange(reader, writer)
-                            backoff_s = self._initial_backoff_s
+                            self._backoff.reset()
                             self._publish(connected=True, status=status)
                             elapsed_s = self._clock() - started_s
                             await asyncio.sleep(max(0.0, self._period_s - elapsed_s))
@@ -269,10 +274,7 @@ class StatusClient(AsyncLifecycle):
                         self._publish(connected=False, error=exc)
                     finally:
                         await self._close(writer)
-                wait_s = backoff_s * self._rng.uniform(0.5, 1.0)
-                self.recent_backoffs_s.append(wait_s)
-                await asyncio.sleep(wait_s)
-                backoff_s = min(backoff_s * 2.0, self._max_backoff_s)
+                await asyncio.sleep(self._backoff.next_s())
         except asyncio.CancelledError:
             raise
         except BaseException as exc:

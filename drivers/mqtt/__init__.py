@@ -4,7 +4,6 @@ Modules, pure first:
 
 * `commands`  — the command schema of ``cmd/<name>``: size, nesting, fields, what the
                 configuration allows, signatures (`CommandGate`, `sign`); no broker.
-* `backoff`   — the reconnection backoff (exponential, full jitter).
 * `outbox`    — the bounded queue between the publishing API and the publisher.
 * `transport` — the edge to aiomqtt: the client factory and the error translation; the
                 only module that imports aiomqtt.
@@ -28,7 +27,7 @@ aiomqtt's `MqttError` and `OSError` are translated at the edge (`transport`) wit
 
 from __future__ import annotations
 
-from drivers.mqtt.backoff import backoff_delay_s
+from drivers.backoff import backoff_delay_s
 from drivers.mqtt.commands import (
     COMMAND_NAMES,
     COMMISSIONING_COMMANDS,

@@ -14,8 +14,8 @@ every (re)connect it
 then runs two tasks until the link breaks: a publisher draining the outbox, and a reader
 of the client's messages (which is also what notices a dead link: a client that only
 publishes would not see it until its next publish). A broken link is recorded in
-`last_error` and retried after an exponential backoff with full jitter
-(`backoff.backoff_delay_s`); the attempt count resets once a connection got through its
+`last_error` and retried after the backoff of `drivers.backoff` (`[mqtt] reconnect_*`,
+full jitter by default); the attempt count resets once a connection got through its
 connect sequence.
 
 Publishing (`publish_retained`, `publish`, `publish_event`, `answer`) never blocks and
@@ -58,9 +58,9 @@ from pathlib import Path
 from typing import Any
 
 from config.schema import MqttConfig
+from drivers.backoff import Backoff
 from drivers.lifecycle import AsyncLifecycle
 from drivers.mqtt import transport
-from drivers.mqtt.backoff import backoff_delay_s
 from drivers.mqtt.commands import Command, CommandGate, CommandRefusal, read_key
 from drivers.mqtt.errors import MqttConnectError, MqttConnectionLostError, MqttLinkError
 from drivers.mqtt.outbox import Message, Outbox
@@ -143,8 +143,8 @@ class MqttLink(AsyncLifecycle):
         queue_size: int = 256,
         event_buffer: int = 1000,
         command_queue_size: int = 32,
-        backoff_initial_s: float = 0.5,
-        backoff_max_s: float = 30.0,
+        backoff_initial_s: float | None = None,
+        backoff_max_s: float | None = None,
         client_id: str | None = None,
         rng: random.Random | None = None,
         tls_context: ssl.SSLContext | None = None,
@@ -158,15 +158,17 @@ class MqttLink(AsyncLifecycle):
             raise ValueError(f"rig_id {rig_id!r} must be a non-empty topic level")
         if queue_size < 1 or event_buffer < 1 or command_queue_size < 1:
             raise ValueError("queue_size, event_buffer and command_queue_size must be ≥ 1")
-        if not 0 < backoff_initial_s <= backoff_max_s:
-            raise ValueError("need 0 < backoff_initial_s <= backoff_max_s")
         self._config = config
         self.base_topic = f"rodfeed/{rig_id}"
-        self._backoff_initial_s = backoff_initial_s
-        self._backoff_max_s = backoff_max_s
         # Stable across reconnects, so the broker replaces a half-open old session of ours.
         self.client_id = client_id or f"rodfeed-{rig_id}-{uuid.uuid4().hex[:8]}"
-        self._rng = rng if rng is not None else random.Random()
+        # The configuration's backoff unless a test gives its own knobs.
+        self._backoff = Backoff(
+            config.reconnect_initial_ms / 1e3 if backoff_initial_s is None else backoff_initial_s,
+            config.reconnect_max_ms / 1e3 if backoff_max_s is None else backoff_max_s,
+            config.reconnect_jitter,
+            rng if rng is not None else random.Random(),
+        )
         self._keepalive_s = keepalive_s
         self._timeout_s = timeout_s
         self._close_timeout_s = close_timeout_s
@@ -188,7 +190,7 @@ class MqttLink(AsyncLifecycle):
         """Connections made after the first one."""
         self.connections = 0
         self.last_error: MqttLinkError | None = None
-        self.recent_backoffs_s: deque[float] = deque(maxlen=32)
+        self.recent_backoffs_s: deque[float] = self._backoff.recent_s
         """The last waits before reconnecting, in seconds (for diagnostics and tests)."""
 
     # -- counters as data ----------------------------------------------------------------
@@ -348,12 +350,11 @@ class MqttLink(AsyncLifecycle):
             raise RuntimeError("MqttLink.run() is already running")
         self._run_task = asyncio.current_task()
         self._stopped.clear()
-        attempt = 0
         try:
             while not self._closing.is_set():
                 try:
                     if await self._session():
-                        attempt = 0
+                        self._backoff.reset()
                 except MqttLinkError as exc:
                     self.last_error = exc
                 except Exception as exc:
@@ -364,11 +365,7 @@ class MqttLink(AsyncLifecycle):
                     self.last_error.__cause__ = exc
                 if self._closing.is_set():
                     break
-                delay = backoff_delay_s(
-                    attempt, self._backoff_initial_s, self._backoff_max_s, self._rng
-                )
-                attempt += 1
-                self.recent_backoffs_s.append(delay)
+                delay = self._backoff.next_s()
                 with contextlib.suppress(TimeoutError):
                     async with asyncio.timeout(delay):
                         await self._closing.wait()
