@@ -237,7 +237,7 @@ def _setup_logging(config: RodfeedConfig) -> None:
 
 
 def _cmd_fake_robot(config: RodfeedConfig, args: argparse.Namespace) -> int:
-    from drivers.efort.fake_robot import Faults, serve_fake_robot  # noqa: PLC0415
+    from drivers.efort.fake_robot import FakeRobot, Faults, serve_fake_robot  # noqa: PLC0415
 
     faults = Faults(
         **{FAULT_FLAGS[name]: True for name in args.fault or ()},
@@ -249,7 +249,7 @@ def _cmd_fake_robot(config: RodfeedConfig, args: argparse.Namespace) -> int:
     status_port = config.robot.status_port if args.status_port is None else args.status_port
     modbus_port = config.robot.modbus_port if args.modbus_port is None else args.modbus_port
 
-    def started(robot: Any) -> None:
+    def started(robot: FakeRobot) -> None:
         _emit(
             {
                 "fake_robot": "serving",

@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import datetime as dt
 import time
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -35,9 +37,12 @@ from compensation.teaching import (
 from config.schema import METHOD_NAMES, RodfeedConfig
 from drivers.files import FileStoreError, write_atomic
 from drivers.sim.sensors import SensorTruth
-from drivers.sim.truth import GroundTruth, teach_positions
+from drivers.sim.truth import GroundTruth, Structure, teach_positions
 from gateway import offline
 from gateway.offline import BadInputError, number
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 PAPER_TEACH_L_MM = (-110.0, 0.0, 220.0, 440.0)
 DEFAULT_METHODS = METHOD_NAMES
@@ -104,7 +109,7 @@ def write_plan(sensors: np.ndarray, out: Path | None) -> str | None:
 
 
 def simulate(
-    config: RodfeedConfig, queries_path: Path, *, seed: int, structure: str, exact: bool
+    config: RodfeedConfig, queries_path: Path, *, seed: int, structure: Structure, exact: bool
 ) -> TeachingSet:
     """What the simulated rig's operator would record at these true sensor positions.
 
@@ -115,7 +120,7 @@ def simulate(
     queries = parse_query_csv(offline.read_input(queries_path), str(queries_path))
     _check_reachable(queries, config, str(queries_path))
     true_values = queries.sensors
-    truth = GroundTruth.from_seed(config.rig, seed, structure)  # type: ignore[arg-type]
+    truth = GroundTruth.from_seed(config.rig, seed, structure)
     sensors = SensorTruth.from_config(config.sensors, seed)
     rng = np.random.default_rng(seed + 1)
     return teach_positions(true_values, truth, sensors, config.sensors, rng, exact=exact)
@@ -140,9 +145,18 @@ def _check_reachable(queries: QuerySet, config: RodfeedConfig, source: str) -> N
 # --- evaluate -------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class ReportData:
+    """What the report plots: both sets, and each method's predicted held-out poses."""
+
+    heldout: TeachingSet
+    teaching: TeachingSet
+    predicted: dict[str, np.ndarray]
+
+
 def evaluate(
     config: RodfeedConfig, teach_path: Path, heldout_path: Path, method_names: list[str]
-) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+) -> tuple[list[dict[str, Any]], ReportData]:
     """One JSON-ready line per method, and the data the report plots."""
     teaching = parse_teaching_csv(offline.read_input(teach_path), str(teach_path), config.sensors)
     heldout = parse_teaching_csv(
@@ -153,11 +167,7 @@ def evaluate(
     lines: list[dict[str, Any]] = [
         _line("theoretical", theoretical, heldout.poses, {"taught_poses": 0})
     ]
-    data: dict[str, Any] = {
-        "heldout": heldout,
-        "teaching": teaching,
-        "predicted": {"theoretical": theoretical},
-    }
+    predicted: dict[str, np.ndarray] = {"theoretical": theoretical}
     for name in method_names:
         if name not in offline.METHODS:
             raise BadInputError(
@@ -176,7 +186,7 @@ def evaluate(
         result = predictor.predict(heldout.sensors, config.compensation.paper)
         picked = fitted.method
         label = name if picked == name else f"{name} ({picked})"
-        data["predicted"][label] = result.corrected
+        predicted[label] = result.corrected
         extra: dict[str, Any] = {"taught_poses": len(teaching), "fit_s": round(fit_s, 2)}
         if picked != name:  # `auto`: which model it picked, and why
             extra["picked"] = picked
@@ -185,7 +195,7 @@ def evaluate(
         if refused:
             extra["refused_by_reason"] = refused
         lines.append(_line(name, result.corrected, heldout.poses, extra))
-    return lines, data
+    return lines, ReportData(heldout, teaching, predicted)
 
 
 def _line(
@@ -195,9 +205,13 @@ def _line(
     return {"method": method, **extra, **_rounded(metrics)}
 
 
-def _rounded(value: Any) -> Any:
+def _rounded(metrics: Mapping[str, object]) -> dict[str, object]:
+    return {k: _rounded_value(v) for k, v in metrics.items()}
+
+
+def _rounded_value(value: object) -> object:
     if isinstance(value, dict):
-        return {k: _rounded(v) for k, v in value.items()}
+        return _rounded(value)
     if isinstance(value, float):
         return None if not np.isfinite(value) else number(value)
     return value
@@ -210,7 +224,7 @@ def _fmt(value: float | None) -> str:
     return "—" if value is None else f"{value:.3f}"
 
 
-def _save(fig: Any, path: Path) -> None:
+def _save(fig: Figure, path: Path) -> None:
     import matplotlib.pyplot as plt  # noqa: PLC0415
 
     try:
@@ -225,7 +239,7 @@ def write_report(
     config: RodfeedConfig,
     directory: Path,
     lines: list[dict[str, Any]],
-    data: dict[str, Any],
+    data: ReportData,
     sources: tuple[Path, Path],
 ) -> Path:
     """A Markdown page with PNG plots: error maps over θ and H at a few L, per method,
@@ -239,10 +253,9 @@ def write_report(
         directory.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise FileStoreError(f"cannot write {directory}: {exc.strerror or exc}") from exc
-    heldout, teaching = data["heldout"], data["teaching"]
+    heldout, teaching, predicted = data.heldout, data.teaching, data.predicted
     truth = heldout.poses
     sensors = heldout.sensors
-    predicted: dict[str, np.ndarray] = data["predicted"]
     working = config.working_range
     bands = np.linspace(working.translation_mm.min, working.translation_mm.max, 4)
     images: list[tuple[str, str]] = []

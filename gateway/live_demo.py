@@ -18,6 +18,7 @@ import contextlib
 import itertools
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,7 +34,7 @@ from drivers.can.frames import PlcCommand
 from drivers.efort.fake_robot import FakeRobot
 from drivers.efort.telegram import Pose
 from drivers.sim.faults import PlcRequestScript
-from drivers.sim.motion import random_motion
+from drivers.sim.motion import Motion, SensorValues, random_motion
 from drivers.sim.sensors import SensorTruth
 from drivers.sim.traffic import SimulatedRig
 from drivers.sim.truth import (
@@ -262,14 +263,14 @@ class _Collector:
 
     gateway: Gateway
     truth: GroundTruth
-    motion: Any
+    motion: Motion
     rig_start_s: float
     result: DemoResult
     console: Console
     interactive: bool
     seen: int = 0
 
-    def _judge(self, pose: Any, at: Any) -> PlacementVerdict:
+    def _judge(self, pose: Sequence[float] | np.ndarray, at: SensorValues) -> PlacementVerdict:
         return judge_placement(
             pose,
             at,
@@ -283,12 +284,9 @@ class _Collector:
         for record in records[self.seen :]:
             self.result.records.append(record)
             decision, target = record.decision, record.target
-            judged = (
-                target is not None and decision is not None and decision.theoretical is not None
-            )
-            if judged:
-                assert target is not None
-                assert decision is not None
+            theoretical = None if decision is None else decision.theoretical
+            judged = target is not None and theoretical is not None
+            if target is not None and theoretical is not None:
                 at = self.motion.true_values_at(record.request.received_s - self.rig_start_s)
                 self.result.compensated.append(
                     self._judge(
@@ -303,7 +301,7 @@ class _Collector:
                         at,
                     )
                 )
-                self.result.theoretical.append(self._judge(decision.theoretical, at))
+                self.result.theoretical.append(self._judge(theoretical, at))
             if not self.interactive:
                 outcome = "-" if record.outcome is None else record.outcome.name.lower()
                 line = (

@@ -50,7 +50,7 @@ def _not_json(token: str) -> float:
     raise ValueError(token)
 
 
-def json_safe(value: Any) -> bool:
+def json_safe(value: object) -> bool:
     """Finite numbers all the way down (what the gateway's parser takes)."""
     if isinstance(value, float):
         return math.isfinite(value)

@@ -31,9 +31,9 @@ import datetime as dt
 import logging
 import time
 from collections import deque
-from collections.abc import Awaitable, Callable, Coroutine
+from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, assert_never
 
 from config.schema import RodfeedConfig, SensorName
 from drivers.can import CanError
@@ -330,17 +330,19 @@ class Gateway:
 
     async def _act(self, outputs: list[Output]) -> None:
         for output in outputs:
-            await self._handlers[type(output)](output)
-
-    @property
-    def _handlers(self) -> dict[type, Callable[[Any], Awaitable[None]]]:
-        return {
-            Send: self._on_send,
-            Serve: self._on_serve,
-            Abort: self._on_abort,
-            Repeat: self._on_repeat,
-            BusChanged: self._on_bus_changed,
-        }
+            match output:
+                case Send():
+                    await self._on_send(output)
+                case Serve():
+                    await self._on_serve(output)
+                case Abort():
+                    await self._on_abort(output)
+                case Repeat():
+                    await self._on_repeat(output)
+                case BusChanged():
+                    await self._on_bus_changed(output)
+                case _:
+                    assert_never(output)
 
     async def _on_send(self, output: Send) -> None:
         await self._send(output.frame, "nmt")
@@ -458,7 +460,7 @@ class Gateway:
             except* GatewayFault as group_error:
                 raise group_error.exceptions[0] from None
 
-    def _start_tasks(self, group: asyncio.TaskGroup) -> list[asyncio.Task[Any]]:
+    def _start_tasks(self, group: asyncio.TaskGroup) -> list[asyncio.Task[None]]:
         named: dict[str, Callable[[], Coroutine[Any, Any, None]]] = {
             "can": self._can_task,
             "can-watch": self._can_watch_task,

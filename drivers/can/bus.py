@@ -105,9 +105,9 @@ class CanPort(Protocol):
 class BusLike(Protocol):
     """The part of `can.BusABC` the port uses (fakes wrap a real bus with it)."""
 
-    def recv(self, timeout: float | None = None) -> Any: ...
+    def recv(self, timeout: float | None = None) -> can.Message | None: ...
 
-    def send(self, msg: Any, timeout: float | None = None) -> None: ...
+    def send(self, msg: can.Message, timeout: float | None = None) -> None: ...
 
     def shutdown(self) -> None: ...
 
@@ -123,7 +123,7 @@ def _is_tx_full(exc: can.CanOperationError) -> bool:
     return "Transmit buffer full" in str(exc) or getattr(exc, "error_code", None) == errno.ENOBUFS
 
 
-def frame_from_message(msg: Any) -> Frame:
+def frame_from_message(msg: can.Message) -> Frame:
     """A `can.Message` (from a bus or `can.LogReader`) as the driver-neutral `Frame`."""
     # Positional and without re-coercion: this runs for every frame read.
     error = msg.is_error_frame

@@ -33,7 +33,7 @@ import asyncio
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Generic, Protocol, TypeVar
+from typing import Generic, Protocol, TypeVar
 
 from drivers.efort.registers import (
     REG_ACK,
@@ -89,7 +89,7 @@ class ReceivedTarget:
     sequence: int
     time_s: float
     # What the placement judge (the simulated rig's truth) said of this target, if any.
-    verdict: Any = None
+    verdict: object = None
 
 
 def _wrap_deg(angle_deg: float) -> float:
@@ -113,7 +113,7 @@ class RobotProgram(Generic[FaultsT]):
         speed_mm_s: float,
         speed_deg_s: float,
         clock: Callable[[], float],
-        judge: Callable[[Pose, int], Any] | None,
+        judge: Callable[[Pose, int], object] | None,
     ) -> None:
         self.faults = faults
         self.speed_mm_s = speed_mm_s

@@ -51,7 +51,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Self
+from typing import Self
 
 from pymodbus.constants import ExcCodes
 from pymodbus.server import ModbusTcpServer
@@ -128,7 +128,7 @@ class FakeRobot(RobotProgram[Faults], AsyncLifecycle):
         speed_deg_s: float = 90.0,
         tick_s: float = 0.01,
         clock: Callable[[], float] = time.monotonic,
-        judge: Callable[[Pose, int], Any] | None = None,
+        judge: Callable[[Pose, int], object] | None = None,
     ) -> None:
         """`judge(pose, command)`: asked for each target whether placing the rod there
         would succeed (the simulated rig's `judge_placement` against its truth)."""
@@ -156,7 +156,7 @@ class FakeRobot(RobotProgram[Faults], AsyncLifecycle):
 
         self._status_server: asyncio.Server | None = None
         self._status_writers: set[asyncio.StreamWriter] = set()
-        self._status_handlers: set[asyncio.Task[Any]] = set()
+        self._status_handlers: set[asyncio.Task[object]] = set()
         self._modbus_server: ModbusTcpServer | None = None
         self._status_port: int | None = None
         self._modbus_port: int | None = None
@@ -186,7 +186,7 @@ class FakeRobot(RobotProgram[Faults], AsyncLifecycle):
 
     async def stop(self) -> None:
         self._running = False
-        tasks: list[asyncio.Task[Any]] = list(self._acknowledging)
+        tasks: list[asyncio.Task[None]] = list(self._acknowledging)
         if self._tick_task is not None:
             tasks.append(self._tick_task)
             self._tick_task = None
@@ -212,7 +212,7 @@ class FakeRobot(RobotProgram[Faults], AsyncLifecycle):
 
     # -- faults ----------------------------------------------------------------------
 
-    async def set_faults(self, **changes: Any) -> None:
+    async def set_faults(self, **changes: object) -> None:
         """Change faults by name (e.g. ``refuse_modbus=True``) and apply them at once."""
         for name, value in changes.items():
             if not hasattr(self.faults, name):

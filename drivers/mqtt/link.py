@@ -73,7 +73,7 @@ STATUS_OFFLINE = "offline"
 _log = logging.getLogger(__name__)
 
 
-async def _cancel_all(tasks: tuple[asyncio.Task[Any], ...]) -> None:
+async def _cancel_all(tasks: tuple[asyncio.Task[object], ...]) -> None:
     """Cancel until done: aiomqtt's publish waits with `asyncio.wait_for`, which on
     Python 3.11 can swallow a cancellation that races the broker's PUBACK; the task
     then goes on waiting in the outbox, and one cancel is not enough."""

@@ -21,7 +21,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from enum import Enum
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Literal, TypedDict, Unpack
 
 import numpy as np
 
@@ -156,6 +156,17 @@ def _frame_time_us(frame: Frame, bitrate: int) -> int:
     return math.ceil((47 + 8 * data_bytes) * 1.2 * _US_PER_S / bitrate)
 
 
+class RigOptions(TypedDict, total=False):
+    """The `SimulatedRig` fields `SimulatedRig.from_config` does not take from the config."""
+
+    plc_requests: Sequence[PlcRequestScript]
+    faults: Sequence[Fault]
+    pdo_jitter_s: float
+    pdo_length_bytes: Literal[4, 8]
+    heartbeat_period_s: float
+    boot_s: float
+
+
 @dataclass
 class SimulatedRig:
     """The rig's CAN traffic: three encoders following `motion`, a scripted PLC, faults.
@@ -197,7 +208,7 @@ class SimulatedRig:
         *,
         seed: int = 0,
         sensors: SensorTruth | None = None,
-        **options: object,
+        **options: Unpack[RigOptions],
     ) -> SimulatedRig:
         """Layout, node ids and PDO cycle from the config; encoder truth drawn from `seed`
         unless given. `options` are the other fields (plc_requests, faults, ...)."""
@@ -209,7 +220,7 @@ class SimulatedRig:
             bitrate=config.can.bitrate,
             seed=seed,
         )
-        return replace(rig, **options)  # type: ignore[arg-type]
+        return replace(rig, **options)
 
     # ----------------------------------------------------------------- pure parts
 
