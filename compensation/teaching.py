@@ -119,9 +119,10 @@ def _header(
     return names, {n: i for i, n in enumerate(names)}
 
 
-def _check_sensor(
-    value: float, column: str, sensors: SensorsConfig | None, line: int, source: str
+def check_sensor_value(
+    value: float, column: str, sensors: SensorsConfig | None, line: int | None, source: str
 ) -> None:
+    """A corrected sensor value (its column's) inside that sensor's plausible range."""
     if sensors is None:
         return
     cfg = getattr(sensors, SENSOR_FOR_COLUMN[column])
@@ -149,7 +150,7 @@ def check_taught_pose(
             raise TeachingDataError(
                 f"column {column!r}: {value} is not finite", line=line, source=source
             )
-        _check_sensor(value, column, sensors_cfg, line or 0, source)
+        check_sensor_value(value, column, sensors_cfg, line, source)
     for value, column in zip(pose, POSE_COLUMNS, strict=True):
         limit = MAX_ABS_POSITION_MM if column.endswith("_mm") else MAX_ABS_ANGLE_DEG
         if not math.isfinite(value):

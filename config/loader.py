@@ -32,10 +32,11 @@ Errors::
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -120,18 +121,24 @@ def _nested_too_deep(source: str) -> ConfigError:
     return ConfigError(f"{source}: nested deeper than {MAX_NESTING} levels of tables and arrays")
 
 
-def _parse_toml(text: str, source: str) -> dict[str, Any]:
+@contextlib.contextmanager
+def _parse_errors(source: str, language: str) -> Iterator[None]:
+    """What the TOML and JSON parsers raise, as one ConfigError naming the source."""
     try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: invalid TOML: {exc}") from exc
+        yield
     except RecursionError:
-        # tomllib parses nested arrays and inline tables recursively.
+        # Both parse nested arrays and tables recursively.
         raise _nested_too_deep(source) from None
     except ValueError as exc:
-        # A decimal integer beyond Python's str->int digit limit; the limit's hint about
+        # TOMLDecodeError and JSONDecodeError are ValueErrors, and so is a decimal integer
+        # beyond Python's str->int digit limit, whose hint (after ';') about
         # sys.set_int_max_str_digits is not for an operator.
-        raise ConfigError(f"{source}: invalid TOML: {str(exc).split(';')[0]}") from exc
+        raise ConfigError(f"{source}: invalid {language}: {str(exc).split(';')[0]}") from exc
+
+
+def _parse_toml(text: str, source: str) -> dict[str, Any]:
+    with _parse_errors(source, "TOML"):
+        data = tomllib.loads(text)
     problem = _shape_error(data)
     if problem is not None:
         raise ConfigError(f"{source}: {problem}")
@@ -184,15 +191,9 @@ def _env_value(raw: str, source: str) -> Any:
     # channel named "0" stays a string); arrays and tables are JSON.
     if not raw.lstrip().startswith(("[", "{")):
         return raw
-    try:
-        return json.loads(raw)
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"{source}: invalid JSON: {exc}") from exc
-    except RecursionError:
-        raise _nested_too_deep(source) from None
-    except ValueError as exc:
-        # A decimal integer beyond Python's str->int digit limit.
-        raise ConfigError(f"{source}: invalid JSON: {str(exc).split(';')[0]}") from exc
+    with _parse_errors(source, "JSON"):
+        value = json.loads(raw)
+    return value
 
 
 def _env_layer(environ: Mapping[str, str]) -> dict[str, tuple[dict[str, Any], str]]:

@@ -20,16 +20,15 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from compensation import methods
-from compensation.errors import TeachingDataError
 from compensation.evaluation import point_errors, pose_errors
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
 from compensation.planning import plan_poses
 from compensation.teaching import (
     SENSOR_COLUMNS,
-    SENSOR_FOR_COLUMN,
     QuerySet,
     TeachingSet,
+    check_sensor_value,
     format_query_csv,
     parse_query_csv,
     parse_teaching_csv,
@@ -132,14 +131,7 @@ def _check_reachable(queries: QuerySet, config: RodfeedConfig, source: str) -> N
     command reads back)."""
     for values, line in zip(queries.sensors, queries.source_lines, strict=True):
         for value, column in zip(values, SENSOR_COLUMNS, strict=True):
-            sensor = getattr(config.sensors, SENSOR_FOR_COLUMN[column])
-            if not sensor.min_value <= value <= sensor.max_value:
-                raise TeachingDataError(
-                    f"column {column!r}: {value:g} is outside the sensor's plausible range "
-                    f"[{sensor.min_value:g}, {sensor.max_value:g}]",
-                    line=line,
-                    source=source,
-                )
+            check_sensor_value(float(value), column, config.sensors, line, source)
 
 
 # --- evaluate -------------------------------------------------------------------------
