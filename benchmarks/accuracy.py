@@ -31,27 +31,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from compensation import paper
 from compensation.evaluation import pose_errors
 from compensation.grid import SectorGrid
-from compensation.kinematics import Chain
 from compensation.methods import RigScales, fit_method
 from compensation.planning import plan_poses
 from compensation.teaching import TeachingSet
-from config import load_config
-from drivers.sim.truth import TEACHING_JITTER, GroundTruth
+from drivers.sim.truth import GroundTruth
+from tests.conftest import shipped_rig, taught_sensors, within_working_range
 
-PAPER_L_MM = (-110.0, 0.0, 220.0, 440.0)
 BUDGETS = (12, 24, 48)
 STRUCTURES = ("geometric", "compliant")
-
-
-def grid_sensors(grid: SectorGrid, rng: np.random.Generator) -> np.ndarray:
-    dh, dt = TEACHING_JITTER
-    rows = [
-        (h + rng.uniform(-dh, dh), tr, t + rng.uniform(-dt, dt))
-        for h in grid.height_nodes_mm
-        for t in grid.angle_nodes_deg
-        for tr in PAPER_L_MM
-    ]
-    return np.clip(np.array(rows), [0.0, -440.0, -90.0], [400.0, 440.0, 90.0])
 
 
 def uniform_sensors(n: int, rng: np.random.Generator, working) -> np.ndarray:  # type: ignore[no-untyped-def]
@@ -92,10 +79,8 @@ def main() -> None:
     parser.add_argument("--restarts", type=int, default=3)
     args = parser.parse_args()
 
-    config = load_config(environ={})
+    config, chain, grid = shipped_rig()
     rig, working = config.rig, config.working_range
-    chain = Chain.from_config(rig)
-    grid = SectorGrid.from_config(config.sectors, working)
     header = (
         "| structure | method | taught poses | picked | pos RMS mm | pos 95 % mm | pos max mm "
         "| ori RMS ° | ori max ° | grid-line pos max mm | grid-line ori max ° |"
@@ -111,7 +96,7 @@ def main() -> None:
         held_truth = truth.pose(held)
         on_lines = line_sensors(grid, 20, rng)
         on_lines_truth = truth.pose(on_lines)
-        grid_s = grid_sensors(grid, rng)
+        grid_s = within_working_range(taught_sensors(grid, rng))
         grid_set = TeachingSet(grid_s, truth.teach(grid_s, rng))
 
         model = paper.Predictor.build(paper.fit(grid_set, chain, grid), chain, working)

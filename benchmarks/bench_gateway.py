@@ -24,8 +24,6 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from compensation.grid import SectorGrid
-from compensation.kinematics import Chain
 from compensation.teaching import format_teaching_csv
 from config import load_config
 from drivers.can.bus import PythonCanPort
@@ -35,7 +33,7 @@ from drivers.sim.motion import Hold, Motion
 from drivers.sim.sensors import SensorTruth
 from drivers.sim.traffic import SimulatedRig
 from gateway import offline
-from tests.conftest import make_teaching, rigid_error
+from tests.conftest import make_teaching, rigid_error, shipped_rig
 from tests.gateway_harness import FEED_AT, finished, running_system, write_config
 
 
@@ -92,9 +90,7 @@ def main() -> None:
     parser.add_argument("--cycles", type=int, default=1000)
     parser.add_argument("--idle-s", type=float, default=10.0)
     args = parser.parse_args()
-    config = load_config(environ={})
-    chain = Chain.from_config(config.rig)
-    grid = SectorGrid.from_config(config.sectors, config.working_range)
+    config, chain, grid = shipped_rig()
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         teach = tmp / "teach.csv"

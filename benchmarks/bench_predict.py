@@ -19,10 +19,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from compensation import paper
-from compensation.grid import SectorGrid
-from compensation.kinematics import Chain
-from config import load_config
-from tests.conftest import make_teaching, rigid_error
+from tests.conftest import make_teaching, random_sensors, rigid_error, shipped_rig
 
 
 def timed(fn, repeat: int) -> list[float]:  # type: ignore[no-untyped-def]
@@ -40,19 +37,10 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=7)
     args = parser.parse_args()
 
-    config = load_config(environ={})
-    chain = Chain.from_config(config.rig)
-    grid = SectorGrid.from_config(config.sectors, config.working_range)
+    config, chain, grid = shipped_rig()
     model = paper.fit(make_teaching(chain, grid, rigid_error()), chain, grid)
     weights, working = config.compensation.paper, config.working_range
-    rng = np.random.default_rng(0)
-    q = np.column_stack(
-        [
-            rng.uniform(0, 400, args.batch),
-            rng.uniform(-440, 440, args.batch),
-            rng.uniform(-90, 90, args.batch),
-        ]
-    )
+    q = random_sensors(args.batch, np.random.default_rng(0))
     one = q[:1]
     paper.predict(model, chain, working, weights, one)  # warm caches
 

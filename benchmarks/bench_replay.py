@@ -22,8 +22,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from compensation import paper
-from compensation.grid import SectorGrid
-from compensation.kinematics import Chain
 from config import load_config
 from drivers.can.frames import (
     NmtState,
@@ -34,7 +32,7 @@ from drivers.can.frames import (
     encode_tpdo,
 )
 from gateway.replay import read_log, replay
-from tests.conftest import make_teaching, rigid_error
+from tests.conftest import make_teaching, rigid_error, shipped_rig
 
 MAX_FRAME_RATE_1MBIT = 7_400
 
@@ -90,11 +88,9 @@ def main() -> None:
         help="compensate each request with a paper model (default: theoretical)",
     )
     args = parser.parse_args()
-    config = load_config(environ={})
+    config, chain, grid = shipped_rig()
     predictor = None
     if args.model:
-        chain = Chain.from_config(config.rig)
-        grid = SectorGrid.from_config(config.sectors, config.working_range)
         model = paper.fit(make_teaching(chain, grid, rigid_error()), chain, grid)
         predictor = paper.Predictor.build(model, chain, config.working_range)
 

@@ -45,7 +45,7 @@ from compensation.errors import InputError
 from compensation.kinematics import VARIABLES, Chain
 from compensation.rotations import axis_rotation, matrix_from_zyz_deg, zyz_deg_from_matrix
 from compensation.teaching import TeachingSet
-from config.schema import IDENTIFICATION_MM_PER_DEG, RigConfig
+from config.schema import IDENTIFICATION_MM_PER_DEG, JOINT_VARIABLES, SENSOR_NAMES, RigConfig
 
 FloatArray = NDArray[np.float64]
 Loss = Literal["linear", "soft_l1", "huber", "cauchy"]
@@ -53,7 +53,9 @@ Loss = Literal["linear", "soft_l1", "huber", "cauchy"]
 METHOD = "kinematic"
 _AXES = ("x", "y", "z")
 _AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
-SENSOR_FOR_VARIABLE = {"height": "lift", "translation": "translation", "angle": "angle"}
+SENSOR_FOR_VARIABLE: dict[str, str] = dict(zip(JOINT_VARIABLES, SENSOR_NAMES, strict=True))
+# No parameter of a rig is this large (mm, degrees, scale fractions); see from_parameters.
+MAX_ABS_PARAMETER = 1e4
 # A column whose part not explained by the preferred columns is below this fraction
 # of its norm is a linear combination of them: the data cannot separate it.
 DEPENDENT_TOL = 1e-6
@@ -318,7 +320,15 @@ class KinematicModel:
             raise InputError(f"kinematic model: unknown parameter(s) {', '.join(unknown)}")
         values = np.zeros(layout.size)
         for name, value in params.items():
-            values[layout.index[name]] = float(value)
+            # bool is an int to Python; null, text and 1e400 are no parameter values.
+            if not isinstance(value, int | float) or isinstance(value, bool):
+                raise InputError(f"kinematic model: parameter {name} is not a number")
+            number = float(value)
+            # Offsets in mm, rotations in degrees, scale errors as fractions: a parameter
+            # beyond ±1e4 is a damaged model (and would overflow the chain's arithmetic).
+            if not abs(number) <= MAX_ABS_PARAMETER:
+                raise InputError(f"kinematic model: parameter {name} is out of bounds")
+            values[layout.index[name]] = number
         report = data.get("report", {})
         return cls(layout, values, dict(report) if isinstance(report, Mapping) else {})
 

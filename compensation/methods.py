@@ -161,6 +161,9 @@ class FittedMethod:
         if (method == "kinematic+gp") != (residual is not None):
             raise InputError(f"fitted method {method!r}: residual model missing or unexpected")
         support = np.asarray(data.get("support"), dtype=np.float64).reshape(-1, 3)
+        # JSON null reads as NaN here: a support pose that is not a number is no pose.
+        if not len(support) or not np.all(np.abs(support) <= 1e6):  # NaN fails this too
+            raise InputError("fitted method: 'support' must be taught poses of finite numbers")
         choice = data.get("choice", {})
         return cls(
             method,

@@ -29,6 +29,7 @@ position outputs in mm, and over the three rotation outputs in degrees.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -217,14 +218,21 @@ class ComponentGP:
 
     @classmethod
     def from_parameters(cls, data: Mapping[str, object], inputs: FloatArray) -> ComponentGP:
-        return cls.build(
-            inputs,
-            _number(data["output_scale"]),
-            _array(data["length_scale"]),
-            _number(data["signal"]),
-            _number(data["noise"]),
-            alpha=_array(data["alpha"]),
-        )
+        length, alpha = _array(data["length_scale"]), _array(data["alpha"])
+        signal, noise = _number(data["signal"]), _number(data["noise"])
+        scale = _number(data["output_scale"])
+        # Far beyond what a fit gives (inputs are normalised to about [0, 1]), and where
+        # the kernel's arithmetic would overflow: a damaged model, not a rig.
+        if length.shape != (3,) or not np.all((length >= 1e-6) & (length <= 1e6)):
+            raise InputError("residual model: length scales must be within [1e-6, 1e6]")
+        if not (0 < signal <= 1e6 and 0 <= noise <= 1e6 and 0 < scale <= 1e6):
+            raise InputError("residual model: signal, noise and output scale out of bounds")
+        if alpha.shape != (len(inputs),) or not np.all(np.abs(alpha) <= 1e15):
+            raise InputError("residual model: one bounded weight per training pose")
+        try:
+            return cls.build(inputs, scale, length, signal, noise, alpha=alpha)
+        except np.linalg.LinAlgError as exc:
+            raise InputError(f"residual model: its kernel is not positive definite: {exc}") from exc
 
 
 @dataclass(frozen=True)
@@ -277,13 +285,23 @@ class GroupGP:
 def _array(value: object) -> FloatArray:
     if not isinstance(value, Sequence):
         raise InputError("residual model: expected a list of numbers")
-    return np.asarray(value, dtype=np.float64)
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError("residual model: expected a list of numbers") from None
+    # JSON null reads as NaN: a parameter that is not a number is a broken model.
+    if not np.all(np.isfinite(array)):
+        raise InputError("residual model: expected finite numbers")
+    return array
 
 
 def _number(value: object) -> float:
-    if not isinstance(value, int | float):
+    if not isinstance(value, int | float) or isinstance(value, bool):
         raise InputError("residual model: expected a number")
-    return float(value)
+    number = float(value)
+    if not math.isfinite(number):
+        raise InputError("residual model: expected a finite number")
+    return number
 
 
 def as_input_scale(value: object) -> FloatArray:
@@ -380,6 +398,8 @@ class ResidualModel:
         # weights are in those units.
         scale = as_input_scale(data["input_scale"])
         sensors = _array(data["sensors"]).reshape(-1, 3)
+        if not np.all(np.abs(sensors) <= 1e6):  # no sensor reads a kilometre
+            raise InputError("residual model: training poses out of bounds")
         u = normalise(sensors, scale)
         pos, rot = data["position"], data["rotation"]
         if not isinstance(pos, Mapping) or not (rot is None or isinstance(rot, Mapping)):

@@ -90,6 +90,7 @@ class FeedRecord:
     decision: Decision | None = None
     target: Pose | None = None
     arrived: Pose | None = None
+    write_started_s: float | None = None  # the mailbox write began: the target may be out
     written_s: float | None = None
     finished_s: float | None = None
 
@@ -232,6 +233,7 @@ class FeedCycle:
         try:
             await self._cycle(record)
         except _AbortedError:
+            self._note_possibly_written(record)
             await self._refuse(record, Outcome.ABORTED, "aborted while waiting for the robot")
         except Exception as exc:
             # A bug of ours must end this request, not the service: the PLC gets a
@@ -261,6 +263,15 @@ class FeedCycle:
             message=message,
             **record.request.fields(),
         )
+
+    def _note_possibly_written(self, record: FeedRecord) -> bool:
+        """After a write that did not return: register 14 may have gone out (the mailbox
+        holds the sequence as pending; none was pending when the write began), and the
+        robot may act on the target. Recorded as written then."""
+        out = record.write_started_s is not None and self._mailbox.pending_sequence is not None
+        if out and record.written_s is None:
+            record.written_s = self._clock()
+        return out
 
     def _check_abort(self, record: FeedRecord) -> None:
         if self.latch.aborted(record.request.generation):
@@ -318,6 +329,7 @@ class FeedCycle:
         )
         self._report.target_chosen(record, decision)
         self._check_abort(record)
+        record.write_started_s = self._clock()
         try:
             sequence = await self._abortable(record, self._mailbox.write_target(target, command))
         except (RobotNotReady, TargetUnacknowledged) as exc:
@@ -327,8 +339,7 @@ class FeedCycle:
             await self._refuse(record, Outcome.NO_COMPENSATION, str(exc))
             return
         except RobotError as exc:
-            # Register 14 may have gone out (the sequence is pending): the robot may act.
-            written = self._mailbox.pending_sequence is not None
+            written = self._note_possibly_written(record)
             outcome = Outcome.ROBOT_TIMEOUT if written else Outcome.ROBOT_NOT_READY
             await self._refuse(record, outcome, f"robot link: {exc}")
             return

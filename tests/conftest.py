@@ -169,7 +169,24 @@ def make_teaching(
     skip: set[tuple[float, float]] | None = None,
 ) -> TeachingSet:
     """Teaching points on every boundary line, near each node as in the paper."""
-    rng = np.random.default_rng(seed)
+    sensors = taught_sensors(
+        grid, np.random.default_rng(seed), translations_mm=translations_mm, jitter=jitter, skip=skip
+    )
+    theoretical = chain.poses(*sensors.T)
+    return TeachingSet(sensors, error(sensors, theoretical))
+
+
+def taught_sensors(
+    grid: SectorGrid,
+    rng: np.random.Generator,
+    *,
+    translations_mm: tuple[float, ...] = PAPER_TEACH_L_MM,
+    jitter: tuple[float, float] = TEACHING_JITTER,
+    skip: set[tuple[float, float]] | None = None,
+) -> np.ndarray:
+    """Where the operator stops to teach every boundary line (N, 3): near each node of
+    the grid (H and θ within ±`jitter`), at each translation; node by node, H before θ,
+    one H and one θ drawn a row. `skip` leaves out the lines at these (H, θ) nodes."""
     rows = []
     for h in grid.height_nodes_mm:
         for t in grid.angle_nodes_deg:
@@ -183,6 +200,31 @@ def make_teaching(
                         t + rng.uniform(-jitter[1], jitter[1]),
                     )
                 )
-    sensors = np.array(rows)
-    theoretical = chain.poses(*sensors.T)
-    return TeachingSet(sensors, error(sensors, theoretical))
+    return np.array(rows)
+
+
+# The shipped working range (config/default.toml): H mm, L mm, θ deg.
+WORKING_LOW = (0.0, -440.0, -90.0)
+WORKING_HIGH = (400.0, 440.0, 90.0)
+
+
+def within_working_range(sensors: np.ndarray) -> np.ndarray:
+    """`sensors` (N, 3) clipped into the shipped working range."""
+    clipped: np.ndarray = np.clip(sensors, WORKING_LOW, WORKING_HIGH)
+    return clipped
+
+
+def random_sensors(n: int, rng: np.random.Generator) -> np.ndarray:
+    """`n` sensor positions (n, 3) uniform over the shipped working range: the n heights
+    drawn first, then the n translations, then the n angles."""
+    return np.column_stack(
+        [rng.uniform(low, high, n) for low, high in zip(WORKING_LOW, WORKING_HIGH, strict=True)]
+    )
+
+
+def shipped_rig() -> tuple[RodfeedConfig, Chain, SectorGrid]:
+    """The shipped configuration, its chain and its grid, as the fixtures `config`,
+    `chain` and `grid` give them: for the scripts (the benchmarks), which have no fixtures."""
+    config = load_config(environ={})
+    chain = Chain.from_config(config.rig)
+    return config, chain, SectorGrid.from_config(config.sectors, config.working_range)

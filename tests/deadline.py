@@ -5,6 +5,8 @@ out it prints every task's stack (for the CI log) and raises TimeoutError. It us
 `asyncio.timeout`, not `asyncio.wait_for`, which on Python 3.11 can swallow a
 cancellation that races its timeout (see CHANGELOG, 0.1.0).
 
+`run_link` is `run` with the shorter deadline of a test of one link on loopback.
+
 `eventually(predicate, timeout_s, what)` polls a condition from inside the loop.
 """
 
@@ -32,6 +34,15 @@ def run(coro: Coroutine[Any, Any, T], timeout_s: float = 60.0) -> T:
             raise TimeoutError(f"test still running after {timeout_s} s") from None
 
     return asyncio.run(bounded())
+
+
+# The deadline of a test of one link on loopback: a robot's, a broker's.
+LINK_DEADLINE_S = 20.0
+
+
+def run_link(coro: Coroutine[Any, Any, T], timeout_s: float = LINK_DEADLINE_S) -> T:
+    """`run` with the deadline of a link's test, `LINK_DEADLINE_S`."""
+    return run(coro, timeout_s)
 
 
 async def eventually(

@@ -107,7 +107,7 @@ class System:
             if time.monotonic() > deadline:
                 raise AssertionError(
                     f"answers for {sequence}: {self.answers_for(sequence, start)} (state "
-                    f"{self.gateway.state}, last {self.gateway.history[-1:]})"
+                    f"{self.gateway.state}, last {list(self.gateway.history)[-1:]})"
                 )
             await asyncio.sleep(0.01)
         return self.answers_for(sequence, start)
@@ -119,6 +119,12 @@ class System:
     async def feed(self, command: PlcCommand = PlcCommand.FEED, rod: int = 1) -> list[int]:
         seq = await self.request(command, rod)
         return await self.wait_answer(seq, lambda a: bool(a) and (a[-1] >= 0x80 or a[-1] == 2))
+
+    async def abort_once_written(self) -> tuple[int, int]:
+        """A feed request, then an abort once the robot has its target: both sequences."""
+        seq = await self.request()
+        await wait_for(lambda: len(self.robot.received) == 1, 3.0, "target written")
+        return seq, await self.request(PlcCommand.ABORT)
 
 
 def finished(answers: list[int]) -> bool:

@@ -45,6 +45,14 @@ def lines(result: subprocess.CompletedProcess[str]) -> list[dict]:  # type: igno
     return [json.loads(line) for line in result.stdout.splitlines()]
 
 
+def at(height: str, translation: str, angle: str) -> list[str]:
+    """One query's options: `--height H --translation T --angle A`."""
+    return ["--height", height, "--translation", translation, "--angle", angle]
+
+
+INTERIOR = at("183.03", "280.51", "17.05")  # the interior query of the paper's worked example
+
+
 @pytest.fixture(scope="module")
 def files(tmp_path_factory: pytest.TempPathFactory, chain: Chain, grid: SectorGrid) -> dict:  # type: ignore[type-arg]
     root = tmp_path_factory.mktemp("cli")
@@ -57,19 +65,15 @@ def files(tmp_path_factory: pytest.TempPathFactory, chain: Chain, grid: SectorGr
 
 
 def test_pose_gives_the_papers_numbers() -> None:
-    pose = lines(
-        rodfeed("pose", "--height", "100.02", "--translation", "-110.7", "--angle", "20.04")
-    )[0]
+    pose = lines(rodfeed("pose", *at("100.02", "-110.7", "20.04")))[0]
     assert set(pose) == {"x", "y", "z", "a", "b", "c"}
     assert pose["x"] == pytest.approx(-1.445, abs=1e-3)
     assert pose["z"] == pytest.approx(916.25, abs=1e-2)
     assert (pose["a"], pose["b"], pose["c"]) == (0.0, pytest.approx(159.96), -90.0)
-    pose = lines(
-        rodfeed("pose", "--height", "199.82", "--translation", "439.9", "--angle", "19.84")
-    )[0]
+    pose = lines(rodfeed("pose", *at("199.82", "439.9", "19.84")))[0]
     assert pose["x"] == pytest.approx(517.44, abs=1e-2)
     assert pose["z"] == pytest.approx(1202.9, abs=0.05)
-    negative = lines(rodfeed("pose", "--height", "0", "--translation", "0", "--angle", "-30"))[0]
+    negative = lines(rodfeed("pose", *at("0", "0", "-30")))[0]
     assert (negative["a"], negative["b"], negative["c"]) == (-180.0, pytest.approx(150.0), 90.0)
 
 
@@ -113,18 +117,7 @@ def test_fit_reports_and_writes_a_model(files: dict) -> None:  # type: ignore[ty
 
 
 def test_predict_interior_query(files: dict) -> None:  # type: ignore[type-arg]
-    out = lines(
-        rodfeed(
-            "predict",
-            files["model"],
-            "--height",
-            "183.03",
-            "--translation",
-            "280.51",
-            "--angle",
-            "17.05",
-        )
-    )
+    out = lines(rodfeed("predict", files["model"], *INTERIOR))
     assert len(out) == 1
     line = out[0]
     assert set(line) == {"query", "theoretical", "corrected", "method", "detail"}
@@ -156,34 +149,10 @@ def test_predict_interior_query(files: dict) -> None:  # type: ignore[type-arg]
 
 
 def test_predict_on_line_and_eta(files: dict) -> None:  # type: ignore[type-arg]
-    line = lines(
-        rodfeed(
-            "predict",
-            files["model"],
-            "--height",
-            "200.5",
-            "--translation",
-            "100",
-            "--angle",
-            "-29.8",
-        )
-    )[0]
+    line = lines(rodfeed("predict", files["model"], *at("200.5", "100", "-29.8")))[0]
     assert line["detail"]["on_line"] == {"height_mm": 200.0, "angle_deg": -30.0}
     assert "vertices" not in line["detail"]
-    idw = lines(
-        rodfeed(
-            "predict",
-            files["model"],
-            "--height",
-            "183.03",
-            "--translation",
-            "280.51",
-            "--angle",
-            "17.05",
-            "--eta",
-            "1,0",
-        )
-    )[0]
+    idw = lines(rodfeed("predict", files["model"], *INTERIOR, "--eta", "1,0"))[0]
     vertices = idw["detail"]["vertices"]
     assert [v["weight"] for v in vertices] == [v["distance_weight"] for v in vertices]
 
@@ -202,16 +171,7 @@ def test_predict_batch_matches_single_and_reports_errors(files: dict, chain: Cha
     for i in (0, 2, 3):
         h, tr, t = queries[i]
         single = lines(
-            rodfeed(
-                "predict",
-                files["model"],
-                "--height",
-                repr(float(h)),
-                "--translation",
-                repr(float(tr)),
-                "--angle",
-                repr(float(t)),
-            )
+            rodfeed("predict", files["model"], *at(repr(float(h)), repr(float(tr)), repr(float(t))))
         )[0]
         assert single == batch[i]
 
@@ -222,9 +182,7 @@ def test_untaught_region_is_refused(files: dict, chain: Chain, grid: SectorGrid)
     teach.write_text(format_teaching_csv(teaching))
     model = files["root"] / "partial.json"
     rodfeed("fit", teach, "--out", model)
-    single = rodfeed(
-        "predict", model, "--height", "150", "--translation", "0", "--angle", "15", check=False
-    )
+    single = rodfeed("predict", model, *at("150", "0", "15"), check=False)
     assert single.returncode == 2
     assert single.stdout == ""
     assert len(single.stderr.splitlines()) == 1
@@ -252,38 +210,13 @@ def _bad_inputs(files: dict) -> list[tuple[list[str | Path], str]]:  # type: ign
     other["content_sha256"] = content_checksum(other)
     (root / "other.json").write_text(json.dumps(other))
     model = files["model"]
+    origin = at("1", "0", "0")
     return [
-        (["pose", "--height", "401", "--translation", "0", "--angle", "0"], "working range"),
-        (["pose", "--height", "1", "--translation", "0", "--angle", "nan"], "not a finite"),
+        (["pose", *at("401", "0", "0")], "working range"),
+        (["pose", *at("1", "0", "nan")], "not a finite"),
         (["pose", "--height", "1", "--translation", "0"], "required: --angle"),
-        (
-            [
-                "pose",
-                "--config",
-                root / "bad.toml",
-                "--height",
-                "1",
-                "--translation",
-                "0",
-                "--angle",
-                "0",
-            ],
-            "can.bogus: unknown key",
-        ),
-        (
-            [
-                "pose",
-                "--config",
-                root / "none.toml",
-                "--height",
-                "1",
-                "--translation",
-                "0",
-                "--angle",
-                "0",
-            ],
-            "cannot read configuration",
-        ),
+        (["pose", "--config", root / "bad.toml", *origin], "can.bogus: unknown key"),
+        (["pose", "--config", root / "none.toml", *origin], "cannot read configuration"),
         (["calibrate", "--counts", "5", "5", "--span", "1"], "must differ"),
         (["calibrate", "--counts", "1", "x", "--span", "1"], "not a whole number"),
         (["calibrate", "--counts", "1", "2", "--span", "1", "--sensor", "depth"], "unknown sensor"),
@@ -291,69 +224,14 @@ def _bad_inputs(files: dict) -> list[tuple[list[str | Path], str]]:  # type: ign
         (["fit", root / "bad.csv", "--out", root / "m.json"], "bad.csv:1: header lacks"),
         (["fit", root / "badrow.csv", "--out", root / "m.json"], "badrow.csv:2: 8 fields"),
         (["fit", files["teach"], "--out", root / "m.json", "--method", "magic"], "unknown method"),
-        (
-            [
-                "predict",
-                root / "broken.json",
-                "--height",
-                "1",
-                "--translation",
-                "0",
-                "--angle",
-                "0",
-            ],
-            "broken.json: method: Field required",
-        ),
-        (
-            [
-                "predict",
-                root / "notjson.json",
-                "--height",
-                "1",
-                "--translation",
-                "0",
-                "--angle",
-                "0",
-            ],
-            "notjson.json: not JSON",
-        ),
-        (
-            ["predict", root / "other.json", "--height", "1", "--translation", "0", "--angle", "0"],
-            "other rig geometry",
-        ),
+        (["predict", root / "broken.json", *origin], "broken.json: method: Field required"),
+        (["predict", root / "notjson.json", *origin], "notjson.json: not JSON"),
+        (["predict", root / "other.json", *origin], "other rig geometry"),
         (["predict", model, "--height", "1"], "give --height, --translation and --angle"),
         (["predict", model, "--input", root / "q.csv"], "q.csv:2: column 'angle_deg'"),
-        (
-            [
-                "predict",
-                model,
-                "--height",
-                "1",
-                "--translation",
-                "0",
-                "--angle",
-                "0",
-                "--eta",
-                "0.7,0.7",
-            ],
-            "--eta: ",
-        ),
-        (
-            [
-                "predict",
-                model,
-                "--height",
-                "1",
-                "--translation",
-                "0",
-                "--angle",
-                "0",
-                "--eta",
-                "half",
-            ],
-            "--eta: expected E1,E2",
-        ),
-        (["predict", model, "--height", "1", "--translation", "999", "--angle", "0"], "0x82"),
+        (["predict", model, *origin, "--eta", "0.7,0.7"], "--eta: "),
+        (["predict", model, *origin, "--eta", "half"], "--eta: expected E1,E2"),
+        (["predict", model, *at("1", "999", "0")], "0x82"),
         (["frobnicate"], "invalid choice"),
         ([], "required: COMMAND"),
     ]
@@ -426,9 +304,7 @@ def assert_bad_input(result: subprocess.CompletedProcess[str], *fragments: str) 
 def test_nested_json_model_file_is_bad_input(files: dict) -> None:  # type: ignore[type-arg]
     model = files["root"] / "nested.json"
     model.write_text("[" * 60000)
-    result = rodfeed(
-        "predict", model, "--height", "1", "--translation", "0", "--angle", "0", check=False
-    )
+    result = rodfeed("predict", model, *at("1", "0", "0"), check=False)
     assert_bad_input(result, "nested.json")
 
 

@@ -47,8 +47,9 @@ from compensation.teaching import (
     parse_query_csv,
 )
 from gateway import cli
-from tests.conftest import make_teaching, rigid_error
+from tests.conftest import make_teaching, random_sensors, rigid_error
 from tests.envelope import envelope
+from tests.test_cli import INTERIOR
 
 FIXTURES = Path(__file__).parent / "fixtures" / "can"
 LOG_SUFFIXES = (".asc", ".blf", ".csv", ".db", ".log", ".mf4", ".trc")
@@ -208,11 +209,7 @@ def files(tmp_path_factory: pytest.TempPathFactory, chain: Chain, grid: SectorGr
     )
     (root / "teach.csv").write_text(teach_text)
     (root / "small.csv").write_text(small_text)
-    rng = np.random.default_rng(7)
-    queries = np.column_stack(
-        [rng.uniform(0, 400, 12), rng.uniform(-440, 440, 12), rng.uniform(-90, 90, 12)]
-    )
-    queries_text = format_query_csv(queries)
+    queries_text = format_query_csv(random_sensors(12, np.random.default_rng(7)))
     (root / "queries.csv").write_text(queries_text)
     for name, teach, method in (
         ("model.json", "teach.csv", "paper"),
@@ -361,51 +358,53 @@ def existing_file(files: Files, *good: Path) -> st.SearchStrategy[str]:
     return st.sampled_from([str(p) for p in good] * 3 + [str(p) for p in bad])
 
 
+Options = list[st.SearchStrategy[list[str]]]
+
+
+def arguments(
+    data: st.DataObject,
+    files: Files,
+    command: str,
+    positionals: list[st.SearchStrategy[str]],
+    options: Options,
+    known: tuple[str, ...],
+) -> list[str]:
+    """A `command_line` drawn from `data`, with `config_option` last among its options."""
+    return data.draw(command_line(command, positionals, [*options, config_option(files)], known))
+
+
+# A query's three options (pose, predict): mostly a sane value.
+QUERY_OPTIONS: Options = [
+    option("--height", maybe(sane(-50, 450))),
+    option("--translation", maybe(sane(-500, 500))),
+    option("--angle", maybe(sane(-100, 100))),
+]
+QUERY_NAMES = ("--height", "--translation", "--angle")
+
+
 # --- argument suites -----------------------------------------------------------------------
 
 
 @envelope(examples=400)
 @given(data=st.data())
 def test_pose_arguments(files: Files, data: st.DataObject) -> None:
-    argv = data.draw(
-        command_line(
-            "pose",
-            [],
-            [
-                option("--height", maybe(sane(-50, 450))),
-                option("--translation", maybe(sane(-500, 500))),
-                option("--angle", maybe(sane(-100, 100))),
-                config_option(files),
-            ],
-            ("--height", "--translation", "--angle"),
-        )
-    )
-    assert_envelope(run_cli(argv))
+    assert_envelope(run_cli(arguments(data, files, "pose", [], QUERY_OPTIONS, QUERY_NAMES)))
 
 
 @envelope(examples=400)
 @given(data=st.data())
 def test_calibrate_arguments(files: Files, data: st.DataObject) -> None:
     count = maybe(st.one_of(sane_int(-(2**31), 2**31 - 1), sane_int(-100, 10_000)))
-    argv = data.draw(
-        command_line(
-            "calibrate",
-            [],
-            [
-                option("--counts", count, nargs=2),
-                option("--span", maybe(st.one_of(sane(-1000, 1000), float_text))),
-                option(
-                    "--sensor",
-                    maybe(st.sampled_from(["lift", "height", "translation", "angle", "x"])),
-                ),
-                option("--read", count),
-                option("--read", count),
-                config_option(files),
-            ],
-            ("--counts", "--span", "--sensor", "--read"),
-        )
-    )
-    assert_envelope(run_cli(argv))
+    sensor = maybe(st.sampled_from(["lift", "height", "translation", "angle", "x"]))
+    options: Options = [
+        option("--counts", count, nargs=2),
+        option("--span", maybe(st.one_of(sane(-1000, 1000), float_text))),
+        option("--sensor", sensor),
+        option("--read", count),
+        option("--read", count),
+    ]
+    known = ("--counts", "--span", "--sensor", "--read")
+    assert_envelope(run_cli(arguments(data, files, "calibrate", [], options, known)))
 
 
 @envelope(examples=250)
@@ -417,22 +416,14 @@ def test_predict_arguments(files: Files, data: st.DataObject) -> None:
         st.tuples(any_value, any_value).map(",".join),
         junk_text,
     )
-    argv = data.draw(
-        command_line(
-            "predict",
-            [existing_file(files, files.model, files.kinematic)],
-            [
-                option("--height", maybe(sane(-50, 450))),
-                option("--translation", maybe(sane(-500, 500))),
-                option("--angle", maybe(sane(-100, 100))),
-                st.one_of(st.just([]), option("--input", existing_file(files, files.queries))),
-                st.one_of(st.just([]), option("--eta", eta)),
-                config_option(files),
-            ],
-            ("--height", "--translation", "--angle", "--input", "--eta"),
-        )
-    )
-    assert_envelope(run_cli(argv))
+    options: Options = [
+        *QUERY_OPTIONS,
+        st.one_of(st.just([]), option("--input", existing_file(files, files.queries))),
+        st.one_of(st.just([]), option("--eta", eta)),
+    ]
+    model = existing_file(files, files.model, files.kinematic)
+    known = (*QUERY_NAMES, "--input", "--eta")
+    assert_envelope(run_cli(arguments(data, files, "predict", [model], options, known)))
 
 
 @envelope(examples=100)
@@ -447,19 +438,13 @@ def test_fit_arguments(files: Files, data: st.DataObject) -> None:
         [str(files.scratch / "fit.json")] * 4
         + [str(teaching), f"{teaching.parent}/./{teaching.name}", str(link)]
     )
-    argv = data.draw(
-        command_line(
-            "fit",
-            [st.one_of(st.just(str(teaching)), existing_file(files))],
-            [
-                option("--out", out),
-                # Not auto or kinematic+gp here: seconds per fit.
-                option("--method", maybe(st.sampled_from(["paper", "kinematic"]), weight=5)),
-                config_option(files),
-            ],
-            ("--out", "--method"),
-        )
-    )
+    options: Options = [
+        option("--out", out),
+        # Not auto or kinematic+gp here: seconds per fit.
+        option("--method", maybe(st.sampled_from(["paper", "kinematic"]), weight=5)),
+    ]
+    teach = st.one_of(st.just(str(teaching)), existing_file(files))
+    argv = arguments(data, files, "fit", [teach], options, ("--out", "--method"))
     assume(argv.count("kinematic") + argv.count("--method=kinematic") <= 1)
     before = teaching.read_bytes()
     outcome = run_cli(argv)
@@ -471,21 +456,10 @@ def test_fit_arguments(files: Files, data: st.DataObject) -> None:
 @given(data=st.data())
 def test_replay_arguments(files: Files, data: st.DataObject) -> None:
     logs = [FIXTURES / f"{name}.log" for name in ("feed_ok", "malformed", "retransmission")]
-    argv = data.draw(
-        command_line(
-            "replay",
-            [existing_file(files, *logs)],
-            [
-                st.one_of(
-                    st.just([]),
-                    option("--model", existing_file(files, files.model, files.kinematic)),
-                ),
-                config_option(files),
-            ],
-            ("--model",),
-        )
-    )
-    assert_envelope(run_cli(argv))
+    model = option("--model", existing_file(files, files.model, files.kinematic))
+    options: Options = [st.one_of(st.just([]), model)]
+    log = existing_file(files, *logs)
+    assert_envelope(run_cli(arguments(data, files, "replay", [log], options, ("--model",))))
 
 
 def assert_plan_envelope(outcome: Outcome) -> None:
@@ -502,59 +476,38 @@ def assert_plan_envelope(outcome: Outcome) -> None:
 def test_plan_arguments(files: Files, data: st.DataObject) -> None:
     # A plan of N poses takes N greedy steps: keep the N that would be accepted small.
     size = st.one_of(sane_int(-2, 6), st.sampled_from(HUGE_INTS).map(str), junk_text, float_text)
-    argv = data.draw(
-        command_line(
-            "plan",
-            [],
-            [
-                option("--budget", size),
-                st.sampled_from([[], [], ["--grid"], ["--grid", "x"]]),
-                st.one_of(st.just([]), option("--random", size)),
-                option("--seed", maybe(sane_int(0, 2**70))),
-                option("--out", st.just(str(files.scratch / "plan.csv"))),
-                config_option(files),
-            ],
-            ("--budget", "--grid", "--random", "--seed", "--out"),
-        )
-    )
-    assert_plan_envelope(run_cli(argv))
+    options: Options = [
+        option("--budget", size),
+        st.sampled_from([[], [], ["--grid"], ["--grid", "x"]]),
+        st.one_of(st.just([]), option("--random", size)),
+        option("--seed", maybe(sane_int(0, 2**70))),
+        option("--out", st.just(str(files.scratch / "plan.csv"))),
+    ]
+    known = ("--budget", "--grid", "--random", "--seed", "--out")
+    assert_plan_envelope(run_cli(arguments(data, files, "plan", [], options, known)))
 
 
 @envelope(examples=100)
 @given(data=st.data())
 def test_simulate_arguments(files: Files, data: st.DataObject) -> None:
-    argv = data.draw(
-        command_line(
-            "simulate",
-            [existing_file(files, files.queries)],
-            [
-                option("--out", st.just(str(files.scratch / "simulated.csv"))),
-                option("--seed", maybe(sane_int(0, 2**70))),
-                option("--structure", maybe(st.sampled_from(["geometric", "compliant"]))),
-                st.sampled_from([[], ["--exact"], ["--exact=1"]]),
-                config_option(files),
-            ],
-            ("--out", "--seed", "--structure", "--exact"),
-        )
-    )
-    assert_envelope(run_cli(argv))
+    options: Options = [
+        option("--out", st.just(str(files.scratch / "simulated.csv"))),
+        option("--seed", maybe(sane_int(0, 2**70))),
+        option("--structure", maybe(st.sampled_from(["geometric", "compliant"]))),
+        st.sampled_from([[], ["--exact"], ["--exact=1"]]),
+    ]
+    queries = existing_file(files, files.queries)
+    known = ("--out", "--seed", "--structure", "--exact")
+    assert_envelope(run_cli(arguments(data, files, "simulate", [queries], options, known)))
 
 
 @envelope(examples=40)
 @given(data=st.data())
 def test_evaluate_arguments(files: Files, data: st.DataObject) -> None:
-    argv = data.draw(
-        command_line(
-            "evaluate",
-            [existing_file(files, files.small), existing_file(files, files.teach)],
-            [
-                # Only the quick method: kinematic+gp and auto take seconds.
-                option("--method", maybe(st.just("paper"), weight=5)),
-                config_option(files),
-            ],
-            ("--method", "--report"),
-        )
-    )
+    teaching = [existing_file(files, files.small), existing_file(files, files.teach)]
+    # Only the quick method: kinematic+gp and auto take seconds.
+    method = option("--method", maybe(st.just("paper"), weight=5))
+    argv = arguments(data, files, "evaluate", teaching, [method], ("--method", "--report"))
     assume("--method" in argv or any(a.startswith("--method=") for a in argv))
     assert_envelope(run_cli(argv))
 
@@ -563,7 +516,7 @@ def test_evaluate_arguments(files: Files, data: st.DataObject) -> None:
 @given(data=st.data())
 def test_methods_and_health_arguments(files: Files, data: st.DataObject) -> None:
     command = data.draw(st.sampled_from(["methods", "health"]))
-    options = [config_option(files)]
+    options: Options = [config_option(files)]
     if command == "health":
         options.append(option("--max-age", maybe(sane(0, 1e6))))
     argv = data.draw(command_line(command, [], options, ("--max-age",)))
@@ -813,7 +766,7 @@ def csv_text(draw: st.DrawFn, base: str) -> bytes:
                 row.pop()
             else:
                 row.append(draw(csv_cell))
-        elif what == "bom":
+        elif what == "bom" and rows[0]:  # a header emptied by an earlier mutation has none
             rows[0][0] = "\ufeff" + rows[0][0]
         elif what == "crlf":
             rows = [[*row[:-1], row[-1] + "\r"] if row else row for row in rows]
@@ -843,32 +796,35 @@ def _write(path: Path, content: bytes) -> Path:
     return path
 
 
-QUERY = ["--height", "183.03", "--translation", "280.51", "--angle", "17.05"]
+def fit_mutated(
+    files: Files, data: st.DataObject, text: str, names: tuple[str, str], *options: str
+) -> Path | None:
+    """`fit` (with `options`) of a teaching file drawn from `text`, both in scratch under
+    `names` (teaching, model): within the envelope, and the model if it wrote one."""
+    teach = _write(files.scratch / names[0], data.draw(csv_text(text)))
+    model = files.scratch / names[1]
+    model.unlink(missing_ok=True)
+    fitted = run_cli(["fit", str(teach), "--out", str(model), *options])
+    assert_envelope(fitted)
+    return model if fitted.status == 0 else None
 
 
 @envelope(examples=250)
 @given(data=st.data())
 def test_fit_paper_takes_any_teaching_file(files: Files, data: st.DataObject) -> None:
-    teach = _write(files.scratch / "teach-fuzz.csv", data.draw(csv_text(files.teach_text)))
-    model = files.scratch / "fit-paper.json"
-    model.unlink(missing_ok=True)
-    fitted = run_cli(["fit", str(teach), "--out", str(model)])
-    assert_envelope(fitted)
-    if fitted.status == 0:
+    model = fit_mutated(files, data, files.teach_text, ("teach-fuzz.csv", "fit-paper.json"))
+    if model is not None:
         # Whatever fit accepted and wrote, predict can load (or refuse with exit 2).
-        assert_envelope(run_cli(["predict", str(model), *QUERY]))
+        assert_envelope(run_cli(["predict", str(model), *INTERIOR]))
         assert_envelope(run_cli(["predict", str(model), "--input", str(files.queries)]))
 
 
 @envelope(examples=25)
 @given(data=st.data())
 def test_fit_kinematic_takes_any_teaching_file(files: Files, data: st.DataObject) -> None:
-    teach = _write(files.scratch / "teach-fuzz-k.csv", data.draw(csv_text(files.small_text)))
-    model = files.scratch / "fit-kinematic.json"
-    model.unlink(missing_ok=True)
-    fitted = run_cli(["fit", str(teach), "--out", str(model), "--method", "kinematic"])
-    assert_envelope(fitted)
-    if fitted.status == 0:
+    names = ("teach-fuzz-k.csv", "fit-kinematic.json")
+    model = fit_mutated(files, data, files.small_text, names, "--method", "kinematic")
+    if model is not None:
         assert_envelope(run_cli(["predict", str(model), "--input", str(files.queries)]))
 
 
@@ -997,7 +953,7 @@ def test_predict_takes_any_model_file(files: Files, data: st.DataObject) -> None
     model = _write(files.scratch / "model-fuzz.json", data.draw(model_text(docs)))
     how = data.draw(st.sampled_from(["single", "batch", "replay"]))
     if how == "single":
-        assert_envelope(run_cli(["predict", str(model), *QUERY]))
+        assert_envelope(run_cli(["predict", str(model), *INTERIOR]))
     elif how == "batch":
         assert_envelope(run_cli(["predict", str(model), "--input", str(files.queries)]))
     else:
@@ -1142,9 +1098,9 @@ def test_config_files(files: Files, data: st.DataObject) -> None:
     argv = data.draw(
         st.sampled_from(
             [
-                ["pose", *QUERY, "--config", str(config)],
+                ["pose", *INTERIOR, "--config", str(config)],
                 ["methods", "--config", str(config)],
-                ["predict", str(files.model), *QUERY, "--config", str(config)],
+                ["predict", str(files.model), *INTERIOR, "--config", str(config)],
             ]
         )
     )

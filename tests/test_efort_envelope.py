@@ -22,9 +22,8 @@ import dataclasses
 import math
 import struct
 import time
-from collections.abc import Coroutine
 from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from typing import Any
 
 from hypothesis import event, given
 from hypothesis import strategies as st
@@ -61,12 +60,9 @@ from drivers.efort.telegram import (
 )
 from tests import deadline
 from tests.envelope import envelope
+from tests.robot_links import POSE_F32, LoopbackServer, loopback_config
 
-T = TypeVar("T")
-
-
-def run(coro: Coroutine[Any, Any, T], timeout_s: float = 20.0) -> T:
-    return deadline.run(coro, timeout_s)
+run = deadline.run_link
 
 
 # == the codecs ===========================================================================
@@ -83,7 +79,6 @@ READY = RobotStatus(
     program_name="MAILBOX",
 )
 
-f32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
 statuses = st.builds(
     dataclasses.replace,
     st.just(READY),
@@ -92,12 +87,7 @@ statuses = st.builds(
     servo_enabled=st.booleans(),
     axes_moving=st.booleans(),
     mode=st.sampled_from(RobotMode),
-    x_mm=f32,
-    y_mm=f32,
-    z_mm=f32,
-    a_deg=f32,
-    b_deg=f32,
-    c_deg=f32,
+    **POSE_F32,
     error_text=st.text(st.characters(min_codepoint=1, max_codepoint=127), max_size=20),
 )
 valid_replies = st.builds(encode_status_reply, statuses, st.integers(0, 0xFFFF))
@@ -209,14 +199,9 @@ INTERLOCKED = [
     dataclasses.replace(READY, servo_enabled=False),
     dataclasses.replace(READY, mode=RobotMode.MANUAL),
 ]
-STATUS_CONFIG: dict[str, Any] = {
-    "host": "127.0.0.1",
-    "status_period_ms": 10.0,
-    "status_timeout_ms": 60.0,
-    "connect_timeout_ms": 300.0,
-    "reconnect_initial_ms": 10.0,
-    "reconnect_max_ms": 40.0,
-}
+STATUS_TIMEOUT_MS = 60.0
+
+
 # Once valid answers resume: the longest backoff, a missed reply, and a few periods (and
 # slack for a loaded two-core machine; the suite reports what it saw).
 RECOVERY_BUDGET_S = 1.0
@@ -296,7 +281,7 @@ def is_good(answer: Answer, sent: bytes, heartbeat: int) -> bool:
     return status.heartbeat == heartbeat and interlock_reason(status) is None
 
 
-class TelegramOracle:
+class TelegramOracle(LoopbackServer):
     """A status server answering request n with script[n] (valid ones after it), and
     checking the client at every request: by the time one arrives, the client has dealt
     with every earlier answer."""
@@ -308,21 +293,6 @@ class TelegramOracle:
         self.last_good = False  # nothing answered yet: not ready
         self.script_done_s: float | None = None if script else time.monotonic()
         self.failures: list[str] = []
-        self._server: asyncio.Server | None = None
-        self._handlers: set[asyncio.Task[Any]] = set()
-        self.port = 0
-
-    async def start(self) -> None:
-        self._server = await asyncio.start_server(self._serve, "127.0.0.1", 0)
-        self.port = self._server.sockets[0].getsockname()[1]
-
-    async def stop(self) -> None:
-        assert self._server is not None
-        self._server.close()
-        for task in list(self._handlers):
-            task.cancel()
-        await asyncio.gather(*self._handlers, return_exceptions=True)
-        await self._server.wait_closed()
 
     def check(self, why: str) -> None:
         if not self.client_ref:
@@ -343,35 +313,38 @@ class TelegramOracle:
         if pose is not None and pose.x_mm == BAD_X_MM:
             self.failures.append(f"{why}: current pose from a bad telegram")
 
-    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        task = asyncio.current_task()
-        assert task is not None
-        self._handlers.add(task)
+    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         out_of_step = False  # a second reply is waiting: every later read is off by one
-        try:
-            while True:
-                request = await reader.readexactly(REQUEST_LEN)
-                n, self.requests = self.requests, self.requests + 1
-                self.check(f"request {n}")
-                heartbeat = struct.unpack_from("<H", request, 20)[0]
-                answer = self.script[n] if n < len(self.script) else Answer("valid")
-                sent = render(answer, heartbeat)
-                self.last_good = not out_of_step and is_good(answer, sent, heartbeat)
-                out_of_step = out_of_step or answer.kind == "double"
-                if answer.kind == "delayed":
-                    await asyncio.sleep(STATUS_CONFIG["status_timeout_ms"] / 1e3 + 0.04)
-                if sent:
-                    writer.write(sent)
-                    await writer.drain()
-                if n == len(self.script) - 1:
-                    self.script_done_s = time.monotonic()
-                if answer.kind in ("close", "truncated"):
-                    return
-        except (asyncio.IncompleteReadError, ConnectionError, asyncio.CancelledError):
-            return
-        finally:
-            self._handlers.discard(task)
-            writer.close()
+        while True:
+            request = await reader.readexactly(REQUEST_LEN)
+            n, self.requests = self.requests, self.requests + 1
+            self.check(f"request {n}")
+            heartbeat = struct.unpack_from("<H", request, 20)[0]
+            answer = self.script[n] if n < len(self.script) else Answer("valid")
+            sent = render(answer, heartbeat)
+            self.last_good = not out_of_step and is_good(answer, sent, heartbeat)
+            out_of_step = out_of_step or answer.kind == "double"
+            if answer.kind == "delayed":
+                await asyncio.sleep(STATUS_TIMEOUT_MS / 1e3 + 0.04)
+            if sent:
+                writer.write(sent)
+                await writer.drain()
+            if n == len(self.script) - 1:
+                self.script_done_s = time.monotonic()
+            if answer.kind in ("close", "truncated"):
+                return
+
+
+def status_config(port: int) -> RobotConfig:
+    """A status client of the oracle on `port`: tests/robot_links.py's LOOPBACK (the
+    status every 10 ms), its timeout and backoff short."""
+    return loopback_config(
+        status_port=port,
+        status_timeout_ms=STATUS_TIMEOUT_MS,
+        connect_timeout_ms=300.0,
+        reconnect_initial_ms=10.0,
+        reconnect_max_ms=40.0,
+    )
 
 
 @envelope(examples=40)
@@ -379,10 +352,8 @@ class TelegramOracle:
 def test_status_client_against_generated_answers(script: list[Answer]) -> None:
     async def body() -> float:
         client_ref: list[StatusClient] = []
-        server = TelegramOracle(script, client_ref)
-        await server.start()
-        try:
-            client = StatusClient(RobotConfig(**STATUS_CONFIG, status_port=server.port))
+        async with TelegramOracle(script, client_ref) as server:
+            client = StatusClient(status_config(server.port))
             client_ref.append(client)
             async with client:
                 while server.script_done_s is None or server.requests <= len(script):
@@ -399,8 +370,6 @@ def test_status_client_against_generated_answers(script: list[Answer]) -> None:
                 assert not client._task.done()
                 # Closing ends the task: a request still in flight must not be checked.
                 client_ref.clear()
-        finally:
-            await server.stop()
         assert not server.failures, server.failures
         return recovered_s
 
@@ -418,14 +387,8 @@ BOXES = [
     # Edges that are not float32 values: rounding can carry a target across them.
     ((-500.00003, 1200.00002, -250.00001), (850.00004, 1500.00003, 1800.00007)),
 ]
-MAILBOX_CONFIG: dict[str, Any] = {
-    "host": "127.0.0.1",
-    "connect_timeout_ms": 300.0,
-    "acknowledge_timeout_ms": 60.0,
-    "arrival_timeout_ms": 60.0,
-    "poll_period_ms": 5.0,
-    "status_timeout_ms": 40.0,
-}
+
+
 REQUEST_TIMEOUT_S = 0.04
 
 
@@ -492,7 +455,7 @@ class Link:
 
 
 @dataclass
-class ModbusOracle:
+class ModbusOracle(LoopbackServer):
     """A Modbus TCP server of one unit, holding registers base..base+40, that answers as
     `script` says (normally after it) and fills 20-22 from `program` on each read (then
     ARRIVED for the sequence in 14). It checks every write it applies."""
@@ -509,23 +472,8 @@ class ModbusOracle:
     # The target (as float32, what the robot reads) in 0-11 when each sequence was written.
     sequence_targets: dict[int, Pose] = field(default_factory=dict)
     failures: list[str] = field(default_factory=list)
-    port: int = 0
     _requests: int = 0
     _reads: int = 0
-    _server: asyncio.Server | None = None
-    _handlers: set[asyncio.Task[Any]] = field(default_factory=set)
-
-    async def start(self) -> None:
-        self._server = await asyncio.start_server(self._serve, "127.0.0.1", 0)
-        self.port = self._server.sockets[0].getsockname()[1]
-
-    async def stop(self) -> None:
-        assert self._server is not None
-        self._server.close()
-        for task in list(self._handlers):
-            task.cancel()
-        await asyncio.gather(*self._handlers, return_exceptions=True)
-        await self._server.wait_closed()
 
     def _apply(self, offset: int, values: list[int], sequence_known: bool) -> None:
         touched = range(offset, offset + len(values))
@@ -600,41 +548,32 @@ class ModbusOracle:
             if ack == self.pending:
                 self.pending = None
 
-    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        task = asyncio.current_task()
-        assert task is not None
-        self._handlers.add(task)
+    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         link = Link()
-        try:
-            while True:
-                header = await reader.readexactly(7)
-                tid, _, length, unit = struct.unpack(">HHHB", header)
-                pdu = await reader.readexactly(length - 1)
-                behaviour = (
-                    self.script[self._requests]
-                    if self._requests < len(self.script)
-                    else Behaviour("normal")
-                )
-                self._requests += 1
-                reply = self._answer(pdu, behaviour, link)
-                if reply is None:  # close, or (silence) wait for the client to give up
-                    if behaviour.kind.endswith("silence"):
-                        await reader.read()
-                    return
-                if behaviour.kind == "wrong_tid":
-                    tid = (tid + 1) & 0xFFFF
-                if behaviour.kind == "wrong_unit":
-                    unit = (unit + 1) & 0xFF
-                if behaviour.kind == "garbage":
-                    writer.write(behaviour.junk)
-                else:
-                    writer.write(struct.pack(">HHHB", tid, 0, len(reply) + 1, unit) + reply)
-                await writer.drain()
-        except (asyncio.IncompleteReadError, ConnectionError, asyncio.CancelledError):
-            return
-        finally:
-            self._handlers.discard(task)
-            writer.close()
+        while True:
+            header = await reader.readexactly(7)
+            tid, _, length, unit = struct.unpack(">HHHB", header)
+            pdu = await reader.readexactly(length - 1)
+            behaviour = (
+                self.script[self._requests]
+                if self._requests < len(self.script)
+                else Behaviour("normal")
+            )
+            self._requests += 1
+            reply = self._answer(pdu, behaviour, link)
+            if reply is None:  # close, or (silence) wait for the client to give up
+                if behaviour.kind.endswith("silence"):
+                    await reader.read()
+                return
+            if behaviour.kind == "wrong_tid":
+                tid = (tid + 1) & 0xFFFF
+            if behaviour.kind == "wrong_unit":
+                unit = (unit + 1) & 0xFF
+            if behaviour.kind == "garbage":
+                writer.write(behaviour.junk)
+            else:
+                writer.write(struct.pack(">HHHB", tid, 0, len(reply) + 1, unit) + reply)
+            await writer.drain()
 
     def _answer(self, pdu: bytes, behaviour: Behaviour, link: Link) -> bytes | None:
         function = pdu[0]
@@ -786,6 +725,20 @@ def mailbox_cases(draw: st.DrawFn) -> dict[str, Any]:
     }
 
 
+def mailbox_config(port: int, **values: Any) -> RobotConfig:
+    """A mailbox client of the oracle on `port`, every deadline short, with `values`."""
+    return RobotConfig(
+        host="127.0.0.1",
+        modbus_port=port,
+        connect_timeout_ms=300.0,
+        acknowledge_timeout_ms=60.0,
+        arrival_timeout_ms=60.0,
+        poll_period_ms=5.0,
+        status_timeout_ms=40.0,
+        **values,
+    )
+
+
 @dataclass
 class MailboxDriver:
     """Runs the generated operations and checks what each one returned."""
@@ -855,11 +808,9 @@ def test_mailbox_against_generated_registers_and_faults(case: dict[str, Any]) ->
     server.sequence_targets[initial] = Pose(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
     async def body() -> None:
-        await server.start()
-        try:
-            cfg = RobotConfig(
-                **MAILBOX_CONFIG,
-                modbus_port=server.port,
+        async with server:
+            cfg = mailbox_config(
+                server.port,
                 mailbox_base_register=case["base"],
                 word_order=case["word_order"],
                 workspace_min_mm=low,
@@ -882,8 +833,6 @@ def test_mailbox_against_generated_registers_and_faults(case: dict[str, Any]) ->
                             f"{operation[0]}: sequence {server.pending} is unacknowledged "
                             "but the client forgot it"
                         )
-        finally:
-            await server.stop()
 
     run(body())
     assert not server.failures, server.failures
@@ -901,19 +850,20 @@ def oracle_with(script: list[Behaviour]) -> ModbusOracle:
 INSIDE = Pose(100.0, 1300.0, 500.0, 0.0, 90.0, 0.0)
 
 
+def mailbox_against(oracle: ModbusOracle) -> MailboxClient:
+    """A client of `oracle` (which must be serving), answered by a status that is ready."""
+    cfg = mailbox_config(oracle.port)
+    telegram = ScriptedTelegram(cfg.arrival_position_tolerance_mm, [], [])
+    return MailboxClient(cfg, telegram, request_timeout_s=0.5)
+
+
 async def write_against(oracle: ModbusOracle) -> Exception | None:
-    await oracle.start()
-    try:
-        cfg = RobotConfig(**MAILBOX_CONFIG, modbus_port=oracle.port)
-        telegram = ScriptedTelegram(cfg.arrival_position_tolerance_mm, [], [])
-        async with MailboxClient(cfg, telegram, request_timeout_s=0.5) as mailbox:
-            try:
-                await mailbox.write_target(INSIDE, Command.FEED)
-            except RobotError as exc:
-                return exc
-            return None
-    finally:
-        await oracle.stop()
+    async with oracle, mailbox_against(oracle) as mailbox:
+        try:
+            await mailbox.write_target(INSIDE, Command.FEED)
+        except RobotError as exc:
+            return exc
+        return None
 
 
 def test_a_write_answered_for_another_block_ends_the_handshake() -> None:
@@ -947,19 +897,13 @@ def test_a_sequence_whose_write_may_have_landed_is_not_allocated_again() -> None
     ]
 
     async def body() -> None:
-        await oracle.start()
-        try:
-            cfg = RobotConfig(**MAILBOX_CONFIG, modbus_port=oracle.port)
-            telegram = ScriptedTelegram(cfg.arrival_position_tolerance_mm, [], [])
-            async with MailboxClient(cfg, telegram, request_timeout_s=0.5) as mailbox:
-                # The write of 14 lands, but its reply is wrong: 5 may be in register 14.
-                with contextlib.suppress(RobotProtocolError):
-                    await mailbox.write_target(INSIDE, Command.FEED)
-                assert mailbox.pending_sequence == 5
-                assert await mailbox.settle_pending()
-                assert await mailbox.write_target(INSIDE, Command.FEED) == 6
-        finally:
-            await oracle.stop()
+        async with oracle, mailbox_against(oracle) as mailbox:
+            # The write of 14 lands, but its reply is wrong: 5 may be in register 14.
+            with contextlib.suppress(RobotProtocolError):
+                await mailbox.write_target(INSIDE, Command.FEED)
+            assert mailbox.pending_sequence == 5
+            assert await mailbox.settle_pending()
+            assert await mailbox.write_target(INSIDE, Command.FEED) == 6
 
     run(body())
     assert [values for offset, values in oracle.writes if offset == REG_SEQUENCE] == [[5], [6]]

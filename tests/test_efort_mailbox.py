@@ -8,9 +8,9 @@ import asyncio
 import math
 import struct
 import time
-from collections.abc import Awaitable, Callable, Coroutine
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any
 
 import pytest
 from hypothesis import given
@@ -52,15 +52,13 @@ from drivers.efort.registers import (
 from drivers.efort.status_client import StatusClient
 from drivers.efort.telegram import Pose
 from tests import deadline
-
-T = TypeVar("T")
+from tests.robot_links import fake_robot_config
 
 POSE = Pose(1234.5, -250.25, 3000.0, 90.0, -45.5, 179.75)
 NEAR_HOME = Pose(850.0, 20.0, 1180.0, 5.0, 85.0, -5.0)
 
 
-def run(coro: Coroutine[Any, Any, T], timeout_s: float = 20.0) -> T:
-    return deadline.run(coro, timeout_s)
+run = deadline.run_link
 
 
 def words(value: float) -> tuple[int, int]:
@@ -165,26 +163,18 @@ class StubStatus:
         return self.pose
 
 
+# The handshake's timings of these tests, on top of tests/robot_links.py's LOOPBACK.
+TIMINGS: dict[str, Any] = {
+    "status_timeout_ms": 300.0,
+    "acknowledge_timeout_ms": 500.0,
+    "arrival_timeout_ms": 3000.0,
+    "poll_period_ms": 5.0,
+    "reconnect_max_ms": 200.0,
+}
+
+
 def config_for(robot: FakeRobot, **overrides: Any) -> RobotConfig:
-    values: dict[str, Any] = {
-        "host": "127.0.0.1",
-        "status_port": robot.status_port,
-        "modbus_port": robot.modbus_port,
-        "status_period_ms": 10.0,
-        "status_timeout_ms": 300.0,
-        "connect_timeout_ms": 500.0,
-        "acknowledge_timeout_ms": 500.0,
-        "arrival_timeout_ms": 3000.0,
-        "poll_period_ms": 5.0,
-        "reconnect_initial_ms": 20.0,
-        "reconnect_max_ms": 200.0,
-        # The fake robot's home (800, 0, 1200) and these tests' targets lie outside the
-        # rig's default workspace, which is the gateway's business, not the mailbox's.
-        "workspace_min_mm": (-5000.0, -5000.0, -5000.0),
-        "workspace_max_mm": (5000.0, 5000.0, 5000.0),
-    }
-    values.update(overrides)
-    return RobotConfig(**values)
+    return fake_robot_config(robot, **(TIMINGS | overrides))
 
 
 async def raw_registers(robot: FakeRobot, address: int, count: int) -> list[int]:

@@ -20,13 +20,7 @@ from drivers.efort.telegram import (
     encode_status_request,
     interlock_reason,
 )
-
-HEAD16 = b"MessageHead\0\0\0\0\0"
-TAIL16 = b"MessageTail\0\0\0\0\0"
-
-
-def hand_request(heartbeat: int) -> bytes:
-    return HEAD16 + struct.pack("<HHH", 38, 1001, heartbeat) + TAIL16
+from tests.robot_links import HEAD16, POSE_F32, TAIL16, f32, hand_request
 
 
 def hand_reply() -> bytearray:
@@ -247,7 +241,6 @@ def test_interlock_reasons(change: dict[str, object], word: str) -> None:
     assert word in reason
 
 
-f32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
 u8s = st.lists(st.integers(0, 255), min_size=32, max_size=32).map(tuple)
 i32 = st.integers(-(2**31), 2**31 - 1)
 i32s = lambda n: st.lists(i32, min_size=n, max_size=n).map(tuple)  # noqa: E731
@@ -277,12 +270,7 @@ statuses = st.builds(
     program_name=text(32),
     error_text=text(128),
     joint_positions=f32s,
-    x_mm=f32,
-    y_mm=f32,
-    z_mm=f32,
-    a_deg=f32,
-    b_deg=f32,
-    c_deg=f32,
+    **POSE_F32,
     joint_speeds=f32s,
     joint_accelerations=f32s,
     joint_jerks=f32s,

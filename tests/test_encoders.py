@@ -23,36 +23,38 @@ LIFT, TRANSLATION, ANGLE = 0x11, 0x12, 0x13
 def sensors(*, lift_zero_count: int = 0, lift_zero_value: float = 0.0) -> SensorsConfig:
     # The shipped default's coefficients and ranges (config/default.toml).
     return SensorsConfig(
-        lift=SensorConfig(
-            unit="mm",
-            coefficient=0.048303345,
-            factory_coefficient=0.048828125,
-            zero_count=lift_zero_count,
-            zero_value=lift_zero_value,
-            min_value=-10.0,
-            max_value=410.0,
-            node_id=LIFT,
-            max_rate_per_s=250.0,
+        lift=_sensor(
+            "mm", 0.048303345, (-10.0, 410.0), LIFT, 250.0, lift_zero_count, lift_zero_value
         ),
-        translation=SensorConfig(
-            unit="mm",
-            coefficient=0.048348992,
-            factory_coefficient=0.048828125,
-            min_value=-450.0,
-            max_value=450.0,
-            node_id=TRANSLATION,
-            max_rate_per_s=250.0,
-        ),
-        angle=SensorConfig(
-            unit="deg",
-            coefficient=0.086289549,
-            factory_coefficient=0.087890625,
-            min_value=-95.0,
-            max_value=95.0,
-            node_id=ANGLE,
-            max_rate_per_s=50.0,
-        ),
+        translation=_sensor("mm", 0.048348992, (-450.0, 450.0), TRANSLATION, 250.0),
+        angle=_sensor("deg", 0.086289549, (-95.0, 95.0), ANGLE, 50.0),
     )
+
+
+def _sensor(
+    unit: str,
+    coefficient: float,
+    limits: tuple[float, float],
+    node_id: int,
+    max_rate_per_s: float,
+    zero_count: int = 0,
+    zero_value: float = 0.0,
+) -> SensorConfig:
+    """An encoder of the shipped default, its factory coefficient 50/1024 mm or 90/1024 °."""
+    return SensorConfig(
+        unit=unit,
+        coefficient=coefficient,
+        factory_coefficient=FACTORY_COEFFICIENT[unit],
+        zero_count=zero_count,
+        zero_value=zero_value,
+        min_value=limits[0],
+        max_value=limits[1],
+        node_id=node_id,
+        max_rate_per_s=max_rate_per_s,
+    )
+
+
+FACTORY_COEFFICIENT = {"mm": 0.048828125, "deg": 0.087890625}
 
 
 # 20 ms cycle, stale after 5 cycles = 100 ms.

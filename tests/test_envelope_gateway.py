@@ -37,7 +37,7 @@ from drivers.can.frames import (
 from drivers.efort.fake_robot import Faults
 from gateway import offline, replay
 from tests.envelope import envelope
-from tests.gateway_harness import finished, run, running_system, wait_for
+from tests.gateway_harness import finished, run, running_system
 
 LAYOUT = CanLayout()
 NODES = (0x11, 0x12, 0x13)
@@ -184,7 +184,7 @@ def test_the_running_service_keeps_the_envelope(
             limits = offline.target_limits(system.config)
             decided = {}
             for record in gateway.history:
-                if record.written_s is None:
+                if record.write_started_s is None:
                     continue
                 assert record.decision is not None
                 assert record.target is not None
@@ -193,7 +193,8 @@ def test_the_running_service_keeps_the_envelope(
                 assert violations(theoretical[None], target[None], limits) == [None]
                 decided[round(record.target.x_mm, 2)] = record
                 for aborted_s in gateway.cycle.aborted_s:
-                    assert not record.request.received_s < aborted_s < record.written_s, (
+                    started_s = record.write_started_s
+                    assert not record.request.received_s < aborted_s < started_s, (
                         "a target was written after an abort for a request from before it"
                     )
             for received in robot.received:
@@ -210,9 +211,7 @@ def test_the_service_suite_checks_something(tmp_path: Path, model: Path) -> None
         async with running_system(
             tmp_path, model=model, faults=Faults(acknowledge_delay_ms=500)
         ) as system:
-            first = await system.request()
-            await wait_for(lambda: len(system.robot.received) == 1, 3.0, "written")
-            await system.request(PlcCommand.ABORT)
+            first, _ = await system.abort_once_written()
             assert (await system.wait_answer(first, finished))[-1] == 0x87
             assert len(system.gateway.cycle.aborted_s) == 1
             assert system.gateway.history[-1].written_s is not None

@@ -115,7 +115,11 @@ signed_fields = {
     "teach": st.fixed_dictionaries(
         {
             "label": st.text(
-                alphabet=st.characters(min_codepoint=32, max_codepoint=0x2FFF), max_size=64
+                # No DEL (0x7f): a label is a CSV cell, control characters are refused.
+                alphabet=st.characters(
+                    min_codepoint=32, max_codepoint=0x2FFF, exclude_characters="\x7f"
+                ),
+                max_size=64,
             )
         }
     ),

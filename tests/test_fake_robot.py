@@ -9,9 +9,8 @@ import dataclasses
 import random
 import struct
 import time
-from collections.abc import Callable, Coroutine
-from types import TracebackType
-from typing import Any, Self, TypeVar
+from collections.abc import Callable
+from typing import Any
 
 import pytest
 from pymodbus.client import AsyncModbusTcpClient
@@ -24,19 +23,16 @@ from drivers.efort.registers import Command
 from drivers.efort.status_client import StatusClient
 from drivers.efort.telegram import Pose, RobotMode, RobotStatus, encode_status_reply
 from tests import deadline
+from tests.robot_links import (
+    HEAD16,
+    TAIL16,
+    LoopbackServer,
+    fake_robot_config,
+    hand_request,
+    loopback_config,
+)
 
-T = TypeVar("T")
-
-HEAD16 = b"MessageHead\0\0\0\0\0"
-TAIL16 = b"MessageTail\0\0\0\0\0"
-
-
-def run(coro: Coroutine[Any, Any, T], timeout_s: float = 20.0) -> T:
-    return deadline.run(coro, timeout_s)
-
-
-def request(heartbeat: int) -> bytes:
-    return HEAD16 + struct.pack("<HHH", 38, 1001, heartbeat) + TAIL16
+run = deadline.run_link
 
 
 async def ask(port: int, heartbeats: list[int]) -> list[bytes]:
@@ -44,7 +40,7 @@ async def ask(port: int, heartbeats: list[int]) -> list[bytes]:
     try:
         replies = []
         for hb in heartbeats:
-            writer.write(request(hb))
+            writer.write(hand_request(hb))
             replies.append(await asyncio.wait_for(reader.readexactly(788), 2.0))
         return replies
     finally:
@@ -59,23 +55,12 @@ async def until(predicate: Callable[[], bool], timeout_s: float = 3.0) -> None:
     await deadline.eventually(predicate, timeout_s, "condition")
 
 
+# The status timings of these tests, on top of tests/robot_links.py's LOOPBACK.
+TIMINGS: dict[str, Any] = {"status_timeout_ms": 150.0, "reconnect_max_ms": 160.0}
+
+
 def config_for(robot: FakeRobot, **overrides: Any) -> RobotConfig:
-    values: dict[str, Any] = {
-        "host": "127.0.0.1",
-        "status_port": robot.status_port,
-        "modbus_port": robot.modbus_port,
-        "status_period_ms": 10.0,
-        "status_timeout_ms": 150.0,
-        "connect_timeout_ms": 500.0,
-        "reconnect_initial_ms": 20.0,
-        "reconnect_max_ms": 160.0,
-        # The fake robot's home (800, 0, 1200) and these tests' targets lie outside the
-        # rig's default workspace, which is the gateway's business, not the mailbox's.
-        "workspace_min_mm": (-5000.0, -5000.0, -5000.0),
-        "workspace_max_mm": (5000.0, 5000.0, 5000.0),
-    }
-    values.update(overrides)
-    return RobotConfig(**values)
+    return fake_robot_config(robot, **(TIMINGS | overrides))
 
 
 # -- the telegram channel, byte by byte ----------------------------------------------
@@ -340,6 +325,13 @@ def test_status_heartbeat_wraps() -> None:
     run(body())
 
 
+async def recovers(client: StatusClient, timeout_s: float) -> None:
+    """A status within `timeout_s`, and with it a client connected and ready."""
+    await client.wait_for_status(timeout_s)
+    assert client.connected
+    assert client.interlock_reason() is None
+
+
 def test_refused_status_is_state_with_exponential_backoff_and_recovers() -> None:
     async def body() -> None:
         async with FakeRobot(faults=Faults(refuse_status=True)) as robot:
@@ -357,9 +349,7 @@ def test_refused_status_is_state_with_exponential_backoff_and_recovers() -> None
                     assert 0.5 * step <= wait <= step
                 assert waits[3] > waits[0]
                 await robot.set_faults(refuse_status=False)
-                await client.wait_for_status(2.0)
-                assert client.connected
-                assert client.interlock_reason() is None
+                await recovers(client, 2.0)
 
     run(body())
 
@@ -376,9 +366,7 @@ def test_slow_status_reply_is_a_timeout_then_recovers() -> None:
                 assert client.interlock_reason() is not None
                 assert client.current_pose() is None
                 robot.faults.status_delay_ms = 0.0
-                await client.wait_for_status(3.0)
-                assert client.connected
-                assert client.interlock_reason() is None
+                await recovers(client, 3.0)
 
     run(body())
 
@@ -466,7 +454,7 @@ def test_the_judge_tells_whether_a_placement_would_succeed() -> None:
 # -- StatusClient against a scripted telegram server ----------------------------------
 
 
-class ScriptedTelegrams:
+class ScriptedTelegrams(LoopbackServer):
     """A status-telegram server whose answer to each request the test chooses.
 
     `answer(n, heartbeat)` is called for the n-th request (counted over all connections)
@@ -479,60 +467,23 @@ class ScriptedTelegrams:
     def __init__(self, answer: Callable[[int, int], bytes | None]) -> None:
         self._answer = answer
         self.requests = 0
-        self.connections = 0
-        self._writers: set[asyncio.StreamWriter] = set()
-        self._server: asyncio.Server | None = None
-        self.port = 0
 
-    async def __aenter__(self) -> Self:
-        self._server = await asyncio.start_server(self._serve, "127.0.0.1", 0)
-        self.port = self._server.sockets[0].getsockname()[1]
-        return self
-
-    async def __aexit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        assert self._server is not None
-        self._server.close()
-        for writer in list(self._writers):
-            writer.close()
-        await self._server.wait_closed()
-
-    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        self.connections += 1
-        self._writers.add(writer)
-        try:
-            while True:
-                request = await reader.readexactly(38)
-                n, self.requests = self.requests, self.requests + 1
-                reply = self._answer(n, struct.unpack_from("<H", request, 20)[0])
-                if reply is None:
-                    return
-                writer.write(reply)
-                await writer.drain()
-        except (asyncio.IncompleteReadError, ConnectionError, asyncio.CancelledError):
-            return
-        finally:
-            self._writers.discard(writer)
-            writer.close()
+    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        while True:
+            request = await reader.readexactly(38)
+            n, self.requests = self.requests, self.requests + 1
+            reply = self._answer(n, struct.unpack_from("<H", request, 20)[0])
+            if reply is None:
+                return
+            writer.write(reply)
+            await writer.drain()
 
 
 READY = RobotStatus(estop_clear=True, servo_enabled=True, mode=RobotMode.REMOTE, x_mm=800.0)
 
 
 def scripted_config(port: int) -> RobotConfig:
-    return RobotConfig(
-        host="127.0.0.1",
-        status_port=port,
-        status_period_ms=10.0,
-        status_timeout_ms=150.0,
-        connect_timeout_ms=500.0,
-        reconnect_initial_ms=20.0,
-        reconnect_max_ms=40.0,
-    )
+    return loopback_config(**(TIMINGS | {"reconnect_max_ms": 40.0}), status_port=port)
 
 
 def test_a_reply_with_another_heartbeat_is_a_protocol_error_and_is_not_taken() -> None:

@@ -157,9 +157,7 @@ def test_abort_stops_waiting(tmp_path: Path, model: Path) -> None:
         async with running_system(
             tmp_path, model=model, faults=Faults(acknowledge_delay_ms=400)
         ) as system:
-            seq = await system.request()
-            await wait_for(lambda: len(system.robot.received) == 1, 3.0, "target written")
-            abort_seq = await system.request(PlcCommand.ABORT)
+            seq, abort_seq = await system.abort_once_written()
             answers = await system.wait_answer(seq, finished)
             assert answers[-1] == 0x87
             assert system.answers_for(abort_seq) == [0x87]

@@ -16,12 +16,19 @@ from compensation.rotations import matrix_from_zyz_deg, rotation_angle_deg
 from compensation.teaching import TeachingSet
 from config import RodfeedConfig
 from drivers.sim.truth import GroundTruth
+from tests.conftest import random_sensors
 
 
 def _random_sensors(n: int, seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    return np.column_stack(
-        [rng.uniform(0, 400, n), rng.uniform(-440, 440, n), rng.uniform(-90, 90, n)]
+    return random_sensors(n, np.random.default_rng(seed))
+
+
+def _identify(config: RodfeedConfig, sensors: np.ndarray, poses: np.ndarray) -> KinematicModel:
+    """The kinematic identification of a teaching set, as the configuration asks for it."""
+    return identify(
+        TeachingSet(sensors, poses),
+        config.rig,
+        mm_per_deg=config.compensation.identification_mm_per_deg,
     )
 
 
@@ -53,11 +60,7 @@ def test_recovers_a_geometric_truth_from_24_planned_poses(
 ) -> None:
     truth = _exact_truth(config, seed)
     plan = plan_poses(24, chain, config.working_range, seed=seed)
-    model = identify(
-        TeachingSet(plan, truth.teach(plan, np.random.default_rng(0))),
-        config.rig,
-        mm_per_deg=config.compensation.identification_mm_per_deg,
-    )
+    model = _identify(config, plan, truth.teach(plan, np.random.default_rng(0)))
     held_out = _random_sensors(1000, 100 + seed)
     position, angle = _errors(model.predict(held_out), truth.pose(held_out))
     assert position < 0.05
@@ -68,11 +71,7 @@ def test_recovers_a_geometric_truth_from_24_planned_poses(
 def test_any_set_of_poses_not_just_grid_lines(config: RodfeedConfig) -> None:
     truth = _exact_truth(config, 2)
     sensors = _random_sensors(30, 7)
-    model = identify(
-        TeachingSet(sensors, truth.pose(sensors)),
-        config.rig,
-        mm_per_deg=config.compensation.identification_mm_per_deg,
-    )
+    model = _identify(config, sensors, truth.pose(sensors))
     held_out = _random_sensors(500, 8)
     position, angle = _errors(model.predict(held_out), truth.pose(held_out))
     assert position < 0.05
@@ -82,11 +81,7 @@ def test_any_set_of_poses_not_just_grid_lines(config: RodfeedConfig) -> None:
 def test_redundant_parameters_are_fixed_and_named(config: RodfeedConfig) -> None:
     truth = _exact_truth(config, 0)
     sensors = _random_sensors(40, 3)
-    model = identify(
-        TeachingSet(sensors, truth.pose(sensors)),
-        config.rig,
-        mm_per_deg=config.compensation.identification_mm_per_deg,
-    )
+    model = _identify(config, sensors, truth.pose(sensors))
     fixed = {str(f["name"]): str(f["reason"]) for f in model.report["fixed"]}  # type: ignore[attr-defined]
     # A translation before the first rotation is the base translation.
     assert "link.base-column.offset_mm.x" in fixed
@@ -108,11 +103,7 @@ def test_data_at_one_angle_cannot_separate_the_angle_scale(config: RodfeedConfig
     sensors = np.column_stack(
         [rng.uniform(0, 400, 20), rng.uniform(-440, 440, 20), np.full(20, 30.0)]
     )
-    model = identify(
-        TeachingSet(sensors, truth.pose(sensors)),
-        config.rig,
-        mm_per_deg=config.compensation.identification_mm_per_deg,
-    )
+    model = _identify(config, sensors, truth.pose(sensors))
     report = model.report
     named = {str(f["name"]) for f in [*report["fixed"], *report["regularised"]]}  # type: ignore[misc]
     # The angle's scale and zero are one and the same correction at a single angle.
@@ -132,11 +123,7 @@ def test_standard_deviations_shrink_with_more_poses(config: RodfeedConfig, chain
     for budget in (24, 96):
         plan = plan_poses(budget, chain, config.working_range, seed=1)
         taught = truth.teach(plan, np.random.default_rng(1))
-        model = identify(
-            TeachingSet(plan, taught),
-            config.rig,
-            mm_per_deg=config.compensation.identification_mm_per_deg,
-        )
+        model = _identify(config, plan, taught)
         std = model.report["std"]
         assert isinstance(std, dict)
         stds.append(std["base.offset_mm.z"])
@@ -147,11 +134,7 @@ def test_standard_deviations_shrink_with_more_poses(config: RodfeedConfig, chain
 def test_round_trip_through_json(config: RodfeedConfig) -> None:
     truth = GroundTruth.from_seed(config.rig, 4, structure="compliant")
     sensors = _random_sensors(30, 9)
-    model = identify(
-        TeachingSet(sensors, truth.teach(sensors, np.random.default_rng(2))),
-        config.rig,
-        mm_per_deg=config.compensation.identification_mm_per_deg,
-    )
+    model = _identify(config, sensors, truth.teach(sensors, np.random.default_rng(2)))
     data = json.loads(json.dumps(model.to_parameters()))
     again = KinematicModel.from_parameters(data, config.rig)
     queries = _random_sensors(200, 10)

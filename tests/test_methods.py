@@ -26,8 +26,8 @@ from compensation.registry import describe_methods
 from compensation.rotations import matrix_from_zyz_deg, rotation_angle_deg, zyz_deg_from_matrix
 from compensation.teaching import TeachingSet
 from config import RodfeedConfig
-from drivers.sim.truth import TEACHING_JITTER, GroundTruth
-from tests.conftest import PAPER_TEACH_L_MM
+from drivers.sim.truth import GroundTruth
+from tests.conftest import random_sensors, taught_sensors, within_working_range
 
 
 def _scales(config: RodfeedConfig) -> RigScales:
@@ -36,23 +36,12 @@ def _scales(config: RodfeedConfig) -> RigScales:
 
 
 def _held_out(n: int, seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    return np.column_stack(
-        [rng.uniform(0, 400, n), rng.uniform(-440, 440, n), rng.uniform(-90, 90, n)]
-    )
+    return random_sensors(n, np.random.default_rng(seed))
 
 
 def _grid_sensors(grid: SectorGrid, seed: int) -> np.ndarray:
     """Every node of the sector grid at the paper's four translations, near the node."""
-    rng = np.random.default_rng(seed)
-    dh, dt = TEACHING_JITTER
-    rows = [
-        (h + rng.uniform(-dh, dh), tr, t + rng.uniform(-dt, dt))
-        for h in grid.height_nodes_mm
-        for t in grid.angle_nodes_deg
-        for tr in PAPER_TEACH_L_MM
-    ]
-    return np.clip(np.array(rows), [0, -440, -90], [400, 440, 90])
+    return within_working_range(taught_sensors(grid, np.random.default_rng(seed)))
 
 
 def test_describe_lists_every_method() -> None:
@@ -61,21 +50,18 @@ def test_describe_lists_every_method() -> None:
     assert all(m["summary"] for m in describe_methods())
 
 
-def test_paper_and_unknown_names_are_refused(config: RodfeedConfig, chain: Chain) -> None:
+@pytest.mark.parametrize(
+    ("name", "match"),
+    [("paper", r"compensation\.paper"), ("magic", "unknown method")],
+    ids=["paper", "unknown"],
+)
+def test_paper_and_unknown_names_are_refused(
+    config: RodfeedConfig, chain: Chain, name: str, match: str
+) -> None:
     teaching = TeachingSet(np.zeros((3, 3)), np.zeros((3, 6)))
-    with pytest.raises(InputError, match=r"compensation\.paper"):
+    with pytest.raises(InputError, match=match):
         fit_method(
-            "paper",
-            teaching,
-            chain,
-            config.rig,
-            config.sensors,
-            config.working_range,
-            scales=_scales(config),
-        )
-    with pytest.raises(InputError, match="unknown method"):
-        fit_method(
-            "magic",
+            name,
             teaching,
             chain,
             config.rig,

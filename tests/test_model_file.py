@@ -21,7 +21,7 @@ from compensation.model_file import (
 )
 from config import RodfeedConfig
 from config.schema import PaperWeights
-from tests.conftest import make_teaching, rigid_error
+from tests.conftest import make_teaching, random_sensors, rigid_error
 
 PROVENANCE = Provenance(
     teaching_file="teach.csv",
@@ -41,10 +41,7 @@ def text_and_model(chain: Chain, grid: SectorGrid, config: RodfeedConfig):  # ty
 def test_round_trip_predicts_the_same(text_and_model, chain: Chain, config: RodfeedConfig) -> None:  # type: ignore[no-untyped-def]
     text, model = text_and_model
     again = paper_model_from_file(parse_model_text(text), config.rig, config.sectors)
-    rng = np.random.default_rng(4)
-    q = np.column_stack(
-        [rng.uniform(0, 400, 100), rng.uniform(-440, 440, 100), rng.uniform(-90, 90, 100)]
-    )
+    q = random_sensors(100, np.random.default_rng(4))
     a = paper.predict(model, chain, config.working_range, PaperWeights(), q)
     b = paper.predict(again, chain, config.working_range, PaperWeights(), q)
     np.testing.assert_array_equal(a.corrected, b.corrected)

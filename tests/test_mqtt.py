@@ -12,7 +12,7 @@ import random
 import ssl
 import subprocess
 import sys
-from collections.abc import Callable, Coroutine
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -54,8 +54,7 @@ STATUS = f"{BASE}/status"
 REPO = Path(__file__).resolve().parents[1]
 
 
-def run(coro: Coroutine[Any, Any, None], timeout_s: float = 20.0) -> None:
-    deadline.run(coro, timeout_s)
+run = deadline.run_link
 
 
 def make_link(b: Broker | None = None, config: dict[str, Any] | None = None, **kw: Any) -> MqttLink:
@@ -406,19 +405,23 @@ def _motion_roundtrip(
 MOTION = [("feed", b'{"id": 1, "rod": 3}'), ("unload", b'{"id": 2}')]
 
 
-def test_motion_refused_without_credentials_even_when_allowed(broker: Broker) -> None:
-    commands, results = _motion_roundtrip(broker, {"allow_motion_commands": True}, MOTION)
+def _assert_motion_refused(roundtrip: tuple[list[Command], list[dict[str, Any]]], why: str) -> None:
+    """Neither command of MOTION reached the gateway; both were answered, refused for `why`."""
+    commands, results = roundtrip
     assert commands == []
     assert [r["id"] for r in results] == [1, 2]
-    assert all(not r["ok"] and "without credentials" in r["error"] for r in results)
+    assert all(not r["ok"] and why in r["error"] for r in results)
+
+
+def test_motion_refused_without_credentials_even_when_allowed(broker: Broker) -> None:
+    roundtrip = _motion_roundtrip(broker, {"allow_motion_commands": True}, MOTION)
+    _assert_motion_refused(roundtrip, "without credentials")
 
 
 def test_motion_refused_when_not_allowed(broker_factory: BrokerFactory) -> None:
     b = broker_factory(credentials=("dash", "s3cret"))
-    commands, results = _motion_roundtrip(b, {"allow_motion_commands": False}, MOTION)
-    assert commands == []
-    assert [r["id"] for r in results] == [1, 2]
-    assert all(not r["ok"] and "allow_motion_commands" in r["error"] for r in results)
+    roundtrip = _motion_roundtrip(b, {"allow_motion_commands": False}, MOTION)
+    _assert_motion_refused(roundtrip, "allow_motion_commands")
 
 
 def test_motion_accepted_with_credentials_and_allowed(broker_factory: BrokerFactory) -> None:

@@ -13,8 +13,7 @@ import asyncio
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import TracebackType
-from typing import Any, Self
+from typing import Any
 
 import numpy as np
 import pytest
@@ -26,6 +25,7 @@ from drivers.can.reducer import CanReducer, Send
 from drivers.efort.fake_robot import FakeRobot
 from drivers.efort.mailbox import MailboxClient
 from drivers.efort.status_client import StatusClient
+from drivers.lifecycle import AsyncLifecycle
 from gateway import offline, replay
 from gateway.service import Gateway, Links
 from tests import deadline
@@ -35,7 +35,7 @@ LOGS = ["feed_ok", "stale_sensor", "preop_drop", "out_of_range", "malformed", "r
 
 
 @dataclass
-class LogPort:
+class LogPort(AsyncLifecycle):
     """A CanPort over a recorded log: the next frame only once the gateway is idle."""
 
     frames_in: list[Frame]
@@ -44,15 +44,10 @@ class LogPort:
     sent: list[tuple[int, Frame]] = field(default_factory=list)
     index: int = -1
 
-    async def __aenter__(self) -> Self:
-        return self
+    async def _on_enter(self) -> None:
+        return None
 
-    async def __aexit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    async def _on_exit(self) -> None:
         await self.close()
 
     async def recv(self) -> Frame:

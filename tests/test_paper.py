@@ -15,7 +15,7 @@ from compensation.rotations import angle_diff_deg, matrix_from_zyz_deg, rotation
 from compensation.teaching import TeachingSet
 from config import RodfeedConfig
 from config.schema import Exclusion, Interval, PaperWeights
-from tests.conftest import make_teaching, rigid_error
+from tests.conftest import PoseError, make_teaching, random_sensors, rigid_error
 
 DEFAULT = PaperWeights()
 
@@ -44,6 +44,13 @@ def run(
     params: PaperWeights = DEFAULT,
 ) -> paper.Prediction:
     return paper.predict(model, chain, config.working_range, params, np.array(queries))
+
+
+def fit_untaught_at(
+    chain: Chain, grid: SectorGrid, truth: PoseError, node: tuple[float, float]
+) -> paper.PaperModel:
+    """A model of teaching on every line but the one at `node` (H, θ)."""
+    return paper.fit(make_teaching(chain, grid, truth, skip={node}), chain, grid)
 
 
 def pose_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
@@ -111,10 +118,7 @@ def test_constant_error_is_reproduced_everywhere(
         return poses + shift
 
     model = paper.fit(make_teaching(chain, grid, constant, jitter=(0.0, 0.0)), chain, grid)
-    rng = np.random.default_rng(5)
-    q = np.column_stack(
-        [rng.uniform(0, 400, 300), rng.uniform(-440, 440, 300), rng.uniform(-90, 90, 300)]
-    )
+    q = random_sensors(300, np.random.default_rng(5))
     result = paper.predict(model, chain, config.working_range, DEFAULT, q)
     assert result.answered.all()
     np.testing.assert_allclose(
@@ -348,8 +352,7 @@ def test_outer_edges_and_corners_are_answered(
 def test_sector_with_an_untaught_line_is_refused(
     chain: Chain, grid: SectorGrid, config: RodfeedConfig, truth
 ) -> None:  # type: ignore[no-untyped-def]
-    teaching = make_teaching(chain, grid, truth, skip={(200.0, 20.0)})
-    model = paper.fit(teaching, chain, grid)
+    model = fit_untaught_at(chain, grid, truth, (200.0, 20.0))
     result = run(
         model,
         chain,
@@ -373,8 +376,7 @@ def test_edge_query_prefers_the_taught_side(
 ) -> None:  # type: ignore[no-untyped-def]
     # Remove a line of the upper sector only: (300, 10). A query on H = 200 edge with θ = 15
     # belongs to the lower sector (100–200) or the upper (200–300); the upper misses (300, 10).
-    teaching = make_teaching(chain, grid, truth, skip={(300.0, 10.0)})
-    model = paper.fit(teaching, chain, grid)
+    model = fit_untaught_at(chain, grid, truth, (300.0, 10.0))
     result = run(
         model, chain, config, [[200.0, 100.0, 15.0], [201.0, 100.0, 15.0], [199.0, 100.0, 15.0]]
     )

@@ -12,6 +12,7 @@ from compensation.kinematics import Chain
 from compensation.planning import plan_poses
 from config import RodfeedConfig
 from config.schema import Exclusion, Interval
+from tests.conftest import random_sensors
 
 
 def _logdet(config: RodfeedConfig, sensors: np.ndarray) -> float:
@@ -58,19 +59,7 @@ def test_plan_conditions_the_identification_better_than_random(
     for budget in (12, 24):
         plan = plan_poses(budget, chain, config.working_range, seed=0)
         rng = np.random.default_rng(1)
-        random_logdets = [
-            _logdet(
-                config,
-                np.column_stack(
-                    [
-                        rng.uniform(0, 400, budget),
-                        rng.uniform(-440, 440, budget),
-                        rng.uniform(-90, 90, budget),
-                    ]
-                ),
-            )
-            for _ in range(5)
-        ]
+        random_logdets = [_logdet(config, random_sensors(budget, rng)) for _ in range(5)]
         assert _logdet(config, plan) > max(random_logdets)
 
 

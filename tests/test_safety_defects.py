@@ -28,7 +28,7 @@ from drivers.mqtt.commands import sign
 from gateway.errors import CommandError
 from tests.broker import Broker, Observer, broker, broker_factory
 from tests.gateway_harness import finished, run, running_system, wait_for
-from tests.test_cli import lines, rodfeed
+from tests.test_cli import INTERIOR, lines, rodfeed
 
 __all__ = ["broker", "broker_factory"]  # fixtures, re-exported for pytest
 
@@ -81,17 +81,7 @@ def test_a_model_beyond_the_limits_is_refused_by_predict(
     tmp_path: Path, model: Path, shift_mm: float, resign: bool
 ) -> None:
     path = _shifted_model(model, tmp_path, shift_mm, resign=resign)
-    result = rodfeed(
-        "predict",
-        path,
-        "--height",
-        "183.03",
-        "--translation",
-        "280.51",
-        "--angle",
-        "17.05",
-        check=False,
-    )
+    result = rodfeed("predict", path, *INTERIOR, check=False)
     assert result.returncode == 2, result.stdout
     assert result.stdout == ""
     expected = "target limit" if resign else "does not match the content"
