@@ -267,3 +267,34 @@ def test_a_model_that_loads_keeps_the_limits(
         assert violations(np.array([theoretical]), np.array([corrected]), limits) == [None]
     changed = json.dumps(document["parameters"]) != json.dumps(model_documents[which]["parameters"])
     assert resign or not changed, "a changed model without a matching checksum was loaded"
+
+
+@pytest.mark.parametrize(
+    ("path", "value"),
+    [
+        (("support", 0, 0), None),  # JSON null reads as NaN
+        (("support", 3), [1e300, 0.0, 0.0]),
+        (("kinematic", "parameters", "base.offset_mm.x"), None),
+        (("kinematic", "parameters", "base.offset_mm.x"), 1e308),
+        (("kinematic", "parameters", "base.offset_mm.x"), True),
+    ],
+    ids=["null-support", "huge-support", "null-parameter", "huge-parameter", "bool-parameter"],
+)
+def test_a_fitted_model_with_broken_numbers_is_refused_on_load(
+    tmp_path: Path,
+    config: RodfeedConfig,
+    model_documents: list[dict[str, Any]],
+    path: tuple[Any, ...],
+    value: Any,
+) -> None:
+    """Found by the long envelope run: each of these was an internal error in predict."""
+    document = json.loads(json.dumps(model_documents[1]))
+    node = document["parameters"]
+    for key in path[:-1]:
+        node = node[key]
+    node[path[-1]] = value
+    document["content_sha256"] = content_checksum(document)
+    target = tmp_path / "model.json"
+    target.write_text(json.dumps(document))
+    with pytest.raises(CompensationError):
+        offline.load_predictor(config, target)
