@@ -179,13 +179,21 @@ def _frame(message: can.Message, path: Path, index: int) -> Frame:
     """A message as the decoding path takes it. The readers check nothing (a SQLite row
     can hold any type, a candump timestamp can read `nan`): what is no CAN frame is bad
     input, naming the file and the frame."""
+    timestamp, can_id = message.timestamp, message.arbitration_id
+    # One test that passes for every good frame; the reason is worked out for a bad one.
+    if (
+        type(timestamp) is float
+        and math.isfinite(timestamp)
+        and type(can_id) is int
+        and 0 <= can_id <= MAX_ARBITRATION_ID
+        and len(message.data) <= MAX_DATA_BYTES
+    ):
+        return frame_from_message(message)
     where = f"{path}: frame {index}"
-    timestamp = message.timestamp
     if isinstance(timestamp, bool) or not isinstance(timestamp, int | float):
         raise BadInputError(f"{where}: timestamp {timestamp!r} is not a number")
     if not math.isfinite(timestamp):
         raise BadInputError(f"{where}: timestamp {timestamp!r} is not finite")
-    can_id = message.arbitration_id
     if isinstance(can_id, bool) or not isinstance(can_id, int):
         raise BadInputError(f"{where}: identifier {can_id!r} is not a whole number")
     if not 0 <= can_id <= MAX_ARBITRATION_ID:
@@ -194,7 +202,7 @@ def _frame(message: can.Message, path: Path, index: int) -> Frame:
         raise BadInputError(
             f"{where}: {len(message.data)} data bytes, a CAN frame has at most {MAX_DATA_BYTES}"
         )
-    return frame_from_message(message)
+    return frame_from_message(message)  # an int timestamp, say: a frame all the same
 
 
 def _decision_json(decision: Decision) -> dict[str, Any]:
@@ -226,6 +234,19 @@ def replay(
         config.can, config.sensors, nmt_poll_period_s=config.service.nmt_poll_period_ms / 1e3
     )
     planner = FeedPlanner.from_config(config, predictor, allow_uncompensated=predictor is None)
+    try:
+        yield from _replay_frames(frames, reducer, planner, stats)
+    finally:
+        stats.malformed = reducer.malformed
+        stats.malformed_reasons = list(reducer.malformed_reasons)
+
+
+def _replay_frames(
+    frames: Iterator[Frame],
+    reducer: CanReducer,
+    planner: FeedPlanner,
+    stats: ReplayStats,
+) -> Iterator[dict[str, Any]]:
     judged: dict[int, dict[str, Any]] = {}
     started = False
     for frame in frames:
@@ -251,8 +272,6 @@ def replay(
                 if first is None:  # its first was judged before this log began
                     first = _decision_json(planner.decide(reducer.snapshot(now_s)))
                 yield {**_request_json(request, now_s, retransmission=True), **first}
-        stats.malformed = reducer.malformed
-        stats.malformed_reasons = list(reducer.malformed_reasons)
 
 
 def _request_json(request: PlcRequest, now_s: float, *, retransmission: bool) -> dict[str, Any]:

@@ -220,7 +220,9 @@ class EncoderTracker:
 
     def _check_jump(self, name: SensorName, state: _NodeState, count: int, now_s: float) -> None:
         cfg = self._sensors[name]
-        if not cfg.min_value <= float(corrected_value(count, cfg)) <= cfg.max_value:
+        # Plain arithmetic of compensation.sensors.corrected_value: this runs for every PDO.
+        value = cfg.coefficient * (count - cfg.zero_count) + cfg.zero_value
+        if not cfg.min_value <= value <= cfg.max_value:
             return  # implausible by its value already
         previous, previous_s = state.baseline_count, state.baseline_s
         state.baseline_count, state.baseline_s = count, now_s

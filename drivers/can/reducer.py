@@ -135,11 +135,14 @@ class CanReducer:
 
     def step(self, frame: Frame, now_s: float) -> list[Output]:
         """One frame received at `now_s`: what it changes, what to do about it."""
-        out = self.tick(now_s)
+        # Most frames are PDOs that ask for nothing: no list is built for them.
+        out = self.tick(now_s) if self._next_poll_s is None or now_s >= self._next_poll_s else []
         event = classify(frame, self.layout)
         self.frames[_KIND[type(event)]] += 1
         if isinstance(event, TpdoPosition | Heartbeat):
-            out += self._starts(self.tracker.observe(event, now_s))
+            starts = self.tracker.observe(event, now_s)
+            if starts:
+                out += self._starts(starts)
         elif isinstance(event, PlcRequest):
             out.append(self._request(event, now_s))
         elif isinstance(event, BusErrorInfo):
