@@ -153,6 +153,13 @@ class SensorConfig(Frozen):
     last_calibrated: dt.date | None = None
     # Set when the sensor was swapped: feeds are refused until it is zeroed after this.
     replaced_at: dt.date | None = None
+    # CANopen device management (interfaces §9). Set: a node whose identity object
+    # (0x1018 sub 4) reports another serial number is not used (health wrong_device).
+    serial_number: int | None = Field(default=None, ge=0, le=0xFFFF_FFFF)
+    # Set: written to the heartbeat producer time (0x1017) before the node is started.
+    heartbeat_ms: int | None = Field(default=None, ge=0, le=0xFFFF)
+    # False: the node's heartbeat time and TPDO1 event timer are left as they are.
+    configure: bool = True
 
     @field_validator("coefficient", "factory_coefficient")
     @classmethod
@@ -317,6 +324,8 @@ class CanConfig(Frozen):
     # A repeated sequence number within this window is a retransmission.
     retransmission_window_s: float = Field(default=10.0, gt=0, le=3600, allow_inf_nan=False)
     receive_queue_frames: int = Field(default=4096, ge=16, le=1_000_000)
+    # One SDO transfer of device management (interfaces §9) waits this long for its node.
+    sdo_timeout_ms: Millis = 500.0
 
 
 class RobotConfig(Frozen):
@@ -368,6 +377,11 @@ class MqttConfig(Frozen):
     username: str = ""
     password: str = ""
     tls: bool = False
+    # With tls: the CA bundle the broker's certificate must chain to (empty: the system's
+    # CAs); a client certificate and its key for mutual TLS (both or neither).
+    ca_file: str = ""
+    cert_file: str = ""
+    key_file: str = ""
     allow_motion_commands: bool = False
     # Reconnection backoff (drivers.backoff): full jitter, so that a fleet of rigs behind
     # one broker that restarts does not come back in lock step.
@@ -378,6 +392,14 @@ class MqttConfig(Frozen):
     allow_commissioning_commands: bool = False
     # Set: every command but abort must carry an HMAC-SHA256 made with this key.
     command_key_file: str = ""
+
+
+class MetricsConfig(Frozen):
+    """The Prometheus text format at http://host:port/metrics (interfaces §11)."""
+
+    enabled: bool = False
+    host: str = "127.0.0.1"
+    port: int = Field(default=9108, ge=1, le=65535)
 
 
 class PathsConfig(Frozen):
@@ -417,6 +439,7 @@ class RodfeedConfig(Frozen):
     paths: PathsConfig = PathsConfig()
     maintenance: MaintenanceConfig = MaintenanceConfig()
     service: ServiceConfig = ServiceConfig()
+    metrics: MetricsConfig = MetricsConfig()
 
     @field_validator("rig_id")
     @classmethod
