@@ -16,7 +16,7 @@ from typing import Any
 import can
 import pytest
 
-from config.schema import CanConfig
+from config.links import CanConfig
 from drivers.can import (
     CanBusOffError,
     CanClosedError,

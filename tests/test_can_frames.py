@@ -6,7 +6,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from config.schema import CanConfig, SensorConfig, SensorsConfig
+from config.links import CanConfig
+from config.schema import SensorConfig, SensorsConfig
 from drivers.can.frames import (
     CAN_ERR_BUSOFF,
     CAN_ERR_CNT,

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from config.schema import CanConfig, SensorConfig, SensorsConfig
+from config.links import CanConfig
+from config.schema import SensorConfig, SensorsConfig
 from drivers.can.encoders import EncoderTracker, NmtStart, SensorHealth
 from drivers.can.frames import (
     CanLayout,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from config.schema import CanConfig
+from config.links import CanConfig
 from drivers.can.frames import (
     CanLayout,
     Frame,

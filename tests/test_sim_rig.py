@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from config import RodfeedConfig
-from config.schema import CanConfig
+from config.links import CanConfig
 from drivers.can.bus import PythonCanPort
 from drivers.can.encoders import EncoderTracker
 from drivers.can.frames import (

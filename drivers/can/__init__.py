@@ -5,7 +5,14 @@ Layers, pure first:
 * `frames`   — domain frame types, `classify` and the encoders of every frame; no bus.
 * `encoders` — `EncoderTracker`: the three draw-wire encoders' state; clock passed in.
 * `plc`      — `PlcRequestTracker`: new request or retransmission; clock passed in.
+* `devices`  — CANopen device management, the pure part: what the master reads and
+               writes, what a report means (`assess`), each node's cycle (`DeviceBook`).
+* `reducer`  — `CanReducer`: the CAN side as one state machine (frame and time in).
 * `bus`      — `CanPort` (the port, a Protocol) and `PythonCanPort` (python-can adapter).
+* `canopen_link` — `CanopenLink`: the `canopen` library's Network over a `CanPort`, with no
+               bus and no Notifier of its own (the port owns the bus and its reader).
+* `master`   — `CanopenMaster`: SDO identification and configuration (interfaces §9), in
+               worker threads, off the event loop.
 * `vcan`     — helpers for tests that need a real SocketCAN `vcan0`.
 
 Error tree (everything this package raises derives from `CanError`)::
@@ -17,7 +24,12 @@ Error tree (everything this package raises derives from `CanError`)::
     │   │   ├── CanTxFullError the transmit queue stayed full for the bounded wait
     │   │   └── CanBusOffError send failed while error frames said bus-off
     │   └── CanReaderError     the reader died; raised to whoever awaits a frame
-    └── CanClosedError         the port is closed (recv after close, send before open)
+    ├── CanClosedError         the port is closed (recv after close, send before open)
+    └── CanopenError           the CANopen layer (interfaces §9)
+        ├── CanopenEdsError    the encoder's EDS cannot be read
+        └── SdoError           one SDO transfer failed
+            ├── SdoAbortError  the transfer was aborted (`abort_code`, CiA 301)
+            └── SdoTimeoutError the node did not answer within can.sdo_timeout_ms
 
 Not raised, reported as data:
 
@@ -25,8 +37,12 @@ Not raised, reported as data:
 * bus-off, error-passive, warnings, restarts are `frames.BusErrorInfo` from
   `classify`, and the bus state derived from them is `PortHealth.state`.
 
-python-can exceptions are translated at the edge of `bus` with ``raise ... from``;
-no `can.Message` leaves this package: the port speaks `frames.Frame`.
+* what identifying a node found (an abort, no answer, a wrong serial) is a
+  `devices.DeviceReport`, judged by the reducer; `SdoError` never leaves `master`.
+
+python-can exceptions are translated at the edge of `bus`, canopen's at the edge of
+`master` and `canopen_link`, with ``raise ... from``; no `can.Message` leaves this
+package: the port speaks `frames.Frame`.
 """
 
 from __future__ import annotations
@@ -64,6 +80,30 @@ class CanClosedError(CanError):
     """The port is not open."""
 
 
+class CanopenError(CanError):
+    """The CANopen layer failed."""
+
+
+class CanopenEdsError(CanopenError):
+    """The encoder's EDS cannot be read."""
+
+
+class SdoError(CanopenError):
+    """One SDO transfer failed."""
+
+
+class SdoAbortError(SdoError):
+    """The transfer was aborted, by the node or by the master."""
+
+    def __init__(self, message: str, abort_code: int) -> None:
+        super().__init__(message)
+        self.abort_code = abort_code
+
+
+class SdoTimeoutError(SdoError):
+    """The node did not answer in time."""
+
+
 __all__ = [
     "CanBusError",
     "CanBusOffError",
@@ -73,4 +113,9 @@ __all__ = [
     "CanReaderError",
     "CanSendError",
     "CanTxFullError",
+    "CanopenEdsError",
+    "CanopenError",
+    "SdoAbortError",
+    "SdoError",
+    "SdoTimeoutError",
 ]

@@ -37,12 +37,13 @@ from drivers.can import (
     CanReaderError,
     CanSendError,
     CanTxFullError,
+    udp_multicast,
 )
 from drivers.can.frames import BusErrorInfo, BusState, Frame
 from drivers.lifecycle import AsyncLifecycle
 
 if TYPE_CHECKING:
-    from config.schema import CanConfig
+    from config.links import CanConfig
 
 log = logging.getLogger(__name__)
 
@@ -242,6 +243,9 @@ class PythonCanPort(AsyncLifecycle):
     * `read_batch_frames`: most frames read per wake-up of an fd reader.
     * `bus_options`: extra keywords for `can.Bus` (interface specific).
     * `bus_factory`: builds the bus instead of `can.Bus(...)`; tests wrap a real bus.
+
+    `udp_multicast` (a bus between processes without CAN) is kept on this machine and
+    made to behave as SocketCAN does: see `drivers.can.udp_multicast`.
     """
 
     def __init__(
@@ -271,21 +275,32 @@ class PythonCanPort(AsyncLifecycle):
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._health = PortHealth()
+        # udp_multicast only: what this port puts in the `channel` of the frames it sends,
+        # so that it knows its own echo (None: the bus does not echo).
+        self._echo_tag: str | None = None
 
     def _open_bus(self) -> BusLike:
         if self._bus_factory is not None:
             return self._bus_factory()
         options: dict[str, Any] = dict(self._bus_options)
-        if self._config.interface == "virtual":
+        interface, channel = self._config.interface, self._config.channel
+        receive_own = self._receive_own
+        if interface == "virtual":
             options.setdefault("preserve_timestamps", self._preserve_timestamps)
+        elif interface == udp_multicast.INTERFACE:
+            channel = udp_multicast.group_for(channel)
+            receive_own = False  # python-can refuses it; it hears itself anyway
         bus: BusLike = can.Bus(
-            interface=self._config.interface,
-            channel=self._config.channel,
+            interface=interface,
+            channel=channel,
             bitrate=self._config.bitrate,
-            receive_own_messages=self._receive_own,
+            receive_own_messages=receive_own,
             ignore_config=True,
             **options,
         )
+        if interface == udp_multicast.INTERFACE and isinstance(bus, can.BusABC):
+            udp_multicast.hear_own_group_only(bus, channel)
+            self._echo_tag = udp_multicast.own_tag()
         return bus
 
     async def _on_enter(self) -> None:
@@ -343,6 +358,8 @@ class PythonCanPort(AsyncLifecycle):
                 msg = bus.recv(timeout=0.0)
                 if msg is None:
                     return
+                if self._is_echo(msg):
+                    continue
                 buffer.put(frame_from_message(msg), from_thread=False)
         except BaseException as exc:
             self._remove_reader()
@@ -357,11 +374,15 @@ class PythonCanPort(AsyncLifecycle):
         try:
             while not self._stop.is_set():
                 msg = bus.recv(timeout=self._poll_interval_s)
-                if msg is not None:
+                if msg is not None and not self._is_echo(msg):
                     buffer.put(frame_from_message(msg), from_thread=True)
         except BaseException as exc:
             if not self._stop.is_set():
                 buffer.fail(exc, from_thread=True)
+
+    def _is_echo(self, msg: can.Message) -> bool:
+        tag = self._echo_tag
+        return tag is not None and not self._receive_own and msg.channel == tag
 
     def _remove_reader(self) -> None:
         if self._fd is not None and self._loop is not None:
@@ -418,7 +439,7 @@ class PythonCanPort(AsyncLifecycle):
         loop = asyncio.get_running_loop()
         timestamp_s = frame.timestamp_s if self._preserve_timestamps else 0.0
         try:
-            msg = message_from_frame(frame, timestamp_s)
+            msg = message_from_frame(frame, timestamp_s, self._echo_tag)
         except (ValueError, TypeError) as exc:
             raise CanSendError(f"cannot build a CAN frame from {frame}: {exc}") from exc
         deadline = loop.time() + self._send_timeout_s

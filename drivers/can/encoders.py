@@ -16,6 +16,11 @@ least one PDO cycle, because frames can arrive in bursts, plus two counts of
 quantisation) makes the sensor IMPLAUSIBLE, until `stale_after_cycles` PDOs in a row
 agree with each other again. The rate is taken on counts times the coefficient, so a
 new zero point is never a jump.
+
+Devices (interfaces §9): an EMCY with a non-zero error code makes the sensor EMERGENCY
+until an EMCY with code 0x0000 (or the node's boot-up: a rebooted node starts without
+the error). What device management found out about the node (`set_device`: a wrong
+device, a serial that could not be verified, the identity read) is set by the reducer.
 """
 
 from __future__ import annotations
@@ -26,11 +31,14 @@ from enum import Enum
 from typing import TYPE_CHECKING
 
 from compensation.sensors import corrected_value
-from config.schema import SENSOR_NAMES
-from drivers.can.frames import Heartbeat, NmtState, Outcome, TpdoPosition
+from config.base import SENSOR_NAMES
+from drivers.can.frames import Emergency, Heartbeat, NmtState, Outcome, TpdoPosition
 
 if TYPE_CHECKING:
-    from config.schema import CanConfig, SensorConfig, SensorName, SensorsConfig
+    from config.base import SensorName
+    from config.links import CanConfig
+    from config.schema import SensorConfig, SensorsConfig
+    from drivers.can.devices import DeviceIdentity
     from drivers.can.frames import Event
 
 
@@ -41,6 +49,11 @@ class SensorHealth(Enum):
     HEARTBEAT_LOST = "heartbeat_lost"
     NOT_OPERATIONAL = "not_operational"
     IMPLAUSIBLE = "implausible"
+    # Device management (interfaces §9): another device than the configured serial; a
+    # serial expected that could not be read (yet); an active EMCY.
+    WRONG_DEVICE = "wrong_device"
+    NOT_IDENTIFIED = "not_identified"
+    EMERGENCY = "emergency"
 
     @property
     def refusal_outcome(self) -> Outcome | None:
@@ -71,6 +84,10 @@ class SensorReading:
     nmt_state: NmtState | None
     heartbeat_age_ms: float | None
     detail: str
+    # What device management read of the node (None: not identified, or replay).
+    identity: DeviceIdentity | None = None
+    # The active EMCY (error code, error register), if any.
+    emergency: tuple[int, int] | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -132,6 +149,11 @@ class _NodeState:
     heartbeat_s: float | None = None
     pdo_since_heartbeat: bool = False
     last_start_s: float | None = None
+    emergency: Emergency | None = None
+    # Set by device management: why the node is not used (WRONG_DEVICE, NOT_IDENTIFIED).
+    device_health: SensorHealth | None = None
+    device_detail: str = ""
+    identity: DeviceIdentity | None = None
 
 
 class EncoderTracker:
@@ -173,6 +195,31 @@ class EncoderTracker:
     def calibration(self, name: SensorName) -> SensorConfig:
         return self._sensors[name]
 
+    def sensor_of(self, node_id: int) -> SensorName | None:
+        return self._by_node.get(node_id)
+
+    def set_device(
+        self,
+        node_id: int,
+        *,
+        identity: DeviceIdentity | None,
+        health: SensorHealth | None = None,
+        detail: str = "",
+    ) -> None:
+        """What device management found: the identity read, and `health` (WRONG_DEVICE,
+        NOT_IDENTIFIED) with its `detail` while the node must not be used (None: usable)."""
+        state = self._nodes[node_id]
+        state.identity = identity
+        state.device_health = health
+        state.device_detail = detail
+
+    def note_start(self, node_id: int, now_s: float) -> None:
+        """An NMT start went to the node outside `observe`/`poll` (after identifying it)."""
+        self._nodes[node_id].last_start_s = now_s
+
+    def identity(self, name: SensorName) -> DeviceIdentity | None:
+        return self._nodes[self._sensors[name].node_id].identity
+
     @property
     def stale_after_s(self) -> float:
         return self._stale_after_s
@@ -202,6 +249,11 @@ class EncoderTracker:
                 tpdo_state.pdo_s = now_s
                 tpdo_state.pdo_since_heartbeat = True
             return ()
+        if isinstance(event, Emergency):
+            emcy_state = self._nodes.get(event.node_id)
+            if emcy_state is not None:
+                emcy_state.emergency = None if event.is_reset else event
+            return ()
         if isinstance(event, Heartbeat):
             state = self._nodes.get(event.node_id)
             if state is None:
@@ -210,6 +262,8 @@ class EncoderTracker:
             state.heartbeat_s = now_s
             state.pdo_since_heartbeat = False
             if event.state is NmtState.BOOT_UP:
+                # A rebooted node has no active error until it says so again.
+                state.emergency = None
                 # A reboot: start it now, whatever was sent before.
                 state.last_start_s = now_s
                 return (NmtStart(event.node_id, "boot-up"),)
@@ -298,6 +352,7 @@ class EncoderTracker:
             now_s=now_s,
             start_s=start_s,
         )
+        emcy = state.emergency
         return SensorReading(
             name=name,
             node_id=cfg.node_id,
@@ -309,6 +364,8 @@ class EncoderTracker:
             nmt_state=nmt_state,
             heartbeat_age_ms=heartbeat_age_ms,
             detail=detail,
+            identity=state.identity,
+            emergency=None if emcy is None else (emcy.error_code, emcy.error_register),
         )
 
     def _judge(
@@ -322,7 +379,10 @@ class EncoderTracker:
         now_s: float,
         start_s: float,
     ) -> tuple[SensorHealth, str]:
-        # Most fundamental first: a lost heartbeat makes the last NMT state old news.
+        # Most fundamental first: a node that is not ours says nothing of our axis; a lost
+        # heartbeat makes the last NMT state (and the last EMCY) old news.
+        if state.device_health is not None:
+            return state.device_health, state.device_detail
         if self._heartbeat_timeout_s > 0:
             since_s = state.heartbeat_s if state.heartbeat_s is not None else start_s
             silence_s = now_s - since_s
@@ -332,6 +392,13 @@ class EncoderTracker:
                     f"no heartbeat for {silence_s * 1000:.0f} ms "
                     f"(timeout {self._heartbeat_timeout_s * 1000:.0f} ms)",
                 )
+        if state.emergency is not None:
+            emcy = state.emergency
+            return (
+                SensorHealth.EMERGENCY,
+                f"emergency: error code {emcy.error_code:#06x}, error register "
+                f"{emcy.error_register:#04x} (until the node sends error code 0x0000)",
+            )
         if nmt_state is not None and nmt_state is not NmtState.OPERATIONAL:
             return SensorHealth.NOT_OPERATIONAL, f"heartbeat says {nmt_state.name.lower()}"
         if age_ms is None or value is None:

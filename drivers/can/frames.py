@@ -15,12 +15,19 @@ from enum import IntEnum
 from typing import TYPE_CHECKING
 
 from compensation.errors import Reason
+from config.base import EMCY_BASE, SDO_REQUEST_BASE, SDO_RESPONSE_BASE
+from drivers.can.sdo import SDO_FRAME_BYTES
 
 if TYPE_CHECKING:
-    from config.schema import CanConfig, SensorName, SensorsConfig
+    from config.base import SensorName
+    from config.links import CanConfig
+    from config.schema import SensorsConfig
 
 _INT32_LE = struct.Struct("<i")
 _UINT16_LE = struct.Struct("<H")
+# EMCY (CiA 301): error code u16 LE, error register u8, 5 bytes manufacturer-specific.
+_EMCY = struct.Struct("<HB5s")
+EMCY_FRAME_BYTES = 8
 
 NMT_START_REMOTE_NODE = 0x01
 # Node 0 in an NMT command addresses every node.
@@ -240,6 +247,39 @@ class BusErrorInfo:
 
 
 @dataclass(frozen=True, slots=True)
+class Emergency:
+    """An EMCY of an encoder node (0x080 + node); error code 0x0000 is "error reset"."""
+
+    node_id: int
+    error_code: int
+    error_register: int
+    manufacturer_data: bytes = bytes(5)
+    timestamp_s: float = 0.0
+
+    @property
+    def is_reset(self) -> bool:
+        return self.error_code == 0
+
+
+@dataclass(frozen=True, slots=True)
+class SdoRequest:
+    """An SDO frame from a client to an encoder node (0x600 + node), 8 bytes."""
+
+    node_id: int
+    data: bytes
+    timestamp_s: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class SdoResponse:
+    """An SDO frame from an encoder node to its client (0x580 + node), 8 bytes."""
+
+    node_id: int
+    data: bytes
+    timestamp_s: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
 class Unrelated:
     """A well-formed frame that is none of ours (other devices share the bus)."""
 
@@ -261,6 +301,9 @@ Event = (
     | PlcRequest
     | PlcAnswer
     | BusErrorInfo
+    | Emergency
+    | SdoRequest
+    | SdoResponse
     | Unrelated
     | Malformed
 )
@@ -275,6 +318,11 @@ class CanLayout:
     nmt_id: int = 0x000
     plc_request_id: int = 0x210
     plc_answer_id: int = 0x290
+    # The predefined connection set of CiA 301: constants of the configuration, which
+    # claims them in its check that no two ids collide.
+    emcy_base: int = EMCY_BASE
+    sdo_response_base: int = SDO_RESPONSE_BASE
+    sdo_request_base: int = SDO_REQUEST_BASE
     sensor_nodes: Mapping[int, SensorName] = field(
         default_factory=lambda: {0x11: "lift", 0x12: "translation", 0x13: "angle"}, hash=False
     )
@@ -303,6 +351,9 @@ class CanLayout:
         for node_id in self.sensor_nodes:
             routes[self.tpdo1_base + node_id] = ("tpdo", node_id)
             routes[self.heartbeat_base + node_id] = ("heartbeat", node_id)
+            routes[self.emcy_base + node_id] = ("emcy", node_id)
+            routes[self.sdo_response_base + node_id] = ("sdo_response", node_id)
+            routes[self.sdo_request_base + node_id] = ("sdo_request", node_id)
         routes[self.plc_request_id] = ("plc_request", 0)
         routes[self.plc_answer_id] = ("plc_answer", 0)
         routes[self.nmt_id] = ("nmt", 0)
@@ -313,6 +364,15 @@ class CanLayout:
 
     def heartbeat_id(self, node_id: int) -> int:
         return self.heartbeat_base + node_id
+
+    def emcy_id(self, node_id: int) -> int:
+        return self.emcy_base + node_id
+
+    def sdo_request_id(self, node_id: int) -> int:
+        return self.sdo_request_base + node_id
+
+    def sdo_response_id(self, node_id: int) -> int:
+        return self.sdo_response_base + node_id
 
 
 def classify(frame: Frame, layout: CanLayout) -> Event:
@@ -333,6 +393,10 @@ def classify(frame: Frame, layout: CanLayout) -> Event:
         return _decode_plc_request(frame)
     if kind == "plc_answer":
         return _decode_plc_answer(frame)
+    if kind == "emcy":
+        return _decode_emcy(frame, node_id)
+    if kind in ("sdo_response", "sdo_request"):
+        return _decode_sdo_frame(frame, node_id, kind)
     return _decode_nmt(frame)
 
 
@@ -391,6 +455,52 @@ def _decode_plc_answer(frame: Frame) -> PlcAnswer | Malformed:
     except ValueError:
         return Malformed(frame, f"PLC answer has unknown outcome {frame.data[2]:#04x}")
     return PlcAnswer(command, frame.data[1], outcome, frame.timestamp_s)
+
+
+def _decode_emcy(frame: Frame, node_id: int) -> Emergency | Malformed:
+    if frame.is_remote:
+        return Malformed(frame, f"remote frame on the EMCY id of node {node_id:#04x}")
+    if len(frame.data) != EMCY_FRAME_BYTES:
+        return Malformed(frame, f"EMCY of node {node_id:#04x} has {len(frame.data)} bytes, needs 8")
+    code, register, data = _EMCY.unpack(frame.data)
+    return Emergency(node_id, code, register, data, frame.timestamp_s)
+
+
+def _decode_sdo_frame(
+    frame: Frame, node_id: int, kind: str
+) -> SdoRequest | SdoResponse | Malformed:
+    what = "SDO response" if kind == "sdo_response" else "SDO request"
+    if frame.is_remote:
+        return Malformed(frame, f"remote frame on the {what} id of node {node_id:#04x}")
+    if len(frame.data) != SDO_FRAME_BYTES:
+        # CiA 301: every SDO frame has 8 bytes; a shorter one cannot be decoded.
+        return Malformed(
+            frame, f"{what} of node {node_id:#04x} has {len(frame.data)} bytes, needs 8"
+        )
+    if kind == "sdo_response":
+        return SdoResponse(node_id, frame.data, frame.timestamp_s)
+    return SdoRequest(node_id, frame.data, frame.timestamp_s)
+
+
+def encode_emcy(
+    node_id: int,
+    error_code: int,
+    error_register: int = 0,
+    manufacturer_data: bytes = bytes(5),
+    *,
+    layout: CanLayout | None = None,
+    timestamp_s: float = 0.0,
+) -> Frame:
+    """An EMCY of an encoder node (tests and the simulated rig)."""
+    layout = layout or CanLayout()
+    _check_node(node_id)
+    if not 0 <= error_code <= 0xFFFF:
+        raise ValueError(f"an EMCY error code is 16 bits, got {error_code:#x}")
+    _check_byte("error register", error_register)
+    if len(manufacturer_data) > 5:
+        raise ValueError("an EMCY carries at most 5 bytes of manufacturer data")
+    data = _EMCY.pack(error_code, error_register, manufacturer_data.ljust(5, b"\0"))
+    return Frame(layout.emcy_id(node_id), data, timestamp_s)
 
 
 def _decode_nmt(frame: Frame) -> NmtCommand | Malformed:

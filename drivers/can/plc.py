@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING
 from drivers.can.frames import Frame, Outcome, PlcAnswer, PlcCommand, PlcRequest, encode_answer
 
 if TYPE_CHECKING:
-    from config.schema import CanConfig
+    from config.links import CanConfig
     from drivers.can.frames import CanLayout
 
 

@@ -14,8 +14,20 @@ is judged exactly as the rig would have judged it, by construction.
     snapshot = reducer.snapshot(now_s)      # the three sensors, judged
 
 Outputs are data (`Output`): `Send` a frame (NMT starts), `Serve` a new feed or unload,
-`Abort`, `Repeat` the answers of a retransmission, `BusChanged`. Nothing here does
-I/O or reads a clock; time is always the caller's.
+`Abort`, `Repeat` the answers of a retransmission, `BusChanged`, `EmergencyReceived`
+(an EMCY of an encoder). Nothing here does I/O or reads a clock; time is always the
+caller's.
+
+With device management (interfaces §9, `device_management=True`: the live gateway with
+a CANopen master) a node that boots, or that the gateway starts up with, or that is
+first heard of after it answered nothing, is not started at once: the output is
+`Identify`, the caller runs the SDO transfers off the feed path and hands the report to
+`identified`, which judges it (`DeviceJudged`) and then outputs the NMT start, or none
+for a node that is not used. SDO responses come out as `ForMaster` (the caller's
+CANopen master must see them). `rodfeed replay` has no SDO: without device management
+every node is started as before.
+
+    outputs = reducer.identified(report, now_s)   # a node's identification is done
 """
 
 from __future__ import annotations
@@ -23,20 +35,33 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass
 
-from config.schema import CanConfig, SensorsConfig
-from drivers.can.encoders import EncoderTracker, NmtStart, SensorSnapshot
+from config.base import SENSOR_NAMES, SensorName
+from config.links import CanConfig
+from config.schema import SensorsConfig
+from drivers.can.devices import (
+    DeviceBook,
+    DeviceReport,
+    Identify,
+    Verdict,
+    VerdictKind,
+)
+from drivers.can.encoders import EncoderTracker, NmtStart, SensorHealth, SensorSnapshot
 from drivers.can.frames import (
     BusErrorInfo,
     BusState,
     CanLayout,
+    Emergency,
     Frame,
     Heartbeat,
     Malformed,
     NmtCommand,
+    NmtState,
     Outcome,
     PlcAnswer,
     PlcCommand,
     PlcRequest,
+    SdoRequest,
+    SdoResponse,
     TpdoPosition,
     Unrelated,
     classify,
@@ -79,7 +104,41 @@ class BusChanged:
     detail: str
 
 
-Output = Send | Serve | Abort | Repeat | BusChanged
+@dataclass(frozen=True, slots=True)
+class EmergencyReceived:
+    """An EMCY of an encoder node: a non-zero code raises, 0x0000 clears."""
+
+    sensor: SensorName
+    emergency: Emergency
+
+
+@dataclass(frozen=True, slots=True)
+class ForMaster:
+    """A frame the CANopen master must see (an SDO response to its request)."""
+
+    frame: Frame
+
+
+@dataclass(frozen=True, slots=True)
+class DeviceJudged:
+    """A node's identification is done: what was found and what it means."""
+
+    sensor: SensorName
+    report: DeviceReport
+    verdict: Verdict
+
+
+Output = (
+    Send
+    | Serve
+    | Abort
+    | Repeat
+    | BusChanged
+    | EmergencyReceived
+    | Identify
+    | ForMaster
+    | DeviceJudged
+)
 
 # The kinds of frames counted (for diagnostics and metrics), by event type.
 _KIND = {
@@ -89,6 +148,9 @@ _KIND = {
     PlcAnswer: "plc_answer",
     NmtCommand: "nmt",
     BusErrorInfo: "error",
+    Emergency: "emcy",
+    SdoRequest: "sdo",
+    SdoResponse: "sdo",
     Malformed: "malformed",
     Unrelated: "unrelated",
 }
@@ -97,10 +159,23 @@ MALFORMED_REASONS_KEPT = 20
 
 class CanReducer:
     def __init__(
-        self, can: CanConfig, sensors: SensorsConfig, *, nmt_poll_period_s: float = 0.5
+        self,
+        can: CanConfig,
+        sensors: SensorsConfig,
+        *,
+        nmt_poll_period_s: float = 0.5,
+        device_management: bool = False,
+        identify_retry_s: float = 5.0,
     ) -> None:
         self.layout = CanLayout.from_config(can, sensors)
         self.tracker = EncoderTracker(can, sensors)
+        self.devices: DeviceBook | None = None
+        if device_management:
+            expected = {
+                getattr(sensors, name).node_id: getattr(sensors, name).serial_number
+                for name in SENSOR_NAMES
+            }
+            self.devices = DeviceBook(expected, identify_retry_s)
         self.requests = PlcRequestTracker.from_config(can)
         self.bus_state = BusState.ACTIVE
         self.frames = Counter[str]()
@@ -115,13 +190,72 @@ class CanReducer:
     def snapshot(self, now_s: float) -> SensorSnapshot:
         return self.tracker.snapshot(now_s)
 
-    def _starts(self, actions: tuple[NmtStart, ...]) -> list[Output]:
-        return [Send(encode_nmt_start(a.node_id, self.layout), a.reason) for a in actions]
+    def _starts(self, actions: tuple[NmtStart, ...], now_s: float) -> list[Output]:
+        if self.devices is None:
+            return [Send(encode_nmt_start(a.node_id, self.layout), a.reason) for a in actions]
+        out: list[Output] = []
+        for action in actions:
+            if action.reason == "boot-up":
+                out.append(self._ask(action.node_id, "boot-up", now_s))
+            elif self.devices.may_start(action.node_id):
+                out.append(Send(encode_nmt_start(action.node_id, self.layout), action.reason))
+            else:
+                again = self._heard(action.node_id, now_s)
+                if again is not None:
+                    out.append(again)
+        return out
+
+    def _ask(self, node_id: int, reason: str, now_s: float) -> Identify:
+        assert self.devices is not None
+        identify = self.devices.ask(node_id, reason, now_s)
+        expected = self.devices.expected[node_id]
+        # With a serial to check, a node is not believed until it is identified (it may
+        # already be operational, from before the gateway started).
+        self.tracker.set_device(
+            node_id,
+            identity=self.devices.identity(node_id),
+            health=None if expected is None else SensorHealth.NOT_IDENTIFIED,
+            detail=f"not identified yet: serial {expected} expected",
+        )
+        return identify
+
+    def _heard(self, node_id: int, now_s: float) -> Identify | None:
+        """A node that answered nothing is heard of again: identify it (first seen)."""
+        assert self.devices is not None
+        if not self.devices.wants(node_id, now_s):
+            return None
+        return self._ask(node_id, "first seen", now_s)
 
     def start(self, now_s: float) -> list[Output]:
-        """Start every node: nodes already pre-operational when we came up say nothing."""
+        """Start every node: nodes already pre-operational when we came up say nothing.
+        With device management: identify every node first."""
         self._next_poll_s = now_s + self._poll_period_s
-        return self._starts(self.tracker.initial_actions(now_s))
+        actions = self.tracker.initial_actions(now_s)
+        if self.devices is None:
+            return self._starts(actions, now_s)
+        return [self._ask(a.node_id, "gateway start-up", now_s) for a in actions]
+
+    def identified(self, report: DeviceReport, now_s: float) -> list[Output]:
+        """The master's report on a node: judged, then the NMT start if it is used."""
+        if self.devices is None:
+            return []
+        verdict = self.devices.settle(report)
+        sensor = self.tracker.sensor_of(report.node_id)
+        if verdict is None or sensor is None:
+            return []  # an older request's report: a newer one is running
+        health = None
+        if verdict.kind is VerdictKind.WRONG_DEVICE:
+            health = SensorHealth.WRONG_DEVICE
+        elif verdict.kind is VerdictKind.NOT_IDENTIFIED:
+            health = SensorHealth.NOT_IDENTIFIED
+        self.tracker.set_device(
+            report.node_id, identity=report.identity, health=health, detail=verdict.message
+        )
+        out: list[Output] = [DeviceJudged(sensor, report, verdict)]
+        if verdict.usable:
+            self.tracker.note_start(report.node_id, now_s)
+            out.append(Send(encode_nmt_start(report.node_id, self.layout), "identified"))
+        return out
 
     def tick(self, now_s: float) -> list[Output]:
         """Time passes: start again nodes that send no PDOs, once per poll period."""
@@ -131,7 +265,7 @@ class CanReducer:
         if now_s < self._next_poll_s:
             return []
         self._next_poll_s = now_s + self._poll_period_s
-        return self._starts(self.tracker.poll(now_s))
+        return self._starts(self.tracker.poll(now_s), now_s)
 
     def step(self, frame: Frame, now_s: float) -> list[Output]:
         """One frame received at `now_s`: what it changes, what to do about it."""
@@ -142,7 +276,21 @@ class CanReducer:
         if isinstance(event, TpdoPosition | Heartbeat):
             starts = self.tracker.observe(event, now_s)
             if starts:
-                out += self._starts(starts)
+                out += self._starts(starts, now_s)
+            elif self.devices is not None and not (
+                isinstance(event, Heartbeat) and event.state is NmtState.BOOT_UP
+            ):
+                first = self._heard(event.node_id, now_s)
+                if first is not None:
+                    out.append(first)
+        elif isinstance(event, SdoResponse):
+            if self.devices is not None:
+                out.append(ForMaster(frame))
+        elif isinstance(event, Emergency):
+            self.tracker.observe(event, now_s)
+            sensor = self.tracker.sensor_of(event.node_id)
+            if sensor is not None:
+                out.append(EmergencyReceived(sensor, event))
         elif isinstance(event, PlcRequest):
             out.append(self._request(event, now_s))
         elif isinstance(event, BusErrorInfo):

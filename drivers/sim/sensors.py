@@ -14,10 +14,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from config.schema import SENSOR_NAMES
+from config.base import SENSOR_NAMES
 
 if TYPE_CHECKING:
-    from config.schema import SensorConfig, SensorName, SensorsConfig
+    from config.base import SensorName
+    from config.schema import SensorConfig, SensorsConfig
     from drivers.sim.motion import SensorValues
 
 # Largest zero error drawn per encoder. One angle count (0.086°) already swings the feed

@@ -3,9 +3,17 @@ the faults, from three CANopen encoder nodes that follow a `Motion`.
 
 `SimulatedRig` either generates the traffic offline as a list of `Frame`s (`generate`)
 or plays it live over a `CanPort` (`run`), where the nodes answer real NMT starts. Both
-modes draw on one event schedule (`_schedule`) and one node state machine (`_Node`,
-`_step`), so a log generated offline is what the live rig would have sent given the
-same NMT starts. Everything but `run` is pure.
+modes draw on one node state machine (`_Node`, `_step`), so a log generated offline is
+what the live rig would have sent given the same NMT starts. Everything but `run` is
+pure.
+
+Live, the encoder nodes are also CANopen slaves (`drivers.sim.canopen_nodes`): they
+answer SDO from the encoder's EDS, and their heartbeat and TPDO1 follow what their
+0x1017 and 0x1800 sub 5 say now (`_LiveSchedule`), so a master that configures them
+sees the effect; while running they can be told (`commands`) to become another device,
+to raise and clear an EMCY, to abort writes, to answer SDO late. Offline there is no
+SDO: the schedule's periods are the rig's fields (`_schedule`), and the logs it writes
+are what they were.
 
 Times: `t_s` is seconds since the rig powered up; frames carry `epoch_s + t_s`, computed
 on whole microseconds so that a candump log (six decimals) round-trips exactly.
@@ -14,18 +22,20 @@ on whole microseconds so that a candump log (six decimals) round-trips exactly.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import heapq
 import itertools
 import math
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import TYPE_CHECKING, Literal, TypedDict, Unpack
 
 import numpy as np
 
-from config.schema import SENSOR_NAMES
+from config.base import SENSOR_NAMES
+from drivers.can.canopen_link import CanopenLink
 from drivers.can.frames import (
     NMT_ALL_NODES,
     NMT_START_REMOTE_NODE,
@@ -35,30 +45,42 @@ from drivers.can.frames import (
     NmtCommand,
     NmtState,
     PlcCommand,
+    SdoRequest,
     classify,
     encode_heartbeat,
     encode_nmt_start,
     encode_plc_request,
     encode_tpdo,
 )
+from drivers.sim.canopen_nodes import EncoderSlave
 from drivers.sim.faults import (
+    AbortWrites,
+    ClearEmergency,
+    DelaySdo,
     Fault,
     ImplausibleValue,
     MalformedFrame,
     NmtStartScript,
     PlcRequestScript,
     PreOperationalDrop,
+    RaiseEmergency,
+    RigCommand,
     StalePdo,
+    SwapNode,
     WaterDrift,
 )
 from drivers.sim.motion import Motion, SensorValues
 from drivers.sim.sensors import SensorTruth
 
 if TYPE_CHECKING:
-    from config.schema import RodfeedConfig, SensorName
+    from config.base import SensorName
+    from config.schema import RodfeedConfig
     from drivers.can.bus import CanPort
 
 DEFAULT_EPOCH_S = 1_700_000_000.0
+# The serial number a simulated node reports when none is given (interfaces §9): one
+# per node id, so that the three differ.
+DEFAULT_SERIAL_BASE = 40_600_000
 _US_PER_S = 1_000_000
 # NMT command specifiers besides start (CiA 301): a rig that is told to stop or to go
 # pre-operational must do so, or a gateway test of those paths would pass vacuously.
@@ -165,6 +187,7 @@ class RigOptions(TypedDict, total=False):
     pdo_length_bytes: Literal[4, 8]
     heartbeat_period_s: float
     boot_s: float
+    serial_numbers: Mapping[SensorName, int]
 
 
 @dataclass
@@ -188,6 +211,9 @@ class SimulatedRig:
     boot_s: float = 0.0
     bitrate: int = 500_000
     seed: int = 0
+    # Live only: the serial each encoder node reports in 0x1018 sub 4 (default
+    # DEFAULT_SERIAL_BASE + node id; `from_config` takes the configured ones).
+    serial_numbers: Mapping[SensorName, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.pdo_cycle_s <= 0:
@@ -212,6 +238,11 @@ class SimulatedRig:
     ) -> SimulatedRig:
         """Layout, node ids and PDO cycle from the config; encoder truth drawn from `seed`
         unless given. `options` are the other fields (plc_requests, faults, ...)."""
+        serials = {
+            name: serial
+            for name in SENSOR_NAMES
+            if (serial := getattr(config.sensors, name).serial_number) is not None
+        }
         rig = cls(
             motion=motion,
             sensors=sensors or SensorTruth.from_config(config.sensors, seed),
@@ -219,6 +250,7 @@ class SimulatedRig:
             pdo_cycle_s=config.can.pdo_cycle_ms / 1000.0,
             bitrate=config.can.bitrate,
             seed=seed,
+            serial_numbers=serials,
         )
         return replace(rig, **options)
 
@@ -270,8 +302,8 @@ class SimulatedRig:
         for k in itertools.count(1):
             yield _Event(boot_us + k * period_us, _Kind.HEARTBEAT, node_index)
 
-    def _schedule(self, nmt_starts: Sequence[NmtStartScript]) -> Iterator[_Event]:
-        """Every event, in time order; infinite (the periodic sources never end)."""
+    def _scripted(self, nmt_starts: Sequence[NmtStartScript]) -> list[_Event]:
+        """The scripted events (NMT starts offline, PLC requests, faults), in time order."""
         scripted: list[_Event] = [
             _Event(_us(s.t_s), _Kind.NMT, payload=s.node_id) for s in nmt_starts
         ]
@@ -284,7 +316,11 @@ class SimulatedRig:
                 index = self._index(fault.sensor)
                 scripted.append(_Event(_us(fault.at_s), _Kind.MALFORMED, index, fault))
         scripted.sort(key=lambda e: (e.t_us, e.kind.value))
-        sources: list[Iterator[_Event]] = [iter(scripted)]
+        return scripted
+
+    def _schedule(self, nmt_starts: Sequence[NmtStartScript]) -> Iterator[_Event]:
+        """Every event, in time order; infinite (the periodic sources never end)."""
+        sources: list[Iterator[_Event]] = [iter(self._scripted(nmt_starts))]
         for index in range(len(SENSOR_NAMES)):
             sources.append(self._heartbeats(index))
             sources.append(self._pdo_ticks(index))
@@ -410,6 +446,34 @@ class SimulatedRig:
 
     # --------------------------------------------------------------------- live mode
 
+    def serial_number(self, name: SensorName) -> int:
+        return self.serial_numbers.get(
+            name, DEFAULT_SERIAL_BASE + self.sensors.by_name(name).node_id
+        )
+
+    def _slaves(
+        self, t_now: Callable[[], float], on_timing: Callable[[int], None]
+    ) -> list[EncoderSlave]:
+        """The encoder nodes as CANopen slaves, their timing at the rig's fields."""
+
+        def position_of(index: int) -> Callable[[], int]:
+            return lambda: self.sample_at(t_now()).counts[index]
+
+        def timing_of(index: int) -> Callable[[], None]:
+            return lambda: on_timing(index)
+
+        return [
+            EncoderSlave(
+                encoder.node_id,
+                self.serial_number(encoder.name),
+                heartbeat_ms=round(self.heartbeat_period_s * 1000),
+                pdo_cycle_ms=round(self.pdo_cycle_s * 1000),
+                position=position_of(index),
+                on_timing=timing_of(index),
+            )
+            for index, encoder in enumerate(self.sensors.encoders)
+        ]
+
     async def run(
         self,
         port: CanPort,
@@ -418,41 +482,202 @@ class SimulatedRig:
         duration_s: float | None = None,
         epoch_s: float | None = None,
         on_event: Callable[[Event], None] | None = None,
+        commands: asyncio.Queue[RigCommand] | None = None,
+        on_sent: Callable[[Frame, float], None] | None = None,
+        start_s: float | None = None,
     ) -> None:
         """Play the rig over `port` until `duration_s` (None: until cancelled).
 
-        One task reads `port.frames()` and applies NMT commands to the nodes (so nodes
-        stay pre-operational and silent until the gateway starts them; node 0 starts
-        all); `on_event` sees every classified frame received (e.g. the PLC answers).
-        Sent frames carry `epoch_s + t_s` (default: wall time at start).
+        One task reads `port.frames()`: NMT commands go to the nodes (so nodes stay
+        pre-operational and silent until the gateway starts them; node 0 starts all),
+        SDO requests to the nodes' SDO servers; `on_event` sees every classified frame
+        received (e.g. the PLC answers). `commands` are device faults told while running
+        (`drivers.sim.faults.RigCommand`). Sent frames carry `epoch_s + t_s` (default:
+        wall time at start); `on_sent` sees each scheduled frame sent, with its `t_s`.
+        `start_s`: the rig's time zero on `clock` (default: now), for a caller that
+        keeps time with it.
         """
         nodes = self._new_nodes()
-        start_s = clock()
+        start_s = clock() if start_s is None else start_s
         epoch_us = _us(time.time() if epoch_s is None else epoch_s)
-        # No scripted NMT here: starts are the ones that really arrive.
-        schedule = self._schedule(())
+        wake = asyncio.Event()
+        retimed: set[int] = set()
 
-        async def receive() -> None:
-            async for frame in port.frames():
-                event = classify(frame, self.layout)
-                if isinstance(event, NmtCommand):
-                    _apply_nmt(nodes, event.command, event.node_id, clock() - start_s)
-                if on_event is not None:
-                    on_event(event)
+        def t_now() -> float:
+            return clock() - start_s
 
-        async with asyncio.TaskGroup() as group:
-            receiver = group.create_task(receive())
-            try:
-                for event in schedule:
-                    if duration_s is not None and event.t_us >= _us(duration_s):
-                        break
-                    delay_s = start_s + event.t_us / _US_PER_S - clock()
-                    if delay_s > 0:
-                        await asyncio.sleep(delay_s)
-                    for emission in self._step(event, nodes):
-                        await port.send(self._render(emission, emission.t_us, epoch_us))
-            finally:
-                receiver.cancel()
+        def on_timing(index: int) -> None:
+            # Called inside the SDO server's answer: the schedule is redone on wake-up.
+            retimed.add(index)
+            wake.set()
+
+        slaves = self._slaves(t_now, on_timing)
+        by_node = {slave.node_id: slave for slave in slaves}
+        schedule = _LiveSchedule(self, slaves)
+        loop = asyncio.get_running_loop()
+
+        async with CanopenLink(port) as link:
+            for slave in slaves:
+                link.network.add_node(slave.node)
+
+            def to_slave(frame: Frame, slave: EncoderSlave) -> None:
+                node = nodes[slaves.index(slave)]
+                # CiA 301: no SDO before boot-up, none while stopped.
+                if node.mode not in (_NodeMode.OFF, _NodeMode.STOPPED):
+                    link.deliver(frame)
+
+            async def receive() -> None:
+                async for frame in port.frames():
+                    event = classify(frame, self.layout)
+                    if isinstance(event, NmtCommand):
+                        _apply_nmt(nodes, event.command, event.node_id, t_now())
+                    elif isinstance(event, SdoRequest) and event.node_id in by_node:
+                        slave = by_node[event.node_id]
+                        if slave.sdo_delay_s > 0:
+                            loop.call_later(slave.sdo_delay_s, to_slave, frame, slave)
+                        else:
+                            to_slave(frame, slave)
+                    if on_event is not None:
+                        on_event(event)
+
+            async def told() -> None:
+                assert commands is not None
+                while True:
+                    self._apply_command(await commands.get(), slaves, nodes, schedule, t_now())
+                    wake.set()
+
+            async with asyncio.TaskGroup() as group:
+                receiver = group.create_task(receive())
+                teller = group.create_task(told()) if commands is not None else None
+                try:
+                    while True:
+                        for index in sorted(retimed):
+                            schedule.retime(index, _us(t_now()))
+                        retimed.clear()
+                        event = schedule.peek()
+                        if duration_s is not None and event.t_us >= _us(duration_s):
+                            break
+                        delay_s = start_s + event.t_us / _US_PER_S - clock()
+                        if delay_s > 0:
+                            wake.clear()
+                            with contextlib.suppress(TimeoutError):
+                                async with asyncio.timeout(delay_s):
+                                    await wake.wait()
+                            continue  # woken or due: look again (a retimed node may be first)
+                        schedule.pop()
+                        for emission in self._step(event, nodes):
+                            frame = self._render(emission, emission.t_us, epoch_us)
+                            await port.send(frame)
+                            if on_sent is not None:
+                                on_sent(frame, emission.t_us / _US_PER_S)
+                finally:
+                    receiver.cancel()
+                    if teller is not None:
+                        teller.cancel()
+
+    def _apply_command(
+        self,
+        command: RigCommand,
+        slaves: Sequence[EncoderSlave],
+        nodes: Sequence[_Node],
+        schedule: _LiveSchedule,
+        t_s: float,
+    ) -> None:
+        index = self._index(command.sensor)
+        slave, node = slaves[index], nodes[index]
+        if isinstance(command, SwapNode):
+            # Another device on the same node id: it powers up, boots, is pre-operational.
+            slave.reset(command.serial_number)
+            if node.mode is not _NodeMode.OFF:
+                node.mode = _NodeMode.PRE_OPERATIONAL
+                node.reboot_pending = True
+            node.deaf_until_s = -math.inf
+            schedule.retime(index, _us(t_s))
+        elif isinstance(command, RaiseEmergency):
+            slave.emergency(command.error_code, command.error_register)
+        elif isinstance(command, ClearEmergency):
+            slave.clear_emergency()
+        elif isinstance(command, AbortWrites):
+            slave.abort_code, slave.abort_index = command.abort_code, command.index
+        elif isinstance(command, DelaySdo):
+            slave.sdo_delay_s = command.delay_s
+
+
+class _LiveSchedule:
+    """The live rig's events in time order: the scripted ones and the boots as offline,
+    the heartbeats and PDO ticks of each node at the periods its object dictionary says
+    when each is scheduled. `retime`: a period changed (or the node was replaced), so
+    its periodic events start anew, as CiA 301 has the heartbeat producer do after a
+    write of 0x1017."""
+
+    def __init__(self, rig: SimulatedRig, slaves: Sequence[EncoderSlave]) -> None:
+        self._rig = rig
+        self._slaves = slaves
+        # (time, kind, node, order, generation, event); generation -1: not periodic.
+        self._heap: list[tuple[int, int, int, int, int, _Event]] = []
+        self._order = itertools.count()
+        # Per node: the generation of its periodic events; older ones are dropped.
+        self._generation = [0] * len(slaves)
+        self._booted = [False] * len(slaves)
+        jitter_us = _us(rig.pdo_jitter_s)
+        self._jitter_us = jitter_us
+        self._rngs = [
+            np.random.default_rng([rig.seed, 0x50D1, index]) for index in range(len(slaves))
+        ]
+        for event in rig._scripted(()):
+            self._push(event, -1)
+        for index in range(len(slaves)):
+            self._push(_Event(rig._boot_us(index), _Kind.BOOT, index), -1)
+            self._push(next(rig._pdo_ticks(index)), 0)
+
+    def _push(self, event: _Event, generation: int) -> None:
+        entry = (event.t_us, event.kind.value, event.node_index, next(self._order), generation)
+        heapq.heappush(self._heap, (*entry, event))
+
+    def _current(self) -> tuple[int, _Event]:
+        while True:
+            *_, generation, event = self._heap[0]
+            if generation < 0 or generation == self._generation[event.node_index]:
+                return generation, event
+            heapq.heappop(self._heap)
+
+    def peek(self) -> _Event:
+        return self._current()[1]
+
+    def pop(self) -> _Event:
+        _, event = self._current()
+        heapq.heappop(self._heap)
+        index = event.node_index
+        if event.kind is _Kind.BOOT:
+            self._booted[index] = True
+            self._next_heartbeat(index, event.t_us)
+        elif event.kind is _Kind.HEARTBEAT:
+            self._next_heartbeat(index, event.t_us)
+        elif event.kind is _Kind.PDO:
+            self._next_pdo(index, event.t_us)
+        return event
+
+    def _next_heartbeat(self, index: int, after_us: int) -> None:
+        period_ms = self._slaves[index].heartbeat_ms
+        if period_ms > 0:  # 0: no heartbeat but the boot-up (CiA 301)
+            event = _Event(after_us + period_ms * 1000, _Kind.HEARTBEAT, index)
+            self._push(event, self._generation[index])
+
+    def _next_pdo(self, index: int, after_us: int) -> None:
+        period_ms = self._slaves[index].pdo_cycle_ms
+        if period_ms > 0:  # 0: the event timer is off, no cyclic TPDO1
+            jitter = (
+                int(self._rngs[index].integers(0, self._jitter_us + 1)) if self._jitter_us else 0
+            )
+            event = _Event(after_us + period_ms * 1000 + jitter, _Kind.PDO, index)
+            self._push(event, self._generation[index])
+
+    def retime(self, index: int, now_us: int) -> None:
+        """Drop the node's pending heartbeat and PDO tick; schedule them from now."""
+        self._generation[index] += 1
+        if self._booted[index]:
+            self._next_heartbeat(index, now_us)
+        self._next_pdo(index, now_us)
 
 
 def _apply_nmt(nodes: Sequence[_Node], command: int, node_id: int, t_s: float) -> None:

@@ -33,7 +33,8 @@ from compensation.kinematics import Chain
 from compensation.rotations import matrix_from_zyz_deg, zyz_deg_from_matrix
 from compensation.sensors import corrected_value
 from compensation.teaching import TeachingSet
-from config.schema import SENSOR_NAMES, RigConfig
+from config.base import SENSOR_NAMES
+from config.schema import RigConfig
 from drivers.sim.motion import SensorValues
 
 if TYPE_CHECKING:

@@ -1,0 +1,109 @@
+"""What CANopen device management (interfaces §9) tells the world: the events of an
+emergency and of a node's identification, as (kind, fields) pairs. Pure: the gateway
+publishes them (`gateway.publish`).
+
+    emergency             an EMCY raised (active) or reset (not active)
+    device-identified     the identity read, the verdict, what was written and read back
+    device-mismatch       not the node configured: both serials named; it is not used
+    device-config-failed  no SDO answer, a write aborted or not read back as written, or
+                          a value the object cannot hold; the node is used as it is
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from drivers.can.devices import VerdictKind, describe_abort, report_json
+from drivers.can.reducer import DeviceJudged, EmergencyReceived
+
+Event = tuple[str, dict[str, Any]]
+
+
+def emergency_event(output: EmergencyReceived) -> Event:
+    emcy = output.emergency
+    return (
+        "emergency",
+        {
+            "sensor": output.sensor,
+            "node": emcy.node_id,
+            "error_code": emcy.error_code,
+            "error_register": emcy.error_register,
+            "manufacturer_data": emcy.manufacturer_data.hex(),
+            "active": not emcy.is_reset,
+        },
+    )
+
+
+def judged_events(output: DeviceJudged, expected_serial: int | None) -> list[Event]:
+    """The events of one finished identification, in the order they are published."""
+    report, verdict, sensor = output.report, output.verdict, output.sensor
+    node = report.node_id
+    events: list[Event] = []
+    if report.identity is None:
+        events.append(
+            (
+                "device-config-failed",
+                {
+                    "sensor": sensor,
+                    "node": node,
+                    "object": None,
+                    "abort_code": None,
+                    "message": f"no SDO answer ({report.unanswered}); "
+                    + ("used as it is" if verdict.usable else "not used: " + verdict.message),
+                },
+            )
+        )
+    else:
+        events.append(
+            (
+                "device-identified",
+                {"sensor": sensor, "verdict": verdict.kind.value, **report_json(report)},
+            )
+        )
+        if verdict.kind in (VerdictKind.WRONG_DEVICE, VerdictKind.NOT_IDENTIFIED):
+            events.append(
+                (
+                    "device-mismatch",
+                    {
+                        "sensor": sensor,
+                        "node": node,
+                        "expected_serial": expected_serial,
+                        "found_serial": report.identity.serial_number,
+                        "message": f"{sensor} sensor (node {node:#04x}): {verdict.message}; "
+                        "not used",
+                    },
+                )
+            )
+    for result in report.config_failures:
+        events.append(
+            (
+                "device-config-failed",
+                {
+                    "sensor": sensor,
+                    "node": node,
+                    "object": result.write.object,
+                    "key": result.write.key,
+                    "wrote": result.write.value,
+                    "read_back": result.read_back,
+                    "abort_code": result.abort_code,
+                    "abort": None
+                    if result.abort_code is None
+                    else describe_abort(result.abort_code),
+                    "message": result.message,
+                },
+            )
+        )
+    for note in report.unwritable:
+        events.append(
+            (
+                "device-config-failed",
+                {
+                    "sensor": sensor,
+                    "node": node,
+                    "object": None,
+                    "abort_code": None,
+                    "message": f"{note}; used as it is",
+                },
+            )
+        )
+    return events

@@ -1,0 +1,36 @@
+"""The gateway's links to the world, built from the configuration (`Links.from_config`)
+or handed in by tests and the demo (a virtual CAN port, the fake robot)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from config.schema import RodfeedConfig
+from drivers.can.bus import CanPort, PythonCanPort
+from drivers.can.master import CanopenMaster
+from drivers.efort.mailbox import MailboxClient
+from drivers.efort.status_client import StatusClient
+from drivers.mqtt import MqttLink
+
+
+@dataclass
+class Links:
+    """The gateway's links to the world (the MQTT one optional).
+
+    `devices`: the CANopen master on the CAN port (interfaces §9). Without it (a port
+    that replays a log, in tests) nodes are started without being identified.
+    """
+
+    can: CanPort
+    status: StatusClient
+    mailbox: MailboxClient
+    mqtt: MqttLink | None = None
+    devices: CanopenMaster | None = None
+
+    @classmethod
+    def from_config(cls, config: RodfeedConfig) -> Links:
+        status = StatusClient(config.robot)
+        mqtt = MqttLink(config.mqtt, config.rig_id) if config.mqtt.enabled else None
+        port = PythonCanPort(config.can)
+        devices = CanopenMaster(port, config.can, config.sensors)
+        return cls(port, status, MailboxClient(config.robot, status), mqtt, devices)
