@@ -5,11 +5,12 @@ of its own public open and close methods); ``async with driver`` awaits the firs
 gives the driver, and awaits the second however the block ended. Leaving never
 swallows the block's exception. The public names stay each driver's own:
 `PythonCanPort.open/close`, `StatusClient.aclose`, `MailboxClient.aclose`,
-`MqttLink.close`, `FakeRobot.start/stop`.
+`MqttLink.close`, `FakeRobot.start/stop`. `cancel_all` ends a driver's own tasks.
 """
 
 from __future__ import annotations
 
+import asyncio
 from abc import ABC, abstractmethod
 from types import TracebackType
 from typing import Self
@@ -39,3 +40,14 @@ class AsyncLifecycle(ABC):
         tb: TracebackType | None,
     ) -> None:
         await self._on_exit()
+
+
+async def cancel_all(tasks: tuple[asyncio.Task[object], ...]) -> None:
+    """Cancel until done: aiomqtt's publish waits with `asyncio.wait_for`, which on
+    Python 3.11 can swallow a cancellation that races the broker's PUBACK; the task
+    then goes on waiting in the outbox, and one cancel is not enough."""
+    pending = {task for task in tasks if not task.done()}
+    while pending:
+        for task in pending:
+            task.cancel()
+        _, pending = await asyncio.wait(pending, timeout=0.1)

@@ -5,7 +5,9 @@ models the gateway uses (a bad field is bad input, exit 2, before anything is se
 signed when a key file is given, published on ``rodfeed/<rig>/cmd/<name>``, and the
 gateway's result is printed as one JSON line. Exit 0 when the gateway carried the
 command out, 1 when it refused it or no answer came (or the broker cannot be reached),
-2 for bad input (unknown command, bad field, unreadable key file).
+2 for bad input (unknown command, bad field, unreadable key file, a TLS file of `[mqtt]`
+that cannot be used). With `[mqtt] tls` it connects as the gateway does: the same CA,
+client certificate and host name check.
 """
 
 from __future__ import annotations
@@ -23,8 +25,9 @@ from pydantic import ValidationError
 from config.schema import RodfeedConfig
 from drivers.mqtt.client import send_command
 from drivers.mqtt.commands import COMMAND_NAMES, FIELDS, sign, valid_id
-from drivers.mqtt.errors import MqttLinkError
-from drivers.mqtt.link import CommandKeyError, load_command_key
+from drivers.mqtt.errors import MqttConfigError, MqttLinkError
+from drivers.mqtt.link import load_command_key
+from drivers.mqtt.transport import build_tls_context
 from gateway.offline import BadInputError
 
 
@@ -87,12 +90,21 @@ def run_command(config: RodfeedConfig, args: argparse.Namespace) -> tuple[int, d
     """(exit status, what to print)."""
     try:
         key = load_command_key(args.key_file) if args.key_file is not None else None
-    except CommandKeyError as exc:
+        # Built before anything is sent: a TLS file that cannot be used is bad input.
+        tls = build_tls_context(config.mqtt)
+    except MqttConfigError as exc:
         raise BadInputError(f"command: {exc}") from exc
     payload = build_payload(args.name, args.fields, key, dt.datetime.now(dt.UTC))
     try:
         result = asyncio.run(
-            send_command(config.mqtt, config.rig_id, args.name, payload, timeout_s=args.timeout)
+            send_command(
+                config.mqtt,
+                config.rig_id,
+                args.name,
+                payload,
+                timeout_s=args.timeout,
+                tls_context=tls,
+            )
         )
     except MqttLinkError as exc:
         return 1, {"id": payload["id"], "ok": False, "error": str(exc)}

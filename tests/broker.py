@@ -1,16 +1,21 @@
 """A real Mosquitto broker for tests, plus a paho observer client.
 
 `Broker` runs ``mosquitto -c <generated config>`` on a free loopback port: anonymous by
-default, or with a password file (``mosquitto_passwd -b``) when given credentials;
-persistence off unless asked for (then in the broker's tmp dir). It can be stopped,
-started again on the same port, and killed (SIGKILL, so nothing is saved).
+default, or with a password file (``mosquitto_passwd -b``) when given credentials (or
+several `users`); TLS with `tls` (a `BrokerTls`: its certificate, the CA it checks
+clients against, whether it requires a client certificate); persistence off unless asked
+for (then in the broker's tmp dir). With `config` it runs that text instead of the
+generated listener (a shipped configuration with test paths put in), adding only what a
+test needs: its log, its persistence folder, ``user root``. It can be stopped, started
+again on the same port, and killed (SIGKILL, so nothing is saved).
 
 Fixtures: `broker_factory` (call it for as many brokers as a test needs; all are killed
 at teardown) and `broker` (one anonymous broker). Without ``mosquitto`` they skip, except
 under ``CI=true``, where they fail: CI must not pass by skipping the MQTT suite.
 
 `Observer` is a paho-mqtt client on its own network thread, deliberately not aiomqtt and
-not `drivers.mqtt`, so the tests do not check the link with the link's own stack.
+not `drivers.mqtt`, so the tests do not check the link with the link's own stack; it
+speaks TLS to a TLS broker (trusting the broker's CA, with a client certificate if given).
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import os
 import shutil
 import signal
 import socket
+import ssl
 import subprocess
 import threading
 import time
@@ -32,7 +38,7 @@ import paho.mqtt.client as paho
 import pytest
 from paho.mqtt.enums import CallbackAPIVersion
 
-from config.schema import MqttConfig
+from config.links import MqttConfig
 
 START_TIMEOUT_S = 5.0
 
@@ -63,6 +69,25 @@ def free_port() -> int:
         return int(sock.getsockname()[1])
 
 
+@dataclass(frozen=True)
+class BrokerTls:
+    """A TLS listener: the broker's certificate and key, and the CA that signed it (which
+    clients trust, and which the broker checks client certificates against)."""
+
+    ca: Path
+    cert: Path
+    key: Path
+    require_certificate: bool = False
+
+    def lines(self) -> list[str]:
+        return [
+            f"cafile {self.ca}",
+            f"certfile {self.cert}",
+            f"keyfile {self.key}",
+            f"require_certificate {'true' if self.require_certificate else 'false'}",
+        ]
+
+
 class Broker:
     """One Mosquitto process with a generated configuration in `directory`."""
 
@@ -71,8 +96,11 @@ class Broker:
         directory: Path,
         *,
         credentials: tuple[str, str] | None = None,
+        users: dict[str, str] | None = None,
         persistence: bool = False,
         port: int | None = None,
+        tls: BrokerTls | None = None,
+        config: str | None = None,
     ) -> None:
         self.executable, self._passwd = require_mosquitto()
         self.directory = directory
@@ -80,15 +108,30 @@ class Broker:
         self.host = "127.0.0.1"
         self.port = port if port is not None else free_port()
         self.credentials = credentials
+        self.users = dict(users or {})
+        if credentials is not None:
+            self.users.setdefault(*credentials)
         self.persistence = persistence
+        self.tls = tls
         self.log_path = directory / "mosquitto.log"
         self.config_path = directory / "mosquitto.conf"
+        self.password_file = directory / "passwords"
         self._process: subprocess.Popen[bytes] | None = None
-        self._write_config()
+        self._write_config(config)
 
-    def _write_config(self) -> None:
+    def _write_passwords(self) -> None:
+        for n, (user, password) in enumerate(self.users.items()):
+            create = ["-c"] if n == 0 else []
+            subprocess.run(
+                [self._passwd, "-b", *create, str(self.password_file), user, password],
+                check=True,
+                capture_output=True,
+                timeout=10,
+            )
+        self.password_file.chmod(0o600)
+
+    def _write_config(self, config: str | None) -> None:
         lines = [
-            f"listener {self.port} {self.host}",
             f"persistence {'true' if self.persistence else 'false'}",
             f"persistence_location {self.directory}/",
             "log_type all",
@@ -98,19 +141,19 @@ class Broker:
             # As root, mosquitto would switch to the `mosquitto` user, which cannot read
             # the tmp dir.
             lines.append("user root")
-        if self.credentials is None:
+        if self.users:
+            self._write_passwords()
+        if config is not None:
+            # The given configuration's own listeners and security settings, as they are.
+            self.config_path.write_text("\n".join([*lines, config]) + "\n")
+            return
+        lines.insert(0, f"listener {self.port} {self.host}")
+        if self.tls is not None:
+            lines += self.tls.lines()
+        if not self.users:
             lines.append("allow_anonymous true")
         else:
-            password_file = self.directory / "passwords"
-            user, password = self.credentials
-            subprocess.run(
-                [self._passwd, "-b", "-c", str(password_file), user, password],
-                check=True,
-                capture_output=True,
-                timeout=10,
-            )
-            password_file.chmod(0o600)
-            lines += ["allow_anonymous false", f"password_file {password_file}"]
+            lines += ["allow_anonymous false", f"password_file {self.password_file}"]
         self.config_path.write_text("\n".join(lines) + "\n")
 
     @property
@@ -179,6 +222,8 @@ class Broker:
         values: dict[str, Any] = {"enabled": True, "host": self.host, "port": self.port}
         if self.credentials is not None:
             values["username"], values["password"] = self.credentials
+        if self.tls is not None:
+            values["tls"], values["ca_file"] = True, str(self.tls.ca)
         values.update(overrides)
         return MqttConfig(**values)
 
@@ -195,9 +240,13 @@ def broker_factory(tmp_path: Path) -> Iterator[BrokerFactory]:
         credentials: tuple[str, str] | None = None,
         persistence: bool = False,
         start: bool = True,
+        **options: Any,
     ) -> Broker:
         broker = Broker(
-            tmp_path / f"broker{len(made)}", credentials=credentials, persistence=persistence
+            tmp_path / f"broker{len(made)}",
+            credentials=credentials,
+            persistence=persistence,
+            **options,
         )
         made.append(broker)
         if start:
@@ -238,8 +287,11 @@ class Observer:
         client_id: str = "",
         clean_session: bool = True,
         credentials: tuple[str, str] | None = None,
+        port: int | None = None,
+        client_cert: tuple[Path, Path] | None = None,
     ) -> None:
         self.broker = broker
+        self.port = port if port is not None else broker.port
         self.messages: list[Received] = []
         self._lock = threading.Lock()
         self._connected = threading.Event()
@@ -250,6 +302,11 @@ class Observer:
         creds = credentials if credentials is not None else broker.credentials
         if creds is not None:
             self._client.username_pw_set(*creds)
+        if broker.tls is not None:
+            context = ssl.create_default_context(cafile=str(broker.tls.ca))
+            if client_cert is not None:
+                context.load_cert_chain(*client_cert)
+            self._client.tls_set_context(context)
         self._connect_rc: Any = None
         self._client.on_connect = self._on_connect
         self._client.on_subscribe = lambda *_: self._subscribed.set()
@@ -268,7 +325,7 @@ class Observer:
 
     def connect(self, *topics: str, qos: int = 1) -> Observer:
         """Connect and subscribe (blocking, bounded); returns self."""
-        self._client.connect(self.broker.host, self.broker.port, keepalive=30)
+        self._client.connect(self.broker.host, self.port, keepalive=30)
         self._client.loop_start()
         if not self._connected.wait(5):
             raise TimeoutError("observer did not connect")

@@ -18,7 +18,7 @@ from typing import Any
 
 import pytest
 
-from config.schema import MqttConfig
+from config.links import MqttConfig
 from drivers.mqtt import (
     Command,
     MqttConnectError,
@@ -136,7 +136,7 @@ def test_clean_close_publishes_retained_offline(broker: Broker) -> None:
 
 LINK_SCRIPT = """
 import asyncio, sys
-from config.schema import MqttConfig
+from config.links import MqttConfig
 from drivers.mqtt import MqttLink
 
 async def main() -> None:

@@ -5,8 +5,8 @@ Modules, pure first:
 * `commands`  — the command schema of ``cmd/<name>``: size, nesting, fields, what the
                 configuration allows, signatures (`CommandGate`, `sign`); no broker.
 * `outbox`    — the bounded queue between the publishing API and the publisher.
-* `transport` — the edge to aiomqtt: the client factory and the error translation; the
-                only module that imports aiomqtt.
+* `transport` — the edge to aiomqtt: the TLS context, the client factory, the connect
+                and the error translation; the only module that imports aiomqtt.
 * `link`      — `MqttLink`: the gateway's connection (retained state, events, commands).
 * `client`    — `send_command`: one command published and its result awaited, for
                 `rodfeed command`.
@@ -15,8 +15,16 @@ Error tree (everything this package raises for the broker's sake derives from
 `MqttLinkError`; the link keeps it as `last_error` instead of raising)::
 
     MqttLinkError
-    ├── MqttConnectError             could not connect: refused, unreachable, TLS failed,
-    │                                CONNACK refused (bad credentials, not authorised)
+    ├── MqttConfigError              a file of [mqtt] cannot be used: a configuration
+    │   │                            error, raised at construction (exit 2), never retried
+    │   ├── CommandKeyError          command_key_file (in `link`)
+    │   └── MqttTlsConfigError       ca_file, cert_file, key_file: unreadable, not PEM,
+    │                                encrypted, key not matching the certificate
+    ├── MqttConnectError             could not connect: refused, unreachable,
+    │   │                            CONNACK refused (bad credentials, not authorised)
+    │   └── MqttTlsError             the TLS handshake failed; `.failure` (`TlsFailure`):
+    │                                untrusted CA, host name, expired, not yet valid, our
+    │                                client certificate required or refused, handshake
     ├── MqttConnectionLostError      the link broke after connecting: the broker went
     │                                away, a publish or subscribe was not acknowledged
     └── MqttCommandTimeout           a command was published but no result came in time
@@ -38,9 +46,13 @@ from drivers.mqtt.commands import (
 )
 from drivers.mqtt.errors import (
     MqttCommandTimeout,
+    MqttConfigError,
     MqttConnectError,
     MqttConnectionLostError,
     MqttLinkError,
+    MqttTlsConfigError,
+    MqttTlsError,
+    TlsFailure,
 )
 from drivers.mqtt.link import MqttLink, MqttLinkStats
 
@@ -52,10 +64,14 @@ __all__ = [
     "CommandGate",
     "CommandRefusal",
     "MqttCommandTimeout",
+    "MqttConfigError",
     "MqttConnectError",
     "MqttConnectionLostError",
     "MqttLink",
     "MqttLinkError",
     "MqttLinkStats",
+    "MqttTlsConfigError",
+    "MqttTlsError",
+    "TlsFailure",
     "backoff_delay_s",
 ]

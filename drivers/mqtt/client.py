@@ -3,9 +3,11 @@
 For operators and scripts (`rodfeed command`): connect with the configured broker
 settings, subscribe to ``cmd/<name>/result`` before publishing (so the answer cannot be
 missed), publish the payload at QoS 1 (never retained: a retained command is refused),
-and return the first result that carries the request's id. Broker trouble is
-`MqttConnectError` / `MqttConnectionLostError`; no answer in time is
-`MqttCommandTimeout`.
+and return the first result that carries the request's id. TLS is the gateway's: the
+same `transport.build_tls_context` (pass `tls_context` to build it once, before the
+loop), the same verified certificate and host name. Broker trouble is
+`MqttConnectError` (`MqttTlsError` when the handshake failed) / `MqttConnectionLostError`;
+no answer in time is `MqttCommandTimeout`.
 """
 
 from __future__ import annotations
@@ -17,9 +19,9 @@ import ssl
 import uuid
 from typing import Any
 
-from config.schema import MqttConfig
+from config.links import MqttConfig
 from drivers.mqtt import transport
-from drivers.mqtt.errors import MqttCommandTimeout, MqttConnectError, MqttConnectionLostError
+from drivers.mqtt.errors import MqttCommandTimeout, MqttConnectionLostError
 
 
 async def send_command(
@@ -33,12 +35,10 @@ async def send_command(
 ) -> dict[str, Any]:
     """Publish `payload` on ``cmd/<name>`` and return the result with its id."""
     base = f"rodfeed/{rig_id}"
-    where = f"mqtt://{config.host}:{config.port}"
-    client = transport.make_client(
+    where = transport.broker_url(config)
+    client = await transport.connect(
         config, f"rodfeed-command-{uuid.uuid4().hex[:8]}", tls_context=tls_context
     )
-    with transport.mqtt_errors(MqttConnectError, f"cannot connect to {where}"):
-        await client.__aenter__()
     try:
         with transport.mqtt_errors(MqttConnectionLostError, f"connection to {where} lost"):
             await client.subscribe(f"{base}/cmd/{name}/result", qos=1)

@@ -14,11 +14,18 @@ every (re)connect it
 then runs two tasks until the link breaks: a publisher draining the outbox, and a reader
 of the client's messages (which is also what notices a dead link: a client that only
 publishes would not see it until its next publish). A broken link is recorded in
-`last_error` and retried after the backoff of `drivers.backoff` (`[mqtt] reconnect_*`,
-full jitter by default); the attempt count resets once a connection got through its
-connect sequence.
+`last_error` (and `stats()`), logged once per distinct failure, and retried after the
+backoff of `drivers.backoff` (`[mqtt] reconnect_*`, full jitter by default); the attempt
+count resets once a connection got through its connect sequence.
 
-Publishing (`publish_retained`, `publish`, `publish_event`, `answer`) never blocks and
+With ``[mqtt] tls`` the TLS context is built once, here, from ``ca_file``, ``cert_file``
+and ``key_file`` (`transport.build_tls_context`; a file that cannot be used is
+`MqttTlsConfigError`, which stops the start). The broker's certificate and host name are
+always verified; a failed handshake is `MqttTlsError`, whose message says which check
+failed and names the broker, and it is retried like any other failure, never bypassed.
+
+Publishing (`publish_retained`, `publish_discovery`, `publish`, `publish_event`, `answer`)
+never blocks and
 never raises because the broker is away: it only puts a message into the `Outbox`, the
 one bounded queue the publisher task consumes, sequentially (many concurrent QoS 1
 publishes time out in aiomqtt).
@@ -46,90 +53,46 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import datetime as dt
-import json
 import logging
 import random
 import ssl
 import uuid
 from collections import deque
 from collections.abc import AsyncIterator, Callable, Mapping
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
-from config.schema import MqttConfig
+from config.links import MqttConfig
 from drivers.backoff import Backoff
-from drivers.lifecycle import AsyncLifecycle
+from drivers.lifecycle import AsyncLifecycle, cancel_all
 from drivers.mqtt import transport
-from drivers.mqtt.commands import Command, CommandGate, CommandRefusal, read_key
-from drivers.mqtt.errors import MqttConnectError, MqttConnectionLostError, MqttLinkError
-from drivers.mqtt.outbox import Message, Outbox
+from drivers.mqtt.access import CommandKeyError, command_gate, has_credentials, load_command_key
+from drivers.mqtt.commands import Command, CommandGate, CommandRefusal
+from drivers.mqtt.errors import MqttConnectionLostError, MqttLinkError, MqttTlsError
+from drivers.mqtt.outbox import (
+    Message,
+    MqttLinkStats,
+    Outbox,
+    Payload,
+    check_discovery_topic,
+    check_suffix,
+)
+from drivers.mqtt.outbox import encode as _encode
 
-Payload = str | bytes | Mapping[str, Any]
+# Kept importable from here, where they were first (gateway.cli, gateway.operator, tests).
+__all__ = [
+    "CommandKeyError",
+    "MqttLink",
+    "MqttLinkStats",
+    "Payload",
+    "command_gate",
+    "has_credentials",
+    "load_command_key",
+]
 
 STATUS_ONLINE = "online"
 STATUS_OFFLINE = "offline"
 
 _log = logging.getLogger(__name__)
-
-
-async def _cancel_all(tasks: tuple[asyncio.Task[object], ...]) -> None:
-    """Cancel until done: aiomqtt's publish waits with `asyncio.wait_for`, which on
-    Python 3.11 can swallow a cancellation that races the broker's PUBACK; the task
-    then goes on waiting in the outbox, and one cancel is not enough."""
-    pending = {task for task in tasks if not task.done()}
-    while pending:
-        for task in pending:
-            task.cancel()
-        _, pending = await asyncio.wait(pending, timeout=0.1)
-
-
-class CommandKeyError(MqttLinkError):
-    """The configured command key file cannot be used (a configuration error)."""
-
-
-def load_command_key(path: str | Path) -> bytes:
-    """The secret of a command key file; `CommandKeyError` naming the file otherwise."""
-    try:
-        return read_key(Path(path).read_bytes())
-    except OSError as exc:
-        raise CommandKeyError(f"command key file {path}: {exc.strerror or exc}") from exc
-    except ValueError as exc:
-        raise CommandKeyError(f"command key file {path}: {exc}") from exc
-
-
-def command_gate(config: MqttConfig) -> CommandGate:
-    """What `config` lets through, with the key read from `command_key_file` if set."""
-    return CommandGate(
-        allow_motion=config.allow_motion_commands,
-        allow_commissioning=config.allow_commissioning_commands,
-        has_credentials=bool(config.username),
-        key=load_command_key(config.command_key_file) if config.command_key_file else None,
-    )
-
-
-@dataclass(frozen=True)
-class MqttLinkStats:
-    """The link's state at one moment, for the gateway's `state` topic and diagnostics."""
-
-    connected: bool
-    published: int
-    events_dropped: int
-    dropped: int
-    reconnects: int
-    pending: int
-    last_error: str | None
-
-
-def _encode(payload: Payload) -> bytes:
-    if isinstance(payload, bytes):
-        return payload
-    if isinstance(payload, str):
-        return payload.encode("utf-8")
-    try:
-        return json.dumps(payload, separators=(",", ":"), allow_nan=False).encode("utf-8")
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"payload is not JSON-serialisable: {exc}") from exc
 
 
 class MqttLink(AsyncLifecycle):
@@ -172,8 +135,13 @@ class MqttLink(AsyncLifecycle):
         self._keepalive_s = keepalive_s
         self._timeout_s = timeout_s
         self._close_timeout_s = close_timeout_s
-        self._tls_context = tls_context
-        self.has_credentials = bool(config.username)
+        # Built once, so that a file that cannot be used stops the start (MqttConfigError)
+        # rather than failing every attempt; a renewed certificate needs a restart.
+        self._tls_context = (
+            tls_context if tls_context is not None else transport.build_tls_context(config)
+        )
+        self.broker = transport.broker_url(config)
+        self.has_credentials = has_credentials(config)
         self._gate = gate if gate is not None else command_gate(config)
         self._wall = wall_clock
         self._outbox = Outbox(queue_size, event_buffer)
@@ -190,6 +158,7 @@ class MqttLink(AsyncLifecycle):
         """Connections made after the first one."""
         self.connections = 0
         self.last_error: MqttLinkError | None = None
+        self._in_flight: asyncio.Future[None] | None = None  # the publish now out
         self.recent_backoffs_s: deque[float] = self._backoff.recent_s
         """The last waits before reconnecting, in seconds (for diagnostics and tests)."""
 
@@ -217,24 +186,32 @@ class MqttLink(AsyncLifecycle):
             reconnects=self.reconnects,
             pending=self.pending,
             last_error=None if self.last_error is None else str(self.last_error),
+            broker=self.broker,
+            tls=self._config.tls,
+            tls_failure=str(self.last_error.failure)
+            if isinstance(self.last_error, MqttTlsError)
+            else None,
         )
 
     # -- publishing API (never blocks, never raises for the broker's sake) ---------------
 
-    def _check_suffix(self, suffix: str) -> None:
-        if not suffix or any(c in suffix for c in "+#") or suffix.startswith("/"):
-            raise ValueError(f"bad topic suffix {suffix!r}")
-        if suffix in {"status", "cmd"} or suffix.startswith("cmd/"):
-            raise ValueError(f"topic suffix {suffix!r} is reserved for the link itself")
-
     def publish_retained(self, suffix: str, payload_json: Payload) -> None:
         """Set the retained payload of ``<base>/<suffix>``; kept and re-sent on reconnect."""
-        self._check_suffix(suffix)
+        check_suffix(suffix)
         self._outbox.put_retained(suffix, _encode(payload_json))
+
+    def publish_discovery(self, topic: str, payload_json: Payload) -> None:
+        """Set the retained payload of `topic`, a whole topic under ``[mqtt]
+        discovery_prefix`` (Home Assistant's discovery configs, interfaces §12); kept and
+        re-sent on every reconnect like the retained topics under the base topic. The one
+        way out of the base topic, and only under that prefix: the broker's ACL grants the
+        rig no more (deploy/mosquitto/rodfeed.acl)."""
+        check_discovery_topic(topic, self._config.discovery_prefix)
+        self._outbox.put_retained(topic, _encode(payload_json), absolute=True)
 
     def publish(self, suffix: str, payload: Payload, qos: int = 0) -> None:
         """Non-retained publish; dropped (and counted) while the broker is away."""
-        self._check_suffix(suffix)
+        check_suffix(suffix)
         if qos not in (0, 1, 2):
             raise ValueError(f"qos must be 0, 1 or 2, got {qos}")
         data = _encode(payload)
@@ -338,7 +315,7 @@ class MqttLink(AsyncLifecycle):
         with contextlib.suppress(TimeoutError):
             async with asyncio.timeout(limit):
                 await self._stopped.wait()
-        await _cancel_all((task,))
+        await cancel_all((task,))
         own, self._own_task = self._own_task, None
         if own is not None:
             with contextlib.suppress(asyncio.CancelledError):
@@ -350,11 +327,12 @@ class MqttLink(AsyncLifecycle):
             raise RuntimeError("MqttLink.run() is already running")
         self._run_task = asyncio.current_task()
         self._stopped.clear()
+        logged: str | None = None  # the failure last logged: each is said once, not per try
         try:
             while not self._closing.is_set():
+                connections = self.connections
                 try:
-                    if await self._session():
-                        self._backoff.reset()
+                    await self._session()
                 except MqttLinkError as exc:
                     self.last_error = exc
                 except Exception as exc:
@@ -363,9 +341,17 @@ class MqttLink(AsyncLifecycle):
                     _log.exception("MQTT link session failed unexpectedly")
                     self.last_error = MqttLinkError(f"internal error: {exc!r}")
                     self.last_error.__cause__ = exc
+                if self.connections != connections:
+                    # It got through the connect sequence (and was lost or closed since):
+                    # the next trouble starts a fresh backoff, and is logged again.
+                    self._backoff.reset()
+                    logged = None
                 if self._closing.is_set():
                     break
                 delay = self._backoff.next_s()
+                if self.last_error is not None and str(self.last_error) != logged:
+                    logged = str(self.last_error)
+                    _log.warning("MQTT: %s; retrying (next in %.1f s)", logged, delay)
                 with contextlib.suppress(TimeoutError):
                     async with asyncio.timeout(delay):
                         await self._closing.wait()
@@ -374,8 +360,13 @@ class MqttLink(AsyncLifecycle):
             self._run_task = None
             self._stopped.set()
 
-    def _client(self) -> transport.Client:
-        return transport.make_client(
+    async def _session(self) -> bool:
+        """One connection, from connect to loss or close. True if it got fully connected.
+
+        Raises `MqttConnectError` / `MqttConnectionLostError` for the caller to record."""
+        # A fresh client per attempt: aiomqtt's state is per connection. A failure here is
+        # MqttConnectError, or MqttTlsError saying what was wrong with which certificate.
+        client = await transport.connect(
             self._config,
             self.client_id,
             will=(f"{self.base_topic}/status", STATUS_OFFLINE.encode()),
@@ -383,24 +374,16 @@ class MqttLink(AsyncLifecycle):
             keepalive_s=self._keepalive_s,
             timeout_s=self._timeout_s,
         )
-
-    async def _session(self) -> bool:
-        """One connection, from connect to loss or close. True if it got fully connected.
-
-        Raises `MqttConnectError` / `MqttConnectionLostError` for the caller to record."""
-        client = self._client()  # fresh per attempt: aiomqtt's state is per connection
         established = False
         try:
-            try:
-                await client.__aenter__()
-            except (transport.MqttError, OSError) as exc:
-                raise MqttConnectError(f"cannot connect to {self._where()}: {exc}") from exc
             try:
                 await client.subscribe(f"{self.base_topic}/cmd/+", qos=1)
                 await self._send(client, "status", STATUS_ONLINE.encode(), retain=True)
                 self._outbox.mark_all_retained()
                 established = True
                 self.connected = True
+                if self.last_error is not None:
+                    _log.info("MQTT: connected to %s again", self.broker)
                 self.connections += 1
                 if self.connections > 1:
                     self.reconnects += 1
@@ -413,8 +396,9 @@ class MqttLink(AsyncLifecycle):
                 self._outbox.drop_telemetry()
                 with contextlib.suppress(transport.MqttError, OSError):
                     await client.__aexit__(None, None, None)
+                await self._end_in_flight()
         except (transport.MqttError, OSError) as exc:
-            raise MqttConnectionLostError(f"connection to {self._where()} lost: {exc}") from exc
+            raise MqttConnectionLostError(f"connection to {self.broker} lost: {exc}") from exc
         return established
 
     async def _serve(self, client: transport.Client) -> None:
@@ -426,26 +410,51 @@ class MqttLink(AsyncLifecycle):
         try:
             await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
         finally:
-            await _cancel_all(tasks)
+            await cancel_all(tasks)
         for task in (publisher, reader):
             if task.done() and not task.cancelled() and (exc := task.exception()) is not None:
                 raise exc
-        # Closing: give what is queued (events of a last feed, say) a short chance first.
+        # Closing: give what is queued (events of a last feed, say) a short chance first;
+        # the message the publisher was sending ends first (put back, it went out twice).
         with contextlib.suppress(TimeoutError):
             async with asyncio.timeout(self._close_timeout_s):
+                if self._in_flight is not None:
+                    with contextlib.suppress(transport.MqttError, OSError):
+                        await self._in_flight
                 while (message := self._outbox.take()) is not None:
                     await self._publish_message(client, message)
         await self._send(client, "status", STATUS_OFFLINE.encode(), retain=True)
 
+    async def _end_in_flight(self) -> None:
+        """A publish still out when its connection ends fails with it (and is put back
+        for the next connection, which is right: nobody knows whether it arrived)."""
+        in_flight, self._in_flight = self._in_flight, None
+        if in_flight is not None:
+            with contextlib.suppress(transport.MqttError, OSError, asyncio.CancelledError):
+                await in_flight
+
     async def _publisher(self, client: transport.Client) -> None:
+        """Cancelled while it waits for a message, never while one is out: paho has sent
+        the PUBLISH by then, and a cancel would put back (and send again on close) an
+        event the broker already has (the same `seq` twice, a field report)."""
         while True:
             message = await self._outbox.get()
-            await self._publish_message(client, message)
+            self._in_flight = asyncio.ensure_future(self._publish_message(client, message))
+            try:
+                await asyncio.shield(self._in_flight)
+            finally:
+                if self._in_flight.done():
+                    self._in_flight = None
 
     async def _publish_message(self, client: transport.Client, message: Message) -> None:
         try:
             await self._send(
-                client, message.suffix, message.payload, qos=message.qos, retain=message.retain
+                client,
+                message.suffix,
+                message.payload,
+                qos=message.qos,
+                retain=message.retain,
+                absolute=message.absolute,
             )
         except BaseException:
             self._outbox.put_back(message)
@@ -460,9 +469,10 @@ class MqttLink(AsyncLifecycle):
         qos: int = 1,
         retain: bool = False,
         timeout_s: float | None = None,
+        absolute: bool = False,
     ) -> None:
         await client.publish(
-            f"{self.base_topic}/{suffix}",
+            suffix if absolute else f"{self.base_topic}/{suffix}",
             payload,
             qos=qos,
             retain=retain,
@@ -485,6 +495,3 @@ class MqttLink(AsyncLifecycle):
                 retain=True,
                 timeout_s=self._close_timeout_s,
             )
-
-    def _where(self) -> str:
-        return f"mqtt://{self._config.host}:{self._config.port}"

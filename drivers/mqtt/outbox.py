@@ -3,6 +3,8 @@
 It holds
 
 * one slot per retained topic: the latest payload wins, older unsent ones are superseded;
+  a topic is a suffix of the link's base topic, or (``absolute``) a whole topic of its own
+  (Home Assistant's discovery configs, under the discovery prefix);
 * events, bounded by ``event_buffer``: kept while the broker is away, the oldest dropped
   (and counted in `events_dropped`) when full, delivered at QoS 1 in order;
 * other messages (telemetry, command results), bounded by ``queue_size``: telemetry is
@@ -12,9 +14,14 @@ It holds
 from __future__ import annotations
 
 import asyncio
+import dataclasses
+import json
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
+
+Payload = str | bytes | Mapping[str, Any]
 
 
 @dataclass(frozen=True)
@@ -24,14 +31,44 @@ class Message:
     payload: bytes
     qos: int
     retain: bool
+    absolute: bool = False
+    """`suffix` is a whole topic, not one under the link's base topic."""
+
+
+def check_suffix(suffix: str) -> None:
+    """`ValueError` unless `suffix` is a topic under the base topic the link may publish."""
+    if not suffix or any(c in suffix for c in "+#") or suffix.startswith("/"):
+        raise ValueError(f"bad topic suffix {suffix!r}")
+    if suffix in {"status", "cmd"} or suffix.startswith("cmd/"):
+        raise ValueError(f"topic suffix {suffix!r} is reserved for the link itself")
+
+
+def check_discovery_topic(topic: str, prefix: str) -> None:
+    """`ValueError` unless `topic` is ``<prefix>/<component>/.../config``-shaped: at least
+    two levels under a non-empty `prefix`, none empty, no wildcards."""
+    if not prefix:
+        raise ValueError("discovery is off: [mqtt] discovery_prefix is empty")
+    levels = topic.split("/")
+    if (
+        not topic.startswith(f"{prefix}/")
+        or any(c in topic for c in "+#")
+        or "" in levels
+        or len(levels) < prefix.count("/") + 3
+    ):
+        raise ValueError(f"bad discovery topic {topic!r}: not {prefix}/<component>/...")
+
+
+# A retained slot: (suffix or whole topic, absolute). Two keys, so that a suffix can never
+# stand for a whole topic or the other way round.
+RetainedKey = tuple[str, bool]
 
 
 class Outbox:
     """The one bounded queue between the publishing API and the publisher task."""
 
     def __init__(self, queue_size: int, event_buffer: int) -> None:
-        self.retained: dict[str, bytes] = {}
-        self._dirty: dict[str, None] = {}  # an ordered set of retained suffixes to send
+        self.retained: dict[RetainedKey, bytes] = {}
+        self._dirty: dict[RetainedKey, None] = {}  # an ordered set of retained slots to send
         self._events: deque[Message] = deque()
         self._other: deque[Message] = deque()
         self._queue_size = queue_size
@@ -43,14 +80,15 @@ class Outbox:
     def __len__(self) -> int:
         return len(self._dirty) + len(self._events) + len(self._other)
 
-    def put_retained(self, suffix: str, payload: bytes) -> None:
-        self.retained[suffix] = payload
-        self._dirty[suffix] = None
+    def put_retained(self, suffix: str, payload: bytes, *, absolute: bool = False) -> None:
+        key = (suffix, absolute)
+        self.retained[key] = payload
+        self._dirty[key] = None
         self._ready.set()
 
     def mark_all_retained(self) -> None:
-        for suffix in self.retained:
-            self._dirty[suffix] = None
+        for key in self.retained:
+            self._dirty[key] = None
         if self._dirty:
             self._ready.set()
 
@@ -76,9 +114,10 @@ class Outbox:
     def take(self) -> Message | None:
         """Retained state first (dashboards want the present), then events, then the rest."""
         if self._dirty:
-            suffix = next(iter(self._dirty))
-            del self._dirty[suffix]
-            return Message("retained", suffix, self.retained[suffix], 1, True)
+            key = next(iter(self._dirty))
+            del self._dirty[key]
+            suffix, absolute = key
+            return Message("retained", suffix, self.retained[key], 1, True, absolute)
         if self._events:
             return self._events.popleft()
         if self._other:
@@ -94,7 +133,8 @@ class Outbox:
     def put_back(self, message: Message) -> None:
         """A message whose publish failed: it goes out first on the next connection."""
         if message.kind == "retained":
-            self._dirty[message.suffix] = None  # sends the latest payload, which may be newer
+            # Sends the latest payload, which may be newer.
+            self._dirty[(message.suffix, message.absolute)] = None
         elif message.kind == "event":
             if len(self._events) >= self._event_buffer:
                 self.events_dropped += 1  # it is the oldest: the one to drop
@@ -112,3 +152,35 @@ class Outbox:
         kept = deque(m for m in self._other if m.qos > 0)
         self.dropped += len(self._other) - len(kept)
         self._other = kept
+
+
+@dataclasses.dataclass(frozen=True)
+class MqttLinkStats:
+    """The link's state at one moment, for the gateway's `state` topic and diagnostics."""
+
+    connected: bool
+    published: int
+    events_dropped: int
+    dropped: int
+    reconnects: int
+    pending: int
+    last_error: str | None
+    broker: str = ""
+    """``mqtt://host:port``, or ``mqtts://`` with TLS."""
+    tls: bool = False
+    tls_failure: str | None = None
+    """`TlsFailure` of `last_error` when the TLS handshake failed (``expired``, ...)."""
+
+    def as_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def encode(payload: Payload) -> bytes:
+    if isinstance(payload, bytes):
+        return payload
+    if isinstance(payload, str):
+        return payload.encode("utf-8")
+    try:
+        return json.dumps(payload, separators=(",", ":"), allow_nan=False).encode("utf-8")
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"payload is not JSON-serialisable: {exc}") from exc

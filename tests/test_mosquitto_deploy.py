@@ -1,0 +1,497 @@
+"""The shipped Mosquitto files of `deploy/mosquitto/` against real Mosquitto processes
+(interfaces §10): the listeners of ``rodfeed.conf`` (TLS with passwords, mutual TLS), the
+ACL of ``rodfeed.acl`` and the bridge of ``bridge-to-mine.conf``.
+
+The files are used as shipped; only what must differ on a test machine is put in: the
+test's certificates and password file for the paths under ``/etc/mosquitto/``, loopback
+ports for the listeners and for the mine broker's address, the test's bridge password
+(each replacement must find its text, so a change of the shipped files shows here). The
+ACL file is the shipped one itself.
+
+The mine network going away is a TCP proxy between the bridge and the mine's broker that
+is cut and restored, with both brokers running throughout.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+from collections.abc import AsyncIterator, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from drivers.mqtt import Command, MqttLink
+from gateway import __version__
+from gateway.discovery import discovery_configs
+from tests import deadline
+from tests.broker import Broker, BrokerTls, Observer, free_port, require_mosquitto
+from tests.certs import CertificateAuthority, Leaf
+from tests.gateway_harness import running_system
+
+REPO = Path(__file__).resolve().parents[1]
+SHIPPED = REPO / "deploy" / "mosquitto"
+RIG = "zdy4500lk-01"  # the rig id of the shipped bridge
+BASE = f"rodfeed/{RIG}"
+USERS = {
+    RIG: "rig-secret",
+    "other-rig": "other-secret",
+    "dashboard": "dashboard-secret",
+    "operator": "operator-secret",
+    "commissioning": "commissioning-secret",
+}
+COMMANDS = ("feed", "unload", "abort", "teach", "zero", "refit", "reload")
+PAYLOADS: dict[str, dict[str, Any]] = {
+    "feed": {"rod": 1},
+    "zero": {"sensor": "lift", "value": 150.0},
+}
+# Who may publish which command (deploy/mosquitto/rodfeed.acl, README "Broker ACLs").
+MAY_PUBLISH = {
+    "dashboard": set(),
+    "operator": {"feed", "unload", "abort"},
+    "commissioning": {"teach", "zero", "refit", "reload", "abort"},
+}
+
+
+def creds(user: str) -> tuple[str, str]:
+    return user, USERS[user]
+
+
+def localize(text: str, replacements: dict[str, str]) -> str:
+    for old, new in replacements.items():
+        assert old in text, f"the shipped file no longer has {old!r}"
+        text = text.replace(old, new)
+    assert "/etc/mosquitto/" not in text, text
+    return text
+
+
+@dataclass
+class Site:
+    """One broker installed from the shipped files: the rig's PC's, or the mine's."""
+
+    broker: Broker
+    mutual_port: int
+    ca: CertificateAuthority
+
+
+def install(
+    directory: Path,
+    ca: CertificateAuthority,
+    *,
+    bridge_to: tuple[int, CertificateAuthority] | None = None,
+) -> Site:
+    """A broker running the shipped rodfeed.conf (and bridge-to-mine.conf with
+    `bridge_to`: the mine's port and CA), with certificates signed by `ca`."""
+    require_mosquitto()
+    etc = directory / "etc"
+    (etc / "certs").mkdir(parents=True)
+    leaf = ca.issue(f"{directory.name}-broker", hosts=("127.0.0.1", "localhost"))
+    for name, source in (
+        ("broker.crt", leaf.cert),
+        ("broker.key", leaf.key),
+        ("clients-ca.crt", ca.cert),
+    ):
+        (etc / "certs" / name).write_bytes(source.read_bytes())
+    port, mutual = free_port(), free_port()
+    config = localize(
+        (SHIPPED / "rodfeed.conf").read_text(),
+        {
+            "listener 8883\n": f"listener {port} 127.0.0.1\n",
+            "listener 8884\n": f"listener {mutual} 127.0.0.1\n",
+            "/etc/mosquitto/rodfeed.acl": str(SHIPPED / "rodfeed.acl"),
+            "/etc/mosquitto/rodfeed.passwd": str(directory / "passwords"),
+            "/etc/mosquitto/": f"{etc}/",
+        },
+    )
+    if bridge_to is not None:
+        mine_port, mine_ca = bridge_to
+        (etc / "certs" / "mine-ca.crt").write_bytes(mine_ca.cert.read_bytes())
+        config += "\n" + localize(
+            (SHIPPED / "bridge-to-mine.conf").read_text(),
+            {
+                "address mine-broker.example:8883": f"address 127.0.0.1:{mine_port}",
+                "remote_password CHANGE-ME": f"remote_password {USERS[RIG]}",
+                "/etc/mosquitto/": f"{etc}/",
+            },
+        )
+    broker = Broker(
+        directory,
+        users=USERS,
+        port=port,
+        tls=BrokerTls(ca.cert, leaf.cert, leaf.key),
+        config=config,
+    )
+    return Site(broker, mutual, ca)
+
+
+@pytest.fixture
+def sites() -> Iterator[list[Site]]:
+    """Brokers the test installs; all killed at teardown."""
+    made: list[Site] = []
+    yield made
+    for site in made:
+        site.broker.kill()
+
+
+@pytest.fixture
+def rig_ca(tmp_path: Path) -> CertificateAuthority:
+    return CertificateAuthority.create(tmp_path / "pki", "rig CA")
+
+
+def rig_broker(sites: list[Site], tmp_path: Path, ca: CertificateAuthority, **kw: Any) -> Site:
+    site = install(tmp_path / "rig", ca, **kw)
+    sites.append(site)
+    site.broker.start()
+    return site
+
+
+def gateway_link(site: Site, **config: Any) -> MqttLink:
+    user, password = creds(RIG)
+    mqtt = site.broker.mqtt_config(
+        username=user,
+        password=password,
+        allow_motion_commands=True,
+        allow_commissioning_commands=True,
+        **config,
+    )
+    return MqttLink(mqtt, RIG, backoff_initial_s=0.05, backoff_max_s=0.3, timeout_s=2.0)
+
+
+async def collect(link: MqttLink, into: list[Command]) -> None:
+    async for command in link.commands():
+        into.append(command)
+
+
+def full_log(broker: Broker) -> list[str]:
+    return broker.log_path.read_text(errors="replace").splitlines()
+
+
+def command(name: str, command_id: str) -> str:
+    return json.dumps({"id": command_id, **PAYLOADS.get(name, {})})
+
+
+# -- the ACL -----------------------------------------------------------------------------
+
+
+def test_only_the_users_the_acl_names_reach_the_gateway_with_a_command(
+    sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority
+) -> None:
+    site = rig_broker(sites, tmp_path, rig_ca)
+    b = site.broker
+
+    async def body() -> None:
+        received: list[Command] = []
+        async with gateway_link(site) as link:
+            await deadline.eventually(lambda: link.connected, 5.0, "the gateway's link")
+            reader = asyncio.create_task(collect(link, received))
+            for user in MAY_PUBLISH:
+                with Observer(b, credentials=creds(user)).connect() as client:
+                    for name in COMMANDS:
+                        client.publish(f"{BASE}/cmd/{name}", command(name, f"{user}-{name}"))
+            # Another rig's gateway may neither command this rig nor read its commands.
+            with Observer(b, credentials=creds("other-rig")).connect(f"{BASE}/cmd/+") as other:
+                other.publish(f"{BASE}/cmd/abort", command("abort", "other-rig-abort"))
+                # Last, and allowed: once it is in, everything before it has been decided.
+                with Observer(b, credentials=creds("operator")).connect() as operator:
+                    operator.publish(f"{BASE}/cmd/abort", command("abort", "end"))
+                await deadline.eventually(
+                    lambda: any(c.id == "end" for c in received), 5.0, "the last command"
+                )
+                assert other.messages == []
+            reader.cancel()
+        got = {str(c.id) for c in received} - {"end"}
+        expected = {f"{user}-{name}" for user, names in MAY_PUBLISH.items() for name in names}
+        assert got == expected
+
+    deadline.run_link(body())
+    assert any("Denied PUBLISH from" in line for line in full_log(b))
+
+
+def test_nobody_but_the_gateway_publishes_in_its_name(
+    sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority
+) -> None:
+    site = rig_broker(sites, tmp_path, rig_ca)
+    b = site.broker
+
+    async def body() -> None:
+        with Observer(b, credentials=creds("dashboard")).connect(f"{BASE}/#") as watcher:
+            for user in ("dashboard", "operator", "commissioning", "other-rig"):
+                with Observer(b, credentials=creds(user)).connect() as client:
+                    client.publish(f"{BASE}/state", '{"state": "ready"}')
+                    client.publish(f"{BASE}/cmd/feed/result", '{"id": "x", "ok": true}')
+                    client.publish(f"{BASE}/events", '{"event": "placed"}')
+            async with gateway_link(site) as link:
+                await deadline.eventually(lambda: link.connected, 5.0, "the gateway's link")
+                link.publish_event({"event": "from-the-gateway"})
+                await watcher.wait_topic(f"{BASE}/events")
+            topics = {(m.topic, m.payload) for m in watcher.messages}
+        assert (f"{BASE}/events", b'{"event":"from-the-gateway"}') in topics
+        assert {t for t, _ in topics} <= {f"{BASE}/events", f"{BASE}/status"}
+        assert len([t for t, _ in topics if t.endswith("/events")]) == 1
+
+    deadline.run_link(body())
+
+
+def test_only_the_commissioning_user_publishes_the_guides_progress(
+    sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority
+) -> None:
+    site = rig_broker(sites, tmp_path, rig_ca)
+    b = site.broker
+    topic = f"{BASE}/commissioning"
+
+    async def body() -> None:
+        with Observer(b, credentials=creds("dashboard")).connect(topic) as watcher:
+            for user in ("dashboard", "operator", "other-rig", "commissioning"):
+                with Observer(b, credentials=creds(user)).connect() as client:
+                    client.publish(topic, json.dumps({"from": user}))
+            await watcher.wait_topic(topic)
+            await asyncio.sleep(0.3)  # what the broker would still pass on
+            senders = [json.loads(m.payload)["from"] for m in watcher.on(topic)]
+        assert senders == ["commissioning"]
+
+    deadline.run_link(body())
+
+
+def test_a_dashboard_cannot_feed_and_an_operator_can(
+    sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority, model: Path
+) -> None:
+    site = rig_broker(sites, tmp_path, rig_ca)
+    b = site.broker
+
+    async def body() -> None:
+        link = gateway_link(site)
+        async with running_system(tmp_path, model=model, mqtt=link) as system:
+            await deadline.eventually(lambda: link.connected, 5.0, "the gateway's link")
+            with Observer(b, credentials=creds("operator")).connect(
+                f"{BASE}/cmd/feed/result"
+            ) as operator:
+                with Observer(
+                    b, credentials=creds("dashboard"), client_id="dashboard-panel"
+                ).connect() as dashboard:
+                    dashboard.publish(f"{BASE}/cmd/feed", command("feed", "from-dashboard"))
+                operator.publish(f"{BASE}/cmd/feed", command("feed", "from-operator"))
+                results = await operator.wait_topic(f"{BASE}/cmd/feed/result", timeout_s=15.0)
+                answer = json.loads(results[0].payload)
+                assert answer["id"] == "from-operator"
+                assert answer["ok"] is True, answer
+                await asyncio.sleep(0.5)
+                assert len(operator.on(f"{BASE}/cmd/feed/result")) == 1
+            # The gateway saw one feed over MQTT: the operator's.
+            ids = [r.request.mqtt.id for r in system.gateway.history if r.request.mqtt]
+            assert ids == ["from-operator"]
+
+    deadline.run(body())
+    denied = [line for line in full_log(b) if "Denied PUBLISH from dashboard-panel" in line]
+    assert len(denied) == 1
+    assert f"'{BASE}/cmd/feed'" in denied[0]
+
+
+def test_a_rig_writes_its_own_discovery_configs_and_dashboards_read_them(
+    sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority, model: Path
+) -> None:
+    """interfaces §12 through the shipped ACL: the gateway's user writes its six configs
+    under homeassistant/, nobody else writes them, and the readers read them."""
+    site = rig_broker(sites, tmp_path, rig_ca)
+    b = site.broker
+    forged = f"homeassistant/sensor/{RIG}_lift/config"
+    other = "homeassistant/sensor/other-rig_lift/config"
+
+    async def body() -> dict[str, set[str]]:
+        readers = {u: Observer(b, credentials=creds(u)) for u in MAY_PUBLISH}
+        for reader in readers.values():
+            reader.connect("homeassistant/#")
+        try:
+            for user in ("other-rig", "dashboard", "operator", "commissioning"):
+                with Observer(b, credentials=creds(user)).connect() as client:
+                    client.publish(forged, '{"forged": true}', retain=True)
+            # %u inside a topic level: every rig may write its own, under its own name.
+            with Observer(b, credentials=creds("other-rig")).connect() as client:
+                client.publish(other, '{"name": "other"}', retain=True)
+            link = gateway_link(site)
+            async with running_system(tmp_path, model=model, mqtt=link) as system:
+                expected = set(discovery_configs(system.config, __version__))
+                for reader in readers.values():
+                    await reader.wait_for(
+                        lambda ms: expected <= {m.topic for m in ms}, 10.0, "the configs"
+                    )
+            return {u: {m.topic for m in r.messages} for u, r in readers.items()} | {
+                "expected": expected,
+                "forged": {
+                    m.topic for m in readers["dashboard"].messages if b"forged" in m.payload
+                },
+            }
+        finally:
+            for reader in readers.values():
+                reader.close()
+
+    seen = deadline.run(body())
+    assert seen.pop("forged") == set()
+    expected = seen.pop("expected")
+    assert len(expected) == 6
+    for user, topics in seen.items():
+        assert topics == expected | {other}, user
+    denied = [line for line in full_log(b) if "Denied PUBLISH" in line and forged in line]
+    assert len(denied) == 4
+
+
+def test_the_gateway_logs_in_by_certificate_on_the_mutual_tls_listener(
+    sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority
+) -> None:
+    site = rig_broker(sites, tmp_path, rig_ca)
+    b = site.broker
+    client: Leaf = rig_ca.issue(RIG, client=True)
+    # No user name: the broker takes the certificate's common name as the user.
+    mqtt = b.mqtt_config(
+        port=site.mutual_port,
+        cert_file=str(client.cert),
+        key_file=str(client.key),
+        allow_motion_commands=True,
+    )
+
+    async def body() -> None:
+        received: list[Command] = []
+        with Observer(b, credentials=creds("dashboard")).connect(f"{BASE}/status") as watcher:
+            async with MqttLink(mqtt, RIG, timeout_s=2.0) as link:
+                await deadline.eventually(lambda: link.connected, 5.0, "mutual TLS link")
+                await watcher.wait_for(
+                    lambda ms: any(m.text() == "online" for m in ms), what="online"
+                )
+                reader = asyncio.create_task(collect(link, received))
+                with Observer(b, credentials=creds("operator")).connect() as operator:
+                    operator.publish(f"{BASE}/cmd/feed", command("feed", "by-certificate"))
+                await deadline.eventually(lambda: bool(received), 5.0, "the command")
+                reader.cancel()
+        assert [c.id for c in received] == ["by-certificate"]
+
+    deadline.run_link(body())
+
+
+# -- the bridge --------------------------------------------------------------------------
+
+
+class Proxy:
+    """A TCP forwarder on loopback standing for the mine network: `cut()` closes every
+    connection and refuses new ones, `restore()` listens again on the same port."""
+
+    def __init__(self, target_port: int) -> None:
+        self.target_port = target_port
+        self.port = free_port()
+        self._server: asyncio.Server | None = None
+        self._writers: set[asyncio.StreamWriter] = set()
+
+    async def restore(self) -> None:
+        self._server = await asyncio.start_server(self._serve, "127.0.0.1", self.port)
+
+    async def cut(self) -> None:
+        server, self._server = self._server, None
+        if server is not None:
+            server.close()
+        for writer in list(self._writers):
+            writer.transport.abort()
+        self._writers.clear()
+        if server is not None:
+            await server.wait_closed()
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            up_reader, up_writer = await asyncio.open_connection("127.0.0.1", self.target_port)
+        except OSError:
+            writer.transport.abort()
+            return
+        self._writers |= {writer, up_writer}
+
+        async def pump(src: asyncio.StreamReader, dst: asyncio.StreamWriter) -> None:
+            with contextlib.suppress(OSError, asyncio.CancelledError):
+                while data := await src.read(65536):
+                    dst.write(data)
+                    await dst.drain()
+            dst.transport.abort()
+
+        await asyncio.gather(pump(reader, up_writer), pump(up_reader, writer))
+
+
+@contextlib.asynccontextmanager
+async def proxy_to(port: int) -> AsyncIterator[Proxy]:
+    proxy = Proxy(port)
+    await proxy.restore()
+    try:
+        yield proxy
+    finally:
+        await proxy.cut()
+
+
+def event_numbers(observer: Observer) -> list[int]:
+    return [json.loads(m.payload)["n"] for m in observer.on(f"{BASE}/events")]
+
+
+def bridge_state(observer: Observer) -> str | None:
+    states = [m.text() for m in observer.on(f"{BASE}/bridge")]
+    return states[-1] if states else None
+
+
+def test_the_bridge_queues_events_while_the_mine_network_is_away(
+    sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority
+) -> None:
+    mine_ca = CertificateAuthority.create(tmp_path / "pki", "mine CA")
+    mine = install(tmp_path / "mine", mine_ca)
+    sites.append(mine)
+    mine.broker.start()
+
+    async def body() -> None:
+        async with proxy_to(mine.broker.port) as network:
+            rig = rig_broker(sites, tmp_path, rig_ca, bridge_to=(network.port, mine_ca))
+            with (
+                Observer(mine.broker, credentials=creds("dashboard")).connect(
+                    f"{BASE}/#"
+                ) as at_mine,
+                Observer(rig.broker, credentials=creds("dashboard")).connect(
+                    f"{BASE}/bridge"
+                ) as at_rig,
+            ):
+                await at_mine.wait_for(lambda _: bridge_state(at_mine) == "1", 15.0, "bridge")
+                async with gateway_link(rig) as link:
+                    await deadline.eventually(lambda: link.connected, 5.0, "the gateway's link")
+                    for n in range(5):
+                        link.publish_event({"event": "test", "n": n})
+                    await at_mine.wait_for(
+                        lambda _: event_numbers(at_mine) == list(range(5)), 10.0, "events"
+                    )
+
+                    await network.cut()
+                    await at_rig.wait_for(lambda _: bridge_state(at_rig) == "0", 10.0, "down")
+                    # Its will: the mine's dashboards learn that the rig is out of reach.
+                    await at_mine.wait_for(lambda _: bridge_state(at_mine) == "0", 10.0, "will")
+                    for n in range(5, 60):
+                        link.publish_event({"event": "test", "n": n})
+                    # A command given at the mine meanwhile is not kept for later.
+                    with Observer(mine.broker, credentials=creds("operator")).connect() as op:
+                        op.publish(f"{BASE}/cmd/feed", command("feed", "while-away"))
+                    await deadline.eventually(lambda: link.pending == 0, 5.0, "published")
+                    await asyncio.sleep(0.5)
+                    assert event_numbers(at_mine) == list(range(5))
+
+                    received: list[Command] = []
+                    reader = asyncio.create_task(collect(link, received))
+                    await network.restore()
+                    await at_mine.wait_for(
+                        lambda _: event_numbers(at_mine) == list(range(60)),
+                        30.0,
+                        "the queued events, in order",
+                    )
+                    assert bridge_state(at_mine) == "1"
+                    # Commands come back over the bridge: an operator at the mine aborts.
+                    with Observer(mine.broker, credentials=creds("operator")).connect(
+                        f"{BASE}/cmd/abort/result"
+                    ) as operator:
+                        operator.publish(f"{BASE}/cmd/abort", command("abort", "from-mine"))
+                        await deadline.eventually(lambda: bool(received), 10.0, "the command")
+                        await link.answer(received[0], ok=True, result={})
+                        answer = await operator.wait_topic(f"{BASE}/cmd/abort/result")
+                    reader.cancel()
+                    assert [c.id for c in received] == ["from-mine"]
+                    assert json.loads(answer[0].payload)["id"] == "from-mine"
+
+    deadline.run(body(), 90.0)
