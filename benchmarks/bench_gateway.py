@@ -3,7 +3,10 @@
     .venv/bin/python benchmarks/bench_gateway.py [--cycles N] [--idle-s S]
 
 1. Latency from the PLC's request frame (as the gateway receives it) to the
-   mailbox write of the target, over N feed cycles: median and 99th percentile.
+   mailbox write of the target, over N feed cycles: median and 99th percentile,
+   from the cycle's own record and from a scrape of `/metrics`
+   (`rodfeed_feed_latency_seconds`, quantiles interpolated in the buckets as
+   Prometheus' histogram_quantile does).
 2. CPU use at idle with the three encoders at their 20 ms cycle: the process's
    CPU time over S seconds with the gateway running, minus the same without it
    (the simulated rig and the fake robot share the process).
@@ -20,7 +23,10 @@ import statistics
 import sys
 import tempfile
 import time
+import urllib.request
 from pathlib import Path
+
+from prometheus_client.parser import text_string_to_metric_families
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -33,12 +39,42 @@ from drivers.sim.motion import Hold, Motion
 from drivers.sim.sensors import SensorTruth
 from drivers.sim.traffic import SimulatedRig
 from gateway import offline
+from tests.broker import free_port
 from tests.conftest import make_teaching, rigid_error, shipped_rig
 from tests.gateway_harness import FEED_AT, finished, running_system, write_config
 
+Buckets = list[tuple[float, float]]  # (upper bound s, cumulative count)
 
-async def latency(tmp: Path, model: Path, cycles: int) -> list[float]:
-    async with running_system(tmp, model=model) as system:
+
+def scrape_buckets(port: int) -> Buckets:
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as response:
+        text = response.read().decode()
+    return sorted(
+        (float(s.labels["le"]), s.value)
+        for family in text_string_to_metric_families(text)
+        for s in family.samples
+        if s.name == "rodfeed_feed_latency_seconds_bucket"
+    )
+
+
+def histogram_quantile(q: float, buckets: Buckets) -> float:
+    """Prometheus' estimate: linear within the bucket the rank falls in."""
+    total = buckets[-1][1]
+    rank = q * total
+    lower_s, below = 0.0, 0.0
+    for upper_s, count in buckets:
+        if count >= rank:
+            if upper_s == float("inf"):
+                return lower_s
+            return lower_s + (upper_s - lower_s) * (rank - below) / max(count - below, 1e-12)
+        lower_s, below = upper_s, count
+    return lower_s
+
+
+async def latency(tmp: Path, model: Path, cycles: int) -> tuple[list[float], Buckets]:
+    port = free_port()
+    extra = f"[metrics]\nenabled = true\nport = {port}\n"
+    async with running_system(tmp, model=model, extra_config=extra) as system:
         system.gateway.config = system.gateway.config.model_copy(
             update={"robot": system.gateway.config.robot.model_copy(update={"poll_period_ms": 1.0})}
         )
@@ -49,7 +85,8 @@ async def latency(tmp: Path, model: Path, cycles: int) -> list[float]:
             system.forget(seq)
             await system.request(PlcCommand.FEED, rod=i, sequence=seq)
             await system.wait_answer(seq, finished, timeout_s=10.0)
-        return list(system.gateway.latencies_s)
+        buckets = await asyncio.to_thread(scrape_buckets, port)
+        return list(system.gateway.latencies_s), buckets
 
 
 async def cpu_over(tmp: Path, model: Path, seconds: float, with_gateway: bool) -> float:
@@ -99,7 +136,7 @@ def main() -> None:
         offline.fit(config, teach, model, "paper")
         for sub in ("a", "b", "c"):
             (tmp / sub).mkdir()
-        lat = asyncio.run(latency(tmp / "a", model, args.cycles))
+        lat, buckets = asyncio.run(latency(tmp / "a", model, args.cycles))
         base = asyncio.run(cpu_over(tmp / "b", model, args.idle_s, with_gateway=False))
         full = asyncio.run(cpu_over(tmp / "c", model, args.idle_s, with_gateway=True))
     ms = sorted(v * 1e3 for v in lat)
@@ -107,6 +144,11 @@ def main() -> None:
     print(
         f"request frame -> mailbox write: median {statistics.median(ms):.2f} ms, "
         f"p99 {ms[int(0.99 * (len(ms) - 1))]:.2f} ms, max {ms[-1]:.2f} ms"
+    )
+    print(
+        f"scraped rodfeed_feed_latency_seconds ({buckets[-1][1]:.0f} observations): "
+        f"median ~{histogram_quantile(0.5, buckets) * 1e3:.2f} ms, "
+        f"p99 ~{histogram_quantile(0.99, buckets) * 1e3:.2f} ms"
     )
     print(
         f"CPU over {args.idle_s:g} s: rig + fake robot {base:.2f} s, with the gateway {full:.2f} s"

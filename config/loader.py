@@ -37,18 +37,23 @@ import json
 import os
 import tomllib
 from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 from pydantic import ValidationError
 
-from config.schema import KeysError, RodfeedConfig
+from config.base import KeysError
+from config.schema import RodfeedConfig
 
 ENV_PREFIX = "RODFEED_"
 ENV_DELIMITER = "__"
 ENV_NOT_KEYS: frozenset[str] = frozenset({"RODFEED_DEBUG", "RODFEED_UML_TIMEOUT_S"})
 DEFAULT_NAME = "default.toml"
+# The origin of a value no layer after the shipped default set (interfaces §11).
+ORIGIN_DEFAULT = "default"
 # A configuration is a few kilobytes; the bound keeps `--config /dev/zero` from filling memory.
 MAX_FILE_BYTES = 256 << 10
 # The schema's deepest value (working_range.exclusions[i].height_mm.min) is 5 levels down.
@@ -263,16 +268,43 @@ def validate(data: Mapping[str, Any], origin: Mapping[KeyPath, str]) -> RodfeedC
         raise ConfigError(f"{source}: {_key_name(loc)}: {message}{more}") from exc
 
 
+@dataclass(frozen=True)
+class LoadedConfig:
+    """The validated configuration and where each of its values came from."""
+
+    config: RodfeedConfig
+    # The layers that were merged, in order: the shipped default, the file, variables.
+    sources: tuple[str, ...]
+    _origin: Mapping[KeyPath, str]
+
+    def origin_of(self, keys: KeyPath) -> str:
+        """`default`, the file's path, or `environment variable RODFEED_…`: the last
+        layer that set `keys`, a key inside it, or the table or array around it."""
+        place, source = _latest(keys, self._origin)
+        return ORIGIN_DEFAULT if place < 0 else source
+
+
+def load_layers(
+    path: Path | str | None = None, environ: Mapping[str, str] | None = None
+) -> LoadedConfig:
+    """The validated configuration: default, overridden by `path`, then by `environ`."""
+    env = os.environ if environ is None else environ
+    shipped = f"shipped {DEFAULT_NAME}"
+    origin: dict[KeyPath, str] = {(): shipped}
+    sources = [shipped]
+    data = _parse_toml(default_text(), shipped)
+    if path is not None:
+        file_path = Path(path)
+        data = _merge(data, _read_file(file_path), origin, str(file_path))
+        sources.append(str(file_path))
+    for layer, source in _env_layer(env).values():
+        data = _merge(data, layer, origin, source)
+        sources.append(source)
+    return LoadedConfig(validate(data, origin), tuple(sources), MappingProxyType(origin))
+
+
 def load_config(
     path: Path | str | None = None, environ: Mapping[str, str] | None = None
 ) -> RodfeedConfig:
     """The validated configuration: default, overridden by `path`, then by `environ`."""
-    env = os.environ if environ is None else environ
-    origin: dict[KeyPath, str] = {(): f"shipped {DEFAULT_NAME}"}
-    data = _parse_toml(default_text(), f"shipped {DEFAULT_NAME}")
-    if path is not None:
-        file_path = Path(path)
-        data = _merge(data, _read_file(file_path), origin, str(file_path))
-    for layer, source in _env_layer(env).values():
-        data = _merge(data, layer, origin, source)
-    return validate(data, origin)
+    return load_layers(path, environ).config

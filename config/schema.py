@@ -1,11 +1,14 @@
 """The configuration schema: frozen pydantic models, unknown keys are errors.
 
 One `RodfeedConfig` is loaded once (see `config.loader`) and handed to the
-constructors that need a part of it. Units are in the key names.
+constructors that need a part of it. Units are in the key names. The names of the axes
+and methods, the number types and `Frozen` are the layer below (`config.base`); the
+sections of the links to the world (CAN, robot, MQTT, metrics, dashboard) are
+`config.links`.
 
 Error tree: validation errors are pydantic's `ValidationError`; the loader
 translates them into `config.loader.ConfigError` naming the key and the file.
-A check across sections raises `KeysError`, which names the keys it involves, so
+A check across sections raises `config.base.KeysError`, which names the keys it involves, so
 that the loader can say which file or variable set them.
 """
 
@@ -14,74 +17,31 @@ from __future__ import annotations
 import datetime as dt
 import math
 import re
-from typing import Annotated, Any, Literal, get_args
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
 
-Vec3 = tuple[float, float, float]
-Axis = Literal["x", "y", "z"]
-# The rig's three axes, in one order everywhere: the sensor that reads each, the joint
-# variable it drives in the link table, and the key of its corrected value (with unit).
-SensorName = Literal["lift", "translation", "angle"]
-SENSOR_NAMES: tuple[SensorName, ...] = ("lift", "translation", "angle")
-JointVariable = Literal["height", "translation", "angle"]
-JOINT_VARIABLES: tuple[JointVariable, ...] = ("height", "translation", "angle")
-SENSOR_VALUE_KEYS = ("height_mm", "translation_mm", "angle_deg")
-SENSOR_OF_VALUE_KEY: dict[str, SensorName] = dict(zip(SENSOR_VALUE_KEYS, SENSOR_NAMES, strict=True))
-# The compensation methods, in the order `rodfeed methods` lists them: the one list of
-# names. `compensation.registry` has one entry per name and checks so when it is imported
-# (config is the bottom layer: it cannot ask the registry).
-MethodName = Literal["paper", "kinematic", "kinematic+gp", "auto"]
-METHOD_NAMES: tuple[MethodName, ...] = get_args(MethodName)
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-# Durations that drive timers and loops: positive and at most an hour, so that no value
-# can overflow a timer or turn a loop into a busy wait of its own.
-Millis = Annotated[float, Field(gt=0, le=3_600_000, allow_inf_nan=False)]
-# Periods of polling loops: at least 1 ms.
-PeriodMillis = Annotated[float, Field(ge=1, le=3_600_000, allow_inf_nan=False)]
-# A rig is metres across: a length (or an angle range) beyond a kilometre is a typo, and
-# would overflow the chain's arithmetic (a link offset of 1e308 makes every pose infinite).
-Length = Annotated[float, Field(ge=-1e6, le=1e6, allow_inf_nan=False)]
-# Larger grids than this are a typo (a step of 1e-9), not a rig: the sector tables would
-# exhaust memory.
-MAX_GRID_NODES_PER_AXIS = 1000
-# rig_id is one MQTT topic level: no separators or wildcards, not empty.
-RIG_ID_PATTERN = r"^[^/+#\x00-\x1f\x7f]{1,64}$"
-# The encoders' position count is a signed 32-bit TPDO field (interfaces §4).
-COUNT_MIN = -(2**31)
-COUNT_MAX = 2**31 - 1
-# The predefined connection set of CiA 301 the gateway uses beyond the configured bases:
-# emergencies and SDO transfers of the encoders (interfaces §9).
-EMCY_BASE = 0x080
-SDO_RESPONSE_BASE = 0x580
-SDO_REQUEST_BASE = 0x600
-
-
-class KeysError(ValueError):
-    """A check across keys failed; `keys` are the dotted keys it involves."""
-
-    def __init__(self, message: str, keys: tuple[str, ...]) -> None:
-        super().__init__(message)
-        self.keys = keys
-
-
-class Frozen(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    @field_validator("*")
-    @classmethod
-    def _usable_text(cls, value: Any) -> Any:
-        # Every string ends up in a path, a host or interface name, a C library or UTF-8
-        # (MQTT, JSON, files): NUL cannot pass any of them, and a lone surrogate (JSON's
-        # "\ud800", a variable that is not UTF-8) cannot be encoded at all.
-        if isinstance(value, str):
-            if "\x00" in value:
-                raise ValueError("a NUL character cannot be used in a string")
-            try:
-                value.encode("utf-8")
-            except UnicodeEncodeError:
-                raise ValueError("not valid Unicode text (a lone surrogate)") from None
-        return value
+from config.base import (
+    COUNT_MAX,
+    COUNT_MIN,
+    EMCY_BASE,
+    JOINT_VARIABLES,
+    MAX_GRID_NODES_PER_AXIS,
+    RIG_ID_PATTERN,
+    SDO_REQUEST_BASE,
+    SDO_RESPONSE_BASE,
+    Axis,
+    Finite,
+    Frozen,
+    JointVariable,
+    KeysError,
+    Length,
+    LineFitName,
+    MethodName,
+    Millis,
+    Vec3,
+)
+from config.links import CanConfig, DashboardConfig, MetricsConfig, MqttConfig, RobotConfig
 
 
 class Link(Frozen):
@@ -281,10 +241,16 @@ IDENTIFICATION_MM_PER_DEG = 10.0
 class CompensationConfig(Frozen):
     model: str = "/var/lib/rodfeed/model.json"
     default_method: MethodName = "paper"
+    # The paper's boundary-line fit (interfaces §13); `rodfeed fit --line-fit` overrides it.
+    line_fit: LineFitName = "regularized"
     paper: PaperWeights = PaperWeights()
     # A fitted model (kinematic, kinematic+gp) answers only this close to a taught pose,
     # in steps of `support_scale`; farther, it refuses (0x84) instead of guessing.
     max_support_distance: float = Field(default=5.0, gt=0, le=1e3, allow_inf_nan=False)
+    # kinematic+gp also refuses (0x84) where its predictive std (one sigma of the
+    # correction) exceeds these: the GP does not know the error there.
+    max_std_mm: float = Field(default=1.0, gt=0, le=1e3, allow_inf_nan=False)
+    max_std_deg: float = Field(default=0.5, gt=0, le=180, allow_inf_nan=False)
     # One step of that distance: by default one step of the default sector grid.
     support_scale: AxisScale = AxisScale(height_mm=100.0, translation_mm=100.0, angle_deg=10.0)
     # The residual GP divides sensor values by these before its kernel sees them: the
@@ -299,107 +265,6 @@ class CompensationConfig(Frozen):
     # beyond it is a broken model, not a rig (interfaces §14).
     max_correction_mm: float = Field(default=30.0, gt=0, le=1000, allow_inf_nan=False)
     max_correction_deg: float = Field(default=3.0, gt=0, le=180, allow_inf_nan=False)
-
-
-CanId = Annotated[int, Field(ge=0, le=0x7FF)]
-
-
-class CanConfig(Frozen):
-    """The CAN link (interfaces §4). Node ids of the encoders are in `sensors`."""
-
-    interface: str = "virtual"
-    channel: str = "rodfeed"
-    bitrate: int = Field(default=500_000, gt=0, le=8_000_000)
-    tpdo1_base: CanId = 0x180
-    heartbeat_base: CanId = 0x700
-    nmt_id: CanId = 0x000
-    plc_request_id: CanId = 0x210
-    plc_answer_id: CanId = 0x290
-    pdo_cycle_ms: PeriodMillis = 20.0
-    # A sensor is stale when no PDO came within this many cycles.
-    stale_after_cycles: float = Field(default=5.0, ge=1, le=10_000, allow_inf_nan=False)
-    # 0: devices may send no heartbeat (producer time 0x1017 = 0); staleness then
-    # comes from PDOs alone.
-    heartbeat_timeout_ms: float = Field(default=0.0, ge=0, le=3_600_000, allow_inf_nan=False)
-    # A repeated sequence number within this window is a retransmission.
-    retransmission_window_s: float = Field(default=10.0, gt=0, le=3600, allow_inf_nan=False)
-    receive_queue_frames: int = Field(default=4096, ge=16, le=1_000_000)
-    # One SDO transfer of device management (interfaces §9) waits this long for its node.
-    sdo_timeout_ms: Millis = 500.0
-
-
-class RobotConfig(Frozen):
-    """The EFORT controller (interfaces §5)."""
-
-    host: str = "127.0.0.1"
-    status_port: int = Field(default=8008, ge=1, le=65535)
-    modbus_port: int = Field(default=502, ge=1, le=65535)
-    modbus_unit: int = Field(default=1, ge=0, le=247)
-    mailbox_base_register: int = Field(default=0, ge=0, le=65535 - 23)
-    word_order: Literal["high_first", "low_first"] = "high_first"
-    configuration_flags: int = Field(default=0, ge=0, le=0xFFFF)
-    status_period_ms: PeriodMillis = 50.0
-    status_timeout_ms: Millis = 500.0
-    connect_timeout_ms: Millis = 1000.0
-    acknowledge_timeout_ms: Millis = 2000.0
-    arrival_timeout_ms: Millis = 30_000.0
-    poll_period_ms: PeriodMillis = 20.0
-    reconnect_initial_ms: Millis = 200.0
-    reconnect_max_ms: Millis = 5000.0
-    # The random part of each wait (drivers.backoff): at least half the step, so that a
-    # controller that accepts and hangs up is never hammered.
-    reconnect_jitter: float = Field(default=0.5, ge=0, le=1, allow_inf_nan=False)
-    # Arrival is confirmed when the telegram's pose is this close to the target.
-    arrival_position_tolerance_mm: float = Field(default=1.0, gt=0, le=1000, allow_inf_nan=False)
-    arrival_angle_tolerance_deg: float = Field(default=0.5, gt=0, le=180, allow_inf_nan=False)
-    # The box (robot base frame, x/y/z) a target must lie in before it is written: what
-    # the robot can reach at this rig, with the rod (interfaces §14).
-    workspace_min_mm: tuple[Finite, Finite, Finite] = (-500.0, 1200.0, -250.0)
-    workspace_max_mm: tuple[Finite, Finite, Finite] = (850.0, 1500.0, 1800.0)
-
-    @model_validator(mode="after")
-    def _workspace_ordered(self) -> RobotConfig:
-        for axis, low, high in zip(
-            "xyz", self.workspace_min_mm, self.workspace_max_mm, strict=True
-        ):
-            if not low < high:
-                raise ValueError(
-                    f"workspace_min_mm must be below workspace_max_mm in {axis} "
-                    f"({low:g} >= {high:g})"
-                )
-        return self
-
-
-class MqttConfig(Frozen):
-    enabled: bool = False
-    host: str = "localhost"
-    port: int = Field(default=1883, ge=1, le=65535)
-    username: str = ""
-    password: str = ""
-    tls: bool = False
-    # With tls: the CA bundle the broker's certificate must chain to (empty: the system's
-    # CAs); a client certificate and its key for mutual TLS (both or neither).
-    ca_file: str = ""
-    cert_file: str = ""
-    key_file: str = ""
-    allow_motion_commands: bool = False
-    # Reconnection backoff (drivers.backoff): full jitter, so that a fleet of rigs behind
-    # one broker that restarts does not come back in lock step.
-    reconnect_initial_ms: Millis = 500.0
-    reconnect_max_ms: Millis = 30_000.0
-    reconnect_jitter: float = Field(default=1.0, ge=0, le=1, allow_inf_nan=False)
-    # zero, teach, refit and reload change what later targets are (interfaces §14).
-    allow_commissioning_commands: bool = False
-    # Set: every command but abort must carry an HMAC-SHA256 made with this key.
-    command_key_file: str = ""
-
-
-class MetricsConfig(Frozen):
-    """The Prometheus text format at http://host:port/metrics (interfaces §11)."""
-
-    enabled: bool = False
-    host: str = "127.0.0.1"
-    port: int = Field(default=9108, ge=1, le=65535)
 
 
 class PathsConfig(Frozen):
@@ -440,6 +305,7 @@ class RodfeedConfig(Frozen):
     maintenance: MaintenanceConfig = MaintenanceConfig()
     service: ServiceConfig = ServiceConfig()
     metrics: MetricsConfig = MetricsConfig()
+    dashboard: DashboardConfig = DashboardConfig()
 
     @field_validator("rig_id")
     @classmethod

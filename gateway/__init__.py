@@ -30,3 +30,16 @@ Driver errors (`drivers.can.CanError`, `drivers.efort.RobotError`,
 `drivers.mqtt.MqttLinkError`) are answers, events and states here, never exceptions out
 of the service; `gateway.cli` turns what reaches it into an exit status and one line.
 """
+
+import os
+
+# One BLAS/OpenMP thread for the command line and the daemon: on the rig's two cores the
+# fits' small matrices gain nothing from threads, and threads that spin beside other work
+# oversubscribe the cores (fit --method auto 6x slower under load, issue 12). Set here,
+# as `rodfeed` (gateway.cli) imports this package before numpy loads; threadpoolctl is
+# not installed. An operator's own setting wins.
+for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_variable, "1")
+
+# The release (pyproject reads it from here); `rodfeed --version`, `state`, model files.
+__version__ = "0.2.0.dev0"

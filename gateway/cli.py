@@ -13,7 +13,6 @@ import asyncio
 import contextlib
 import json
 import logging
-import logging.handlers
 import math
 import os
 import re
@@ -21,13 +20,13 @@ import signal
 import sys
 import time
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any, NoReturn
 
 import numpy as np
 
 from compensation.errors import CompensationError, InputError
-from config import ConfigError, RodfeedConfig, load_config
+from config import ConfigError, RodfeedConfig
+from config.loader import load_layers
 from drivers.files import FileStoreError
 from gateway import cli_parser, offline, replay
 from gateway.cli_parser import FAULT_FLAGS, Command, Parser, UsageError
@@ -35,6 +34,8 @@ from gateway.cli_parser import FAULT_FLAGS, Command, Parser, UsageError
 EXIT_OK = 0
 EXIT_RUNTIME = 1
 EXIT_BAD_INPUT = 2
+
+log = logging.getLogger("rodfeed.gateway")
 
 # What ends a line for a reader of stderr (str.splitlines): written escaped, so that an
 # error stays one line when it quotes a file name, an argument or a file's content.
@@ -77,8 +78,17 @@ def _cmd_calibrate(config: RodfeedConfig, args: argparse.Namespace) -> int:
 
 
 def _cmd_fit(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    from gateway.progress import bar  # noqa: PLC0415 - rich, only for a terminal
+
     method = args.method or config.compensation.default_method
-    _emit(offline.fit(config, args.teaching, args.out, method))
+    if args.line_fit is not None:
+        if method != "paper":
+            raise UsageError(f"rodfeed fit: --line-fit is the paper method's, not {method}'s")
+        compensation = config.compensation.model_copy(update={"line_fit": args.line_fit})
+        config = config.model_copy(update={"compensation": compensation})
+    with bar(f"fit {method}") as progress:
+        fitted = offline.fit(config, args.teaching, args.out, method, progress=progress)
+    _emit(fitted)
     return EXIT_OK
 
 
@@ -103,8 +113,12 @@ def _cmd_predict(config: RodfeedConfig, args: argparse.Namespace) -> int:
 
 def _cmd_plan(config: RodfeedConfig, args: argparse.Namespace) -> int:
     from gateway import commissioning  # noqa: PLC0415
+    from gateway.progress import bar  # noqa: PLC0415
 
-    sensors = commissioning.plan(config, args.budget, args.seed, args.grid, args.random)
+    with bar("plan") as progress:
+        sensors = commissioning.plan(
+            config, args.budget, args.seed, args.grid, args.random, progress=progress
+        )
     text = commissioning.write_plan(sensors, args.out)
     if text is not None:
         sys.stdout.write(text)
@@ -117,11 +131,16 @@ def _cmd_simulate(config: RodfeedConfig, args: argparse.Namespace) -> int:
     from compensation.teaching import format_teaching_csv  # noqa: PLC0415
     from drivers.files import write_atomic  # noqa: PLC0415
     from gateway import commissioning  # noqa: PLC0415
+    from gateway.progress import bar  # noqa: PLC0415
 
-    teaching = commissioning.simulate(
-        config, args.queries, seed=args.seed, structure=args.structure, exact=args.exact
-    )
-    write_atomic(args.out, format_teaching_csv(teaching))
+    with bar("simulate") as progress:
+        step = progress(2)
+        step("the simulated rig at each position")
+        teaching = commissioning.simulate(
+            config, args.queries, seed=args.seed, structure=args.structure, exact=args.exact
+        )
+        step(f"writing {args.out}")
+        write_atomic(args.out, format_teaching_csv(teaching))
     _emit(
         {
             "teaching": str(args.out),
@@ -138,13 +157,18 @@ def _cmd_evaluate(config: RodfeedConfig, args: argparse.Namespace) -> int:
     from gateway import commissioning  # noqa: PLC0415
 
     names = args.method or list(commissioning.DEFAULT_METHODS)
-    lines, data = commissioning.evaluate(config, args.teaching, args.heldout, names)
+    from gateway.progress import bar  # noqa: PLC0415
+
+    with bar("evaluate") as progress:
+        lines, data = commissioning.evaluate(
+            config, args.teaching, args.heldout, names, progress=progress
+        )
     for line in lines:
         _emit(line)
     if args.report is not None:
-        path = commissioning.write_report(
-            config, args.report, lines, data, (args.teaching, args.heldout)
-        )
+        from gateway.report import write_report  # noqa: PLC0415 - matplotlib, only here
+
+        path = write_report(config, args.report, lines, data, (args.teaching, args.heldout))
         print(f"rodfeed evaluate: report written to {path}", file=sys.stderr)
     return EXIT_OK
 
@@ -169,18 +193,76 @@ def _cmd_command(config: RodfeedConfig, args: argparse.Namespace) -> int:
     return status
 
 
+def _cmd_commission(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    from gateway.commission import GuideOptions  # noqa: PLC0415 - MQTT only for this command
+    from gateway.commission_tui import run_commission  # noqa: PLC0415
+    from gateway.guide import Tolerance  # noqa: PLC0415
+
+    tolerance = Tolerance(args.tolerance_mm, args.tolerance_mm, args.tolerance_deg)
+    options = GuideOptions(
+        args.plan, args.auto, tolerance, args.keep_back_every, key_file=args.key_file
+    )
+    status, error = run_commission(config, options)
+    if error is not None:
+        _fail(error)
+    return status
+
+
+def _cmd_dashboard(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    # aiohttp and the broker's client load only for the page.
+    from gateway.dashboard import app  # noqa: PLC0415
+    from gateway.dashboard.auth import hash_password  # noqa: PLC0415
+
+    if args.hash_password:
+        try:
+            password = app.read_password()
+        except app.PasswordInputError as exc:
+            _fail(f"rodfeed dashboard: {exc}")
+            return EXIT_BAD_INPUT
+        print(hash_password(password))
+        return EXIT_OK
+    from drivers.mqtt.errors import MqttConfigError  # noqa: PLC0415
+    from gateway.logs import setup_logging  # noqa: PLC0415
+
+    setup_logging("info", "")
+    host = args.host or config.dashboard.host
+    port = config.dashboard.port if args.port is None else args.port
+    try:
+        app.serve(config, host, port)
+    except MqttConfigError as exc:
+        _fail(f"rodfeed dashboard: {exc}")
+        return EXIT_BAD_INPUT
+    except OSError as exc:
+        _fail(f"rodfeed dashboard: cannot serve on {host}:{port}: {exc.strerror or exc}")
+        return EXIT_RUNTIME
+    return EXIT_OK
+
+
 def _cmd_replay(config: RodfeedConfig, args: argparse.Namespace) -> int:
     predictor = replay.load_predictor(config, args.model)
-    for line in replay.replay(config, replay.read_log(args.log), predictor):
+    stats = replay.ReplayStats()
+    for line in replay.replay(config, replay.read_log(args.log), predictor, stats):
         _emit(line)
+    # Always counted on stderr (skipped frames are a finding, not a detail); on stdout
+    # as the last line only when asked, so that every other line stays one request.
+    sys.stderr.write(f"rodfeed replay: {stats.line()}\n")
+    if args.summary:
+        _emit({"summary": stats.as_json()})
     return EXIT_OK
 
 
 def _cmd_run(config: RodfeedConfig, args: argparse.Namespace) -> int:
     # The service's modules (asyncio drivers, MQTT) load only for the daemon.
+    from gateway.logs import setup_logging, startup_lines  # noqa: PLC0415
     from gateway.service import Gateway, GatewayFault, Links  # noqa: PLC0415
 
-    _setup_logging(config)
+    try:
+        setup_logging(args.log_level, config.paths.log_dir)
+    except OSError as exc:
+        _fail(f"rodfeed run: paths.log_dir: {exc}")
+        return EXIT_BAD_INPUT
+    for line in startup_lines(args.layers):
+        log.info("%s", line)
 
     async def serve() -> None:
         stop = asyncio.Event()
@@ -206,7 +288,7 @@ def _cmd_run(config: RodfeedConfig, args: argparse.Namespace) -> int:
 
 def _cmd_health(config: RodfeedConfig, args: argparse.Namespace) -> int:
     """Exit 0 when a running gateway rewrote its health file recently and is not faulted."""
-    from gateway.store import StateStore, read_health  # noqa: PLC0415
+    from gateway.store import UNHEALTHY_STATES, StateStore, read_health  # noqa: PLC0415
 
     path = StateStore(config.paths.state_dir).health_path
     try:
@@ -218,22 +300,16 @@ def _cmd_health(config: RodfeedConfig, args: argparse.Namespace) -> int:
     if not math.isfinite(age_s):
         _emit({"healthy": False, "reason": f"{path}: time {health['time']!r} is not a time"})
         return EXIT_RUNTIME
-    healthy = age_s <= args.max_age and health.get("state") not in ("fault", "stopping")
+    healthy = age_s <= args.max_age and health.get("state") not in UNHEALTHY_STATES
     _emit({"healthy": healthy, "state": health.get("state"), "age_s": round(age_s, 3)})
     return EXIT_OK if healthy else EXIT_RUNTIME
 
 
-def _setup_logging(config: RodfeedConfig) -> None:
-    handlers: list[logging.Handler] = [logging.StreamHandler(sys.stderr)]
-    if config.paths.log_dir:
-        log_dir = Path(config.paths.log_dir)
-        log_dir.mkdir(parents=True, exist_ok=True)
-        handlers.append(logging.handlers.WatchedFileHandler(log_dir / "rodfeed.log"))
-    logging.basicConfig(
-        level=logging.INFO,
-        handlers=handlers,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+def _cmd_config_show(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    from config.show import render_toml  # noqa: PLC0415
+
+    sys.stdout.write(render_toml(args.layers))
+    return EXIT_OK
 
 
 def _cmd_fake_robot(config: RodfeedConfig, args: argparse.Namespace) -> int:
@@ -286,6 +362,37 @@ def _cmd_fake_robot(config: RodfeedConfig, args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_sim_rig(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    from drivers.can import CanError  # noqa: PLC0415
+    from gateway.sim_rig import SimRigOptions, serve_sim_rig  # noqa: PLC0415
+
+    options = SimRigOptions(
+        seed=args.seed,
+        duration_s=args.duration,
+        plc_every_s=args.plc_every,
+        interface=args.interface,
+        channel=args.channel,
+    )
+
+    def emit(line: dict[str, Any]) -> None:
+        _emit(line)
+        sys.stdout.flush()  # a reader on a pipe sees each line as it happens
+
+    async def serve() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(signum, stop.set)
+        await serve_sim_rig(config, options, emit, stop)
+
+    try:
+        asyncio.run(serve())
+    except CanError as exc:
+        _fail(f"rodfeed sim-rig: {exc}")
+        return EXIT_RUNTIME
+    return EXIT_OK
+
+
 def _cmd_demo(config: RodfeedConfig, args: argparse.Namespace) -> int:
     # rich and the simulation load only for the demo, not for every command.
     interactive = not args.non_interactive and sys.stdout.isatty()
@@ -313,11 +420,15 @@ def build_parser() -> Parser:
         "health": _cmd_health,
         "fake-robot": _cmd_fake_robot,
         "demo": _cmd_demo,
+        "sim-rig": _cmd_sim_rig,
         "evaluate": _cmd_evaluate,
         "plan": _cmd_plan,
         "simulate": _cmd_simulate,
         "methods": _cmd_methods,
         "command": _cmd_command,
+        "dashboard": _cmd_dashboard,
+        "commission": _cmd_commission,
+        "config show": _cmd_config_show,
     }
     return cli_parser.build_parser(commands)
 
@@ -325,9 +436,10 @@ def build_parser() -> Parser:
 def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
-        config = load_config(args.config)
+        # The layers ride along for the commands that name them (run, config show).
+        args.layers = load_layers(args.config)
         run: Command = args.run
-        return run(config, args)
+        return run(args.layers.config, args)
     except UsageError as exc:
         _fail(exc)
         return EXIT_BAD_INPUT

@@ -15,7 +15,8 @@ from typing import Any, NoReturn
 
 from compensation.sensors import COUNT_MAX, COUNT_MIN
 from config import RodfeedConfig
-from config.schema import METHOD_NAMES
+from config.base import LINE_FIT_NAMES, METHOD_NAMES
+from gateway import __version__
 
 Command = Callable[[RodfeedConfig, argparse.Namespace], int]
 
@@ -27,6 +28,8 @@ MAX_BUDGET = 10_000
 MAX_RANDOM_POSES = 1_000_000
 # The demo builds its whole motion script up front.
 MAX_DEMO_S = 86_400.0
+# `rodfeed run --log-level`: logging's levels, by the names operators type.
+LOG_LEVELS = ("debug", "info", "warning", "error", "critical")
 
 
 class UsageError(Exception):
@@ -148,6 +151,7 @@ def build_parser(commands: Mapping[str, Command]) -> Parser:
         help="TOML configuration (default: the shipped ZDY4500LK setup)",
     )
     parser = Parser(prog="rodfeed", description="Drill-rod feed positioning for drilling rigs.")
+    parser.add_argument("--version", action="version", version=f"rodfeed {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     sub.required = True
 
@@ -184,6 +188,12 @@ def build_parser(commands: Mapping[str, Command]) -> Parser:
     p.add_argument("teaching", type=Path, metavar="TEACH.csv")
     p.add_argument("--out", type=Path, required=True, metavar="MODEL.json")
     p.add_argument("--method", metavar="NAME", help=f"one of: {', '.join(METHOD_NAMES)}")
+    p.add_argument(
+        "--line-fit",
+        choices=LINE_FIT_NAMES,
+        help="the paper method's boundary-line fit (default: [compensation] line_fit, "
+        "regularized); as-printed is the paper's Kabsch exactly as printed",
+    )
     p.set_defaults(run=commands["fit"])
 
     p = sub.add_parser("predict", parents=[common], help="compensated feed poses")
@@ -203,10 +213,30 @@ def build_parser(commands: Mapping[str, Command]) -> Parser:
         metavar="MODEL.json",
         help="compensate with this model (without: theoretical targets)",
     )
+    p.add_argument(
+        "--summary",
+        action="store_true",
+        help='end with a {"summary": …} line: frames, malformed frames skipped, requests',
+    )
     p.set_defaults(run=commands["replay"])
 
     p = sub.add_parser("run", parents=[common], help="the gateway daemon")
+    p.add_argument(
+        "--log-level",
+        choices=LOG_LEVELS,
+        default="info",
+        type=str.lower,
+        help="the least severe lines logged (default info)",
+    )
     p.set_defaults(run=commands["run"])
+
+    p = sub.add_parser("config", help="the configuration")
+    config_sub = p.add_subparsers(dest="config_command", metavar="ACTION", parser_class=Parser)
+    config_sub.required = True
+    p = config_sub.add_parser(
+        "show", parents=[common], help="the effective configuration, each value's origin"
+    )
+    p.set_defaults(run=commands["config show"])
 
     p = sub.add_parser("health", parents=[common], help="is the running gateway healthy?")
     p.add_argument(
@@ -235,6 +265,30 @@ def build_parser(commands: Mapping[str, Command]) -> Parser:
     p.add_argument("--speed-mm-s", type=_positive, default=500.0, metavar="V")
     p.add_argument("--speed-deg-s", type=_positive, default=90.0, metavar="W")
     p.set_defaults(run=commands["fake-robot"])
+
+    p = sub.add_parser(
+        "sim-rig", parents=[common], help="the simulated rig on a CAN bus, for `rodfeed run`"
+    )
+    p.add_argument(
+        "--interface",
+        metavar="I",
+        help="python-can interface (default: can.interface); udp_multicast without CAN",
+    )
+    p.add_argument("--channel", metavar="C", help="its channel (default: can.channel)")
+    p.add_argument("--seed", type=_seed, default=1, metavar="N", help="simulated rig (default 1)")
+    p.add_argument(
+        "--duration",
+        type=_float_in(0.0, MAX_DEMO_S, above=True),
+        metavar="S",
+        help="seconds to run (default: until stopped)",
+    )
+    p.add_argument(
+        "--plc-every",
+        type=_float_in(0.0, MAX_DEMO_S, above=True),
+        metavar="S",
+        help="the PLC asks for a feed at a stop every S seconds (default: never)",
+    )
+    p.set_defaults(run=commands["sim-rig"])
 
     p = sub.add_parser("demo", parents=[common], help="the method on a simulated rig")
     p.add_argument("--seed", type=_seed, default=1, metavar="N", help="simulated rig (default 1)")
@@ -316,4 +370,41 @@ def build_parser(commands: Mapping[str, Command]) -> Parser:
         help="seconds to wait for the result (default 60)",
     )
     p.set_defaults(run=commands["command"])
+
+    p = sub.add_parser(
+        "dashboard", parents=[common], help="the operators' web page, a client of the broker"
+    )
+    p.add_argument("--host", metavar="H", help="address to listen on (default: dashboard.host)")
+    p.add_argument(
+        "--port", type=_port, metavar="P", help="port (default: dashboard.port; 0: any free)"
+    )
+    p.add_argument(
+        "--hash-password",
+        action="store_true",
+        help="read the operator's password (terminal or stdin), print its hash and exit",
+    )
+    p.set_defaults(run=commands["dashboard"])
+
+    p = sub.add_parser(
+        "commission", parents=[common], help="the commissioning guide through a plan (§13)"
+    )
+    p.add_argument("plan", type=Path, metavar="PLAN.csv", help="a plan of `rodfeed plan`")
+    p.add_argument(
+        "--auto", action="store_true", help="teach by itself once within tolerance and still"
+    )
+    p.add_argument(
+        "--tolerance-mm", type=_positive, default=1.0, metavar="X", help="H and L (default 1)"
+    )
+    p.add_argument(
+        "--tolerance-deg", type=_positive, default=0.2, metavar="Y", help="θ (default 0.2)"
+    )
+    p.add_argument(
+        "--keep-back-every",
+        type=_int_in(0, None, "a number of poses"),
+        default=5,
+        metavar="N",
+        help="keep every N-th pose back to check the fit (0: none; default 5)",
+    )
+    p.add_argument("--key-file", type=Path, metavar="K", help="sign with this command key")
+    p.set_defaults(run=commands["commission"])
     return parser

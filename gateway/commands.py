@@ -18,7 +18,8 @@ from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
 from compensation.errors import CompensationError
-from config.schema import SENSOR_VALUE_KEYS, RodfeedConfig, SensorName
+from config.base import SENSOR_VALUE_KEYS, SensorName
+from config.schema import RodfeedConfig
 from drivers.can.encoders import EncoderTracker, SensorHealth
 from drivers.can.frames import PlcCommand
 from drivers.efort.status_client import StatusClient
@@ -26,8 +27,10 @@ from drivers.files import FileStoreError
 from drivers.mqtt.commands import Command, MotionFields, TeachFields, ZeroFields
 from gateway.cycle import FeedCycle
 from gateway.errors import CommandError
-from gateway.offline import fit, pose_json
-from gateway.store import StateStore, ZeroRecord
+from gateway.offline import pose_json
+from gateway.refit import fit_apart
+from gateway.store import StateStore, ZeroRecord, identity_fields
+from gateway.taught import TeachingSummary, find_taught
 
 log = logging.getLogger("rodfeed.gateway")
 
@@ -61,12 +64,28 @@ class CommandContext:
 class Commands:
     def __init__(self, context: CommandContext) -> None:
         self._c = context
+        self._teaching = TeachingSummary(context.store.teaching_path, context.config.sensors)
+
+    def teaching_summary(self) -> dict[str, Any]:
+        """The teaching file's rows, labels and taught positions, for the `state` document."""
+        return self._teaching.get()
 
     # -- teach -------------------------------------------------------------------------
 
     async def teach(self, label: str = "", refit: bool = False) -> dict[str, Any]:
-        """Record the corrected sensors and the robot's reported pose as a taught pose."""
+        """Record the corrected sensors and the robot's reported pose as a taught pose.
+
+        Idempotent by label: a label already in the teaching file is answered with its
+        row and `already_taught`, whatever the rig and the robot do now, and nothing is
+        appended (a guide that restarts, or a command delivered twice, repeats no pose)."""
         c = self._c
+        path = c.store.teaching_path
+        sensors_cfg = c.config.sensors
+        # Looked up first, on the persistence task (after every append queued before it),
+        # so that a taught label is answered even while the robot moves.
+        existing = await c.persist(lambda: find_taught(path, label, sensors_cfg))
+        if existing is not None:
+            return await self._already_taught(existing, refit)
         snapshot = c.tracker.snapshot(c.clock())
         refusal = snapshot.refusal()
         if refusal is not None:
@@ -79,12 +98,18 @@ class Commands:
         pose = status.pose
         sensors = [float(r.value) for r in snapshot.readings if r.value is not None]
         taught_at = c.wall().isoformat(timespec="seconds")
-        path = c.store.teaching_path
-        await c.persist(
-            lambda: c.store.append_taught(
-                sensors, pose.as_tuple(), label=label, taught_at=taught_at
-            )
-        )
+
+        def record() -> dict[str, Any] | None:
+            # Again in the same job as the append: a second teach of the label that was
+            # queued meanwhile finds the first one's row.
+            found = find_taught(path, label, sensors_cfg)
+            if found is None:
+                c.store.append_taught(sensors, pose.as_tuple(), label=label, taught_at=taught_at)
+            return found
+
+        existing = await c.persist(record)
+        if existing is not None:
+            return await self._already_taught(existing, refit)
         point: dict[str, Any] = {
             "sensors": dict(zip(SENSOR_VALUE_KEYS, sensors, strict=True)),
             "pose": pose_json(pose.as_tuple()),
@@ -93,9 +118,16 @@ class Commands:
             "file": str(path),
         }
         c.event("taught", **point)
+        point["already_taught"] = False
         if refit:
             point["refit"] = await self.refit()
         return point
+
+    async def _already_taught(self, row: dict[str, Any], refit: bool) -> dict[str, Any]:
+        answer = {**row, "already_taught": True}
+        if refit:
+            answer["refit"] = await self.refit()
+        return answer
 
     # -- refit, reload -----------------------------------------------------------------
 
@@ -105,7 +137,10 @@ class Commands:
         model_path = Path(c.config.compensation.model)
 
         def job() -> dict[str, Any]:
-            return fit(c.config, teach_path, model_path, c.config.compensation.default_method)
+            # In a process of its own: a fit in this one would hold the GIL from the
+            # CAN handling (gateway.refit). On the persistence task, as teaching rows.
+            method = c.config.compensation.default_method
+            return fit_apart(c.config, teach_path, model_path, method)
 
         try:
             summary = await c.persist(job)
@@ -138,6 +173,7 @@ class Commands:
             zeroed_at=c.wall().isoformat(timespec="seconds"),
             previous_zero_count=old.zero_count,
             previous_zero_value=old.zero_value,
+            **identity_fields(reading.identity),
         )
         await c.persist(lambda: c.store.record_zero(sensor, record))
         c.zeroed(sensor, record)

@@ -153,6 +153,7 @@ class FeedCycle:
         max_queued: int,
         acknowledge_timeout_s: float,
         clock: Callable[[], float] = time.monotonic,
+        on_written: Callable[[float], None] = lambda latency_s: None,
     ) -> None:
         self._decide = decide
         self._mailbox = mailbox
@@ -160,6 +161,7 @@ class FeedCycle:
         self._limits = limits
         self._report = reporter
         self._clock = clock
+        self._on_written = on_written  # request-to-write seconds of each target written
         self._ack_timeout_s = acknowledge_timeout_s
         self._queue: deque[FeedRequest] = deque()
         self._max_queued = max_queued
@@ -344,7 +346,9 @@ class FeedCycle:
             await self._refuse(record, outcome, f"robot link: {exc}")
             return
         record.written_s = self._clock()
-        self.latencies_s.append(record.written_s - record.request.received_s)
+        latency_s = record.written_s - record.request.received_s
+        self.latencies_s.append(latency_s)
+        self._on_written(latency_s)
         await self._report.answer(record, Outcome.TARGET_SENT)
         self._report.event(
             "sent",

@@ -16,7 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from compensation.errors import CompensationError
-from config.schema import SENSOR_NAMES, RodfeedConfig, SensorName
+from config.base import SENSOR_NAMES, SensorName
+from config.schema import RodfeedConfig
 from drivers.can.encoders import EncoderTracker
 from drivers.files import FileStoreError, read_text
 from gateway.offline import Predictor, load_predictor
@@ -62,6 +63,8 @@ class ZeroPoints:
     config: RodfeedConfig
     tracker: EncoderTracker
     zeroed_at: dict[str, str] = field(default_factory=dict)
+    # The serial number of the node each sensor was last zeroed on (interfaces §9).
+    zeroed_serial: dict[str, int | None] = field(default_factory=dict)
     problem: str | None = None  # the calibration file cannot be used
 
     def use(self, loaded: CalibrationRecords) -> None:
@@ -79,10 +82,14 @@ class ZeroPoints:
         )
         self.tracker.set_calibration(name, sensor)
         self.zeroed_at[name] = record.zeroed_at
+        # A zero point belongs to the device it was taken on (None: not identified then).
+        self.zeroed_serial[name] = record.serial_number
 
     def problems(self, today: dt.date) -> tuple[dict[str, str], dict[str, str]]:
-        """(warnings, blocking) per sensor: old zero points; replaced and never zeroed;
-        an unreadable calibration file blocks every sensor."""
+        """(warnings, blocking) per sensor: old zero points; replaced and never zeroed,
+        by the configuration's `replaced_at` or by a serial number other than the one
+        the sensor was last zeroed on; an unreadable calibration file blocks every
+        sensor."""
         warnings: dict[str, str] = {}
         blocking: dict[str, str] = {}
         if self.problem is not None:
@@ -91,7 +98,15 @@ class ZeroPoints:
         for name in SENSOR_NAMES:
             sensor = getattr(self.config.sensors, name)
             last = _date_of(self.zeroed_at.get(name)) or sensor.last_calibrated
-            if sensor.replaced_at is not None and (last is None or last < sensor.replaced_at):
+            zeroed_serial = self.zeroed_serial.get(name)
+            identity = self.tracker.identity(name)
+            serial = None if identity is None else identity.serial_number
+            if zeroed_serial is not None and serial is not None and serial != zeroed_serial:
+                blocking[name] = (
+                    f"{name} sensor was replaced: its serial number is {serial}, it was "
+                    f"zeroed on serial {zeroed_serial} ({self.zeroed_at.get(name)}); zero it"
+                )
+            elif sensor.replaced_at is not None and (last is None or last < sensor.replaced_at):
                 blocking[name] = (
                     f"{name} sensor was replaced on {sensor.replaced_at} and has "
                     "not been zeroed since"

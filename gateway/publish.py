@@ -2,8 +2,16 @@
 and `target` topics, the rate-limited `sensors` topic, and systemd's STATUS= line.
 
 Every event carries `time` (ISO 8601 UTC) and `seq`, which grows by one per event, so a
-dashboard sees a lost or repeated event. Nothing here blocks or raises for the broker's
-sake: the MQTT link only queues (drivers.mqtt.link).
+dashboard sees a lost or repeated event. What is published is rounded to what it means
+(`gateway.payloads.tidy`: 0.001 mm, 0.001°, 1 ms) and names its units (a sensor's
+``value_mm``/``value_deg``); the gateway's own values stay at full precision. Home
+Assistant's discovery configs (`gateway.discovery`) go out once, retained; the link re-sends
+them after every reconnect. Nothing here blocks or raises for the broker's sake: the MQTT
+link only queues (drivers.mqtt.link). docs/mqtt.md shows every payload.
+
+The state's ``teaching`` summary (up to 2000 taught positions, `gateway.taught`) is the
+same object until the teaching file changes: its JSON is made once per object, not on
+every state publish, which also comes at the start of each feed.
 """
 
 from __future__ import annotations
@@ -17,14 +25,17 @@ from typing import Any
 from drivers.can.encoders import SensorSnapshot
 from drivers.mqtt import MqttLink
 from drivers.systemd import Notifier
+from gateway.payloads import tidy, value_key
 from gateway.state import GatewayState
 
 log = logging.getLogger("rodfeed.gateway")
 
 
-def status_line(state: GatewayState, why: tuple[str, ...]) -> str:
-    """systemd's STATUS=: the state and, when not ready, why."""
-    return f"rodfeed {state.value}" + (f": {'; '.join(why)}" if why else "")
+def status_line(state: GatewayState, why: tuple[str, ...], link: str | None = None) -> str:
+    """systemd's STATUS=: the state and, when not ready, why; then what is wrong with the
+    MQTT link, if anything (`link`), which does not change the state."""
+    line = f"rodfeed {state.value}" + (f": {'; '.join(why)}" if why else "")
+    return line if link is None else f"{line} ({link})"
 
 
 class Publisher:
@@ -39,6 +50,8 @@ class Publisher:
         self._wall = wall_clock
         self._seq = 0
         self._last: tuple[GatewayState, tuple[str, ...]] | None = None
+        self._status: str | None = None
+        self._teaching: tuple[object, str] | None = None
 
     def now_text(self) -> str:
         return self._wall().isoformat(timespec="milliseconds")
@@ -46,25 +59,55 @@ class Publisher:
     def event(self, kind: str, **fields: Any) -> None:
         self._seq += 1
         payload = {"event": kind, "seq": self._seq, "time": self.now_text(), **fields}
-        text = json.dumps(payload, default=str)
+        # default=str first (tuples, dates, paths), then the rounding of §12.
+        text = json.dumps(tidy(json.loads(json.dumps(payload, default=str))))
         log.info("%s", text)
         if self._mqtt is not None:
             self._mqtt.publish_event(text)
 
-    def state(self, state: GatewayState, why: tuple[str, ...], document: dict[str, Any]) -> None:
-        """The retained state; on a change of state or reasons, an event and STATUS=."""
+    def state(
+        self,
+        state: GatewayState,
+        why: tuple[str, ...],
+        document: dict[str, Any],
+        *,
+        link: str | None = None,
+    ) -> None:
+        """The retained state; on a change of state an event; on a change of the state, its
+        reasons or the link's trouble (`link`), STATUS=."""
         if self._last != (state, why):
             previous = self._last
             self._last = (state, why)
             if previous is not None and previous[0] is not state:
                 self.event("state", previous=previous[0].value, state=state.value, why=why)
-            self._notifier.status(status_line(state, why))
+        status = status_line(state, why, link)
+        if status != self._status:
+            self._status = status
+            self._notifier.status(status)
         if self._mqtt is not None:
-            self._mqtt.publish_retained("state", json.dumps(document, default=str))
+            self._mqtt.publish_retained("state", self._state_text(document))
+
+    def _state_text(self, document: dict[str, Any]) -> str:
+        teaching = document.get("teaching")
+        if not isinstance(teaching, dict):
+            return json.dumps(tidy(json.loads(json.dumps(document, default=str))))
+        rest = {k: v for k, v in document.items() if k != "teaching"}
+        if self._teaching is None or self._teaching[0] is not teaching:
+            plain = json.loads(json.dumps(teaching, default=str))
+            self._teaching = (teaching, json.dumps(tidy(plain)))
+        text = json.dumps(tidy(json.loads(json.dumps(rest, default=str))))
+        return f'{text[:-1]}{", " if rest else ""}"teaching": {self._teaching[1]}}}'
 
     def target(self, payload: dict[str, Any]) -> None:
         if self._mqtt is not None:
-            self._mqtt.publish_retained("target", json.dumps({"time": self.now_text(), **payload}))
+            document = tidy({"time": self.now_text(), **payload})
+            self._mqtt.publish_retained("target", json.dumps(document))
+
+    def discovery(self, configs: dict[str, dict[str, Any]]) -> None:
+        """Home Assistant's discovery configs (topic → config), retained."""
+        if self._mqtt is not None:
+            for topic, config in configs.items():
+                self._mqtt.publish_discovery(topic, json.dumps(config, ensure_ascii=False))
 
     def sensors(self, snapshot: SensorSnapshot) -> None:
         if self._mqtt is None:
@@ -72,9 +115,9 @@ class Publisher:
         payload: dict[str, Any] = {"time": self.now_text()}
         for r in snapshot.readings:
             payload[r.name] = {
-                "value": r.value,
+                value_key(r.name): r.value,
                 "count": r.count,
                 "age_ms": r.age_ms,
                 "health": r.health.value,
             }
-        self._mqtt.publish("sensors", json.dumps(payload))
+        self._mqtt.publish("sensors", json.dumps(tidy(payload)))

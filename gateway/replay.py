@@ -45,11 +45,30 @@ LOG_SUFFIXES = (".asc", ".blf", ".csv", ".db", ".log", ".mf4", ".trc")
 
 @dataclass
 class ReplayStats:
+    """What a replay read: frames, the malformed ones skipped (and the first reasons,
+    `drivers.can.reducer.MALFORMED_REASONS_KEPT` of them), requests answered."""
+
     frames: int = 0
     malformed: int = 0
     requests: int = 0
     retransmissions: int = 0
     malformed_reasons: list[str] = field(default_factory=list)
+
+    def as_json(self) -> dict[str, Any]:
+        return {
+            "frames": self.frames,
+            "malformed": self.malformed,
+            "malformed_reasons": self.malformed_reasons,
+            "requests": self.requests,
+            "retransmissions": self.retransmissions,
+        }
+
+    def line(self) -> str:
+        first = f" (first: {self.malformed_reasons[0]})" if self.malformed_reasons else ""
+        return (
+            f"{self.frames} frames, {self.malformed} malformed and skipped{first}, "
+            f"{self.requests} requests ({self.retransmissions} retransmissions)"
+        )
 
 
 # What python-can's readers raise on a damaged or foreign file, by format: text that is

@@ -1,13 +1,16 @@
 """The gateway service's composition root: `Gateway` builds everything from the
 validated configuration and the links it is given, and owns one TaskGroup.
 
-`Links.from_config` builds the real links (tests and the demo pass a virtual CAN port
-or point the robot at the fake). They are async context managers on one exit stack:
-the CAN port, the robot's status client and mailbox, the MQTT link. `run()` owns one
-TaskGroup of named tasks:
+`Links.from_config` (gateway.links) builds the real links (tests and the demo pass a
+virtual CAN port or point the robot at the fake). They are async context managers on one
+exit stack: the CAN port, the CANopen master, the robot's status client and mailbox, the
+MQTT link, the metrics endpoint (with `[metrics] enabled`). `run()` owns one TaskGroup
+of named tasks:
 
-    can            frames in, through the CAN reducer (drivers.can.reducer)
+    can            frames in, through the CAN reducer (gateway.can_side)
     can-watch      time passes on a silent bus: NMT restarts of silent nodes
+    can-devices    CANopen device management: each node's SDO identification and
+                   configuration in a worker thread, its report back to the reducer
     robot-status   telegram updates: interlocks, pose, a stuck handshake settled
     mqtt-commands  commands from dashboards and operators (gateway.commands)
     feed-cycle     one request at a time (gateway.cycle)
@@ -31,25 +34,29 @@ import datetime as dt
 import logging
 import time
 from collections import deque
-from collections.abc import Callable, Coroutine
-from dataclasses import dataclass
-from typing import Any, assert_never
+from collections.abc import Callable, Coroutine, Mapping
+from typing import Any
 
-from config.schema import RodfeedConfig, SensorName
-from drivers.can import CanError
-from drivers.can.bus import CanPort, PythonCanPort
-from drivers.can.frames import BusState, Frame, Outcome, PlcRequest
-from drivers.can.reducer import Abort, BusChanged, CanReducer, Output, Repeat, Send, Serve
-from drivers.efort.mailbox import MailboxClient
-from drivers.efort.status_client import StatusClient
-from drivers.mqtt import MqttLink
+from config.base import SensorName
+from config.schema import RodfeedConfig
+from drivers.can.encoders import SensorSnapshot
+from drivers.can.frames import BusState, Outcome, PlcRequest
+from drivers.can.reducer import CanReducer
+from drivers.http import HttpEndpoint, HttpError
 from drivers.systemd import Notifier
+from gateway import __version__
+from gateway.can_side import CanSide
 from gateway.commands import CommandContext, Commands
 from gateway.cycle import FeedCycle, FeedRecord, FeedRequest
+from gateway.discovery import discovery_configs
 from gateway.errors import CommandError, GatewayFault
 from gateway.feed import Decision, FeedPlanner, SensorValues
 from gateway.knowledge import LoadedModel, ZeroPoints, read_model
+from gateway.links import Links
+from gateway.logs import model_line
+from gateway.metrics import GatewayMetrics, MqttView
 from gateway.offline import pose_json, target_limits
+from gateway.payloads import tidy
 from gateway.publish import Publisher, status_line
 from gateway.state import (
     Conditions,
@@ -59,7 +66,7 @@ from gateway.state import (
     derive_state,
     state_document,
 )
-from gateway.store import Persistence, StateStore
+from gateway.store import HEALTH_STOPPED, Persistence, StateStore
 
 log = logging.getLogger("rodfeed.gateway")
 
@@ -74,22 +81,6 @@ __all__ = [
     "GatewayState",
     "Links",
 ]
-
-
-@dataclass
-class Links:
-    """The gateway's links to the world (the MQTT one optional)."""
-
-    can: CanPort
-    status: StatusClient
-    mailbox: MailboxClient
-    mqtt: MqttLink | None = None
-
-    @classmethod
-    def from_config(cls, config: RodfeedConfig) -> Links:
-        status = StatusClient(config.robot)
-        mqtt = MqttLink(config.mqtt, config.rig_id) if config.mqtt.enabled else None
-        return cls(PythonCanPort(config.can), status, MailboxClient(config.robot, status), mqtt)
 
 
 class Gateway:
@@ -108,7 +99,10 @@ class Gateway:
         self._wall = wall_clock
         self._notifier = notifier or Notifier()
         self.reducer = CanReducer(
-            config.can, config.sensors, nmt_poll_period_s=config.service.nmt_poll_period_ms / 1e3
+            config.can,
+            config.sensors,
+            nmt_poll_period_s=config.service.nmt_poll_period_ms / 1e3,
+            device_management=links.devices is not None,
         )
         self.tracker = self.reducer.tracker
         self.store = StateStore(config.paths.state_dir, config.sensors)
@@ -118,9 +112,11 @@ class Gateway:
         self.zeros = ZeroPoints(config, self.tracker)
         self.model = LoadedModel.none_yet()
         self._planner = FeedPlanner.from_config(config, None)
-        self._can_failure: str | None = None
         self._stopping = False
         self._started = False
+        # The series of interfaces §11; served only with `[metrics] enabled`, counted always
+        # (a few hundred ns a request), so that turning the endpoint on changes nothing else.
+        self.metrics = GatewayMetrics(self)
         self.cycle = FeedCycle(
             decide=self._decide,
             mailbox=links.mailbox,
@@ -129,6 +125,17 @@ class Gateway:
             reporter=self,
             max_queued=config.service.max_queued_requests,
             acknowledge_timeout_s=config.robot.acknowledge_timeout_ms / 1e3,
+            clock=clock,
+            on_written=self.metrics.feed_latency,
+        )
+        self.can_side = CanSide(
+            config,
+            port=links.can,
+            devices=links.devices,
+            reducer=self.reducer,
+            cycle=self.cycle,
+            metrics=self.metrics,
+            announcer=self,
             clock=clock,
         )
         self.commands = Commands(
@@ -209,7 +216,7 @@ class Gateway:
         return Conditions(
             started=self._started,
             stopping=self._stopping,
-            can_failure=self._can_failure,
+            can_failure=self.can_side.failure,
             bus_off=self.reducer.bus_state is BusState.BUS_OFF,
             feeding=self.cycle.current is not None,
             sensors=None if refusal is None else refusal.message,
@@ -241,12 +248,18 @@ class Gateway:
                 robot=RobotView(status.connected, status.latest, self.robot_ready_reason()),
                 can={
                     "bus": self.reducer.bus_state.name.lower(),
-                    "failure": self._can_failure,
+                    "failure": self.can_side.failure,
                     "malformed_frames": self.reducer.malformed,
                 },
                 model=self.model.info,
                 warnings={**warnings, **blocking},
                 last_feed=None if last is None else self.record_json(last),
+                extra={
+                    "version": __version__,
+                    "mqtt": None if self.links.mqtt is None else self.links.mqtt.stats().as_json(),
+                    # What a commissioning guide recovers its progress from (gateway.guide).
+                    "teaching": self.commands.teaching_summary(),
+                },
             )
         )
 
@@ -261,6 +274,36 @@ class Gateway:
             "target": None if record.target is None else pose_json(record.target.as_tuple()),
         }
 
+    # --- what a scrape of /metrics reads (gateway.metrics.MetricsSource) ----------------------
+
+    def metrics_state(self) -> GatewayState:
+        return self.state
+
+    def metrics_sensors(self) -> SensorSnapshot:
+        return self.tracker.snapshot(self._clock())
+
+    def metrics_can_frames(self) -> Mapping[str, int]:
+        return self.reducer.frames
+
+    def metrics_mqtt(self) -> MqttView | None:
+        link = self.links.mqtt
+        return None if link is None else MqttView(link.connected, link.pending)
+
+    async def _serve_metrics(self, stack: contextlib.AsyncExitStack) -> None:
+        """The endpoint, if enabled. An address that cannot be bound is said (log, event)
+        and the gateway serves on without it: metrics are never worth a stopped rig."""
+        metrics = self.config.metrics
+        if not metrics.enabled:
+            return
+        endpoint = HttpEndpoint(metrics.host, metrics.port, {"/metrics": self.metrics.page})
+        try:
+            await stack.enter_async_context(endpoint)
+        except HttpError as exc:
+            log.error("metrics: %s; serving without them", exc)
+            self.event("fault", what="metrics", message=str(exc))
+            return
+        log.info("metrics: http://%s:%d/metrics", metrics.host, endpoint.bound_port)
+
     # --- what the cycle reports (gateway.cycle.Reporter) -------------------------------------
 
     def event(self, kind: str, **fields: Any) -> None:
@@ -268,7 +311,19 @@ class Gateway:
 
     def state_changed(self) -> None:
         state, why = derive_state(self._conditions())
-        self.publisher.state(state, why, self.state_json())
+        self.publisher.state(state, why, self.state_json(), link=self._mqtt_problem())
+
+    def status_line(self) -> str:
+        """systemd's STATUS= now."""
+        return status_line(*derive_state(self._conditions()), self._mqtt_problem())
+
+    def _mqtt_problem(self) -> str | None:
+        """Why the broker cannot be reached, for STATUS= (interfaces §10): not a reason the
+        gateway is not ready (CAN is served without MQTT), but what an operator asks."""
+        link = self.links.mqtt
+        if link is None or link.connected or link.last_error is None:
+            return None
+        return f"MQTT: {link.last_error}"
 
     def target_chosen(self, record: FeedRecord, decision: Decision) -> None:
         assert decision.theoretical is not None
@@ -288,102 +343,22 @@ class Gateway:
         request = record.request
         if request.plc_sequence is not None:
             plc = PlcRequest(request.command, request.plc_sequence, request.rod, 0.0)
-            await self._send_answer(plc, outcome)
+            await self.can_side.send_answer(plc, outcome)
 
     async def finished(self, record: FeedRecord) -> None:
-        command = record.request.mqtt
+        request = record.request
+        if request.plc_sequence is not None and record.outcome is not None:
+            self.metrics.plc_request(request.command.name.lower(), record.outcome.name.lower())
+        command = request.mqtt
         if command is None or self.links.mqtt is None:
             return
         ok = record.outcome is Outcome.PLACED
         await self.links.mqtt.answer(
-            command, ok=ok, result=self.record_json(record), error=None if ok else record.message
+            command,
+            ok=ok,
+            result=tidy(self.record_json(record)),
+            error=None if ok else record.message,
         )
-
-    # --- CAN ----------------------------------------------------------------------------------
-
-    async def _send(self, frame: Frame, what: str) -> None:
-        try:
-            await self.links.can.send(frame)
-        except CanError as exc:  # never lose the cycle for a frame that did not go out
-            self.event("fault", what=what, message=str(exc))
-
-    async def _send_answer(self, request: PlcRequest, outcome: Outcome) -> None:
-        await self._send(self.reducer.answer(request, outcome, self._clock()), "can-send")
-
-    async def _can_task(self) -> None:
-        await self._act(self.reducer.start(self._clock()))
-        try:
-            async for frame in self.links.can.frames():
-                await self._act(self.reducer.step(frame, self._clock()))
-        except CanError as exc:
-            self._can_failure = f"{type(exc).__name__}: {exc}"
-            self.event("fault", what="can", message=self._can_failure)
-            self.state_changed()
-            raise GatewayFault(f"CAN link failed: {exc}") from exc
-
-    async def _can_watch_task(self) -> None:
-        """Time passes on a silent bus too: nodes that send nothing get started again."""
-        period_s = self.config.service.nmt_poll_period_ms / 1e3
-        while True:
-            await asyncio.sleep(period_s)
-            await self._act(self.reducer.tick(self._clock()))
-
-    async def _act(self, outputs: list[Output]) -> None:
-        for output in outputs:
-            match output:
-                case Send():
-                    await self._on_send(output)
-                case Serve():
-                    await self._on_serve(output)
-                case Abort():
-                    await self._on_abort(output)
-                case Repeat():
-                    await self._on_repeat(output)
-                case BusChanged():
-                    await self._on_bus_changed(output)
-                case _:
-                    assert_never(output)
-
-    async def _on_send(self, output: Send) -> None:
-        await self._send(output.frame, "nmt")
-
-    async def _on_serve(self, output: Serve) -> None:
-        request = output.request
-        queued = self.cycle.submit(
-            request.command,
-            request.rod_index,
-            received_s=self._clock(),
-            plc_sequence=request.sequence,
-        )
-        if queued is None:
-            await self._send_answer(request, Outcome.BUSY)
-            self.event(
-                "refused",
-                reason=int(Outcome.BUSY),
-                reason_name=Outcome.BUSY.name.lower(),
-                message=f"busy: {self.config.service.max_queued_requests} requests are "
-                "already waiting",
-                sequence=request.sequence,
-                source="plc",
-            )
-
-    async def _on_abort(self, output: Abort) -> None:
-        self.event("abort", source="plc", sequence=output.request.sequence)
-        await self.cycle.abort("plc")
-        await self._send_answer(output.request, Outcome.ABORTED)
-
-    async def _on_repeat(self, output: Repeat) -> None:
-        for previous in output.answers:
-            await self._send_answer(output.request, previous.outcome)
-        self.event(
-            "retransmission",
-            sequence=output.request.sequence,
-            answers=[int(a.outcome) for a in output.answers],
-        )
-
-    async def _on_bus_changed(self, output: BusChanged) -> None:
-        self.event("can-bus", state=output.state.name.lower(), detail=output.detail)
-        self.state_changed()
 
     # --- the other tasks ------------------------------------------------------------------------
 
@@ -393,7 +368,8 @@ class Gateway:
         async for command in link.commands():
             reply = await self.commands.handle(command)
             if reply is not None:
-                await link.answer(command, ok=reply.ok, result=reply.result, error=reply.error)
+                result = None if reply.result is None else tidy(reply.result)
+                await link.answer(command, ok=reply.ok, result=result, error=reply.error)
 
     def _write_health(self, state: str | None = None) -> None:
         derived, why = derive_state(self._conditions())
@@ -431,6 +407,7 @@ class Gateway:
         self.store.prepare()
         self.zeros.use(self.store.read_calibration())
         self._use_model(read_model(self.config))
+        log.info("%s", model_line(self.model.info, self.model.problem))
         warnings, blocking = self.calibration_problems()
         for name, message in {**warnings, **blocking}.items():
             self.event("calibration-warning", sensor=name, message=message)
@@ -442,28 +419,38 @@ class Gateway:
         self._start_up()
         async with contextlib.AsyncExitStack() as stack:
             await stack.enter_async_context(self.links.can)
+            if self.links.devices is not None:
+                # After the port, so that it leaves before the port closes.
+                await stack.enter_async_context(self.links.devices)
             await stack.enter_async_context(self.links.status)
             await stack.enter_async_context(self.links.mailbox)
             if self.links.mqtt is not None:
+                # Queued before the link connects, so Home Assistant's configs go out with
+                # the first retained state; the link re-sends them after every reconnect.
+                self.publisher.discovery(discovery_configs(self.config, __version__))
                 # Left first: `offline` goes out after the last events of the stop.
                 await stack.enter_async_context(self.links.mqtt)
+            await self._serve_metrics(stack)
             try:
                 async with asyncio.TaskGroup() as group:
                     tasks = self._start_tasks(group)
                     self._started = True
                     self.state_changed()
-                    self._notifier.ready(status_line(*derive_state(self._conditions())))
+                    self._notifier.ready(self.status_line())
                     await stop.wait()
                     await self._stop()
                     for task in tasks:
                         task.cancel()
             except* GatewayFault as group_error:
                 raise group_error.exceptions[0] from None
+        # Every link closed: what `rodfeed health` finds now is a gateway that is not running
+        # (not the `stopping` of the last period, nor a `degraded` of before).
+        self._write_health(HEALTH_STOPPED)
 
     def _start_tasks(self, group: asyncio.TaskGroup) -> list[asyncio.Task[None]]:
         named: dict[str, Callable[[], Coroutine[Any, Any, None]]] = {
-            "can": self._can_task,
-            "can-watch": self._can_watch_task,
+            "can": self.can_side.frames_task,
+            "can-watch": self.can_side.watch_task,
             "robot-status": self._robot_status_task,
             "feed-cycle": self.cycle.run,
             "publisher": self._publisher_task,
@@ -474,12 +461,15 @@ class Gateway:
         }
         if self.links.mqtt is not None:
             named["mqtt-commands"] = self._mqtt_commands_task
+        if self.links.devices is not None:
+            named["can-devices"] = self.can_side.devices_task
         return [group.create_task(start(), name=name) for name, start in named.items()]
 
     async def _stop(self) -> None:
         self._stopping = True
         self._notifier.stopping()
-        self.event("stopping")
+        # The `state` event (state stopping) says it; a `stopping` event beside it was
+        # the same news twice, with the same time (a field report).
         self.state_changed()
         # Let queued teaching rows and calibration records reach the disk.
         await self.persist.drain(5.0)

@@ -6,7 +6,9 @@
 
 `derive_state(conditions)` gives the state and, when it is not `ready` or `feeding`,
 the reasons (what the retained `state` topic, the systemd STATUS= line and the
-dashboards say). `state_document` builds the JSON of the retained `state` topic.
+dashboards say). `state_document` builds the JSON of the retained `state` topic, at full
+precision (`gateway.publish` rounds what it publishes); a sensor's corrected value is
+``value_mm`` or ``value_deg``, by its unit.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from typing import Any
 
 from drivers.can.encoders import SensorSnapshot
 from drivers.efort.telegram import RobotStatus
+from gateway.payloads import value_key
 
 
 class GatewayState(StrEnum):
@@ -98,11 +101,16 @@ def state_document(view: StateView) -> dict[str, Any]:
         "sensors": {
             r.name: {
                 "count": r.count,
-                "value": r.value,
-                "age_ms": None if r.age_ms is None else round(r.age_ms, 1),
+                value_key(r.name): r.value,
+                "age_ms": r.age_ms,
                 "health": r.health.value,
                 "detail": r.detail,
                 "zeroed_at": view.zeroed_at.get(r.name),
+                # What CANopen device management read of the node (interfaces §9).
+                "identity": None if r.identity is None else r.identity.as_json(),
+                "emergency": None
+                if r.emergency is None
+                else {"error_code": r.emergency[0], "error_register": r.emergency[1]},
             }
             for r in view.snapshot.readings
         },

@@ -33,7 +33,9 @@ from pydantic import BaseModel, ConfigDict, Field, RootModel, ValidationError
 
 from compensation.errors import TeachingDataError
 from compensation.teaching import teaching_append_text
-from config.schema import SensorName, SensorsConfig
+from config.base import SensorName
+from config.schema import SensorsConfig
+from drivers.can.devices import DeviceIdentity
 from drivers.files import FileStoreError, append_durable, read_text, write_atomic
 from gateway.errors import CommandError
 
@@ -45,10 +47,14 @@ _T = TypeVar("_T")
 
 Count = Annotated[int, Field(ge=-(2**31), le=2**31 - 1, strict=True)]
 Value = Annotated[float, Field(allow_inf_nan=False, ge=-1e6, le=1e6)]
+# An UNSIGNED32 of the CANopen identity object (0x1018).
+Unsigned32 = Annotated[int, Field(ge=0, le=0xFFFF_FFFF, strict=True)]
 
 
 class ZeroRecord(BaseModel):
-    """One sensor's zero point as the `zero` command recorded it."""
+    """One sensor's zero point as the `zero` command recorded it, with the identity of
+    the node it was taken on (interfaces §9; absent in files written before, or when
+    the node was not identified)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -57,6 +63,22 @@ class ZeroRecord(BaseModel):
     zeroed_at: Annotated[str, Field(min_length=10, max_length=64)]
     previous_zero_count: Count | None = None
     previous_zero_value: Value | None = None
+    vendor_id: Unsigned32 | None = None
+    product_code: Unsigned32 | None = None
+    revision: Unsigned32 | None = None
+    serial_number: Unsigned32 | None = None
+
+
+def identity_fields(identity: DeviceIdentity | None) -> dict[str, int | None]:
+    """The identity fields of a `ZeroRecord` for the node zeroed (none: not identified)."""
+    if identity is None:
+        return {}
+    return {
+        "vendor_id": identity.vendor_id,
+        "product_code": identity.product_code,
+        "revision": identity.revision,
+        "serial_number": identity.serial_number,
+    }
 
 
 class _CalibrationFile(RootModel[dict[SensorName, ZeroRecord]]):
@@ -164,6 +186,13 @@ class StateStore:
             json.dumps({"state": state, "why": why, "pid": os.getpid(), "time": time.time()})
         )
         os.replace(tmp, path)
+
+
+# The health file's state once `rodfeed run` has stopped cleanly (not a GatewayState: the
+# gateway is not there to be in one).
+HEALTH_STOPPED = "stopped"
+# States of the health file `rodfeed health` calls unhealthy, whatever its age.
+UNHEALTHY_STATES = frozenset({"fault", "stopping", HEALTH_STOPPED})
 
 
 def read_health(path: Path) -> dict[str, Any]:

@@ -14,14 +14,14 @@ from pathlib import Path
 from typing import Any
 
 from config import RodfeedConfig, load_config
-from config.schema import CanConfig
+from config.links import CanConfig
 from drivers.can.bus import PythonCanPort
 from drivers.can.frames import CanLayout, PlcAnswer, PlcCommand, encode_plc_request
 from drivers.efort.fake_robot import FakeRobot, Faults
-from drivers.sim.faults import Fault
+from drivers.sim.faults import Fault, RigCommand
 from drivers.sim.motion import Hold, Motion
 from drivers.sim.sensors import SensorTruth
-from drivers.sim.traffic import SimulatedRig
+from drivers.sim.traffic import RigOptions, SimulatedRig
 from gateway.service import Gateway, GatewayState, Links
 from tests import deadline
 
@@ -38,6 +38,8 @@ def write_config(
     model: Path | None,
     extra: str = "",
     status_period_ms: float = 20.0,
+    can_extra: str = "",
+    compensation_extra: str = "",
 ) -> Path:
     path = tmp / "rodfeed.toml"
     model_line = f'model = "{model}"' if model else f'model = "{tmp / "no-model.json"}"'
@@ -48,6 +50,7 @@ channel = "{channel}"
 # The rig runs in the gateway's own event loop here: on a loaded CI machine a PDO can
 # come a little late, and 200 ms instead of 100 keeps that from looking like a fault.
 stale_after_cycles = 10
+{can_extra}
 [robot]
 host = "127.0.0.1"
 status_port = {robot.status_port}
@@ -62,6 +65,7 @@ reconnect_initial_ms = 50
 reconnect_max_ms = 200
 [compensation]
 {model_line}
+{compensation_extra}
 [paths]
 state_dir = "{tmp / "state"}"
 [service]
@@ -80,6 +84,13 @@ class System:
     answers: list[PlcAnswer] = field(default_factory=list)
     sequence: itertools.count[int] = field(default_factory=lambda: itertools.count(1))
     marks: dict[int, int] = field(default_factory=dict)
+    # Every event the gateway published, in order (kind, fields).
+    events: list[tuple[str, dict[str, Any]]] = field(default_factory=list)
+    # Device faults for the simulated rig while it runs (drivers.sim.faults.RigCommand).
+    rig_commands: asyncio.Queue[RigCommand] = field(default_factory=asyncio.Queue)
+
+    def events_of(self, kind: str) -> list[dict[str, Any]]:
+        return [fields for k, fields in self.events if k == kind]
 
     async def request(
         self, command: PlcCommand = PlcCommand.FEED, rod: int = 1, sequence: int | None = None
@@ -150,6 +161,10 @@ async def running_system(
     wait_ready: bool = True,
     judge: Any = None,
     status_period_ms: float = 20.0,
+    rig_options: RigOptions | None = None,
+    can_extra: str = "",
+    compensation_extra: str = "",
+    motion: Motion | None = None,
 ) -> AsyncIterator[System]:
     channel = channel or f"rodfeed-test-{next(_channels)}"
     async with FakeRobot(
@@ -164,6 +179,8 @@ async def running_system(
                 model=model,
                 extra=extra_config,
                 status_period_ms=status_period_ms,
+                can_extra=can_extra,
+                compensation_extra=compensation_extra,
             ),
             environ={},
         )
@@ -171,15 +188,23 @@ async def running_system(
         if mqtt is not None:
             links.mqtt = mqtt
         gateway = Gateway(config, links)
+        options: RigOptions = {"heartbeat_period_s": 0.2, "faults": rig_faults}
+        options.update(rig_options or {})
         rig = SimulatedRig.from_config(
             config,
-            Motion(at, [Hold(3600.0)]),
+            motion or Motion(at, [Hold(3600.0)]),
             sensors=SensorTruth.exact(config.sensors),
-            faults=rig_faults,
-            heartbeat_period_s=0.2,
+            **options,
         )
         rig_port = PythonCanPort(CanConfig(interface=interface, channel=channel))
         system = System(config, gateway, robot, rig_port)
+        publish = gateway.publisher.event
+
+        def record(kind: str, **fields: Any) -> None:
+            system.events.append((kind, fields))
+            publish(kind, **fields)
+
+        gateway.publisher.event = record  # type: ignore[method-assign]
 
         def on_event(event: object) -> None:
             if isinstance(event, PlcAnswer):
@@ -187,7 +212,9 @@ async def running_system(
 
         stop = asyncio.Event()
         async with rig_port:
-            rig_task = asyncio.create_task(rig.run(rig_port, on_event=on_event), name="rig")
+            rig_task = asyncio.create_task(
+                rig.run(rig_port, on_event=on_event, commands=system.rig_commands), name="rig"
+            )
             gateway_task = asyncio.create_task(gateway.run(stop), name="gateway")
             try:
                 if wait_ready:

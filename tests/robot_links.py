@@ -23,7 +23,7 @@ from typing import Any
 
 from hypothesis import strategies as st
 
-from config.schema import RobotConfig
+from config.links import RobotConfig
 from drivers.efort.fake_robot import FakeRobot
 from drivers.efort.telegram import Pose
 from drivers.lifecycle import AsyncLifecycle

@@ -7,8 +7,8 @@ at `gateway.cli.main`, in-process for speed, and assert on every example:
   `health` of a gateway that is not healthy);
 * on 2, stderr is exactly one line, starting with "rodfeed", with neither a traceback
   nor "internal error" (a bug of ours);
-* on 0, stderr is empty and every stdout line is a JSON object (the query CSV of
-  `plan` without `--out` parses as one).
+* on 0, stderr is empty (but for `replay`'s one summary line) and every stdout line is
+  a JSON object (the query CSV of `plan` without `--out` parses as one).
 
 Warnings and library log records reach stderr in a real run, so they are captured
 into stderr here too. Commands that start something long-running (`run`, `demo`,
@@ -24,6 +24,7 @@ import io
 import json
 import logging
 import os
+import re
 import time
 import warnings
 from collections.abc import Callable, Iterator
@@ -126,6 +127,12 @@ def assert_json_lines(outcome: Outcome) -> None:
     assert outcome.stdout == "" or outcome.stdout.endswith("\n"), outcome
 
 
+REPLAY_SUMMARY = re.compile(
+    r"rodfeed replay: \d+ frames, \d+ malformed and skipped( \(first: [^\n]*\))?, "
+    r"\d+ requests \(\d+ retransmissions\)\n"
+)
+
+
 def assert_envelope(outcome: Outcome) -> None:
     """The invariants of the module docstring."""
     assert outcome.status in (0, 2), str(outcome)
@@ -136,6 +143,9 @@ def assert_envelope(outcome: Outcome) -> None:
         assert lines[0].startswith("rodfeed"), str(outcome)
         assert "Traceback" not in outcome.stderr, str(outcome)
         assert "internal error" not in outcome.stderr, str(outcome)
+    elif outcome.argv and outcome.argv[0] == "replay":
+        # replay's one account of what it read (interfaces §11), nothing else.
+        assert REPLAY_SUMMARY.fullmatch(outcome.stderr), str(outcome)
     else:
         assert outcome.stderr == "", str(outcome)
     assert_json_lines(outcome)
@@ -155,6 +165,7 @@ def _isolated(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
     import drivers.efort.fake_robot  # noqa: PLC0415
     import gateway.demo  # noqa: PLC0415
     import gateway.live_demo  # noqa: PLC0415
+    import gateway.logs  # noqa: PLC0415
 
     with pytest.MonkeyPatch.context() as mp:
         mp.chdir(tmp_path_factory.mktemp("cwd"))
@@ -164,7 +175,7 @@ def _isolated(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
         mp.setattr(gateway.demo, "run_demo", tripwire("the worked example"))
         mp.setattr(drivers.efort.fake_robot, "serve_fake_robot", tripwire("the fake robot"))
         # The daemon's first step once its arguments and configuration are taken.
-        mp.setattr(cli, "_setup_logging", tripwire("the gateway daemon"))
+        mp.setattr(gateway.logs, "setup_logging", tripwire("the gateway daemon"))
         yield
 
 

@@ -42,14 +42,14 @@ from pydantic import BaseModel
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
 from config import ConfigError, RodfeedConfig, load_config
-from config.loader import ENV_NOT_KEYS, default_text
-from config.schema import (
+from config.base import (
     EMCY_BASE,
     JOINT_VARIABLES,
     MAX_GRID_NODES_PER_AXIS,
     SDO_REQUEST_BASE,
     SDO_RESPONSE_BASE,
 )
+from config.loader import ENV_NOT_KEYS, default_text
 from gateway import cli
 from tests.envelope import envelope
 

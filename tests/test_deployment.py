@@ -45,6 +45,8 @@ def test_the_wheel_carries_every_package_and_the_shipped_config(tmp_path: Path) 
     (wheel,) = tmp_path.glob("rodfeed-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     assert "config/default.toml" in names
+    # The encoder's EDS: the CANopen master reads it from the installed package.
+    assert "drivers/can/eds/draw_wire_encoder.eds" in names
     for package in (
         "compensation",
         "config",

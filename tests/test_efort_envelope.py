@@ -28,8 +28,8 @@ from typing import Any
 from hypothesis import event, given
 from hypothesis import strategies as st
 
-from config.schema import RobotConfig
-from drivers.efort import RobotError, RobotProtocolError
+from config.links import RobotConfig
+from drivers.efort import RobotError, RobotProtocolError, RobotTimeoutError
 from drivers.efort.mailbox import MailboxClient
 from drivers.efort.registers import (
     REG_ACK,
@@ -881,8 +881,11 @@ def test_a_write_answered_for_another_block_ends_the_handshake() -> None:
 def test_a_read_answered_with_another_function_is_refused() -> None:
     oracle = oracle_with([Behaviour("wrong_function")])
     error = run(write_against(oracle))
-    assert isinstance(error, RobotProtocolError)
-    assert "function 4" in str(error)
+    # Some pymodbus releases hand the reply over (a protocol error naming the function);
+    # 3.16 drops it and waits (a timeout). Either way it is refused and nothing is written.
+    assert isinstance(error, RobotProtocolError | RobotTimeoutError)
+    if isinstance(error, RobotProtocolError):
+        assert "function 4" in str(error)
     assert oracle.writes == []
 
 

@@ -19,7 +19,7 @@ from pymodbus.client import AsyncModbusTcpClient
 from pymodbus.constants import ExcCodes
 from pymodbus.exceptions import ConnectionException
 
-from config.schema import RobotConfig
+from config.links import RobotConfig
 from drivers.efort import (
     ArrivalTimeout,
     HandshakeTimeout,

@@ -15,7 +15,7 @@ from typing import Any
 import pytest
 from pymodbus.client import AsyncModbusTcpClient
 
-from config.schema import RobotConfig
+from config.links import RobotConfig
 from drivers.efort import RobotConnectError, RobotError, RobotProtocolError, RobotTimeoutError
 from drivers.efort.fake_robot import DEFAULT_HOME, FakeRobot, Faults, serve_fake_robot
 from drivers.efort.mailbox import MailboxClient

@@ -266,18 +266,38 @@ def _status_becomes(broker: Broker, text: str, timeout_s: float = 10.0) -> None:
 
 
 def test_sigterm_stops_cleanly_with_offline(tmp_path: Path, broker: Broker) -> None:
-    process = _start_service(_service_config(tmp_path, broker))
+    config = _service_config(tmp_path, broker)
+    process = _start_service(config)
     try:
         _status_becomes(broker, "online")
-        process.send_signal(signal.SIGTERM)
-        _, err = process.communicate(timeout=15)
+        with Observer(broker).connect(f"{BASE}/#") as observer:
+            time.sleep(0.3)  # subscribed before the stop begins
+            process.send_signal(signal.SIGTERM)
+            _, err = process.communicate(timeout=15)
+            deadline = time.monotonic() + 5.0
+            while time.monotonic() < deadline and observer.on(f"{BASE}/status")[-1:] == []:
+                time.sleep(0.05)
+            stop_events = events(observer)
     finally:
         process.kill()
     assert process.returncode == 0, err
     _status_becomes(broker, "offline")
     assert "Traceback" not in err
+    # Field report: the stop was said twice, a `stopping` event and the `state` event,
+    # with the same time. Once now: the state event.
+    said = [e for e in stop_events if "stopping" in (e["event"], e.get("state"))]
+    assert [(e["event"], e.get("state")) for e in said] == [("state", "stopping")], said
+    seqs = [e["seq"] for e in stop_events]
+    assert seqs == sorted(set(seqs)), seqs
+    # Field report: after a clean stop the health file still said `degraded` (later
+    # `stopping`): it says `stopped`, and `rodfeed health` calls that unhealthy.
     health = json.loads((tmp_path / "state" / "health.json").read_text())
-    assert health["state"] in ("degraded", "stopping")
+    assert health["state"] == "stopped", health
+    checked = subprocess.run(
+        [RODFEED, "health", "--config", str(config)], capture_output=True, text=True, check=False
+    )
+    assert checked.returncode == 1, checked
+    assert json.loads(checked.stdout)["state"] == "stopped"
 
 
 def test_kill_9_leaves_the_will_offline(tmp_path: Path, broker: Broker) -> None:
@@ -298,7 +318,7 @@ from pathlib import Path
 from drivers.mqtt import MqttLink
 from tests.broker import Broker
 from tests.gateway_harness import running_system
-from config.schema import MqttConfig
+from config.links import MqttConfig
 
 async def main():
     tmp, host, port = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3])

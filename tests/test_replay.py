@@ -112,3 +112,32 @@ def test_bad_logs_exit_2_with_one_line(tmp_path: Path) -> None:
         assert result.returncode == 2, result.stderr
         assert len(result.stderr.strip().splitlines()) == 1
         assert fragment in result.stderr
+
+
+# Frames no reading of the layout accepts: a 2-byte TPDO1 of the lift node, a heartbeat
+# with no such NMT state, a 1-byte PLC request (the shipped layout's ids).
+MALFORMED_FRAMES = ["191#0102", "713#42", "210#01"]
+
+
+@pytest.mark.parametrize("count", [0, 1, 7])
+def test_malformed_frames_are_counted_and_named(tmp_path: Path, model: Path, count: int) -> None:
+    # Field report: `rodfeed replay` skipped malformed frames without a word. Now every
+    # one is counted (stderr, and the --summary line), the first named, nothing else lost.
+    good = (FIXTURES / "feed_ok.log").read_text().splitlines()
+    bad = [
+        f"(1700000000.{50_000 + i:06d}) vcan0 {MALFORMED_FRAMES[i % len(MALFORMED_FRAMES)]}"
+        for i in range(count)
+    ]
+    log = tmp_path / "mixed.log"
+    log.write_text("\n".join(sorted(good + bad, key=lambda line: line.split(")")[0])) + "\n")
+    result = rodfeed("replay", log, "--model", model, "--summary")
+    *requests, last = lines(result)
+    summary = last["summary"]
+    assert summary["malformed"] == count
+    assert len(summary["malformed_reasons"]) == count
+    assert summary["frames"] == len(good) + count
+    assert len(requests) == summary["requests"] == len(expected("feed_ok"))
+    assert all(r["outcome"] == "target" for r in requests)
+    said = result.stderr.strip()
+    assert said.startswith(f"rodfeed replay: {len(good) + count} frames, {count} malformed")
+    assert ("first: " in said) is (count > 0)

@@ -36,7 +36,7 @@ from pymodbus.exceptions import ModbusException
 from pymodbus.pdu import ModbusPDU
 
 from compensation.limits import workspace_violations
-from config.schema import RobotConfig
+from config.links import RobotConfig
 from drivers.efort import (
     ArrivalTimeout,
     HandshakeTimeout,

@@ -37,7 +37,7 @@ from collections import deque
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 
-from config.schema import RobotConfig
+from config.links import RobotConfig
 from drivers.backoff import Backoff
 from drivers.efort import (
     RobotClosedError,

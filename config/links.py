@@ -1,0 +1,178 @@
+"""The configuration of rodfeed's links to the world (interfaces §4–§6, §10–§12): the CAN
+bus, the EFORT controller, the MQTT broker, the metrics endpoint, the dashboard page.
+Frozen pydantic models like the rest of `config.schema`, which assembles them.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Annotated, Literal
+
+from pydantic import AfterValidator, Field, field_validator, model_validator
+
+from config.base import (
+    Finite,
+    Frozen,
+    KeysError,
+    Millis,
+    PeriodMillis,
+    topic_levels,
+)
+
+CanId = Annotated[int, Field(ge=0, le=0x7FF)]
+
+
+class CanConfig(Frozen):
+    """The CAN link (interfaces §4). Node ids of the encoders are in `sensors`."""
+
+    interface: str = "virtual"
+    channel: str = "rodfeed"
+    bitrate: int = Field(default=500_000, gt=0, le=8_000_000)
+    tpdo1_base: CanId = 0x180
+    heartbeat_base: CanId = 0x700
+    nmt_id: CanId = 0x000
+    plc_request_id: CanId = 0x210
+    plc_answer_id: CanId = 0x290
+    pdo_cycle_ms: PeriodMillis = 20.0
+    # A sensor is stale when no PDO came within this many cycles.
+    stale_after_cycles: float = Field(default=5.0, ge=1, le=10_000, allow_inf_nan=False)
+    # 0: devices may send no heartbeat (producer time 0x1017 = 0); staleness then
+    # comes from PDOs alone.
+    heartbeat_timeout_ms: float = Field(default=0.0, ge=0, le=3_600_000, allow_inf_nan=False)
+    # A repeated sequence number within this window is a retransmission.
+    retransmission_window_s: float = Field(default=10.0, gt=0, le=3600, allow_inf_nan=False)
+    receive_queue_frames: int = Field(default=4096, ge=16, le=1_000_000)
+    # One SDO transfer of device management (interfaces §9) waits this long for its node.
+    sdo_timeout_ms: Millis = 500.0
+
+
+class RobotConfig(Frozen):
+    """The EFORT controller (interfaces §5)."""
+
+    host: str = "127.0.0.1"
+    status_port: int = Field(default=8008, ge=1, le=65535)
+    modbus_port: int = Field(default=502, ge=1, le=65535)
+    modbus_unit: int = Field(default=1, ge=0, le=247)
+    mailbox_base_register: int = Field(default=0, ge=0, le=65535 - 23)
+    word_order: Literal["high_first", "low_first"] = "high_first"
+    configuration_flags: int = Field(default=0, ge=0, le=0xFFFF)
+    status_period_ms: PeriodMillis = 50.0
+    status_timeout_ms: Millis = 500.0
+    connect_timeout_ms: Millis = 1000.0
+    acknowledge_timeout_ms: Millis = 2000.0
+    arrival_timeout_ms: Millis = 30_000.0
+    poll_period_ms: PeriodMillis = 20.0
+    reconnect_initial_ms: Millis = 200.0
+    reconnect_max_ms: Millis = 5000.0
+    # The random part of each wait (drivers.backoff): at least half the step, so that a
+    # controller that accepts and hangs up is never hammered.
+    reconnect_jitter: float = Field(default=0.5, ge=0, le=1, allow_inf_nan=False)
+    # Arrival is confirmed when the telegram's pose is this close to the target.
+    arrival_position_tolerance_mm: float = Field(default=1.0, gt=0, le=1000, allow_inf_nan=False)
+    arrival_angle_tolerance_deg: float = Field(default=0.5, gt=0, le=180, allow_inf_nan=False)
+    # The box (robot base frame, x/y/z) a target must lie in before it is written: what
+    # the robot can reach at this rig, with the rod (interfaces §14).
+    workspace_min_mm: tuple[Finite, Finite, Finite] = (-500.0, 1200.0, -250.0)
+    workspace_max_mm: tuple[Finite, Finite, Finite] = (850.0, 1500.0, 1800.0)
+
+    @model_validator(mode="after")
+    def _workspace_ordered(self) -> RobotConfig:
+        for axis, low, high in zip(
+            "xyz", self.workspace_min_mm, self.workspace_max_mm, strict=True
+        ):
+            if not low < high:
+                raise ValueError(
+                    f"workspace_min_mm must be below workspace_max_mm in {axis} "
+                    f"({low:g} >= {high:g})"
+                )
+        return self
+
+
+class MqttConfig(Frozen):
+    enabled: bool = False
+    host: str = "localhost"
+    port: int = Field(default=1883, ge=1, le=65535)
+    username: str = ""
+    password: str = ""
+    tls: bool = False
+    # With tls: the CA bundle the broker's certificate must chain to (empty: the system's
+    # CAs); a client certificate and its key for mutual TLS (both or neither).
+    ca_file: str = ""
+    cert_file: str = ""
+    key_file: str = ""
+    allow_motion_commands: bool = False
+    # Reconnection backoff (drivers.backoff): full jitter, so that a fleet of rigs behind
+    # one broker that restarts does not come back in lock step.
+    reconnect_initial_ms: Millis = 500.0
+    reconnect_max_ms: Millis = 30_000.0
+    reconnect_jitter: float = Field(default=1.0, ge=0, le=1, allow_inf_nan=False)
+    # zero, teach, refit and reload change what later targets are (interfaces §14).
+    allow_commissioning_commands: bool = False
+    # Set: every command but abort must carry an HMAC-SHA256 made with this key.
+    command_key_file: str = ""
+    # Home Assistant discovery (interfaces §12): its retained configs go under this prefix.
+    discovery_prefix: Annotated[str, AfterValidator(topic_levels)] = "homeassistant"
+
+    @model_validator(mode="after")
+    def _tls_files(self) -> MqttConfig:
+        # Whether the files can be read is checked when the TLS context is built
+        # (drivers.mqtt.transport): the configuration may be shown on another machine.
+        if bool(self.cert_file) != bool(self.key_file):
+            raise KeysError(
+                "cert_file and key_file go together (mutual TLS): give both or neither",
+                ("mqtt.cert_file", "mqtt.key_file"),
+            )
+        files = [k for k in ("ca_file", "cert_file", "key_file") if getattr(self, k)]
+        if files and not self.tls:
+            # A CA file that is silently not used is a connection that is not secured.
+            raise KeysError(
+                f"{', '.join(files)} set but tls = false: set tls = true to use them",
+                ("mqtt.tls", *(f"mqtt.{k}" for k in files)),
+            )
+        return self
+
+
+class MetricsConfig(Frozen):
+    """The Prometheus text format at http://host:port/metrics (interfaces §11)."""
+
+    enabled: bool = False
+    host: str = "127.0.0.1"
+    port: int = Field(default=9108, ge=1, le=65535)
+
+
+# `rodfeed dashboard --hash-password`: scrypt$<n>$<r>$<p>$<salt, base64>$<hash, base64>.
+PASSWORD_HASH_PATTERN = (
+    r"scrypt\$[0-9]{1,8}\$[0-9]{1,3}\$[0-9]{1,3}\$[A-Za-z0-9+/]+={0,2}\$[A-Za-z0-9+/]+={0,2}"
+)
+
+
+class DashboardConfig(Frozen):
+    """`rodfeed dashboard`: the operators' web page (interfaces §12). Read-only unless
+    `allow_commands`, which needs an operator login checked against a salted scrypt hash
+    (never the password itself)."""
+
+    host: str = "127.0.0.1"
+    port: int = Field(default=8080, ge=1, le=65535)
+    allow_commands: bool = False
+    operator_password_hash: str = ""
+
+    @field_validator("operator_password_hash")
+    @classmethod
+    def _a_hash(cls, value: str) -> str:
+        # The value is never quoted back: a password typed here by mistake stays unseen.
+        if value and re.fullmatch(PASSWORD_HASH_PATTERN, value) is None:
+            raise ValueError(
+                "not a password hash (scrypt$n$r$p$salt$hash); make one with "
+                "`rodfeed dashboard --hash-password`, and never put the password itself here"
+            )
+        return value
+
+    @model_validator(mode="after")
+    def _commands_need_a_login(self) -> DashboardConfig:
+        if self.allow_commands and not self.operator_password_hash:
+            raise KeysError(
+                "allow_commands = true needs operator_password_hash (the operator's login; "
+                "make it with `rodfeed dashboard --hash-password`)",
+                ("dashboard.allow_commands", "dashboard.operator_password_hash"),
+            )
+        return self
