@@ -11,8 +11,6 @@ checked on held-out poses.
 from __future__ import annotations
 
 import numpy as np
-from rich.console import Console
-from rich.table import Table
 
 from compensation.evaluation import point_errors
 from compensation.sensors import corrected_value, two_point_calibration
@@ -21,6 +19,7 @@ from config.schema import RodfeedConfig
 from drivers.sim.truth import GroundTruth, operator_stops
 from gateway import offline
 from gateway.commissioning import plan
+from gateway.terminal import heading, make_console, make_table
 
 PAPER_CALIBRATIONS = (
     ("lift", 1, 8282, 400.0, 4151, 200.5),
@@ -31,14 +30,15 @@ PAPER_POSES = ((100.02, -110.7, 20.04), (199.82, 439.9, 19.84))
 
 
 def run_demo(config: RodfeedConfig, seed: int, interactive: bool, held_out: int = 2000) -> int:
-    console = Console(
-        force_terminal=interactive, no_color=not interactive, width=None if interactive else 100
-    )
-    console.rule("rodfeed demo: the paper's method on a simulated ZDY4500LK")
+    plain = not interactive
+    console = make_console(interactive, width=100)
+    heading(console, "rodfeed demo: the paper's method on a simulated ZDY4500LK", plain=plain)
 
-    table = Table(title="Sensor coefficient correction (method §2)")
-    for column in ("sensor", "counts", "span", "k'", "count", "factory k", "corrected", "true"):
-        table.add_column(column, justify="right")
+    table = make_table(
+        "Sensor coefficient correction (method §2)",
+        ("sensor", "counts", "span", "k'", "count", "factory k", "corrected", "true"),
+        plain=plain,
+    )
     for name, n1, n2, span, count, true in PAPER_CALIBRATIONS:
         sensor = getattr(config.sensors, name)
         k = two_point_calibration(n1, n2, span).coefficient
@@ -60,9 +60,11 @@ def run_demo(config: RodfeedConfig, seed: int, interactive: bool, held_out: int 
         )
     console.print(table)
 
-    table = Table(title="Theoretical feed poses (method §3)")
-    for column in ("H mm", "L mm", "θ °", "x", "y", "z", "a", "b", "c"):
-        table.add_column(column, justify="right")
+    table = make_table(
+        "Theoretical feed poses (method §3)",
+        ("H mm", "L mm", "θ °", "x", "y", "z", "a", "b", "c"),
+        plain=plain,
+    )
     for height, reach, theta in PAPER_POSES:
         pose = offline.pose(config, height, reach, theta)
         table.add_row(
@@ -96,9 +98,11 @@ def run_demo(config: RodfeedConfig, seed: int, interactive: bool, held_out: int 
     result = predictor.predict(queries, config.compensation.paper)
     real = truth.pose(queries)
     ok = result.answered
-    table = Table(title=f"{int(ok.sum())} held-out poses against the simulated truth")
-    for column in ("target", "RMS mm", "95 % mm", "max mm", "RMS °", "max °"):
-        table.add_column(column, justify="right")
+    table = make_table(
+        f"{int(ok.sum())} held-out poses against the simulated truth",
+        ("target", "RMS mm", "95 % mm", "max mm", "RMS °", "max °"),
+        plain=plain,
+    )
     for label, predicted in (
         ("theoretical", result.theoretical),
         ("compensated", result.corrected),

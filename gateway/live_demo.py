@@ -1,13 +1,17 @@
 """`rodfeed demo`: the whole system on its embedded default, in one process.
 
 A simulated ZDY4500LK (ground truth with machining errors, gripper sag, column
-play; encoders with small coefficient and zero errors) is first taught on every
-boundary line, the paper's model is fitted from that, and then the rig moves at
-random over a python-can `virtual` bus, its PLC asking for a feed or an unload
-at every stop. The gateway serves the requests against the fake EFORT robot on
-loopback, which judges every placement against the truth. A live view shows
-sensors, targets and outcomes; the summary compares where the theoretical and
-the compensated targets would have put the rod. MQTT is used when the
+play; encoders with small coefficient and zero errors) is taught twice, as a
+commissioning engineer would choose: the paper's full grid of boundary lines
+(380 poses, fitted with the paper's method) and a plan of 48 poses from
+`rodfeed plan` (fitted with `auto`). Then the rig moves at random over a
+python-can `virtual` bus, its PLC asking for a feed or an unload at every stop.
+The gateway serves the requests with the planned set's model against the fake
+EFORT robot on loopback, which judges every placement against the truth; at the
+same stops the paper's model is asked too. A live view shows sensors, targets and
+outcomes; the summary puts where the theoretical, the paper's and the served
+targets would have put the rod side by side. The models live in a temporary
+directory for the run only (no path is named). MQTT is used when the
 configuration enables it, never needed.
 """
 
@@ -28,6 +32,7 @@ from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 
+from compensation.registry import Predictor
 from compensation.teaching import TeachingSet, format_teaching_csv
 from config.schema import RodfeedConfig
 from drivers.can.frames import PlcCommand
@@ -46,10 +51,15 @@ from drivers.sim.truth import (
 )
 from gateway import offline
 from gateway.commissioning import plan
+from gateway.feed import Decision
 from gateway.service import FeedRecord, Gateway, Links
+from gateway.terminal import make_console, make_table
 
 POSITION_TOLERANCE_MM = 2.0
 ANGLE_TOLERANCE_DEG = 1.0
+# What the demo's commissioning engineer teaches besides the paper's grid.
+PLANNED_POSES = 48
+SERVED_METHOD = "auto"
 _channels = itertools.count()
 
 
@@ -58,6 +68,9 @@ class DemoResult:
     records: list[FeedRecord] = field(default_factory=list)
     compensated: list[PlacementVerdict] = field(default_factory=list)
     theoretical: list[PlacementVerdict] = field(default_factory=list)
+    # The paper's model (full grid) at the same stops; None where it refused the region.
+    paper: list[PlacementVerdict | None] = field(default_factory=list)
+    served_method: str = SERVED_METHOD
 
     def summary(self) -> dict[str, Any]:
         outcomes: dict[str, int] = {}
@@ -77,23 +90,31 @@ class DemoResult:
                 "success_rate": round(sum(v.success for v in verdicts) / len(verdicts), 3),
             }
 
+        paper = [v for v in self.paper if v is not None]
         return {
             "requests": len(self.records),
             "placed": outcomes.get("placed", 0),
             "outcomes": outcomes,
             "tolerance": {"position_mm": POSITION_TOLERANCE_MM, "angle_deg": ANGLE_TOLERANCE_DEG},
             "theoretical_targets": stats(self.theoretical),
-            "compensated_targets": stats(self.compensated),
+            # The paper's method on its full grid, asked at the same stops.
+            "paper_targets": {**stats(paper), "refused": len(self.paper) - len(paper)},
+            # What the gateway served: `auto` on the planned poses.
+            "compensated_targets": {**stats(self.compensated), "method": self.served_method},
         }
 
 
-def _teach_full_grid(
-    config: RodfeedConfig, truth: GroundTruth, sensors: SensorTruth, seed: int
+def _teach(
+    config: RodfeedConfig,
+    truth: GroundTruth,
+    sensors: SensorTruth,
+    positions: np.ndarray,
+    rng: np.random.Generator,
 ) -> TeachingSet:
-    """What an operator would record on every boundary line: the corrected sensor values
-    the gateway reads, and the pose the robot reports for the rod placed right."""
-    rng = np.random.default_rng(seed)
-    true_values = operator_stops(plan(config, None, seed, grid=True), rng)
+    """What an operator would record at `positions`: the corrected sensor values the
+    gateway reads where the rig stopped, and the pose the robot reports for the rod
+    placed right."""
+    true_values = operator_stops(positions, rng)
     return teach_positions(true_values, truth, sensors, config.sensors, rng)
 
 
@@ -145,20 +166,27 @@ async def _run(
     truth = GroundTruth.from_seed(config.rig, seed)
     sensor_truth = SensorTruth.from_config(config.sensors, seed)
     model_path = state_dir / "model.json"
-    teaching = _teach_full_grid(config, truth, sensor_truth, seed)
-    # Fitted in memory, no teaching file in between; the model is written because the
-    # gateway loads its configured model itself, with every check of interfaces §14.
+    rng = np.random.default_rng(seed)
+    grid = _teach(config, truth, sensor_truth, plan(config, None, seed, grid=True), rng)
+    paper_fit = offline.fit_model(config, grid, "paper", "the simulated grid teaching")
+    paper = offline.checked_predictor(config, paper_fit, "the demo's paper model")
+    planned_positions = plan(config, PLANNED_POSES, seed, grid=False)
+    planned = _teach(config, truth, sensor_truth, planned_positions, rng)
+    # Written because the gateway loads its configured model itself, with every check
+    # of interfaces §14 (the paper's model is only asked, in memory).
     fitted = offline.save_fit(
         config,
-        teaching,
+        planned,
         model_path,
-        "paper",
-        source=f"simulated teaching (seed {seed})",
-        text=format_teaching_csv(teaching),
+        SERVED_METHOD,
+        source=f"simulated planned teaching (seed {seed})",
+        text=format_teaching_csv(planned),
     )
+    served = str(fitted["method"])
     console.print(
-        f"taught {fitted['rows']} poses on {fitted['lines']} boundary lines of a "
-        f"simulated rig (seed {seed}); model {model_path.name} fitted"
+        f"simulated rig (seed {seed}): the paper's grid taught, {len(grid)} poses, "
+        f"fitted with the paper's method; {len(planned)} planned poses taught, fitted "
+        f"with {SERVED_METHOD} ({served}), which the gateway serves"
     )
 
     motion = random_motion(
@@ -182,7 +210,7 @@ async def _run(
         if hold.end_s - hold.start_s > 0.6 and hold.start_s + 0.3 < duration_s
     ]
     rig_started = [0.0]
-    result = DemoResult()
+    result = DemoResult(served_method=served)
 
     def judge(pose: Pose, command: int) -> PlacementVerdict:
         now = time.monotonic() - rig_started[0]
@@ -225,7 +253,7 @@ async def _run(
             rig_started[0] = time.monotonic()
             rig_task = asyncio.create_task(rig.run(rig_port, duration_s=duration_s), name="rig")
             collector = _Collector(
-                gateway, truth, motion, rig_started[0], result, console, interactive
+                gateway, truth, motion, rig_started[0], result, console, interactive, paper
             )
             with (
                 Live(
@@ -268,7 +296,15 @@ class _Collector:
     result: DemoResult
     console: Console
     interactive: bool
+    paper: Predictor
     seen: int = 0
+
+    def _paper_target(self, decision: Decision) -> np.ndarray | None:
+        """The paper model's target at the sensors the gateway used (None: refused)."""
+        s = decision.sensors
+        query = np.array([[s.height_mm, s.translation_mm, s.angle_deg]], dtype=float)
+        answer = self.paper.predict(query, self.gateway.config.compensation.paper)
+        return answer.corrected[0] if bool(answer.answered[0]) else None
 
     def _judge(self, pose: Sequence[float] | np.ndarray, at: SensorValues) -> PlacementVerdict:
         return judge_placement(
@@ -302,6 +338,11 @@ class _Collector:
                     )
                 )
                 self.result.theoretical.append(self._judge(theoretical, at))
+                assert decision is not None
+                paper_target = self._paper_target(decision)
+                self.result.paper.append(
+                    None if paper_target is None else self._judge(paper_target, at)
+                )
             if not self.interactive:
                 outcome = "-" if record.outcome is None else record.outcome.name.lower()
                 line = (
@@ -309,9 +350,15 @@ class _Collector:
                     f"{record.request.rod:3d}: {outcome}"
                 )
                 if judged:
+                    paper_verdict = self.result.paper[-1]
+                    paper_text = (
+                        "refused"
+                        if paper_verdict is None
+                        else f"{paper_verdict.position_error_mm:5.2f} mm"
+                    )
                     line += (
                         f"  theoretical {self.result.theoretical[-1].position_error_mm:6.2f}"
-                        f" mm, compensated "
+                        f" mm, paper {paper_text}, served "
                         f"{self.result.compensated[-1].position_error_mm:5.2f} mm"
                     )
                 elif record.message:
@@ -323,9 +370,7 @@ class _Collector:
 def run_live_demo(
     config: RodfeedConfig, duration_s: float, seed: int, interactive: bool
 ) -> dict[str, Any]:
-    console = Console(
-        force_terminal=interactive, no_color=not interactive, width=None if interactive else 110
-    )
+    console = make_console(interactive)
     with tempfile.TemporaryDirectory(prefix="rodfeed-demo-") as tmp:
         result = asyncio.run(
             _run(
@@ -338,19 +383,28 @@ def run_live_demo(
             )
         )
     summary = result.summary()
-    table = Table(title=f"{summary['requests']} requests, {summary['placed']} rods placed")
-    for column in (
-        "targets",
-        "RMS mm",
-        "max mm",
-        "max °",
-        f"within {POSITION_TOLERANCE_MM} mm and {ANGLE_TOLERANCE_DEG}°",
-    ):
-        table.add_column(column, justify="right")
-    for label in ("theoretical", "compensated"):
-        s = summary[f"{label}_targets"]
+    table = make_table(
+        f"{summary['requests']} requests, {summary['placed']} rods placed",
+        (
+            "targets",
+            "taught",
+            "RMS mm",
+            "max mm",
+            "max °",
+            f"within {POSITION_TOLERANCE_MM:g} mm and {ANGLE_TOLERANCE_DEG:g}°",
+        ),
+        plain=not interactive,
+    )
+    rows = (
+        ("theoretical", "-", "theoretical_targets"),
+        ("paper", "grid, 380", "paper_targets"),
+        (f"{SERVED_METHOD} (served)", f"plan, {PLANNED_POSES}", "compensated_targets"),
+    )
+    for label, taught, key in rows:
+        s = summary[key]
         table.add_row(
             label,
+            taught,
             *(("-" if s[k] is None else f"{s[k]:.2f}") for k in ("rms_mm", "max_mm", "max_deg")),
             "-" if s["success_rate"] is None else f"{100 * s['success_rate']:.0f} %",
         )

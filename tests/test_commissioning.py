@@ -192,7 +192,7 @@ def test_evaluate_reports_a_method_that_cannot_fit(sets: dict[str, Path]) -> Non
 
 def test_methods_lists_all_with_auto() -> None:
     names = [line["method"] for line in lines(rodfeed("methods"))]
-    assert names == ["paper", "kinematic", "kinematic+gp", "auto"]
+    assert names == ["paper", "kinematic", "kinematic+gp", "kinematic+local", "auto"]
 
 
 def test_bad_commissioning_input_exits_2(sets: dict[str, Path]) -> None:

@@ -1,0 +1,233 @@
+"""The operator's login of `rodfeed dashboard`: the password hash, sessions, CSRF tokens
+and the limit on failed logins. Pure: no I/O, the clock is an argument.
+
+The hash is a string of six fields separated by ``$``::
+
+    scrypt$<n>$<r>$<p>$<salt, base64>$<hash, base64>
+
+`hashlib.scrypt` with cost `n` (a power of two), block size `r` and parallelism `p`,
+over the UTF-8 password and a random salt of `SALT_BYTES`, giving `HASH_BYTES`. The
+defaults (n = 2¹⁴, r = 8, p = 1: 16 MiB, tens of ms) follow the scrypt paper's
+interactive-login parameters. A check compares in constant time (`hmac.compare_digest`).
+
+A session is a random token (the cookie's value, HttpOnly, SameSite=Strict) that maps to
+its own CSRF token, which every POST must carry in the ``X-CSRF-Token`` header; sessions
+end after `SESSION_S` or on logout. Failed logins are limited per client address and
+overall (`LoginLimiter`): after `MAX_FAILURES` in `WINDOW_S` the address waits, so
+that a password cannot be guessed at the page's speed.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import hashlib
+import hmac
+import secrets
+from collections import deque
+from dataclasses import dataclass, field
+
+SCHEME = "scrypt"
+SALT_BYTES = 16
+HASH_BYTES = 32
+DEFAULT_N, DEFAULT_R, DEFAULT_P = 2**14, 8, 1
+# What a hash in a configuration may ask for: beyond, a check would take seconds and
+# gigabytes (a hash is configuration, but a typo must not make a login a denial of service).
+MAX_N, MAX_R, MAX_P = 2**20, 32, 16
+MAX_PASSWORD_BYTES = 1024
+SESSION_S = 8 * 3600.0
+MAX_SESSIONS = 64
+MAX_FAILURES = 5
+WINDOW_S = 60.0
+MAX_FAILURES_OVERALL = 30
+
+
+class PasswordHashError(ValueError):
+    """A hash string that is not ``scrypt$n$r$p$salt$hash`` with usable parameters."""
+
+
+@dataclass(frozen=True)
+class PasswordHash:
+    n: int
+    r: int
+    p: int
+    salt: bytes
+    digest: bytes
+
+    def text(self) -> str:
+        salt = base64.b64encode(self.salt).decode()
+        digest = base64.b64encode(self.digest).decode()
+        return f"{SCHEME}${self.n}${self.r}${self.p}${salt}${digest}"
+
+
+def _memory_bytes(n: int, r: int) -> int:
+    return 128 * n * r + 1024 * 1024
+
+
+def _derive(password: str, salt: bytes, n: int, r: int, p: int, *, length: int) -> bytes:
+    return hashlib.scrypt(
+        password.encode("utf-8", "surrogatepass"),
+        salt=salt,
+        n=n,
+        r=r,
+        p=p,
+        maxmem=_memory_bytes(n, r) * 2,
+        dklen=length,
+    )
+
+
+def hash_password(
+    password: str,
+    *,
+    n: int = DEFAULT_N,
+    r: int = DEFAULT_R,
+    p: int = DEFAULT_P,
+    salt: bytes | None = None,
+) -> str:
+    """The configuration's string for `password`, with a fresh random salt."""
+    if not password:
+        raise ValueError("the password is empty")
+    _check_parameters(n, r, p)
+    salt = secrets.token_bytes(SALT_BYTES) if salt is None else salt
+    digest = _derive(password, salt, n, r, p, length=HASH_BYTES)
+    return PasswordHash(n, r, p, salt, digest).text()
+
+
+def _check_parameters(n: int, r: int, p: int) -> None:
+    if not (2 <= n <= MAX_N and n & (n - 1) == 0):
+        raise PasswordHashError(f"scrypt n must be a power of two from 2 to {MAX_N}, not {n}")
+    if not (1 <= r <= MAX_R and 1 <= p <= MAX_P):
+        raise PasswordHashError(f"scrypt r must be 1 to {MAX_R} and p 1 to {MAX_P}")
+
+
+def _b64(text: str, what: str) -> bytes:
+    try:
+        return base64.b64decode(text, validate=True)
+    except (binascii.Error, ValueError):
+        raise PasswordHashError(f"the {what} is not base64") from None
+
+
+def parse_hash(text: str) -> PasswordHash:
+    """The parts of a hash string; `PasswordHashError` saying what is wrong (never the
+    string itself, which may be a password typed in the wrong place)."""
+    parts = text.split("$")
+    if len(parts) != 6 or parts[0] != SCHEME:
+        raise PasswordHashError("not a hash of the form scrypt$n$r$p$salt$hash")
+    try:
+        n, r, p = (int(x) for x in parts[1:4])
+    except ValueError:
+        raise PasswordHashError("scrypt n, r and p must be whole numbers") from None
+    _check_parameters(n, r, p)
+    salt = _b64(parts[4], "salt")
+    digest = _b64(parts[5], "hash")
+    if len(salt) < 8 or not 16 <= len(digest) <= 128:
+        raise PasswordHashError("the salt (at least 8 bytes) or the hash (16 to 128) is too short")
+    return PasswordHash(n, r, p, salt, digest)
+
+
+def check_password(password: str, stored: PasswordHash) -> bool:
+    """Whether `password` gives `stored`; the comparison takes the same time either way."""
+    if len(password.encode("utf-8", "surrogatepass")) > MAX_PASSWORD_BYTES:
+        password = ""  # still derived, so that a long guess takes as long as a short one
+    candidate = _derive(
+        password, stored.salt, stored.n, stored.r, stored.p, length=len(stored.digest)
+    )
+    return hmac.compare_digest(candidate, stored.digest) and bool(password)
+
+
+# -- sessions ------------------------------------------------------------------------------
+
+
+@dataclass
+class Session:
+    token: str
+    csrf: str
+    expires_s: float
+
+
+@dataclass
+class Sessions:
+    """Logged-in operators: cookie token → session (with its CSRF token)."""
+
+    lifetime_s: float = SESSION_S
+    limit: int = MAX_SESSIONS
+    _by_token: dict[str, Session] = field(default_factory=dict)
+
+    def open(self, now_s: float) -> Session:
+        self._expire(now_s)
+        while len(self._by_token) >= self.limit:
+            # The oldest goes first (dicts keep insertion order).
+            self._by_token.pop(next(iter(self._by_token)))
+        session = Session(
+            secrets.token_urlsafe(32), secrets.token_urlsafe(32), now_s + self.lifetime_s
+        )
+        self._by_token[session.token] = session
+        return session
+
+    def get(self, token: str | None, now_s: float) -> Session | None:
+        if not token:
+            return None
+        self._expire(now_s)
+        # Looked up by the token itself; the token is 256 random bits, so a lookup that
+        # fails early tells an attacker nothing worth the guess.
+        return self._by_token.get(token)
+
+    def valid_csrf(self, session: Session, offered: str | None) -> bool:
+        return offered is not None and hmac.compare_digest(session.csrf, offered)
+
+    def close(self, token: str | None) -> None:
+        if token:
+            self._by_token.pop(token, None)
+
+    def _expire(self, now_s: float) -> None:
+        for token in [t for t, s in self._by_token.items() if s.expires_s <= now_s]:
+            del self._by_token[token]
+
+    def __len__(self) -> int:
+        return len(self._by_token)
+
+
+@dataclass
+class LoginLimiter:
+    """At most `per_client` failed logins per address and `overall` in all in `window_s`
+    seconds; `wait_s` says how long a client must wait before it may try again."""
+
+    per_client: int = MAX_FAILURES
+    overall: int = MAX_FAILURES_OVERALL
+    window_s: float = WINDOW_S
+    _failures: dict[str, deque[float]] = field(default_factory=dict)
+    _all: deque[float] = field(default_factory=deque)
+
+    def _trim(self, times: deque[float], now_s: float) -> None:
+        while times and times[0] <= now_s - self.window_s:
+            times.popleft()
+
+    def wait_s(self, client: str, now_s: float) -> float:
+        """0 when `client` may try now, else the seconds until it may."""
+        self._trim(self._all, now_s)
+        mine = self._failures.get(client)
+        if mine is not None:
+            self._trim(mine, now_s)
+            if not mine:
+                del self._failures[client]
+        waits = [0.0]
+        if mine and len(mine) >= self.per_client:
+            waits.append(mine[0] + self.window_s - now_s)
+        if len(self._all) >= self.overall:
+            waits.append(self._all[0] + self.window_s - now_s)
+        return max(waits)
+
+    def failed(self, client: str, now_s: float) -> None:
+        self._failures.setdefault(client, deque()).append(now_s)
+        self._all.append(now_s)
+        # Bounded: only the last `per_client` failures of an address matter.
+        mine = self._failures[client]
+        while len(mine) > self.per_client:
+            mine.popleft()
+        while len(self._all) > self.overall:
+            self._all.popleft()
+        if len(self._failures) > 10_000:
+            self._failures.pop(next(iter(self._failures)))
+
+    def succeeded(self, client: str) -> None:
+        self._failures.pop(client, None)

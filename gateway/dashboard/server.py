@@ -1,0 +1,335 @@
+"""`rodfeed dashboard`'s web server (aiohttp): the page, its live updates, the login.
+
+Routes::
+
+    GET  /                    the page (static/index.html)
+    GET  /static/<file>       its CSS and JS (package data, no build step, no CDN)
+    GET  /events?rig=<rig>    server-sent events: every section once, then what changes
+    GET  /api/session         {"commands": bool, "logged_in": bool, "csrf": str | null}
+    GET  /api/layout          the working range and sector grid of the plot (the config's)
+    POST /api/login           {"password": …}   (only with allow_commands)
+    POST /api/logout
+    POST /api/command/<name>  {"rig": …, "fields": {…}}: abort, feed, unload, teach
+
+Each browser's event stream carries the list of rigs and the broker link for all, and
+the sections of the one rig it asked for (`model.SECTIONS`); changes are coalesced per
+stream (`COALESCE_S`), so a slow browser is sent the newest of each section, never a
+backlog. Read-only unless ``[dashboard] allow_commands``: then every POST but the login
+needs the session cookie (HttpOnly, SameSite=Strict) and its CSRF token in the
+``X-CSRF-Token`` header, and bodies must be JSON (which a cross-site form cannot send).
+Failed logins are rate-limited (`auth.LoginLimiter`); the hash is checked off the event
+loop, in constant time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import datetime as dt
+import json
+import logging
+import time
+from collections.abc import Awaitable, Callable
+from importlib import resources
+from typing import Any
+
+from aiohttp import web
+
+from config.links import DashboardConfig
+from gateway.dashboard import actions, auth
+from gateway.dashboard.model import GLOBAL_SECTIONS, RIGS, SECTIONS, Changes, Dashboard
+
+log = logging.getLogger("rodfeed.dashboard")
+
+COOKIE = "rodfeed_session"
+CSRF_HEADER = "X-CSRF-Token"
+COALESCE_S = 0.1
+KEEPALIVE_S = 15.0
+MAX_STREAMS = 64
+MAX_BODY_BYTES = 16 * 1024
+STATIC_TYPES = {".html": "text/html", ".css": "text/css", ".js": "text/javascript"}
+SECURITY_HEADERS = {
+    # Everything from this origin, nothing inline, no frames: the page cannot be framed
+    # by another site (clickjacking a "feed" button) or run a script injected into data.
+    "Content-Security-Policy": (
+        "default-src 'self'; img-src 'self' data:; style-src 'self'; script-src 'self'; "
+        "connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'self'"
+    ),
+    "X-Content-Type-Options": "nosniff",
+    "X-Frame-Options": "DENY",
+    "Referrer-Policy": "no-referrer",
+    "Cache-Control": "no-store",
+}
+
+
+def static_file(name: str) -> bytes | None:
+    """A file of the page (package data), None for any name that is not one."""
+    if "/" in name or "\\" in name or name.startswith(".") or not name:
+        return None
+    path = resources.files("gateway.dashboard").joinpath("static", name)
+    try:
+        return path.read_bytes()
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+        return None
+
+
+class Stream:
+    """One browser's event stream: its rig, and the sections changed since it was sent."""
+
+    def __init__(self, rig: str) -> None:
+        self.rig = rig
+        self.dirty: set[str] = {RIGS, *GLOBAL_SECTIONS, *SECTIONS}
+        self.wake = asyncio.Event()
+        self.wake.set()
+
+    def mark(self, changes: Changes) -> None:
+        for rig, section in changes:
+            if section in GLOBAL_SECTIONS or rig == self.rig:
+                self.dirty.add(section)
+        if self.dirty:
+            self.wake.set()
+
+
+class Hub:
+    """The open streams; `changed` is the MQTT side's `on_change`."""
+
+    def __init__(self) -> None:
+        self.streams: set[Stream] = set()
+        self.closing = asyncio.Event()
+
+    def changed(self, changes: Changes) -> None:
+        if changes:
+            for stream in self.streams:
+                stream.mark(changes)
+
+
+def _json(body: object, status: int = 200, **headers: str) -> web.Response:
+    return web.json_response(body, status=status, headers=headers)
+
+
+def _error(status: int, message: str, **headers: str) -> web.Response:
+    return _json({"ok": False, "error": message}, status, **headers)
+
+
+def _client(request: web.Request) -> str:
+    return request.remote or "?"
+
+
+class DashboardServer:
+    def __init__(
+        self,
+        config: DashboardConfig,
+        model: Dashboard,
+        hub: Hub,
+        sender: actions.Sender,
+        *,
+        command_key: bytes | None = None,
+        layout: dict[str, Any] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        wall: Callable[[], dt.datetime] = lambda: dt.datetime.now(dt.UTC),
+    ) -> None:
+        self.config = config
+        self.model = model
+        self.hub = hub
+        self._send = sender
+        self._key = command_key
+        self._layout = layout or {}
+        self._clock = clock
+        self._wall = wall
+        self._hash = (
+            auth.parse_hash(config.operator_password_hash)
+            if config.operator_password_hash
+            else None
+        )
+        self.sessions = auth.Sessions()
+        self.limiter = auth.LoginLimiter()
+
+    # -- the application ---------------------------------------------------------------
+
+    def app(self) -> web.Application:
+        app = web.Application(middlewares=[self._guard], client_max_size=MAX_BODY_BYTES)
+        app.router.add_get("/", self._index)
+        app.router.add_get("/static/{name}", self._static)
+        app.router.add_get("/events", self._events)
+        app.router.add_get("/api/session", self._session)
+        app.router.add_get("/api/layout", self._layout_json)
+        app.router.add_post("/api/login", self._login)
+        app.router.add_post("/api/logout", self._logout)
+        app.router.add_post("/api/command/{name}", self._command)
+        app.on_shutdown.append(self._on_shutdown)
+        return app
+
+    async def _on_shutdown(self, _app: web.Application) -> None:
+        self.hub.closing.set()
+        for stream in self.hub.streams:
+            stream.wake.set()
+
+    @web.middleware
+    async def _guard(
+        self, request: web.Request, handler: Callable[[web.Request], Awaitable[web.StreamResponse]]
+    ) -> web.StreamResponse:
+        if request.method not in {"GET", "HEAD"}:
+            if not self.config.allow_commands:
+                return _error(403, "read-only: [dashboard] allow_commands is false")
+            if request.content_type != "application/json":
+                return _error(415, "send JSON (Content-Type: application/json)")
+        try:
+            response = await handler(request)
+        except web.HTTPException as exc:
+            response = _error(exc.status, exc.reason)
+        for name, value in SECURITY_HEADERS.items():
+            response.headers.setdefault(name, value)
+        return response
+
+    # -- the page ----------------------------------------------------------------------
+
+    async def _index(self, _request: web.Request) -> web.Response:
+        return await self._file("index.html")
+
+    async def _static(self, request: web.Request) -> web.Response:
+        return await self._file(request.match_info["name"])
+
+    async def _file(self, name: str) -> web.Response:
+        body = static_file(name)
+        kind = STATIC_TYPES.get(name[name.rfind(".") :]) if "." in name else None
+        if body is None or kind is None:
+            return _error(404, f"no such file: {name}")
+        return web.Response(body=body, content_type=kind, charset="utf-8")
+
+    async def _layout_json(self, _request: web.Request) -> web.Response:
+        return _json(self._layout)
+
+    # -- live updates ------------------------------------------------------------------
+
+    def _sections(self, stream: Stream) -> list[tuple[str, Any]]:
+        now = self._clock()
+        dirty, stream.dirty = stream.dirty, set()
+        order = [RIGS, *sorted(GLOBAL_SECTIONS - {RIGS}), *SECTIONS]
+        return [(s, self.model.section(stream.rig, s, now)) for s in order if s in dirty]
+
+    async def _events(self, request: web.Request) -> web.StreamResponse:
+        if len(self.hub.streams) >= MAX_STREAMS:
+            return _error(503, "too many open dashboards", **{"Retry-After": "10"})
+        stream = Stream(request.query.get("rig", "")[:64])
+        response = web.StreamResponse(
+            headers={
+                "Content-Type": "text/event-stream",
+                "Cache-Control": "no-store",
+                "X-Accel-Buffering": "no",
+            }
+        )
+        await response.prepare(request)
+        self.hub.streams.add(stream)
+        try:
+            await response.write(b"retry: 2000\n\n")
+            while not self.hub.closing.is_set():
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(KEEPALIVE_S):
+                        await stream.wake.wait()
+                if self.hub.closing.is_set():
+                    break
+                if not stream.wake.is_set():
+                    await response.write(b": keepalive\n\n")
+                    continue
+                await asyncio.sleep(COALESCE_S)
+                stream.wake.clear()
+                chunks = [
+                    f"event: {section}\ndata: {json.dumps(data, allow_nan=False)}\n\n"
+                    for section, data in self._sections(stream)
+                ]
+                await response.write("".join(chunks).encode())
+        except (ConnectionResetError, ConnectionError):
+            pass
+        finally:
+            self.hub.streams.discard(stream)
+        return response
+
+    # -- login and commands ------------------------------------------------------------
+
+    def _current(self, request: web.Request) -> auth.Session | None:
+        return self.sessions.get(request.cookies.get(COOKIE), self._clock())
+
+    async def _session(self, request: web.Request) -> web.Response:
+        session = self._current(request) if self.config.allow_commands else None
+        return _json(
+            {
+                "commands": self.config.allow_commands,
+                "logged_in": session is not None,
+                "csrf": None if session is None else session.csrf,
+            }
+        )
+
+    async def _body(self, request: web.Request) -> dict[str, Any]:
+        try:
+            body = await request.json()
+        except (ValueError, UnicodeDecodeError):
+            raise web.HTTPBadRequest(reason="the body is not JSON") from None
+        if not isinstance(body, dict):
+            raise web.HTTPBadRequest(reason="the body is not a JSON object")
+        return body
+
+    async def _login(self, request: web.Request) -> web.Response:
+        client = _client(request)
+        wait_s = self.limiter.wait_s(client, self._clock())
+        if wait_s > 0:
+            return _error(
+                429,
+                f"too many failed logins: try again in {wait_s:.0f} s",
+                **{"Retry-After": str(max(1, round(wait_s)))},
+            )
+        password = (await self._body(request)).get("password")
+        stored = self._hash
+        if stored is None or not isinstance(password, str):
+            return _error(400, "give the operator's password")
+        good = await asyncio.to_thread(auth.check_password, password, stored)
+        if not good:
+            self.limiter.failed(client, self._clock())
+            log.warning("dashboard: failed operator login from %s", client)
+            return _error(401, "wrong password")
+        self.limiter.succeeded(client)
+        session = self.sessions.open(self._clock())
+        log.info("dashboard: operator logged in from %s", client)
+        response = _json({"ok": True, "csrf": session.csrf})
+        response.set_cookie(
+            COOKIE,
+            session.token,
+            httponly=True,
+            samesite="Strict",
+            secure=request.secure,
+            path="/",
+            max_age=int(self.sessions.lifetime_s),
+        )
+        return response
+
+    def _authorised(self, request: web.Request) -> auth.Session | web.Response:
+        session = self._current(request)
+        if session is None:
+            return _error(401, "log in as the operator first")
+        if not self.sessions.valid_csrf(session, request.headers.get(CSRF_HEADER)):
+            return _error(403, "missing or wrong CSRF token (reload the page)")
+        return session
+
+    async def _logout(self, request: web.Request) -> web.Response:
+        session = self._authorised(request)
+        if isinstance(session, web.Response):
+            return session
+        self.sessions.close(session.token)
+        response = _json({"ok": True})
+        response.del_cookie(COOKIE, path="/")
+        return response
+
+    async def _command(self, request: web.Request) -> web.Response:
+        session = self._authorised(request)
+        if isinstance(session, web.Response):
+            return session
+        name = request.match_info["name"]
+        body = await self._body(request)
+        try:
+            rig, payload = actions.build(
+                name, body.get("rig"), body.get("fields"), self._key, self._wall()
+            )
+        except actions.ActionError as exc:
+            return _error(400, str(exc))
+        log.info("dashboard: operator (%s) sends %s to %s", _client(request), name, rig)
+        result = await self._send(rig, name, payload)
+        return _json(result)

@@ -1,0 +1,364 @@
+"""`rodfeed dashboard` (interfaces §12), the pure parts: the state model fed by broker
+messages, the refusal words, the password hash, logins and sessions. Its HTTP rules and
+the page in a real browser are tests/test_dashboard_http.py."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from config import ConfigError, load_config
+from config.links import DashboardConfig
+from gateway.dashboard import auth, words
+from gateway.dashboard.model import BROKER, RIGS, SECTIONS, Dashboard, commissioning_view
+from tests.broker import broker, broker_factory
+
+__all__ = ["broker", "broker_factory"]  # fixtures, re-exported for pytest
+
+RIG = "zdy4500lk-01"
+BASE = f"rodfeed/{RIG}"
+FAST = {"n": 2**4, "r": 8, "p": 1}  # a cheap hash for tests of the format, not the cost
+
+
+def feed(model: Dashboard, kind: str, seq: int, **fields: Any) -> None:
+    body = {"event": kind, "seq": seq, "time": "2026-05-01T10:00:00.000+00:00", **fields}
+    model.apply(f"{BASE}/events", json.dumps(body).encode(), 1.0)
+
+
+PLC = {"command": "feed", "sequence": 7, "rod": 1, "source": "plc"}
+
+
+# -- the state model -----------------------------------------------------------------------
+
+
+def test_rigs_are_listed_with_their_status_and_state() -> None:
+    model = Dashboard()
+    changed = model.apply(f"{BASE}/status", b"online", 0.0)
+    assert (RIG, RIGS) in changed
+    model.apply("rodfeed/other-rig/status", b"offline", 0.0)
+    state = {"state": "degraded", "why": ["lift sensor stale"], "sensors": {}, "robot": {}}
+    model.apply(f"{BASE}/state", json.dumps(state).encode(), 0.5)
+    rigs = model.section("", RIGS, 1.0)
+    assert [(r["rig"], r["status"], r["state"]) for r in rigs] == [
+        ("other-rig", "offline", None),
+        (RIG, "online", "degraded"),
+    ]
+    assert model.section(RIG, "state", 1.0)["why"] == ["lift sensor stale"]
+
+
+@pytest.mark.parametrize("key", ["value", "value_mm"])
+def test_sensors_merge_the_state_and_the_live_topic_whatever_the_value_is_called(
+    key: str,
+) -> None:
+    model = Dashboard()
+    state = {"sensors": {"lift": {key: 150.0, "age_ms": 3.0, "health": "ok", "count": 3105}}}
+    model.apply(f"{BASE}/state", json.dumps(state).encode(), 10.0)
+    live = {"time": "t", "lift": {key: 151.25, "age_ms": 4.0, "health": "stale"}}
+    changed = model.apply(f"{BASE}/sensors", json.dumps(live).encode(), 10.5)
+    assert (RIG, "sensors") in changed
+    [lift] = model.section(RIG, "sensors", 11.0)
+    assert lift["value"] == 151.25
+    assert lift["health"] == "stale"
+    assert lift["unit"] == "mm"
+    assert lift["count"] == 3105
+    # The gateway's age, plus the time since it came.
+    assert lift["age_ms"] == 504
+
+
+def test_a_feed_goes_from_requested_to_placed() -> None:
+    model = Dashboard()
+    feed(model, "requested", 1, **PLC)
+    assert model.section(RIG, "feeds", 0.0)[0]["ok"] is None
+    feed(model, "sent", 2, **PLC, target={"x": 1.0})
+    feed(model, "accepted", 3, **PLC)
+    feed(model, "placed", 4, **PLC)
+    [done] = model.section(RIG, "feeds", 0.0)
+    assert (done["stage"], done["ok"], done["outcome"], done["target"]) == (
+        "placed",
+        True,
+        "placed",
+        {"x": 1.0},
+    )
+    assert done["name"] == "feed #7 (rod 1)"
+
+
+def test_a_refusal_is_said_in_words_with_the_gateways_message() -> None:
+    model = Dashboard()
+    feed(model, "requested", 1, **PLC)
+    feed(
+        model,
+        "refused",
+        2,
+        **PLC,
+        reason=0x83,
+        reason_name="robot_not_ready",
+        message="e-stop pressed",
+    )
+    # Busy: refused before it was ever requested.
+    feed(model, "refused", 3, sequence=8, source="plc", reason=0x88, reason_name="busy")
+    busy, refused = model.section(RIG, "feeds", 0.0)
+    assert refused["why"] == "the robot is not ready: e-stop pressed"
+    assert busy["why"].startswith("the gateway is busy")
+    log = model.section(RIG, "log", 0.0)["events"]
+    assert log[1]["text"] == "feed #7 (rod 1) refused: the robot is not ready: e-stop pressed"
+    assert log[1]["bad"] is True
+
+
+def test_the_states_last_feed_stands_in_for_events_not_seen() -> None:
+    model = Dashboard()
+    last = {**PLC, "outcome": "sensor_stale", "code": 0x81, "message": "lift stale"}
+    changed = model.apply(f"{BASE}/state", json.dumps({"last_feed": last}).encode(), 0.0)
+    assert (RIG, "feeds") in changed
+    [seen] = model.section(RIG, "feeds", 0.0)
+    assert seen["why"] == "a sensor is stale or not healthy: lift stale"
+    # The same feed again (the state is re-published every second): no second row.
+    model.apply(f"{BASE}/state", json.dumps({"last_feed": last}).encode(), 1.0)
+    assert len(model.section(RIG, "feeds", 0.0)) == 1
+
+
+def test_taught_poses_and_missed_events() -> None:
+    model = Dashboard()
+    sensors = {"height_mm": 100.0, "translation_mm": 220.0, "angle_deg": -30.0}
+    feed(model, "taught", 1, sensors=sensors, label="p1")
+    feed(model, "taught", 5, sensors={"nothing": 1})
+    taught = model.section(RIG, "taught", 0.0)
+    assert taught["points"] == [{**sensors, "label": "p1", "time": "2026-05-01T10:00:00.000+00:00"}]
+    assert taught["seen"] == 2
+    assert model.section(RIG, "log", 0.0)["missed"] == 3
+    # A restarted gateway counts from 1 again: nothing missed.
+    feed(model, "state", 1, previous="starting", state="ready", why=[])
+    assert model.section(RIG, "log", 0.0)["missed"] == 3
+
+
+def test_the_guides_own_progress_is_read() -> None:
+    body = json.loads(guide(4, 12, (120.0, 30.0, -12.5), distance={"height_mm": 0.4}))
+    view = commissioning_view(body)
+    assert view is not None
+    assert (view["k"], view["n"], view["plan"]) == (4, 12, "plan.csv (3fa2c1d0)")
+    assert view["next"] == {"height_mm": 120.0, "translation_mm": 30.0, "angle_deg": -12.5}
+    assert view["next_label"] == "plan-3fa2c1d0-5"
+    assert view["distance"] == {"height_mm": 0.4}
+    done = {**body, "phase": "done", "next": None, "verdict": {"ready": True, "line": "ok"}}
+    view = commissioning_view(done)
+    assert view is not None
+    assert view["verdict"] == {"ready": True, "line": "ok"}
+    assert view["next"] is None
+
+
+def test_the_commissioning_guide_is_read_whatever_its_names() -> None:
+    body = {
+        "plan_id": "a1b2",
+        "N": 12,
+        "k": 3,
+        "next_pose": {"height_mm": 120.0, "translation_mm": 0.0, "angle_deg": 15.0},
+        "distance": {"height_mm": 4.0, "angle_deg": 0.5},
+        "within_tolerance": False,
+        "phase": "teaching",
+        "operator_note": "watch the hoses",
+    }
+    view = commissioning_view(body)
+    assert view is not None
+    assert (view["plan"], view["n"], view["k"], view["phase"]) == ("a1b2", 12, 3, "teaching")
+    assert view["next"] == body["next_pose"]
+    assert view["more"] == {"operator_note": "watch the hoses"}
+    model = Dashboard()
+    model.apply(f"{BASE}/commissioning", json.dumps(body).encode(), 0.0)
+    assert model.section(RIG, "taught", 0.0)["k"] == 3
+    # The guide clears its retained progress with an empty payload.
+    model.apply(f"{BASE}/commissioning", b"", 1.0)
+    assert model.section(RIG, "commissioning", 1.0) is None
+
+
+def test_what_is_not_for_the_dashboard_is_ignored() -> None:
+    model = Dashboard()
+    assert model.apply("rodfeed/r/cmd/feed", b"{}", 0.0) == set()
+    assert model.apply("other/r/state", b"{}", 0.0) == set()
+    model.apply("rodfeed/r/state", b"{not json", 0.0)
+    model.apply("rodfeed/r/state", b"[1, 2]", 0.0)
+    assert model.ignored == 4
+    assert model.section("r", "state", 0.0)["state"] is None
+
+
+TOPIC = st.sampled_from(["status", "state", "sensors", "events", "commissioning", "target"])
+JSON = st.recursive(
+    st.none() | st.booleans() | st.floats() | st.integers() | st.text(max_size=8),
+    lambda inner: (
+        st.lists(inner, max_size=4)
+        | st.dictionaries(
+            st.sampled_from(
+                [
+                    "event",
+                    "seq",
+                    "sensors",
+                    "lift",
+                    "value",
+                    "value_mm",
+                    "age_ms",
+                    "health",
+                    "why",
+                    "state",
+                    "robot",
+                    "last_feed",
+                    "outcome",
+                    "command",
+                    "sequence",
+                    "source",
+                    "reason",
+                    "N",
+                    "k",
+                    "next_pose",
+                    "distance",
+                    "verdict",
+                    "height_mm",
+                    "angle_deg",
+                ]
+            ),
+            inner,
+            max_size=6,
+        )
+    ),
+    max_leaves=20,
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(messages=st.lists(st.tuples(TOPIC, JSON | st.binary(max_size=20)), max_size=12))
+def test_no_message_breaks_the_model_and_every_section_is_json(
+    messages: list[tuple[str, Any]],
+) -> None:
+    model = Dashboard()
+    for n, (topic, body) in enumerate(messages):
+        raw = body if isinstance(body, bytes) else json.dumps(body).encode()
+        model.apply(f"rodfeed/r/{topic}", raw, float(n))
+    for section in (RIGS, BROKER, *SECTIONS):
+        json.dumps(model.section("r", section, 100.0), allow_nan=False)
+
+
+def test_model_sections_stay_bounded() -> None:
+    model = Dashboard()
+    for n in range(300):
+        model.apply(f"rodfeed/rig{n}/status", b"online", 0.0)
+    assert len(model.rigs) == 256
+    model = Dashboard()
+    for n in range(100):
+        feed(model, "requested", n + 1, command="feed", sequence=n, source="plc")
+    assert len(model.section(RIG, "feeds", 0.0)) == 12
+    assert len(model.section(RIG, "log", 0.0)["events"]) == 40
+
+
+def test_reason_words_cover_every_refusal_of_the_plc_answer() -> None:
+    from drivers.can.frames import Outcome  # noqa: PLC0415
+
+    for outcome in Outcome:
+        if outcome.is_failure:
+            assert outcome.name.lower() in words.REASONS
+            assert words.reason_name(int(outcome)) == outcome.name.lower()
+
+
+# -- the password hash ---------------------------------------------------------------------
+
+
+@settings(max_examples=25, deadline=None)
+@given(password=st.text(min_size=1, max_size=40), other=st.text(min_size=1, max_size=40))
+def test_a_hash_checks_its_password_and_no_other(password: str, other: str) -> None:
+    text = auth.hash_password(password, **FAST)
+    stored = auth.parse_hash(text)
+    assert stored.text() == text
+    assert auth.check_password(password, stored)
+    assert auth.check_password(other, stored) == (other == password)
+    # The configuration takes it; the password itself is never in it.
+    assert DashboardConfig(operator_password_hash=text).operator_password_hash == text
+    assert password not in text.split("$")
+
+
+def test_the_default_cost_and_a_fresh_salt() -> None:
+    first, second = auth.hash_password("hunter22"), auth.hash_password("hunter22")
+    assert first != second
+    assert first.startswith(f"scrypt${2**14}$8$1$")
+    assert auth.check_password("hunter22", auth.parse_hash(second))
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "hunter22",
+        "scrypt$16$8$1$c2FsdHNhbHQ=",
+        "scrypt$15$8$1$c2FsdHNhbHQ=$" + "A" * 44,  # n not a power of two
+        f"scrypt${2**22}$8$1$c2FsdHNhbHQ=$" + "A" * 44,  # too costly
+        "scrypt$16$8$1$!!!$" + "A" * 44,
+        "bcrypt$16$8$1$c2FsdHNhbHQ=$" + "A" * 44,
+    ],
+)
+def test_what_is_not_a_usable_hash_is_refused(text: str) -> None:
+    with pytest.raises(auth.PasswordHashError):
+        auth.parse_hash(text)
+
+
+def test_the_configuration_refuses_a_password_and_commands_without_a_login(
+    tmp_path: Path,
+) -> None:
+    path = tmp_path / "rig.toml"
+    path.write_text('[dashboard]\noperator_password_hash = "hunter22"\n')
+    with pytest.raises(ConfigError, match="not a password hash") as caught:
+        load_config(path, environ={})
+    assert "hunter22" not in str(caught.value)
+    path.write_text("[dashboard]\nallow_commands = true\n")
+    with pytest.raises(ConfigError, match="operator_password_hash"):
+        load_config(path, environ={})
+
+
+def test_login_limits() -> None:
+    limiter = auth.LoginLimiter(per_client=3, overall=5, window_s=60.0)
+    for t in range(3):
+        assert limiter.wait_s("a", float(t)) == 0
+        limiter.failed("a", float(t))
+    assert limiter.wait_s("a", 3.0) == pytest.approx(57.0)
+    assert limiter.wait_s("b", 3.0) == 0
+    limiter.failed("b", 3.0)
+    limiter.failed("c", 3.0)
+    assert limiter.wait_s("d", 4.0) > 0  # five in all: everyone waits
+    assert limiter.wait_s("a", 61.0) == 0
+
+
+def test_sessions_expire_and_close() -> None:
+    sessions = auth.Sessions(lifetime_s=10.0, limit=2)
+    one = sessions.open(0.0)
+    assert sessions.get(one.token, 5.0) is one
+    assert sessions.valid_csrf(one, one.csrf)
+    assert not sessions.valid_csrf(one, "x")
+    assert sessions.get(one.token, 10.0) is None
+    two, three, four = sessions.open(11.0), sessions.open(12.0), sessions.open(13.0)
+    assert sessions.get(two.token, 13.0) is None  # the oldest went first
+    sessions.close(three.token)
+    assert sessions.get(three.token, 13.0) is None
+    assert sessions.get(four.token, 13.0) is four
+
+
+# -- the HTTP rules ------------------------------------------------------------------------
+
+PASSWORD = "correct horse battery"
+HASH = auth.hash_password(PASSWORD, **FAST)
+
+
+def guide(k: int, n: int, at: tuple[float, float, float], **more: Any) -> bytes:
+    """A progress message as `rodfeed commission` retains it (gateway/commission.py)."""
+    pose = dict(zip(("height_mm", "translation_mm", "angle_deg"), at, strict=True))
+    body = {
+        "plan_id": "3fa2c1d0",
+        "plan": "plan.csv",
+        "n": n,
+        "k": k,
+        "phase": "teaching",
+        "next": {"index": k + 1, "label": f"plan-3fa2c1d0-{k + 1}", "kind": "teach", **pose},
+        "within_tolerance": False,
+        "tolerance": {"height_mm": 1.0, "translation_mm": 1.0, "angle_deg": 0.2},
+        "auto": False,
+        "verdict": None,
+        **more,
+    }
+    return json.dumps(body).encode()
