@@ -3,7 +3,10 @@
     .venv/bin/python benchmarks/bench_predict.py [--batch N] [--repeat R]
 
 Prints figures; asserts nothing. The aim (issue 2): a single query well under
-1 % of a 20 ms sensor cycle (200 µs), a batch under 10× the bare chain.
+1 % of a 20 ms sensor cycle (200 µs), a batch under 10× the bare chain; issue 12: a
+single compensated query at most 200 µs median for every method. A single query takes
+the scalar path (compensation.scalar); "vectorised" is the same query with that path
+switched off here (the figure before issue 12).
 """
 
 from __future__ import annotations
@@ -18,8 +21,19 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from compensation import paper
-from tests.conftest import make_teaching, random_sensors, rigid_error, shipped_rig
+from compensation import fitted_scalar, paper, paper_scalar
+from compensation.methods import FittedPredictor, RigScales, fit_method
+from compensation.planning import plan_poses
+from compensation.teaching import TeachingSet
+from drivers.sim.truth import GroundTruth
+from tests.conftest import (
+    make_teaching,
+    random_sensors,
+    rigid_error,
+    shipped_rig,
+    taught_sensors,
+    within_working_range,
+)
 
 
 def timed(fn, repeat: int) -> list[float]:  # type: ignore[no-untyped-def]
@@ -67,6 +81,44 @@ def main() -> None:
     )
     print(f"bare chain, same batch:    median {bare_s * 1e3:8.1f} ms")
     print(f"batch / bare chain:        {batch_s / bare_s:8.2f} x")
+
+    scalar_paper = paper_scalar.predict_one
+    paper_scalar.predict_one = lambda *args: None  # type: ignore[assignment]
+    vectorised = timed(lambda: predictor.predict(one, weights), 2000)
+    paper_scalar.predict_one = scalar_paper
+    print(
+        f"paper, one query, vectorised path:   median {statistics.median(vectorised) * 1e6:8.1f} µs"
+    )
+    fitted_figures(config, chain, grid, one)
+
+
+def fitted_figures(config, chain, grid, one) -> None:  # type: ignore[no-untyped-def]
+    """One query of the fitted methods, on 48 planned poses and on the full grid."""
+    truth = GroundTruth.from_seed(config.rig, 1, structure="compliant")
+    rng = np.random.default_rng(1)
+    sets = {
+        "48 planned": plan_poses(48, chain, config.working_range, seed=1),
+        "full grid": within_working_range(taught_sensors(grid, rng)),
+    }
+    scales, c = RigScales.from_config(config.compensation), config.compensation
+    scalar_fitted = fitted_scalar.predict_one
+    for label, sensors in sets.items():
+        teaching = TeachingSet(sensors, truth.teach(sensors, rng))
+        for method in ("kinematic", "kinematic+gp"):
+            fitted = fit_method(method, teaching, chain, config.rig, scales=scales, restarts=1)
+            predictor = FittedPredictor(
+                fitted, chain, config.working_range, 1e3, c.max_std_mm, c.max_std_deg
+            )
+            predictor.predict(one)  # compiles the scalar tables
+            fast = timed(lambda: predictor.predict(one), 2000)  # noqa: B023 - used at once
+            fitted_scalar.predict_one = lambda *args: None  # type: ignore[assignment]
+            slow = timed(lambda: predictor.predict(one), 500)  # noqa: B023
+            fitted_scalar.predict_one = scalar_fitted
+            print(
+                f"{method:>12}, {label} ({len(sensors)}), one query: median "
+                f"{statistics.median(fast) * 1e6:8.1f} µs (vectorised path "
+                f"{statistics.median(slow) * 1e6:8.1f} µs)"
+            )
 
 
 if __name__ == "__main__":

@@ -45,7 +45,8 @@ from compensation.errors import InputError
 from compensation.kinematics import VARIABLES, Chain
 from compensation.rotations import axis_rotation, matrix_from_zyz_deg, zyz_deg_from_matrix
 from compensation.teaching import TeachingSet
-from config.schema import IDENTIFICATION_MM_PER_DEG, JOINT_VARIABLES, SENSOR_NAMES, RigConfig
+from config.base import JOINT_VARIABLES, SENSOR_NAMES
+from config.schema import IDENTIFICATION_MM_PER_DEG, RigConfig
 
 FloatArray = NDArray[np.float64]
 Loss = Literal["linear", "soft_l1", "huber", "cauchy"]
@@ -139,7 +140,12 @@ class Layout:
 
 
 def _rotvec_matrix(rotvec_deg: FloatArray) -> FloatArray:
-    return np.asarray(Rotation.from_rotvec(np.radians(rotvec_deg)).as_matrix(), dtype=np.float64)
+    # Rodrigues: scipy's Rotation costs ten times as much, thousands of calls a fit.
+    v = np.radians(np.asarray(rotvec_deg, dtype=np.float64))
+    angle = float(np.sqrt(v @ v))
+    kx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])  # [v]×
+    a, b = (1.0, 0.5) if angle < 1e-6 else (np.sin(angle) / angle, (1 - np.cos(angle)) / angle**2)
+    return np.asarray(np.eye(3) + a * kx + b * (kx @ kx), dtype=np.float64)
 
 
 def forward(

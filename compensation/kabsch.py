@@ -75,6 +75,20 @@ def paper_kabsch(theoretical: FloatArray, taught: FloatArray) -> tuple[FloatArra
     return r, cb - r @ ca
 
 
+def as_printed(theoretical: FloatArray, taught: FloatArray) -> RigidFit:
+    """`paper_kabsch` as a RigidFit: R may be a reflection, and the rotation about a line
+    is whatever the SVD's round-off makes of it (`rodfeed fit --line-fit as-printed`).
+    Its rank counts the singular values of U above round-off."""
+    a = np.asarray(theoretical, dtype=np.float64)
+    b = np.asarray(taught, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3 or len(a) == 0:
+        raise ValueError(f"need two (n, 3) point sets of equal size, got {a.shape}, {b.shape}")
+    rotation, translation = paper_kabsch(a, b)
+    s = np.linalg.svd((a - a.mean(axis=0)).T @ (b - b.mean(axis=0)), compute_uv=False)
+    rank = int(np.sum(s > max(_RANK_RTOL * float(s[0]), 1e-300)))
+    return RigidFit(np.asarray(rotation), np.asarray(translation), rank, False)
+
+
 def kabsch(theoretical: FloatArray, taught: FloatArray, min_spread: float = 0.0) -> RigidFit:
     """The rigid motion taking theoretical points (n, 3) to taught ones, made unique.
 

@@ -23,7 +23,8 @@ from numpy.typing import NDArray
 
 from compensation.errors import Reason
 from compensation.evaluation import point_errors
-from config.schema import CompensationConfig, RobotConfig
+from config.links import RobotConfig
+from config.schema import CompensationConfig
 
 FloatArray = NDArray[np.float64]
 AXES = ("x", "y", "z")

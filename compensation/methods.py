@@ -4,19 +4,22 @@ them all, by name.
 * `kinematic`: kinematic identification only (`compensation.identification`);
 * `kinematic+gp`: identification, plus a Gaussian process on what it leaves
   (`compensation.residual`), with its own uncertainty;
-* `auto`: `kinematic` with fewer than `AUTO_MIN_POSES` taught poses, or when the GP
-  does not improve the K-fold cross-validated error by at least `AUTO_MIN_GAIN`;
-  otherwise `kinematic+gp`. The fitted model records which it picked and why.
+* `kinematic+local`: identification plus a low-order model over one region
+  (`compensation.sector`), for few poses on a sector's lines;
+* `auto`: on poses spanning a small region (`compensation.sector.region_candidate`),
+  `kinematic+local` if its leave-one-line-out error is at least `AUTO_MIN_GAIN` below
+  the identification's on the same folds; else `kinematic` with fewer than
+  `AUTO_MIN_POSES` taught poses, or when the GP does not improve the K-fold
+  cross-validated error by at least `AUTO_MIN_GAIN`; otherwise `kinematic+gp`. The
+  fitted model records which it picked and why.
 
 Orientation is corrected on the rotation group only: R = exp(δ) · R_kin with δ a
 world-frame rotation vector; Euler angles appear only at output (canonical Z-Y-Z,
 as `Chain.poses`).
 
-Validity: each fitted model keeps its support, the taught sensor positions.
-`support_distance` is the Euclidean distance to the nearest of them in sensor
-space divided by the rig's support scale (`RigScales.support`; by default
-(100 mm, 100 mm, 10°), one step of the default sector grid); a caller refuses
-(reason 0x84) beyond its configured threshold (`validity_reasons`).
+Validity: each fitted model keeps its support, the taught sensor positions; a query
+too far from them, or where `kinematic+gp`'s predictive std exceeds its bounds, is
+refused (0x84): `compensation.validity`, whose names this module re-exports.
 
 The rig's units of sensor space (that support scale, the residual GP's input spans and
 the identification's weight of degrees against mm) come from the configuration, in
@@ -25,13 +28,14 @@ the identification's weight of degrees against mm) come from the configuration, 
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Literal, get_args
+from typing import TYPE_CHECKING, Literal, get_args
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from compensation.errors import InputError, Reason
@@ -42,15 +46,20 @@ from compensation.paper import METHOD as PAPER
 from compensation.residual import HYPER_MAX_POINTS, ResidualModel
 from compensation.rotations import matrix_from_zyz_deg, zyz_deg_from_matrix
 from compensation.teaching import TeachingSet
-from config.schema import (
-    METHOD_NAMES,
-    CompensationConfig,
-    RigConfig,
-    SensorsConfig,
-    WorkingRangeConfig,
-)
+from compensation.validity import Bounds, why_invalid
+from compensation.validity import MethodPrediction as MethodPrediction  # noqa: PLC0414
+from compensation.validity import support_distance as support_distance  # noqa: PLC0414
+from compensation.validity import validity_reasons as validity_reasons  # noqa: PLC0414
+from config.base import METHOD_NAMES
+from config.schema import CompensationConfig, RigConfig, SensorsConfig, WorkingRangeConfig
+
+if TYPE_CHECKING:  # compensation.sector builds on this module
+    from compensation.fitted_scalar import Compiled
+    from compensation.sector import LocalModel
 
 FloatArray = NDArray[np.float64]
+# Told what a long fit does next (a progress bar's step); compensation draws nothing.
+Step = Callable[[str], None]
 
 # What a fitted model of this module is (and what its model file says): `auto` is a
 # request, answered with one of these.
@@ -83,29 +92,6 @@ class RigScales:
 
 
 @dataclass(frozen=True)
-class MethodPrediction:
-    corrected: FloatArray  # (N, 6) canonical x, y, z mm, a, b, c degrees
-    uncertainty_mm: FloatArray | None  # (N,) predictive std of the position, when known
-    support_distance: FloatArray  # (N,) in steps of the support scale
-
-
-def support_distance(support: FloatArray, sensors: FloatArray, scale: FloatArray) -> FloatArray:
-    """Distance (N,) from each query to the nearest taught pose, in steps of `scale` (3,)."""
-    tree = cKDTree(np.asarray(support) / scale)
-    q = np.atleast_2d(np.asarray(sensors, dtype=np.float64)) / scale
-    distance, _ = tree.query(q)
-    return np.asarray(distance, dtype=np.float64)
-
-
-def validity_reasons(
-    prediction: MethodPrediction, max_support_distance: float
-) -> NDArray[np.int64]:
-    """0 where the query is within the support threshold, else Reason.NO_COMPENSATION."""
-    far = ~(prediction.support_distance <= max_support_distance)  # NaN: refused too
-    return np.where(far, int(Reason.NO_COMPENSATION), 0).astype(np.int64)
-
-
-@dataclass(frozen=True)
 class FittedMethod:
     """A fitted model of one concrete method, ready to predict."""
 
@@ -120,16 +106,17 @@ class FittedMethod:
         s = np.atleast_2d(np.asarray(sensors, dtype=np.float64))
         position, rotation = self.kinematic.frames(s)
         uncertainty: FloatArray | None = None
+        uncertainty_deg: FloatArray | None = None
         if self.residual is not None:
-            dp, dr, sp, _ = self.residual.predict(s)
+            dp, dr, uncertainty, uncertainty_deg = self.residual.predict(s)
             position = position + dp
             rotation = Rotation.from_rotvec(np.radians(dr)).as_matrix() @ rotation
-            uncertainty = sp
         euler = zyz_deg_from_matrix(rotation, self.kinematic.layout.chain.chart_reference_deg)
         return MethodPrediction(
             np.concatenate([position, euler], axis=-1),
             uncertainty,
             support_distance(self.support, s, self.support_scale),
+            uncertainty_deg,
         )
 
     def support_distance(self, sensors: FloatArray) -> FloatArray:
@@ -188,6 +175,22 @@ def _subset(teaching: TeachingSet, rows: NDArray[np.intp]) -> TeachingSet:
     return TeachingSet(teaching.sensors[rows], teaching.poses[rows])
 
 
+def _no_step(what: str) -> None:
+    del what
+
+
+def fit_steps(name: str, poses: int) -> int:
+    """How many times `fit_method` calls its `step` for `name` on `poses` taught poses
+    (a progress bar's length)."""
+    if name == "kinematic" or (name == "auto" and poses < AUTO_MIN_POSES):
+        return 1
+    if name == "kinematic+local":
+        return 2
+    if name == "kinematic+gp":
+        return 3
+    return 3 + AUTO_FOLDS
+
+
 def _cross_validate(
     teaching: TeachingSet,
     rig: RigConfig,
@@ -196,6 +199,7 @@ def _cross_validate(
     scales: RigScales,
     seed: int,
     max_points: int = CV_MAX_POINTS,
+    step: Step = _no_step,
 ) -> dict[str, float]:
     """K-fold RMS errors of positions (mm) and orientations (°), without and with the GP.
 
@@ -206,6 +210,7 @@ def _cross_validate(
     order = np.random.default_rng(seed).permutation(n)
     sq: dict[str, list[FloatArray]] = {"kp": [], "kr": [], "gp": [], "gr": []}
     for fold in range(AUTO_FOLDS):
+        step(f"cross-validation, fold {fold + 1} of {AUTO_FOLDS}")
         test = np.sort(order[fold::AUTO_FOLDS])
         train = np.setdiff1d(np.arange(n), test)
         train_set, test_set = _subset(teaching, train), _subset(teaching, test)
@@ -247,14 +252,17 @@ def fit_method(  # noqa: PLR0917 - the common protocol of every method
     restarts: int = 3,
     seed: int = 0,
     gp_max_points: int = HYPER_MAX_POINTS,
-) -> FittedMethod:
-    """Fit one method (`kinematic`, `kinematic+gp` or `auto`) to a teaching set.
+    step: Step = _no_step,
+) -> FittedMethod | LocalModel:
+    """Fit one method (`kinematic`, `kinematic+gp`, `kinematic+local` or `auto`) to a
+    teaching set (`kinematic+local`: `compensation.sector`).
 
     `chain` must be the nominal chain of `rig` (it only checks that); `sensors_cfg`
     bounds the plausible sensor values of the teaching set; `working` is accepted for
     the common protocol (the support, not the range, limits these models); `scales`
     are the rig's units of sensor space (`RigScales.from_config`).
-    `restarts` and `gp_max_points` trade the GP's hyperparameter fit against time."""
+    `restarts` and `gp_max_points` trade the GP's hyperparameter fit against time.
+    `step` is called with what comes next, `fit_steps(name, len(teaching))` times."""
     if name == PAPER:
         raise InputError("the paper's method is fitted by compensation.paper.fit")
     if name not in METHOD_NAMES:
@@ -272,9 +280,23 @@ def fit_method(  # noqa: PLR0917 - the common protocol of every method
     del working
     support = np.asarray(teaching.sensors, dtype=np.float64).copy()
     support_scale = np.asarray(scales.support, dtype=np.float64)
+    step("identification of the kinematic parameters")
     kin = identify(teaching, rig, mm_per_deg=scales.mm_per_deg)
     if name == "kinematic":
         return FittedMethod("kinematic", kin, None, support, support_scale)
+    local_note: dict[str, object] = {}
+    # Few poses in one region: the low-order local model (`auto` takes it if its
+    # leave-one-line-out error says it helps; one identification per line, seconds).
+    from compensation import sector  # noqa: PLC0415 - sector builds on this module
+
+    if name == sector.METHOD:
+        step("local model, leave-one-line-out")
+        return sector.fit_local(teaching, rig, kinematic=kin, scales=scales)
+    if name == "auto" and sector.region_candidate(support, support_scale):
+        local = sector.fit_local(teaching, rig, kinematic=kin, scales=scales)
+        verdict_local, local_note = sector.auto_verdict(local, AUTO_MIN_GAIN)
+        if verdict_local:
+            return dataclasses.replace(local, choice={**local_note, **local.choice})
     n = len(teaching)
     if name == "auto" and n < AUTO_MIN_POSES:
         return FittedMethod(
@@ -288,6 +310,7 @@ def fit_method(  # noqa: PLR0917 - the common protocol of every method
                 "picked": "kinematic",
                 "reason": f"{n} taught poses, fewer than {AUTO_MIN_POSES}: too few to "
                 "learn a residual beyond the kinematic parameters",
+                **local_note,
             },
         )
     rp, rr = kinematic_residuals(kin, teaching)
@@ -299,6 +322,7 @@ def fit_method(  # noqa: PLR0917 - the common protocol of every method
         restarts=restarts,
         seed=seed,
         max_points=gp_max_points,
+        step=step,
     )
     if name == "kinematic+gp":
         return FittedMethod("kinematic+gp", kin, residual, support, support_scale)
@@ -309,6 +333,7 @@ def fit_method(  # noqa: PLR0917 - the common protocol of every method
         scales=scales,
         seed=seed,
         max_points=min(gp_max_points, CV_MAX_POINTS),
+        step=step,
     )
     use_position = cv["position_gp_mm"] < (1.0 - AUTO_MIN_GAIN) * cv["position_kinematic_mm"]
     use_rotation = (
@@ -317,6 +342,7 @@ def fit_method(  # noqa: PLR0917 - the common protocol of every method
     picked: FittedName = "kinematic+gp" if use_position or use_rotation else "kinematic"
     verdict = {True: "used", False: f"not used (less than {AUTO_MIN_GAIN:.0%} better)"}
     choice: dict[str, object] = {
+        **local_note,
         "requested": "auto",
         "picked": picked,
         "position_gp": use_position,
@@ -357,18 +383,29 @@ class FittedPrediction:
     support_distance: FloatArray  # (N,) in steps of the support scale
     max_support_distance: float  # beyond it the queries were refused (0x84)
     choice: Mapping[str, object]  # what `auto` decided and why, if it was asked
+    uncertainty_deg: FloatArray | None = None  # (N,) NaN: the orientation is not modelled
+    max_std_mm: float = np.inf  # beyond these predictive stds, refused too (0x84)
+    max_std_deg: float = np.inf
 
     @property
     def answered(self) -> NDArray[np.bool_]:
         return np.asarray(self.reason == 0)
 
     def detail(self, i: int, number: Callable[[float], float]) -> dict[str, object]:
-        """How answer `i` came about, JSON-ready; `number` rounds the computed values."""
-        uncertainty = self.uncertainty_mm
+        """How answer `i` came about, JSON-ready; `number` rounds the computed values.
+        `std_mm`, `std_deg`: one predictive standard deviation of the correction (null
+        where the method has none)."""
+
+        def std(values: FloatArray | None) -> float | None:
+            return None if values is None or np.isnan(values[i]) else number(values[i])
+
         return {
             "support_distance": number(self.support_distance[i]),
             "max_support_distance": self.max_support_distance,
-            "uncertainty_mm": None if uncertainty is None else number(uncertainty[i]),
+            "std_mm": std(self.uncertainty_mm),
+            "std_deg": std(self.uncertainty_deg),
+            "max_std_mm": self.max_std_mm,
+            "max_std_deg": self.max_std_deg,
             "choice": dict(self.choice) or None,
         }
 
@@ -384,10 +421,20 @@ class FittedPredictor:
     chain: Chain
     working: WorkingRangeConfig
     max_support_distance: float
+    # kinematic+gp: refused where its predictive std exceeds these (config keys of the name).
+    max_std_mm: float = np.inf
+    max_std_deg: float = np.inf
 
     @property
     def method(self) -> str:
         return self.fitted.method
+
+    @functools.cached_property
+    def scalar_tables(self) -> Compiled:
+        """What the one-query path needs (`compensation.fitted_scalar`), made once."""
+        from compensation.fitted_scalar import Compiled  # noqa: PLC0415 - it imports this module
+
+        return Compiled.of(self)
 
     def predict(self, sensors: FloatArray, params: object = None) -> FittedPrediction:
         """Answers for queries (N, 3); `params` is unused (the paper's weights)."""
@@ -395,18 +442,24 @@ class FittedPredictor:
         q = np.atleast_2d(np.asarray(sensors, dtype=np.float64))
         if q.ndim != 2 or q.shape[1] != 3:
             raise InputError(f"queries must be (N, 3) height, translation, angle; got {q.shape}")
+        if len(q) == 1 and isinstance(self.fitted, FittedMethod):  # a feed: on floats
+            from compensation.fitted_scalar import predict_one  # noqa: PLC0415 - as above
+
+            h, tr, t = q[0].tolist()
+            one = predict_one(self, self.scalar_tables, (h, tr, t))
+            if one is not None:
+                return one
         bad, messages = out_of_range(q, self.working)
         safe = np.where(bad[:, None], 0.0, q) if bad.any() else q
         theoretical = self.chain.poses(safe[:, 0], safe[:, 1], safe[:, 2])
         result = self.fitted.predict(safe)
         reason = np.where(bad, int(Reason.OUT_OF_RANGE), 0).astype(np.int64)
-        far = ~bad & (validity_reasons(result, self.max_support_distance) != 0)
+        bounds = Bounds(self.max_support_distance, self.max_std_mm, self.max_std_deg)
+        far = ~bad & (validity_reasons(result, *bounds.as_tuple()) != 0)
         for i in np.flatnonzero(far):
             messages[i] = (
                 f"no compensation for height {q[i, 0]:g} mm, translation {q[i, 1]:g} mm, "
-                f"angle {q[i, 2]:g}°: {result.support_distance[i]:.2f} grid steps from the "
-                f"nearest taught pose, beyond the model's validity "
-                f"({self.max_support_distance:g})"
+                f"angle {q[i, 2]:g}°: {why_invalid(result, int(i), bounds)}"
             )
         reason[far] = int(Reason.NO_COMPENSATION)
         answered = reason == 0
@@ -420,4 +473,7 @@ class FittedPredictor:
             result.support_distance,
             self.max_support_distance,
             self.fitted.choice,
+            result.uncertainty_deg,
+            self.max_std_mm,
+            self.max_std_deg,
         )

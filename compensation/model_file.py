@@ -35,6 +35,9 @@ from compensation.kabsch import RigidFit
 from compensation.methods import FITTED_NAMES, FittedMethod, FittedName
 from compensation.paper import METHOD as PAPER
 from compensation.paper import LineFit, PaperModel
+from compensation.sector import METHOD as LOCAL
+from compensation.sector import LocalModel
+from config.base import LineFitName
 from config.schema import RigConfig, SectorGridConfig
 
 FORMAT = "rodfeed-compensation-model"
@@ -88,6 +91,8 @@ class PaperParameters(_Strict):
     height_nodes_mm: tuple[float, ...] = Field(min_length=2)
     angle_nodes_deg: tuple[float, ...] = Field(min_length=2)
     lines: tuple[LineFile, ...]
+    # Files written before `--line-fit` existed have none: they were regularized.
+    line_fit: LineFitName = "regularized"
 
 
 class ModelFile(_Strict):
@@ -102,12 +107,13 @@ class ModelFile(_Strict):
 
 
 class FittedModelFile(_Strict):
-    """A model of `compensation.methods` (kinematic, kinematic+gp); `requested_method`
-    is what was asked for (e.g. `auto`), `method` what was fitted."""
+    """A model of `compensation.methods` (kinematic, kinematic+gp) or of
+    `compensation.sector` (kinematic+local, same layout, its own parameters);
+    `requested_method` is what was asked for (e.g. `auto`), `method` what was fitted."""
 
     format: Literal["rodfeed-compensation-model"]
     version: Literal[2]
-    method: FittedName
+    method: FittedName | Literal["kinematic+local"]
     requested_method: str
     created_at: str
     rig: RigStamp
@@ -177,14 +183,17 @@ def _rigid_to_file(fit: RigidFit, rms: float) -> RigidFitFile:
     )
 
 
-def _rigid_from_file(data: RigidFitFile, where: str) -> RigidFit:
+def _rigid_from_file(data: RigidFitFile, where: str, reflection: bool = False) -> RigidFit:
+    """The fit of a line; `reflection`: det R = −1 is allowed (the as-printed fit)."""
     rotation = np.array(data.rotation, dtype=np.float64)
     if not np.all(np.isfinite(rotation)) or not np.all(np.isfinite(data.translation)):
         raise ModelFileError(f"{where}: non-finite fit parameters")
     # A rotation's entries are within ±1: checked before any product can overflow.
     if np.abs(rotation).max() > 1.0 + 1e-6:
         raise ModelFileError(f"{where}: the rotation is not a proper rotation matrix")
-    if np.abs(rotation @ rotation.T - np.eye(3)).max() > 1e-6 or np.linalg.det(rotation) < 0:
+    if np.abs(rotation @ rotation.T - np.eye(3)).max() > 1e-6:
+        raise ModelFileError(f"{where}: the rotation is not a proper rotation matrix")
+    if np.linalg.det(rotation) < 0 and not reflection:
         raise ModelFileError(f"{where}: the rotation is not a proper rotation matrix")
     return RigidFit(rotation, np.array(data.translation), data.rank, data.reflection_corrected)
 
@@ -249,6 +258,7 @@ def paper_parameters(model: PaperModel) -> PaperParameters:
         height_nodes_mm=tuple(float(v) for v in hn),
         angle_nodes_deg=tuple(float(v) for v in an),
         lines=lines,
+        line_fit=model.line_fit,
     )
 
 
@@ -287,7 +297,7 @@ def parse_model_text(text: str, source: str = "model") -> ModelDocument:
             f"{VERSION}{hint}"
         )
     schema: type[ModelFile] | type[FittedModelFile] = (
-        FittedModelFile if raw.get("method") in FITTED_NAMES else ModelFile
+        FittedModelFile if raw.get("method") in (*FITTED_NAMES, LOCAL) else ModelFile
     )
     try:
         document = schema.model_validate(raw)
@@ -351,6 +361,23 @@ def fitted_from_file(
     return fitted
 
 
+def local_from_file(
+    document: FittedModelFile,
+    rig: RigConfig,
+    support_scale: np.ndarray,
+    source: str = "model",
+) -> LocalModel:
+    """The LocalModel of a validated `kinematic+local` document, checked against this
+    rig (as `fitted_from_file`)."""
+    _check_rig(document, rig, source)
+    if document.method != LOCAL:
+        raise ModelFileError(f"{source}: method {document.method!r}, not {LOCAL!r}")
+    try:
+        return LocalModel.from_parameters(document.parameters, rig, support_scale)
+    except (ValueError, KeyError, TypeError, IndexError) as exc:
+        raise ModelFileError(f"{source}: parameters: {exc}") from exc
+
+
 def paper_model_from_file(
     document: ModelFile, rig: RigConfig, sectors: SectorGridConfig, source: str = "model"
 ) -> PaperModel:
@@ -362,6 +389,7 @@ def paper_model_from_file(
         raise ModelFileError(f"{source}: grid nodes must increase")
     grid = SectorGrid(hn, an, sectors.on_line_height_mm, sectors.on_line_angle_deg)
     lines: dict[tuple[int, int], LineFit] = {}
+    reflection = p.line_fit == "as-printed"
     for number, line in enumerate(p.lines):
         where = f"{source}: parameters.lines.{number}"
         k = np.flatnonzero(np.isclose(hn, line.height_mm, rtol=0, atol=1e-9))
@@ -376,9 +404,9 @@ def paper_model_from_file(
             key[1],
             line.points,
             line.translation_range_mm,
-            _rigid_from_file(line.position, where + ".position"),
-            _rigid_from_file(line.orientation, where + ".orientation"),
+            _rigid_from_file(line.position, where + ".position", reflection),
+            _rigid_from_file(line.orientation, where + ".orientation", reflection),
             line.position.rms,
             line.orientation.rms,
         )
-    return PaperModel(grid, lines)
+    return PaperModel(grid, lines, line_fit=p.line_fit)

@@ -21,19 +21,25 @@ cylinder slice of radius |L|. The singular cases are defined in `weights`.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from compensation.errors import InputError, Reason
 from compensation.grid import SectorGrid, out_of_range
-from compensation.kabsch import RigidFit, kabsch
+from compensation.kabsch import RigidFit, as_printed, kabsch
 from compensation.kinematics import POSE_KEYS, Chain
 from compensation.rotations import angle_diff_deg, fold_zyz_deg, nearest_equivalent_zyz_deg
 from compensation.teaching import TeachingSet
+from config.base import LineFitName
 from config.schema import PaperWeights, WorkingRangeConfig
+
+if TYPE_CHECKING:  # it builds on this module
+    from compensation.paper_scalar import Tables
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
@@ -76,6 +82,7 @@ class PaperModel:
     lines: dict[tuple[int, int], LineFit]
     unassigned_rows: tuple[int, ...] = ()
     undersized_lines: tuple[tuple[int, int], ...] = ()
+    line_fit: LineFitName = "regularized"  # how its lines were fitted (interfaces §13)
 
     @property
     def taught(self) -> NDArray[np.bool_]:
@@ -94,9 +101,17 @@ def chart_poses(
 
 
 def fit(
-    teaching: TeachingSet, chain: Chain, grid: SectorGrid, min_points_per_line: int = 2
+    teaching: TeachingSet,
+    chain: Chain,
+    grid: SectorGrid,
+    min_points_per_line: int = 2,
+    line_fit: LineFitName = "regularized",
 ) -> PaperModel:
-    """Boundary-line fits of the paper (method §5) for a teaching set."""
+    """Boundary-line fits of the paper (method §5) for a teaching set.
+
+    `line_fit` "regularized": `kabsch` with the minimum spreads above, a proper rotation;
+    "as-printed": the paper's SVD as printed, reflections and noise rotations included,
+    which reproduces its tables (interfaces §13)."""
     h, tr, t = teaching.sensors.T
     k, j, near = grid.nearest_node(h, t)
     theoretical = chart_poses(chain, h, tr, t)
@@ -109,8 +124,14 @@ def fit(
         if len(rows) < min_points_per_line:
             undersized.append(key)
             continue
-        position = kabsch(theoretical[rows, :3], taught[rows, :3], POSITION_MIN_SPREAD_MM)
-        orientation = kabsch(theoretical[rows, 3:], taught[rows, 3:], ORIENTATION_MIN_SPREAD_DEG)
+        if line_fit == "as-printed":
+            position = as_printed(theoretical[rows, :3], taught[rows, :3])
+            orientation = as_printed(theoretical[rows, 3:], taught[rows, 3:])
+        else:
+            position = kabsch(theoretical[rows, :3], taught[rows, :3], POSITION_MIN_SPREAD_MM)
+            orientation = kabsch(
+                theoretical[rows, 3:], taught[rows, 3:], ORIENTATION_MIN_SPREAD_DEG
+            )
         res_p = position.apply(theoretical[rows, :3]) - taught[rows, :3]
         res_a = orientation.apply(theoretical[rows, 3:]) - taught[rows, 3:]
         lines[key] = LineFit(
@@ -124,7 +145,7 @@ def fit(
             float(np.sqrt(np.mean(np.sum(res_a**2, axis=1)))),
         )
     unassigned = tuple(teaching.source_lines[i] for i in np.flatnonzero(~near))
-    return PaperModel(grid, lines, unassigned, tuple(undersized))
+    return PaperModel(grid, lines, unassigned, tuple(undersized), line_fit)
 
 
 @dataclass(frozen=True)
@@ -304,12 +325,26 @@ class Predictor:
         abc = np.einsum("nab,nb->na", self.rot_a[k, j], chart[:, 3:]) + self.tr_a[k, j]
         return np.concatenate([xyz, abc], axis=-1)
 
+    @functools.cached_property
+    def scalar_tables(self) -> Tables:
+        """The tables of the one-query path (`compensation.paper_scalar`), made once."""
+        from compensation.paper_scalar import Tables  # noqa: PLC0415 - it imports this module
+
+        return Tables.of(self)
+
     def predict(self, sensors: FloatArray, params: PaperWeights) -> Prediction:
         """Compensated poses for queries (N, 3) of corrected h, l, θ."""
         q = np.atleast_2d(np.asarray(sensors, dtype=np.float64))
         if q.ndim != 2 or q.shape[1] != 3:
             raise InputError(f"queries must be (N, 3) height, translation, angle; got {q.shape}")
         n = len(q)
+        if n == 1:  # a feed: on floats, without numpy's fixed cost per call (issue 12)
+            from compensation.paper_scalar import predict_one  # noqa: PLC0415 - as above
+
+            h, tr, t = q[0].tolist()
+            one = predict_one(self, self.scalar_tables, (h, tr, t), params)
+            if one is not None:
+                return one
         grid, taught = self.model.grid, self.taught
         hn, an = grid.height_nodes_mm, grid.angle_nodes_deg
         bad, messages = out_of_range(q, self.working)

@@ -18,6 +18,8 @@ Deterministic for a seed.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import qmc
@@ -48,6 +50,7 @@ def plan_poses(
     *,
     coverage_weight: float = COVERAGE_WEIGHT,
     mm_per_deg: float = IDENTIFICATION_MM_PER_DEG,
+    step: Callable[[str], None] | None = None,
 ) -> FloatArray:
     """`budget` sensor positions (N, 3) height mm, translation mm, angle degrees to teach.
 
@@ -80,7 +83,9 @@ def plan_poses(
     chosen: list[int] = []
     nearest = np.full(len(candidates), np.inf)
     available = np.ones(len(candidates), dtype=bool)
-    for _ in range(budget):
+    for k in range(budget):
+        if step is not None:
+            step(f"pose {k + 1} of {budget}")
         inv = np.linalg.inv(info)
         a = (blocks @ inv) @ blocks_t
         _, logdet = np.linalg.slogdet(np.eye(6) + a)

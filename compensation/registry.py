@@ -26,7 +26,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from compensation import paper
+from compensation import paper, sector
 from compensation.errors import InputError, ModelFileError, UnfittableError
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
@@ -38,21 +38,23 @@ from compensation.methods import (
     FittedMethod,
     FittedPredictor,
     RigScales,
+    Step,
     fit_method,
 )
+from compensation.methods import fit_steps as methods_fit_steps
 from compensation.model_file import (
     FittedModelFile,
     ModelDocument,
     ModelFile,
     fitted_from_file,
+    local_from_file,
     paper_model_from_file,
     paper_parameters,
 )
 from compensation.teaching import TeachingSet
+from config.base import METHOD_NAMES, MethodName
 from config.schema import (
-    METHOD_NAMES,
     CompensationConfig,
-    MethodName,
     PaperWeights,
     RigConfig,
     RodfeedConfig,
@@ -211,6 +213,7 @@ class PaperFit:
             ],
             "position_rms_mm": number(max(line.position_rms_mm for line in lines)),
             "orientation_rms_deg": number(max(line.orientation_rms_deg for line in lines)),
+            "line_fit": self.model.line_fit,
         }
 
 
@@ -236,8 +239,14 @@ class KinematicFit:
         return self.fitted.to_parameters()
 
     def compile(self, setup: MethodSetup) -> Predictor:
+        c = setup.compensation
         return FittedPredictor(
-            self.fitted, setup.chain, setup.working, setup.compensation.max_support_distance
+            self.fitted,
+            setup.chain,
+            setup.working,
+            c.max_support_distance,
+            c.max_std_mm,
+            c.max_std_deg,
         )
 
     def taught_queries(self) -> FloatArray:
@@ -255,6 +264,52 @@ class KinematicFit:
         }
 
 
+@dataclass(frozen=True)
+class LocalFit:
+    """A model of `compensation.sector`: shrunk identification plus a low-order
+    correction over the one region it was taught on."""
+
+    model: sector.LocalModel
+
+    @property
+    def method(self) -> str:
+        return self.model.method
+
+    @property
+    def rows_used(self) -> int:
+        return len(self.model.support)
+
+    @property
+    def unassigned_lines(self) -> tuple[int, ...]:
+        return ()
+
+    def to_parameters(self) -> dict[str, Any]:
+        return self.model.to_parameters()
+
+    def compile(self, setup: MethodSetup) -> Predictor:
+        return sector.LocalPredictor(
+            self.model, setup.chain, setup.working, setup.compensation.max_support_distance
+        )
+
+    def taught_queries(self) -> FloatArray:
+        return np.asarray(self.model.support, dtype=np.float64).reshape(-1, 3)
+
+    def summary(self, requested: str, rows: int, number: Number) -> dict[str, object]:
+        del number  # the reports are given as they are
+        return {
+            "method": self.method,
+            "requested_method": requested,
+            "rows": rows,
+            "rows_used": rows,
+            "choice": dict(self.model.choice) or None,
+            "region": {
+                "low": self.model.region_low.tolist(),
+                "high": self.model.region_high.tolist(),
+            },
+            "identification": self.model.kinematic.report,
+        }
+
+
 # --- the table ---------------------------------------------------------------------------
 
 
@@ -264,14 +319,21 @@ class Method:
 
     name: MethodName
     summary: str
-    fit: Callable[[TeachingSet, MethodSetup], FittedModel]
+    fit: Callable[[TeachingSet, MethodSetup, Step], FittedModel]
     # None: its models are stored under another entry's name (`auto`).
     load: Callable[[ModelDocument, MethodSetup, str], FittedModel] | None = None
 
 
-def _fit_paper(teaching: TeachingSet, setup: MethodSetup) -> FittedModel:
+def _fit_paper(teaching: TeachingSet, setup: MethodSetup, step: Step) -> FittedModel:
+    step("boundary-line fits")
     grid = SectorGrid.from_config(setup.sectors, setup.working)
-    model = paper.fit(teaching, setup.chain, grid, setup.sectors.min_points_per_line)
+    model = paper.fit(
+        teaching,
+        setup.chain,
+        grid,
+        setup.sectors.min_points_per_line,
+        setup.compensation.line_fit,
+    )
     if not model.lines:
         raise UnfittableError(
             f"no boundary line has {setup.sectors.min_points_per_line} or more taught poses "
@@ -286,19 +348,21 @@ def _load_paper(document: ModelDocument, setup: MethodSetup, source: str) -> Fit
     return PaperFit(paper_model_from_file(document, setup.rig, setup.sectors, source))
 
 
-def _fitter(name: MethodName) -> Callable[[TeachingSet, MethodSetup], FittedModel]:
-    def fit(teaching: TeachingSet, setup: MethodSetup) -> FittedModel:
-        return KinematicFit(
-            fit_method(
-                name,
-                teaching,
-                setup.chain,
-                setup.rig,
-                setup.sensors,
-                setup.working,
-                scales=setup.scales,
-            )
+def _fitter(name: MethodName) -> Callable[[TeachingSet, MethodSetup, Step], FittedModel]:
+    def fit(teaching: TeachingSet, setup: MethodSetup, step: Step) -> FittedModel:
+        fitted = fit_method(
+            name,
+            teaching,
+            setup.chain,
+            setup.rig,
+            setup.sensors,
+            setup.working,
+            scales=setup.scales,
+            step=step,
         )
+        if isinstance(fitted, sector.LocalModel):
+            return LocalFit(fitted)
+        return KinematicFit(fitted)
 
     return fit
 
@@ -307,6 +371,12 @@ def _load_fitted(document: ModelDocument, setup: MethodSetup, source: str) -> Fi
     if not isinstance(document, FittedModelFile):  # as in _load_paper
         raise ModelFileError(f"{source}: not in the layout of the fitted models")
     return KinematicFit(fitted_from_file(document, setup.rig, setup.scales.support, source))
+
+
+def _load_local(document: ModelDocument, setup: MethodSetup, source: str) -> FittedModel:
+    if not isinstance(document, FittedModelFile):  # as in _load_paper
+        raise ModelFileError(f"{source}: not in the layout of the fitted models")
+    return LocalFit(local_from_file(document, setup.rig, setup.scales.support, source))
 
 
 METHODS: tuple[Method, ...] = (
@@ -334,8 +404,20 @@ METHODS: tuple[Method, ...] = (
         _load_fitted,
     ),
     Method(
+        "kinematic+local",
+        "for few poses in one region (a sector's lines): kinematic identification shrunk "
+        "toward the nominal rig, plus a low-order correction over the region's (H, L, θ), "
+        "chosen by leave-one-line-out; refuses outside the region it was taught on "
+        "(compensation.sector)",
+        _fitter("kinematic+local"),
+        _load_local,
+    ),
+    Method(
         "auto",
-        f"kinematic below {AUTO_MIN_POSES} taught poses or when the GP does not lower the "
+        "kinematic+local on poses spanning one small region when it lowers the "
+        "leave-one-line-out error by "
+        f"{AUTO_MIN_GAIN:.0%}; else kinematic below {AUTO_MIN_POSES} taught poses or when "
+        "the GP does not lower the "
         f"{AUTO_FOLDS}-fold cross-validated error by {AUTO_MIN_GAIN:.0%}; kinematic+gp "
         "otherwise (the model records the choice)",
         _fitter("auto"),
@@ -349,7 +431,7 @@ if tuple(_BY_NAME) != METHOD_NAMES or len(_BY_NAME) != len(METHODS):
         f"compensation.registry lists {[m.name for m in METHODS]}, config.schema.METHOD_NAMES "
         f"{list(METHOD_NAMES)}"
     )
-if any(_BY_NAME[name].load is None for name in (paper.METHOD, *FITTED_NAMES)):
+if any(_BY_NAME[n].load is None for n in (paper.METHOD, *FITTED_NAMES, sector.METHOD)):
     raise RuntimeError("compensation.registry: a method whose models are stored cannot load them")
 
 
@@ -366,9 +448,21 @@ def describe_methods() -> list[dict[str, str]]:
     return [{"name": m.name, "summary": m.summary} for m in METHODS]
 
 
-def fit(name: str, teaching: TeachingSet, setup: MethodSetup) -> FittedModel:
-    """Method `name` fitted to a teaching set, in memory."""
-    return method(name).fit(teaching, setup)
+def fit(
+    name: str, teaching: TeachingSet, setup: MethodSetup, step: Step | None = None
+) -> FittedModel:
+    """Method `name` fitted to a teaching set, in memory; `step` is told what comes next,
+    `fit_steps(name, len(teaching))` times."""
+    return method(name).fit(teaching, setup, step or _no_step)
+
+
+def fit_steps(name: str, poses: int) -> int:
+    """How many steps `fit` reports for `name` on `poses` taught poses."""
+    return 1 if name == paper.METHOD else methods_fit_steps(name, poses)
+
+
+def _no_step(what: str) -> None:
+    del what
 
 
 def load(document: ModelDocument, setup: MethodSetup, source: str = "model") -> FittedModel:

@@ -30,7 +30,7 @@ position outputs in mm, and over the three rotation outputs in degrees.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,6 +55,9 @@ PRIOR_LOG_NOISE = (np.log(0.3), 1.5)
 # By default hyperparameters are fitted on at most this many poses (a deterministic
 # subset), since the cost grows as N³; callers in a hurry pass less.
 HYPER_MAX_POINTS = 400
+# With more poses than this, the hyperparameter fit's starts are compared on a subset
+# of this many (deterministic), and only the best one is refined on all of them.
+EXPLORE_MAX_POINTS = 120
 # Added to the diagonal (relative to σ²) so that the Cholesky never fails.
 JITTER = 1e-10
 _SQRT5 = np.sqrt(5.0)
@@ -66,20 +69,30 @@ def _matern52(a: FloatArray, b: FloatArray, length: FloatArray, signal: float) -
     return np.asarray(signal**2 * (1.0 + _SQRT5 * r + 5.0 / 3.0 * r * r) * np.exp(-_SQRT5 * r))
 
 
-def _nll_and_grad(theta: FloatArray, u: FloatArray, y: FloatArray) -> tuple[float, FloatArray]:
+def squared_differences(u: FloatArray) -> FloatArray:
+    """(3, N, N) squared differences of the inputs (N, 3) per axis: what `_nll_and_grad`
+    needs of them, computed once per fit rather than once per evaluation."""
+    return np.asarray((u.T[:, :, None] - u.T[:, None, :]) ** 2)
+
+
+def _nll_and_grad(theta: FloatArray, sq: FloatArray, y: FloatArray) -> tuple[float, FloatArray]:
     """Negative log marginal likelihood of one output and its gradient in log θ.
 
-    θ = (log ℓ₁, log ℓ₂, log ℓ₃, log σ, log noise); dK/dlog ℓₖ of the Matérn 5/2 is
-    σ² (5/3)(1 + √5 r) e^(−√5 r) dₖ²/ℓₖ² (no division by r, so r = 0 is harmless).
+    θ = (log ℓ₁, log ℓ₂, log ℓ₃, log σ, log noise); `sq` = `squared_differences(u)`;
+    dK/dlog ℓₖ of the Matérn 5/2 is σ² (5/3)(1 + √5 r) e^(−√5 r) dₖ²/ℓₖ² (no division
+    by r, so r = 0 is harmless). Written for few passes over the N × N arrays: on the
+    full grid this is most of a fit's time (issue 12).
     """
-    length, signal, noise = np.exp(theta[:3]), float(np.exp(theta[3])), float(np.exp(theta[4]))
-    n = len(u)
-    d2 = ((u[:, None, :] - u[None, :, :]) / length) ** 2
-    r = np.sqrt(np.sum(d2, axis=-1))
+    signal, noise = float(np.exp(theta[3])), float(np.exp(theta[4]))
+    n = len(y)
+    d2 = sq * np.exp(-2.0 * theta[:3])[:, None, None]  # (u_i − u_j)² / ℓ², per axis
+    r2 = d2[0] + d2[1] + d2[2]
+    r = np.sqrt(r2)
     e = np.exp(-_SQRT5 * r)
-    k = signal**2 * (1.0 + _SQRT5 * r + 5.0 / 3.0 * r * r) * e
-    k_signal = k.copy()
-    k[np.diag_indices(n)] += noise**2 + JITTER * signal**2
+    s2 = signal**2
+    k_signal = s2 * (1.0 + _SQRT5 * r + 5.0 / 3.0 * r2) * e
+    k = k_signal.copy()
+    k[np.diag_indices(n)] += noise**2 + JITTER * s2
     try:
         c = np.linalg.cholesky(k)
     except np.linalg.LinAlgError:
@@ -89,14 +102,17 @@ def _nll_and_grad(theta: FloatArray, u: FloatArray, y: FloatArray) -> tuple[floa
     inv, info = dpotri(c, lower=True)
     if info != 0:
         return 1e10, np.zeros(5)
-    inv = np.tril(inv) + np.tril(inv, -1).T  # dpotri fills one triangle
+    # dpotri fills the lower triangle (the factor's upper one is zero). Every sum below is
+    # against a symmetric matrix, so the lower triangle counted twice and the diagonal
+    # once stand for the whole inverse, without the N × N transpose of building it.
+    inv *= 2.0
+    inv[np.diag_indices(n)] *= 0.5
     inner = inv - np.outer(alpha, alpha)
     grad = np.empty(5)
-    common = signal**2 * (5.0 / 3.0) * (1.0 + _SQRT5 * r) * e
-    for axis in range(3):
-        grad[axis] = 0.5 * float(np.sum(inner * (common * d2[..., axis])))
-    grad[3] = 0.5 * float(np.sum(inner * (2.0 * k_signal)))
-    grad[4] = 0.5 * float(np.trace(inner)) * 2.0 * noise**2
+    weighted = inner * (s2 * (5.0 / 3.0) * (1.0 + _SQRT5 * r) * e)
+    grad[:3] = 0.5 * np.tensordot(d2, weighted, axes=([1, 2], [0, 1]))
+    grad[3] = float(np.vdot(inner, k_signal))
+    grad[4] = float(np.trace(inner)) * noise**2
     # The hyperprior.
     (ml, sl), (mn, sn) = PRIOR_LOG_LENGTH, PRIOR_LOG_NOISE
     nll += float(np.sum((theta[:3] - ml) ** 2)) / (2 * sl**2) + (theta[4] - mn) ** 2 / (2 * sn**2)
@@ -140,21 +156,34 @@ class ComponentGP:
             starts.append(
                 np.array([rng.uniform(np.log(0.1), np.log(3.0)) for _ in range(3)] + [0.0, -2.0])
             )
-        best: tuple[float, FloatArray] | None = None
-        for start in starts:
+        box = [(float(lo), float(hi)) for lo, hi in bounds]
+
+        def descend(
+            start: FloatArray, sq: FloatArray, target: FloatArray
+        ) -> tuple[float, FloatArray]:
             res = minimize(
                 _nll_and_grad,
                 start,
-                args=(fit_u, fit_y),
+                args=(sq, target),
                 jac=True,
                 method="L-BFGS-B",
-                bounds=[(float(lo), float(hi)) for lo, hi in bounds],
+                bounds=box,
                 options={"maxiter": 100, "ftol": 1e-9, "gtol": 1e-5},
             )
-            if best is None or float(res.fun) < best[0]:
-                best = (float(res.fun), np.asarray(res.x, dtype=np.float64))
-        assert best is not None
-        theta = best[1]
+            return float(res.fun), np.asarray(res.x, dtype=np.float64)
+
+        # Many poses: the starts race on a subset, and only the best is taken on to all
+        # of them; the cost per evaluation grows as N³ (the full grid's fit went from
+        # minutes to seconds, issue 12). Up to EXPLORE_MAX_POINTS nothing changes.
+        explore_u, explore_y = fit_u, fit_y
+        subset = len(starts) > 1 and len(fit_u) > EXPLORE_MAX_POINTS
+        if subset:
+            rows = np.sort(rng.permutation(len(fit_u))[:EXPLORE_MAX_POINTS])
+            explore_u, explore_y = fit_u[rows], fit_y[rows]
+        sq = squared_differences(explore_u)
+        theta = min((descend(start, sq, explore_y) for start in starts), key=lambda b: b[0])[1]
+        if subset:
+            theta = descend(theta, squared_differences(fit_u), fit_y)[1]
         return cls.build(
             inputs, scale, np.exp(theta[:3]), float(np.exp(theta[3])), float(np.exp(theta[4])), y=y
         )
@@ -344,6 +373,7 @@ class ResidualModel:
         seed: int = 0,
         rotation: bool = True,
         max_points: int = HYPER_MAX_POINTS,
+        step: Callable[[str], None] = lambda what: None,
     ) -> ResidualModel:
         """Fit to residuals taught − kinematic: positions (N, 3) and δ = log(R_t R_kᵀ) (N, 3).
 
@@ -355,9 +385,12 @@ class ResidualModel:
         if len(u) < 3:
             raise InputError("the residual model needs at least 3 taught poses")
         rng = np.random.default_rng(seed)
+        step("Gaussian process of the position residuals")
         pos = GroupGP.fit(
             u, np.asarray(delta_position_mm, dtype=np.float64), restarts, rng, max_points
         )
+        if rotation:
+            step("Gaussian process of the orientation residuals")
         rot = (
             GroupGP.fit(
                 u, np.asarray(delta_rotvec_deg, dtype=np.float64), restarts, rng, max_points

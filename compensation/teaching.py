@@ -21,7 +21,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from compensation.errors import TeachingDataError
-from config.schema import SENSOR_OF_VALUE_KEY, SENSOR_VALUE_KEYS, SensorsConfig
+from config.base import SENSOR_OF_VALUE_KEY, SENSOR_VALUE_KEYS
+from config.schema import SensorsConfig
 
 SENSOR_COLUMNS = SENSOR_VALUE_KEYS
 POSE_COLUMNS = ("x_mm", "y_mm", "z_mm", "a_deg", "b_deg", "c_deg")

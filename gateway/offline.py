@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import datetime as dt
 import hashlib
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeAlias
@@ -24,6 +24,7 @@ from compensation.errors import InputError, ModelFileError, Reason, UnfittableEr
 from compensation.grid import out_of_range
 from compensation.kinematics import POSE_KEYS, Chain
 from compensation.limits import TargetLimits, refuse_beyond_limits
+from compensation.methods import Step
 from compensation.model_file import Provenance, model_to_text, parse_model_text
 from compensation.registry import FittedModel, MethodSetup
 from compensation.sensors import corrected_value, factory_error_percent, two_point_calibration
@@ -132,12 +133,17 @@ def _known_method(method: str) -> None:
 
 
 def fit_model(
-    config: RodfeedConfig, teaching: TeachingSet, method: str, source: str
+    config: RodfeedConfig,
+    teaching: TeachingSet,
+    method: str,
+    source: str,
+    step: Step | None = None,
 ) -> FittedModel:
-    """`method` fitted to a teaching set, in memory; `source` names the set in errors."""
+    """`method` fitted to a teaching set, in memory; `source` names the set in errors;
+    `step` is told what the fit does next (`registry.fit_steps` times)."""
     _known_method(method)
     try:
-        return registry.fit(method, teaching, MethodSetup.from_config(config))
+        return registry.fit(method, teaching, MethodSetup.from_config(config), step)
     except UnfittableError as exc:
         raise BadInputError(f"{source}: {exc}") from exc
 
@@ -151,13 +157,14 @@ def save_fit(
     source: str,
     text: str,
     now: dt.datetime | None = None,
+    step: Step | None = None,
 ) -> dict[str, Any]:
     """Fit in memory and write the model file atomically; what `rodfeed fit` reports.
 
     `text` is what `teaching` was parsed from and `source` where it came from: the
     model's provenance."""
     stamp = (now or dt.datetime.now(dt.UTC)).isoformat(timespec="seconds")
-    fitted = fit_model(config, teaching, method, source)
+    fitted = fit_model(config, teaching, method, source, step)
     provenance = Provenance(
         teaching_file=source,
         sha256=hashlib.sha256(text.encode("utf-8")).hexdigest(),
@@ -184,8 +191,13 @@ def fit(
     out_path: Path,
     method: str,
     now: dt.datetime | None = None,
+    *,
+    progress: Callable[[int], Step] | None = None,
 ) -> dict[str, Any]:
-    """`rodfeed fit`: read and parse the teaching file once, fit, write the model."""
+    """`rodfeed fit`: read and parse the teaching file once, fit, write the model.
+
+    `progress`, given the number of steps the fit will report, returns what to tell
+    them to (a progress bar; `gateway.progress`)."""
     _known_method(method)
     if _same_file(teaching_path, out_path):
         raise BadInputError(
@@ -193,8 +205,16 @@ def fit(
         )
     text = read_input(teaching_path)
     teaching = parse_teaching_csv(text, str(teaching_path), config.sensors)
+    step = None if progress is None else progress(registry.fit_steps(method, len(teaching)))
     return save_fit(
-        config, teaching, out_path, method, source=str(teaching_path), text=text, now=now
+        config,
+        teaching,
+        out_path,
+        method,
+        source=str(teaching_path),
+        text=text,
+        now=now,
+        step=step,
     )
 
 

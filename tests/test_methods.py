@@ -46,7 +46,7 @@ def _grid_sensors(grid: SectorGrid, seed: int) -> np.ndarray:
 
 def test_describe_lists_every_method() -> None:
     names = [m["name"] for m in describe_methods()]
-    assert names == ["paper", "kinematic", "kinematic+gp", "auto"]
+    assert names == ["paper", "kinematic", "kinematic+gp", "kinematic+local", "auto"]
     assert all(m["summary"] for m in describe_methods())
 
 

@@ -203,8 +203,12 @@ def test_batch_equals_single(model: paper.PaperModel, chain: Chain, config: Rodf
     for i, row in enumerate(q):
         single = paper.predict(model, chain, config.working_range, DEFAULT, row[None])
         assert single.reason[0] == batch.reason[i]
-        np.testing.assert_array_equal(single.corrected[0], batch.corrected[i])
-        np.testing.assert_array_equal(single.weights.weight[0], batch.weights.weight[i])
+        # A single query takes the scalar path (compensation.paper_scalar): the same
+        # formulas in another order of rounding, equal to 1e-9 (tests/test_scalar.py).
+        np.testing.assert_allclose(single.corrected[0], batch.corrected[i], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(
+            single.weights.weight[0], batch.weights.weight[i], rtol=0, atol=1e-9
+        )
 
 
 def test_angles_near_180_do_not_wrap(chain: Chain, grid: SectorGrid, config: RodfeedConfig) -> None:

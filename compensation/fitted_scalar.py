@@ -1,0 +1,83 @@
+"""A fitted method's prediction for one query on floats (`compensation.scalar`, issue 12).
+
+`methods.FittedPredictor.predict` comes here for a single query of `kinematic` or
+`kinematic+gp` and gets the same `FittedPrediction` as its vectorised path (to
+round-off), or None where the query is refused (out of range, beyond the support or
+the std bounds): the vectorised path says why.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from compensation import methods
+from compensation.scalar import (
+    ResidualOne,
+    ScalarChain,
+    in_working_range,
+    matmul,
+    rotvec_matrix,
+    zyz_deg,
+)
+
+
+@dataclass(frozen=True)
+class Compiled:
+    """What one query of a FittedMethod needs, made once per predictor."""
+
+    nominal: ScalarChain
+    kinematic: ScalarChain
+    residual: ResidualOne | None
+    support_scaled: NDArray[np.float64]  # (N, 3) taught poses in steps of the support scale
+    support_scale: NDArray[np.float64]
+
+    @classmethod
+    def of(cls, predictor: methods.FittedPredictor) -> Compiled:
+        fitted = predictor.fitted
+        residual = fitted.residual
+        return cls(
+            ScalarChain.from_chain(predictor.chain),
+            ScalarChain.from_kinematic(fitted.kinematic),
+            None if residual is None else ResidualOne.of(residual),
+            np.ascontiguousarray(fitted.support / fitted.support_scale),
+            fitted.support_scale,
+        )
+
+
+def predict_one(
+    predictor: methods.FittedPredictor, compiled: Compiled, query: tuple[float, float, float]
+) -> methods.FittedPrediction | None:
+    if not in_working_range(query, predictor.working):
+        return None
+    d = compiled.support_scaled - np.asarray(query) / compiled.support_scale
+    distance = math.sqrt(float(np.min(np.einsum("ij,ij->i", d, d))))
+    if not distance <= predictor.max_support_distance:
+        return None
+    position, rotation = compiled.kinematic.frames(*query)
+    std_mm: NDArray[np.float64] | None = None
+    std_deg: NDArray[np.float64] | None = None
+    if compiled.residual is not None:
+        dp, dr, sp, sr = compiled.residual.predict(query)
+        if sp > predictor.max_std_mm or sr > predictor.max_std_deg:  # NaN: not modelled
+            return None
+        position = (position[0] + dp[0], position[1] + dp[1], position[2] + dp[2])
+        rotation = matmul(rotvec_matrix(dr), rotation)
+        std_mm, std_deg = np.array([sp]), np.array([sr])
+    euler = zyz_deg(rotation, compiled.kinematic.chart_reference_deg)
+    return methods.FittedPrediction(
+        np.array([compiled.nominal.pose(*query)]),
+        np.array([[*position, *euler]]),
+        np.zeros(1, dtype=np.int64),
+        [None],
+        std_mm,
+        np.array([distance]),
+        predictor.max_support_distance,
+        predictor.fitted.choice,
+        std_deg,
+        predictor.max_std_mm,
+        predictor.max_std_deg,
+    )

@@ -1,0 +1,97 @@
+"""Where a fitted model may answer (method §8; interfaces §2, §14): its support and its
+own predictive uncertainty. `compensation.methods` re-exports these names.
+
+* Support: each fitted model keeps the taught sensor positions. `support_distance` is
+  the Euclidean distance to the nearest of them in sensor space divided by the rig's
+  support scale (`RigScales.support`; by default (100 mm, 100 mm, 10°), one step of
+  the default sector grid); beyond `[compensation] max_support_distance` a query is
+  refused (0x84).
+* Uncertainty: a model that knows its predictive standard deviation (`kinematic+gp`:
+  one sigma of its correction, the norm over the three position outputs in mm and
+  over the three rotation outputs in degrees) is refused beyond `max_std_mm` or
+  `max_std_deg`. A std that is not modelled (None, or NaN where the orientation GP was
+  left out) refuses nothing.
+
+The GP's std is that of the residual it learnt, not of the identification under it:
+far from every taught pose it tends to the residual's prior spread, so it flags the
+regions where the residual is large and unknown, and the support distance stays the
+rule against extrapolating the identification.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from compensation.errors import Reason
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class MethodPrediction:
+    corrected: FloatArray  # (N, 6) canonical x, y, z mm, a, b, c degrees
+    uncertainty_mm: FloatArray | None  # (N,) predictive std of the position, when known
+    support_distance: FloatArray  # (N,) in steps of the support scale
+    uncertainty_deg: FloatArray | None = None  # (N,) the same of the orientation (NaN: none)
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """The validity bounds of one predictor, from `[compensation]`."""
+
+    max_support_distance: float
+    max_std_mm: float = np.inf
+    max_std_deg: float = np.inf
+
+    def as_tuple(self) -> tuple[float, float, float]:
+        return self.max_support_distance, self.max_std_mm, self.max_std_deg
+
+
+def support_distance(support: FloatArray, sensors: FloatArray, scale: FloatArray) -> FloatArray:
+    """Distance (N,) from each query to the nearest taught pose, in steps of `scale` (3,)."""
+    tree = cKDTree(np.asarray(support) / scale)
+    q = np.atleast_2d(np.asarray(sensors, dtype=np.float64)) / scale
+    distance, _ = tree.query(q)
+    return np.asarray(distance, dtype=np.float64)
+
+
+def validity_reasons(
+    prediction: MethodPrediction,
+    max_support_distance: float,
+    max_std_mm: float = np.inf,
+    max_std_deg: float = np.inf,
+) -> NDArray[np.int64]:
+    """0 where the query is within the support threshold and, where the model knows its
+    predictive std, within the std bounds; else Reason.NO_COMPENSATION."""
+    far = ~(prediction.support_distance <= max_support_distance)  # NaN: refused too
+    for std, bound in (
+        (prediction.uncertainty_mm, max_std_mm),
+        (prediction.uncertainty_deg, max_std_deg),
+    ):
+        if std is not None:
+            far |= np.asarray(std) > bound  # NaN, not modelled, is not beyond
+    return np.where(far, int(Reason.NO_COMPENSATION), 0).astype(np.int64)
+
+
+def why_invalid(prediction: MethodPrediction, i: int, bounds: Bounds) -> str:
+    """Why query `i` is beyond the validity (`validity_reasons`): the support, then the std."""
+    distance = prediction.support_distance[i]
+    if not distance <= bounds.max_support_distance:
+        return (
+            f"{distance:.2f} grid steps from the nearest taught pose, beyond the model's "
+            f"validity ({bounds.max_support_distance:g})"
+        )
+    for std, bound, unit, key in (
+        (prediction.uncertainty_mm, bounds.max_std_mm, "mm", "max_std_mm"),
+        (prediction.uncertainty_deg, bounds.max_std_deg, "°", "max_std_deg"),
+    ):
+        if std is not None and std[i] > bound:
+            return (
+                f"the predictive std of the correction is {std[i]:.3g} {unit}, beyond the "
+                f"bound of {bound:g} {unit} ({key})"
+            )
+    return "beyond the model's validity"
