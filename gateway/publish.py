@@ -69,12 +69,13 @@ class Publisher:
         self,
         state: GatewayState,
         why: tuple[str, ...],
-        document: dict[str, Any],
+        document: Callable[[], dict[str, Any]],
         *,
         link: str | None = None,
     ) -> None:
         """The retained state; on a change of state an event; on a change of the state, its
-        reasons or the link's trouble (`link`), STATUS=."""
+        reasons or the link's trouble (`link`), STATUS=. `document` is made only when
+        there is a broker to send it to (it is half a millisecond on the feed path)."""
         if self._last != (state, why):
             previous = self._last
             self._last = (state, why)
@@ -85,7 +86,7 @@ class Publisher:
             self._status = status
             self._notifier.status(status)
         if self._mqtt is not None:
-            self._mqtt.publish_retained("state", self._state_text(document))
+            self._mqtt.publish_retained("state", self._state_text(document()))
 
     def _state_text(self, document: dict[str, Any]) -> str:
         teaching = document.get("teaching")

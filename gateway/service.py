@@ -311,7 +311,7 @@ class Gateway:
 
     def state_changed(self) -> None:
         state, why = derive_state(self._conditions())
-        self.publisher.state(state, why, self.state_json(), link=self._mqtt_problem())
+        self.publisher.state(state, why, self.state_json, link=self._mqtt_problem())
 
     def status_line(self) -> str:
         """systemd's STATUS= now."""
