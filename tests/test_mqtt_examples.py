@@ -98,7 +98,10 @@ async def _scenario(
 ) -> list[tuple[str, dict[str, Any]]]:
     await system.rig_commands.put(AbortWrites("lift", 0x0800_0020, index=0x1017))
     await wait_for(lambda: system.gateway.tracker.snapshot(time.monotonic()).all_ok, 5.0)
-    await _until_event(system, "device-identified")
+    # Every node identified before the first feed: the examples are of a settled rig (a
+    # feed during SDO transfers is tests/test_canopen_live.py's). With only the first
+    # identified, the first feed once ended 0x86 on a loaded CI machine (not reproduced).
+    await wait_for(lambda: len(system.events_of("device-identified")) >= 3, 10.0, "identified")
     assert await system.feed() == [0x00, 0x01, 0x02]
     seq = await system.request()
     await system.wait_answer(seq, finished)
