@@ -16,7 +16,17 @@ Rooms:
 * `publish` — events, retained topics, sensors, systemd's STATUS=;
 * `knowledge` — the compensation model and the zero points in use;
 * `store` — the state directory's files (calibration, teaching, health), durably;
-* `demo`, `live_demo` — `rodfeed demo --worked-example` and `rodfeed demo`.
+* `demo`, `live_demo` — `rodfeed demo --worked-example` and `rodfeed demo`;
+* `can_side`, `links`, `device_events` — the daemon's CAN side (frames, NMT, the CANopen
+  master's reports), its links to the world, the events of device management;
+* `logs`, `metrics` — start-up lines and journald-aware logging; the `/metrics` series;
+* `sim_rig` — `rodfeed sim-rig`, the simulated rig as a process of its own;
+* `discovery`, `payloads` — Home Assistant discovery; what is published, rounded;
+* `guide`, `taught`, `commission`, `commission_tui` — the commissioning guide (pure core,
+  the teaching file's labels, the session, the terminal) of `rodfeed commission`;
+* `dashboard` — `rodfeed dashboard`, the operators' web page (a process of its own);
+* `report`, `progress`, `terminal` — `evaluate --report`'s page; progress bars; tables;
+* `refit` — a refit in a child process, off the daemon's event loop and GIL.
 
 Error tree (everything the service raises derives from `GatewayError`; the command
 line's bad input is `offline.BadInputError`, a `compensation.InputError`)::
