@@ -8,7 +8,6 @@ Faults are injected by constructing the port with a wrapping bus, not by patchin
 from __future__ import annotations
 
 import asyncio
-import itertools
 import time
 from collections.abc import Callable, Coroutine
 from typing import Any
@@ -43,33 +42,17 @@ from drivers.can.frames import (
     encode_heartbeat,
     encode_tpdo,
 )
-from drivers.can.vcan import vcan_available
 from tests import deadline
+from tests.can_buses import INTERFACES, channel_for
 
 DEADLINE_S = 5.0
-_channels = itertools.count()
-
-INTERFACES = [
-    pytest.param("virtual", id="virtual"),
-    pytest.param(
-        "socketcan",
-        id="socketcan-vcan0",
-        marks=[
-            pytest.mark.vcan,
-            pytest.mark.skipif(
-                not vcan_available("vcan0"),
-                reason="no vcan0 here; tests/uml/run-vcan-tests.sh runs these in user-mode Linux",
-            ),
-        ],
-    ),
-]
 
 
 @pytest.fixture(params=INTERFACES)
 def config(request: pytest.FixtureRequest) -> CanConfig:
     interface: str = request.param
     # Each virtual test gets its own channel, so no test hears another's frames.
-    channel = "vcan0" if interface == "socketcan" else f"contract-{next(_channels)}"
+    channel = channel_for(interface, "contract")
     return CanConfig(interface=interface, channel=channel, receive_queue_frames=4096)
 
 
@@ -366,7 +349,7 @@ def test_open_failure_is_translated() -> None:
 
 
 def test_virtual_preserves_timestamps_when_asked() -> None:
-    config = CanConfig(interface="virtual", channel=f"contract-{next(_channels)}")
+    config = CanConfig(interface="virtual", channel=channel_for("virtual", "contract"))
 
     async def scenario() -> None:
         async with (

@@ -21,7 +21,6 @@ What each part of §9 is shown by:
 from __future__ import annotations
 
 import asyncio
-import itertools
 import json
 import time
 from pathlib import Path
@@ -32,7 +31,6 @@ from drivers.can.devices import (
     ABORT_TIMED_OUT,
 )
 from drivers.can.encoders import SensorHealth
-from drivers.can.vcan import vcan_available
 from drivers.sim.faults import (
     AbortWrites,
     ClearEmergency,
@@ -40,6 +38,7 @@ from drivers.sim.faults import (
     RaiseEmergency,
     SwapNode,
 )
+from tests.can_buses import INTERFACES, channel_for
 from tests.canopen_tap import (
     ANGLE,
     SERIAL_CONFIG,
@@ -49,26 +48,9 @@ from tests.canopen_tap import (
 )
 from tests.gateway_harness import System, finished, run, running_system, wait_for
 
-_channels = itertools.count()
-
-INTERFACES = [
-    pytest.param("virtual", id="virtual"),
-    pytest.param(
-        "socketcan",
-        id="socketcan-vcan0",
-        marks=[
-            pytest.mark.vcan,
-            pytest.mark.skipif(
-                not vcan_available("vcan0"),
-                reason="no vcan0 here; tests/uml/run-vcan-tests.sh runs these in user-mode Linux",
-            ),
-        ],
-    ),
-]
-
 
 def _channel(interface: str) -> str:
-    return "vcan0" if interface == "socketcan" else f"canopen-{next(_channels)}"
+    return channel_for(interface, "canopen")
 
 
 # ----------------------------------------------------------------- live, end to end

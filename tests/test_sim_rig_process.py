@@ -44,11 +44,11 @@ from config.links import CanConfig
 from drivers.can import CanOpenError, udp_multicast
 from drivers.can.bus import PythonCanPort
 from drivers.can.frames import CanLayout, Frame, PlcAnswer, classify
-from drivers.can.vcan import vcan_available
 from drivers.efort.fake_robot import FakeRobot
 from gateway import commissioning, offline
 from gateway.sim_rig import SimRigOptions, build_rig, plc_schedule
 from tests.broker import Broker, Observer, broker, broker_factory
+from tests.can_buses import VCAN0
 from tests.canopen_tap import (
     ANGLE,
     NODES,
@@ -88,17 +88,7 @@ BUSES = [
         id="udp_multicast",
         marks=pytest.mark.skipif(not _multicast_ready(), reason="msgpack is not installed"),
     ),
-    pytest.param(
-        "socketcan",
-        id="socketcan-vcan0",
-        marks=[
-            pytest.mark.vcan,
-            pytest.mark.skipif(
-                not vcan_available("vcan0"),
-                reason="no vcan0 here; tests/uml/run-vcan-tests.sh runs these in user-mode Linux",
-            ),
-        ],
-    ),
+    VCAN0,
 ]
 
 
