@@ -196,7 +196,8 @@ UNHEALTHY_STATES = frozenset({"fault", "stopping", HEALTH_STOPPED})
 
 
 def read_health(path: Path) -> dict[str, Any]:
-    """The health file, checked: a dict with a finite `time`; ValueError otherwise."""
+    """The health file, checked: a dict with a finite `time` and, if any, a text
+    `state`; ValueError otherwise."""
     try:
         health = json.loads(path.read_text())
     except OSError as exc:
@@ -212,6 +213,8 @@ def read_health(path: Path) -> dict[str, Any]:
         finite = False
     if not finite:
         raise ValueError(f"{path}: its time is not a finite number")
+    if not isinstance(health.get("state", ""), str):  # a list would not even compare
+        raise ValueError(f"{path}: its state is not a text")
     return dict(health)
 
 

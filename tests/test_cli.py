@@ -484,8 +484,14 @@ def test_simulate_refuses_queries_the_rig_cannot_reach(files: dict) -> None:  # 
 
 @pytest.mark.parametrize(
     "health",
-    ['{"time": 1e400, "state": "idle"}', f'{{"time": {10**400}}}', "[" * 60000],
-    ids=["inf", "int-10**400", "nested"],
+    [
+        '{"time": 1e400, "state": "idle"}',
+        f'{{"time": {10**400}}}',
+        "[" * 60000,
+        '{"time": 1, "state": ["idle"]}',  # found by the envelope: unhashable
+        '{"time": 1, "state": {"a": 1}}',
+    ],
+    ids=["inf", "int-10**400", "nested", "state-list", "state-object"],
 )
 def test_a_broken_health_file_is_unhealthy_not_an_internal_error(
     tmp_path: Path, health: str
