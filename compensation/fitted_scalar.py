@@ -23,6 +23,7 @@ from compensation.scalar import (
     rotvec_matrix,
     zyz_deg,
 )
+from compensation.uncertainty import StdLattice
 
 
 @dataclass(frozen=True)
@@ -34,6 +35,7 @@ class Compiled:
     residual: ResidualOne | None
     support_scaled: NDArray[np.float64]  # (N, 3) taught poses in steps of the support scale
     support_scale: NDArray[np.float64]
+    identification_std: StdLattice | None
 
     @classmethod
     def of(cls, predictor: methods.FittedPredictor) -> Compiled:
@@ -45,6 +47,7 @@ class Compiled:
             None if residual is None else ResidualOne.of(residual),
             np.ascontiguousarray(fitted.support / fitted.support_scale),
             fitted.support_scale,
+            predictor.identification_std,
         )
 
 
@@ -57,11 +60,17 @@ def predict_one(
     distance = math.sqrt(float(np.min(np.einsum("ij,ij->i", d, d))))
     if not distance <= predictor.max_support_distance:
         return None
+    lattice = compiled.identification_std
+    sk = math.nan if lattice is None else lattice.std_one_mm(*query)
+    if sk > predictor.max_std_mm:  # NaN: not modelled
+        return None
     position, rotation = compiled.kinematic.frames(*query)
-    std_mm: NDArray[np.float64] | None = None
+    std_mm = None if lattice is None else np.array([sk])
     std_deg: NDArray[np.float64] | None = None
     if compiled.residual is not None:
         dp, dr, sp, sr = compiled.residual.predict(query)
+        if lattice is not None:
+            sp = math.sqrt(sp**2 + sk**2)  # `validity.combined_std`
         if sp > predictor.max_std_mm or sr > predictor.max_std_deg:  # NaN: not modelled
             return None
         position = (position[0] + dp[0], position[1] + dp[1], position[2] + dp[2])

@@ -41,12 +41,13 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from compensation.covariance import checked_covariance, covariance_of_fit
 from compensation.errors import InputError
 from compensation.kinematics import VARIABLES, Chain
 from compensation.rotations import axis_rotation, matrix_from_zyz_deg, zyz_deg_from_matrix
 from compensation.teaching import TeachingSet
 from config.base import JOINT_VARIABLES, SENSOR_NAMES
-from config.schema import IDENTIFICATION_MM_PER_DEG, RigConfig
+from config.schema import RigConfig
 
 FloatArray = NDArray[np.float64]
 Loss = Literal["linear", "soft_l1", "huber", "cauchy"]
@@ -139,55 +140,79 @@ class Layout:
         return np.array([PRIOR_SIGMA[p.kind] for p in self.parameters])
 
 
-def _rotvec_matrix(rotvec_deg: FloatArray) -> FloatArray:
-    # Rodrigues: scipy's Rotation costs ten times as much, thousands of calls a fit.
+def _rotvec_matrices(rotvec_deg: FloatArray) -> FloatArray:
+    """Rotation matrices (B, 3, 3) of rotation vectors (B, 3), degrees: Rodrigues (scipy's
+    Rotation costs ten times as much, thousands of calls a fit)."""
     v = np.radians(np.asarray(rotvec_deg, dtype=np.float64))
-    angle = float(np.sqrt(v @ v))
-    kx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])  # [v]×
-    a, b = (1.0, 0.5) if angle < 1e-6 else (np.sin(angle) / angle, (1 - np.cos(angle)) / angle**2)
+    angle = np.sqrt(np.sum(v * v, axis=-1))
+    kx = np.zeros((*v.shape[:-1], 3, 3))  # [v]×
+    kx[..., 0, 1], kx[..., 0, 2], kx[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    kx[..., 1, 0], kx[..., 2, 0], kx[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    small = angle < 1e-6
+    safe = np.where(small, 1.0, angle)
+    a = np.where(small, 1.0, np.sin(safe) / safe)[..., None, None]
+    b = np.where(small, 0.5, (1 - np.cos(safe)) / safe**2)[..., None, None]
     return np.asarray(np.eye(3) + a * kx + b * (kx @ kx), dtype=np.float64)
+
+
+def forward_batch(
+    layout: Layout, values: FloatArray, sensors: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """`forward` for B parameter vectors at once (B, P): positions (B, N, 3) and tool
+    rotations (B, N, 3, 3). One call for a whole Jacobian's central differences."""
+    v = np.atleast_2d(np.asarray(values, dtype=np.float64))
+    s = np.atleast_2d(np.asarray(sensors, dtype=np.float64))
+
+    def vec(prefix: str) -> FloatArray:
+        i = layout.index[f"{prefix}.x"]
+        return v[:, i : i + 3]
+
+    corrected = []
+    for k, variable in enumerate(VARIABLES):
+        sensor = SENSOR_FOR_VARIABLE[variable]
+        unit = "deg" if variable == "angle" else "mm"
+        scale = v[:, layout.index[f"sensor.{sensor}.scale"], None]
+        zero = v[:, layout.index[f"sensor.{sensor}.zero_{unit}"], None]
+        corrected.append((1.0 + scale) * s[None, :, k] + zero)  # (B, N)
+    rotation = _rotvec_matrices(vec("base.rotvec_deg"))[:, None]  # (B, 1 or N, 3, 3)
+    position = np.broadcast_to(vec("base.offset_mm")[:, None], (len(v), len(s), 3)).copy()
+    for link in layout.rig.links:
+        rotation = rotation @ _rotvec_matrices(vec(f"link.{link.name}.rotvec_deg"))[:, None]
+        offset = np.asarray(link.offset_mm) + vec(f"link.{link.name}.offset_mm")
+        step = np.broadcast_to(offset[:, None], (len(v), len(s), 3)).copy()
+        if link.prismatic is not None:
+            step[..., _AXIS_INDEX[link.prismatic_axis]] += corrected[
+                VARIABLES.index(link.prismatic)
+            ]
+        position += (rotation @ step[..., None])[..., 0]
+        if link.revolute is not None:
+            tilt = _rotvec_matrices(vec(f"link.{link.name}.axis_tilt_deg"))[:, None]
+            turn = axis_rotation(
+                link.revolute_axis,
+                layout.rig.angle_sign * corrected[VARIABLES.index(link.revolute)],
+            )
+            rotation = rotation @ tilt @ turn
+    feed = np.asarray(layout.rig.feed_point_mm) + vec("feed_point.offset_mm")
+    position += (rotation @ feed[:, None, :, None])[..., 0]
+    tool = layout.chain.tool_mount @ _rotvec_matrices(vec("tool.rotvec_deg"))
+    rotation = np.broadcast_to(rotation @ tool[:, None], (len(v), len(s), 3, 3))
+    return position, np.asarray(rotation, dtype=np.float64)
 
 
 def forward(
     layout: Layout, values: FloatArray, sensors: FloatArray
 ) -> tuple[FloatArray, FloatArray]:
     """Feed positions (N, 3) and tool rotations (N, 3, 3) for parameter values (natural units)."""
-    s = np.atleast_2d(np.asarray(sensors, dtype=np.float64))
-    n = len(s)
-    corrected = []
-    for k, variable in enumerate(VARIABLES):
-        sensor = SENSOR_FOR_VARIABLE[variable]
-        unit = "deg" if variable == "angle" else "mm"
-        scale = values[layout.index[f"sensor.{sensor}.scale"]]
-        zero = values[layout.index[f"sensor.{sensor}.zero_{unit}"]]
-        corrected.append((1.0 + scale) * s[:, k] + zero)
-    rotation = np.broadcast_to(_rotvec_matrix(layout.vec(values, "base.rotvec_deg")), (n, 3, 3))
-    position = np.broadcast_to(layout.vec(values, "base.offset_mm"), (n, 3)).copy()
-    for link in layout.rig.links:
-        rotation = rotation @ _rotvec_matrix(layout.vec(values, f"link.{link.name}.rotvec_deg"))
-        step = np.broadcast_to(
-            np.asarray(link.offset_mm) + layout.vec(values, f"link.{link.name}.offset_mm"), (n, 3)
-        ).copy()
-        if link.prismatic is not None:
-            step[:, _AXIS_INDEX[link.prismatic_axis]] += corrected[VARIABLES.index(link.prismatic)]
-        position += np.einsum("nij,nj->ni", rotation, step)
-        if link.revolute is not None:
-            tilt = _rotvec_matrix(layout.vec(values, f"link.{link.name}.axis_tilt_deg"))
-            turn = axis_rotation(
-                link.revolute_axis,
-                layout.rig.angle_sign * corrected[VARIABLES.index(link.revolute)],
-            )
-            rotation = rotation @ tilt @ turn
-    feed = np.asarray(layout.rig.feed_point_mm) + layout.vec(values, "feed_point.offset_mm")
-    position += np.einsum("nij,j->ni", rotation, feed)
-    tool = layout.chain.tool_mount @ _rotvec_matrix(layout.vec(values, "tool.rotvec_deg"))
-    return position, np.asarray(rotation @ tool, dtype=np.float64)
+    position, rotation = forward_batch(layout, np.asarray(values)[None], sensors)
+    return position[0], rotation[0]
 
 
 def orientation_residual_deg(model: FloatArray, taught: FloatArray) -> FloatArray:
-    """Rotation vectors (N, 3), degrees, of R_model · R_taughtᵀ (world frame)."""
+    """Rotation vectors (…, 3), degrees, of R_model · R_taughtᵀ (world frame), for
+    rotations (…, 3, 3) that broadcast."""
     rel = model @ np.swapaxes(taught, -1, -2)
-    return np.asarray(np.degrees(Rotation.from_matrix(rel).as_rotvec()), dtype=np.float64)
+    rotvec = Rotation.from_matrix(rel.reshape(-1, 3, 3)).as_rotvec()
+    return np.asarray(np.degrees(rotvec).reshape(*rel.shape[:-1]), dtype=np.float64)
 
 
 def _pose_residuals(
@@ -199,22 +224,30 @@ def _pose_residuals(
     rotations: FloatArray,
     mm_per_deg: float,
 ) -> FloatArray:
-    p, r = forward(layout, values, sensors)
-    return np.concatenate(
-        [(p - positions).ravel(), mm_per_deg * orientation_residual_deg(r, rotations).ravel()]
-    )
+    """Residuals (B, 6N) of B parameter vectors (B, P): positions (3N, pose-major), then
+    weighted orientations (3N)."""
+    p, r = forward_batch(layout, values, sensors)
+    d = mm_per_deg * orientation_residual_deg(r, rotations)
+    return np.concatenate([(p - positions).reshape(len(p), -1), d.reshape(len(p), -1)], axis=1)
 
 
-def _jacobian(
-    f: Callable[[FloatArray], FloatArray], x: FloatArray, steps: FloatArray
+# A Jacobian evaluates its central differences in batches of at most this many poses
+# (parameter vectors × poses): a few MB of rotation matrices at a time.
+BATCH_POSES = 40_000
+
+
+def central_differences(
+    f: Callable[[FloatArray], FloatArray], x: FloatArray, steps: FloatArray, rows: int
 ) -> FloatArray:
-    """Central differences: exact to round-off for these smooth, nearly linear models."""
-    cols = []
-    for i in range(len(x)):
-        e = np.zeros_like(x)
-        e[i] = steps[i]
-        cols.append((np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2.0 * steps[i]))
-    return np.stack(cols, axis=1)
+    """Central differences of `f`, which maps B points (B, P) to B rows (B, R), at `x`:
+    exact to round-off for these smooth, nearly linear models. `rows`: poses per
+    evaluation (the batch size follows from it)."""
+    shift = np.diag(steps)
+    points = np.concatenate([x + shift, x - shift])  # (2P, P): all + first, then all −
+    chunk = max(1, BATCH_POSES // max(rows, 1))
+    values = np.concatenate([f(points[i : i + chunk]) for i in range(0, len(points), chunk)])
+    plus, minus = values[: len(x)], values[len(x) :]
+    return np.asarray(((plus - minus) / (2.0 * steps[:, None])).T, dtype=np.float64)
 
 
 def _normalise_columns(jac: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -292,6 +325,10 @@ class KinematicModel:
     layout: Layout
     values: FloatArray  # (P,) natural units, in layout order
     report: Mapping[str, object] = field(default_factory=dict)
+    # The fit's parameter covariance (K, K) over report["free_parameters"], in natural
+    # units: what the taught poses left uncertain (`position_std_mm`). None: not known
+    # (a model written before issue 12).
+    covariance: FloatArray | None = None
 
     def frames(self, sensors: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Positions (N, 3) and tool rotations (N, 3, 3) of the identified rig."""
@@ -306,14 +343,23 @@ class KinematicModel:
     def parameter(self, name: str) -> float:
         return float(self.values[self.layout.index[name]])
 
+    def free_parameters(self) -> tuple[int, ...]:
+        """Layout indices of the fitted parameters (the covariance's order)."""
+        names = self.report.get("free_parameters", ())
+        assert isinstance(names, list | tuple)
+        return tuple(self.layout.index[str(n)] for n in names)
+
     def to_parameters(self) -> dict[str, object]:
-        return {
+        out: dict[str, object] = {
             "method": METHOD,
             "parameters": {
                 n: float(v) for n, v in zip(self.layout.names, self.values, strict=True)
             },
             "report": dict(self.report),
         }
+        if self.covariance is not None:
+            out["covariance"] = self.covariance.tolist()
+        return out
 
     @classmethod
     def from_parameters(cls, data: Mapping[str, object], rig: RigConfig) -> KinematicModel:
@@ -335,8 +381,15 @@ class KinematicModel:
             if not abs(number) <= MAX_ABS_PARAMETER:
                 raise InputError(f"kinematic model: parameter {name} is out of bounds")
             values[layout.index[name]] = number
-        report = data.get("report", {})
-        return cls(layout, values, dict(report) if isinstance(report, Mapping) else {})
+        stored = data.get("report", {})
+        report: dict[str, object] = dict(stored) if isinstance(stored, Mapping) else {}
+        free = report.get("free_parameters", [])
+        if not isinstance(free, list) or not all(n in layout.index for n in free):
+            raise InputError("kinematic model: 'free_parameters' must name parameters")
+        covariance = None
+        if data.get("covariance") is not None:
+            covariance = checked_covariance(data["covariance"], len(free), MAX_ABS_PARAMETER**2)
+        return cls(layout, values, report, covariance)
 
 
 def _as_sensors(sensors: FloatArray) -> FloatArray:
@@ -371,12 +424,13 @@ def identify(
     steps = layout.steps()
     x_start = np.zeros(layout.size) if initial is None else np.asarray(initial, dtype=np.float64)
 
-    def full_residual(values: FloatArray) -> FloatArray:
+    def full_residual(values: FloatArray) -> FloatArray:  # (B, P) -> (B, 6N)
         return _pose_residuals(
             layout, values, sensors, positions=positions, rotations=rotations, mm_per_deg=mm_per_deg
         )
 
-    jac0 = _jacobian(full_residual, x_start, steps)
+    n = len(sensors)
+    jac0 = central_differences(full_residual, x_start, steps, n)
     kept, fixed = _select_identifiable(jac0, layout)
     weak, regularised = _weak_parameters(jac0, kept, layout)
     weak_pos = np.array([kept.index(w) for w in weak], dtype=np.intp)
@@ -385,18 +439,21 @@ def identify(
     base = x_start.copy()
     base[[i for i in range(layout.size) if i not in kept]] = 0.0
 
-    def expand(x: FloatArray) -> FloatArray:
-        values = base.copy()
-        values[kept_arr] = x
+    def expand(x: FloatArray) -> FloatArray:  # (B, K) -> (B, P)
+        values = np.repeat(base[None], len(x), axis=0)
+        values[:, kept_arr] = x
         return values
 
-    def residual(x: FloatArray) -> FloatArray:
+    def residuals(x: FloatArray) -> FloatArray:  # (B, K) -> (B, 6N + weak)
         data = full_residual(expand(x))
-        prior = prior_weight_mm * x[weak_pos] / sigma[weak_pos]
-        return np.concatenate([data, prior])
+        prior = prior_weight_mm * x[:, weak_pos] / sigma[weak_pos]
+        return np.concatenate([data, prior], axis=1)
+
+    def residual(x: FloatArray) -> FloatArray:
+        return np.asarray(residuals(np.asarray(x)[None])[0])
 
     def jacobian(x: FloatArray) -> FloatArray:
-        return _jacobian(residual, x, steps[kept_arr])
+        return central_differences(residuals, x, steps[kept_arr], n)
 
     result = least_squares(
         residual,
@@ -410,23 +467,21 @@ def identify(
         gtol=1e-12,
         max_nfev=200,
     )
-    values = expand(np.asarray(result.x, dtype=np.float64))
+    values = expand(np.asarray(result.x, dtype=np.float64)[None])[0]
 
     # The report, from the Jacobian at the solution.
-    jac = _jacobian(residual, np.asarray(result.x), steps[kept_arr])
+    jac = central_differences(residuals, np.asarray(result.x), steps[kept_arr], n)
     n_data = 6 * len(sensors)
     data_jac = jac[:n_data]
     normed, _ = _normalise_columns(data_jac)
     sv = np.linalg.svd(normed, compute_uv=False)
     condition = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
-    res = full_residual(values)
+    res = full_residual(values[None])[0]
     pos_res = res[: 3 * len(sensors)].reshape(-1, 3)
     rot_res = res[3 * len(sensors) :].reshape(-1, 3) / mm_per_deg
-    dof = max(n_data - len(kept), 1)
-    s2 = float(np.sum(res**2) / dof)
-    info = jac.T @ jac
+    cov: FloatArray | None = None
     try:
-        cov = s2 * np.linalg.pinv(info)
+        cov = covariance_of_fit(jac, res, len(kept))
         std_kept = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     except np.linalg.LinAlgError:  # pragma: no cover - pinv converges for finite input
         std_kept = np.full(len(kept), np.nan)
@@ -447,50 +502,4 @@ def identify(
         "evaluations": int(result.nfev),
         "converged": bool(result.status > 0),
     }
-    return KinematicModel(layout, values, report)
-
-
-def rig_from_chain(chain: Chain) -> RigConfig:
-    """A rig configuration equivalent to a compiled chain (links named link1, link2 ...)."""
-    links = []
-    for k, link in enumerate(chain.links, start=1):
-        entry: dict[str, object] = {"name": f"link{k}", "offset_mm": tuple(link.offset_mm)}
-        if link.prismatic is not None:
-            entry["prismatic"] = VARIABLES[link.prismatic]
-            entry["prismatic_axis"] = _AXES[link.prismatic_axis]
-        if link.revolute is not None:
-            entry["revolute"] = VARIABLES[link.revolute]
-            entry["revolute_axis"] = link.revolute_axis
-        links.append(entry)
-    # tool_mount = Ry(180°) · Rz(c0): Rz(c0) = Ry(180°)ᵀ · tool_mount.
-    rz = axis_rotation("y", np.array(180.0)).T @ chain.tool_mount
-    c0 = float(np.degrees(np.arctan2(rz[1, 0], rz[0, 0])))
-    return RigConfig.model_validate(
-        {
-            "links": links,
-            "feed_point_mm": tuple(chain.feed_point_mm),
-            "angle_sign": int(chain.angle_sign),
-            "gripper_c0_deg": c0,
-        }
-    )
-
-
-def jacobian_for_planning(
-    rig: RigConfig, sensors: FloatArray, *, mm_per_deg: float = IDENTIFICATION_MM_PER_DEG
-) -> tuple[FloatArray, list[str]]:
-    """The identification Jacobian at the nominal rig, (6N, P') over the parameters that
-    a rich set of poses can separate, and their names; rows are pose-major (6 per pose),
-    orientation rows weighted by `mm_per_deg` as in `identify` (by default the shipped
-    `[compensation] identification_mm_per_deg`)."""
-    layout = Layout.from_rig(rig)
-    s = _as_sensors(sensors)
-    position, rotation = forward(layout, np.zeros(layout.size), s)
-
-    def per_pose(values: FloatArray) -> FloatArray:
-        p, r = forward(layout, values, s)
-        d = orientation_residual_deg(r, rotation) * mm_per_deg
-        return np.concatenate([p - position, d], axis=1).ravel()
-
-    jac = _jacobian(per_pose, np.zeros(layout.size), layout.steps())
-    kept, _ = _select_identifiable(jac, layout)
-    return jac[:, kept], [layout.parameters[i].name for i in kept]
+    return KinematicModel(layout, values, report, cov)

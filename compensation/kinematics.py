@@ -126,3 +126,28 @@ class Chain:
             canonical[..., 3:], np.broadcast_to(self.chart_reference_deg, canonical[..., 3:].shape)
         )
         return canonical, chart
+
+
+def rig_from_chain(chain: Chain) -> RigConfig:
+    """A rig configuration equivalent to a compiled chain (links named link1, link2 ...)."""
+    links = []
+    for k, link in enumerate(chain.links, start=1):
+        entry: dict[str, object] = {"name": f"link{k}", "offset_mm": tuple(link.offset_mm)}
+        if link.prismatic is not None:
+            entry["prismatic"] = VARIABLES[link.prismatic]
+            entry["prismatic_axis"] = "xyz"[link.prismatic_axis]
+        if link.revolute is not None:
+            entry["revolute"] = VARIABLES[link.revolute]
+            entry["revolute_axis"] = link.revolute_axis
+        links.append(entry)
+    # tool_mount = Ry(180°) · Rz(c0): Rz(c0) = Ry(180°)ᵀ · tool_mount.
+    rz = axis_rotation("y", np.array(180.0)).T @ chain.tool_mount
+    c0 = float(np.degrees(np.arctan2(rz[1, 0], rz[0, 0])))
+    return RigConfig.model_validate(
+        {
+            "links": links,
+            "feed_point_mm": tuple(chain.feed_point_mm),
+            "angle_sign": int(chain.angle_sign),
+            "gripper_c0_deg": c0,
+        }
+    )

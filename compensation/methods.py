@@ -46,7 +46,8 @@ from compensation.paper import METHOD as PAPER
 from compensation.residual import HYPER_MAX_POINTS, ResidualModel
 from compensation.rotations import matrix_from_zyz_deg, zyz_deg_from_matrix
 from compensation.teaching import TeachingSet
-from compensation.validity import Bounds, why_invalid
+from compensation.uncertainty import StdLattice
+from compensation.validity import Bounds, combined_std, why_invalid
 from compensation.validity import MethodPrediction as MethodPrediction  # noqa: PLC0414
 from compensation.validity import support_distance as support_distance  # noqa: PLC0414
 from compensation.validity import validity_reasons as validity_reasons  # noqa: PLC0414
@@ -430,6 +431,27 @@ class FittedPredictor:
         return self.fitted.method
 
     @functools.cached_property
+    def identification_std(self) -> StdLattice | None:
+        """The identification's position std over the working range (None: unknown)."""
+        residual = self.fitted.residual
+        return StdLattice.build(
+            self.fitted.kinematic,
+            self.working,
+            self.fitted.support_scale,
+            variance_share=1.0 if residual is None else residual.unexplained_position_share(),
+        )
+
+    def unchecked(self, sensors: FloatArray) -> MethodPrediction:
+        """The model's answers (N, 6) with their stds and support distances, before any
+        check: what `predict` judges (and the report shows where it refused)."""
+        result = self.fitted.predict(sensors)
+        lattice = self.identification_std
+        if lattice is None:
+            return result
+        total = combined_std(result.uncertainty_mm, lattice.std_mm(sensors))
+        return dataclasses.replace(result, uncertainty_mm=total)
+
+    @functools.cached_property
     def scalar_tables(self) -> Compiled:
         """What the one-query path needs (`compensation.fitted_scalar`), made once."""
         from compensation.fitted_scalar import Compiled  # noqa: PLC0415 - it imports this module
@@ -452,7 +474,7 @@ class FittedPredictor:
         bad, messages = out_of_range(q, self.working)
         safe = np.where(bad[:, None], 0.0, q) if bad.any() else q
         theoretical = self.chain.poses(safe[:, 0], safe[:, 1], safe[:, 2])
-        result = self.fitted.predict(safe)
+        result = self.unchecked(safe)
         reason = np.where(bad, int(Reason.OUT_OF_RANGE), 0).astype(np.int64)
         bounds = Bounds(self.max_support_distance, self.max_std_mm, self.max_std_deg)
         far = ~bad & (validity_reasons(result, *bounds.as_tuple()) != 0)

@@ -8,8 +8,11 @@ best sum of
   Jacobian rows (6 per pose) at the nominal rig over the parameters that the data
   can separate, and M the information of the poses chosen so far (plus a small
   ridge, so that the first steps are defined), normalised by the best gain; and
-* a maximin coverage term: its distance to the nearest chosen pose in the range
-  normalised to the unit cube, normalised by the largest such distance,
+* a maximin coverage term: its distance to the nearest chosen pose, in steps of the
+  support scale (the unit in which the validity refuses, `compensation.validity`),
+  normalised by the largest such distance; while some candidate is still farther
+  than `COVER_MARGIN` of the support distance from every chosen pose, it weighs
+  `COVER_FIRST` times more,
 
 weighted by `coverage_weight`. D-optimality alone piles poses on the corners, where
 the lever arms are longest; the coverage term keeps the residual model fed.
@@ -26,15 +29,28 @@ from scipy.stats import qmc
 
 from compensation.errors import InputError
 from compensation.grid import out_of_range
-from compensation.identification import jacobian_for_planning, rig_from_chain
-from compensation.kinematics import Chain
-from config.schema import IDENTIFICATION_MM_PER_DEG, RigConfig, WorkingRangeConfig
+from compensation.kinematics import Chain, rig_from_chain
+from compensation.uncertainty import jacobian_for_planning
+from config.schema import (
+    IDENTIFICATION_MM_PER_DEG,
+    CompensationConfig,
+    RigConfig,
+    WorkingRangeConfig,
+)
 
 FloatArray = NDArray[np.float64]
 
 CANDIDATES_LOG2 = 11  # 2048 Sobol candidates
 RIDGE = 1e-6  # relative to the mean diagonal of the full candidate information
 COVERAGE_WEIGHT = 1.0
+# `[compensation] support_scale` as shipped: H mm, L mm, θ degrees.
+DEFAULT_SUPPORT_SCALE = np.array(CompensationConfig().support_scale.as_tuple())
+DEFAULT_MAX_SUPPORT = CompensationConfig().max_support_distance
+# Until every candidate is within this share of the support distance of a chosen pose,
+# coverage weighs this many times more: first a plan the validity answers everywhere,
+# then conditioning (12 poses: 92 % of the range answered without it, 99.9 % with).
+COVER_MARGIN = 0.9
+COVER_FIRST = 3.0
 
 
 def _bounds(working: WorkingRangeConfig) -> tuple[FloatArray, FloatArray]:
@@ -50,18 +66,24 @@ def plan_poses(
     *,
     coverage_weight: float = COVERAGE_WEIGHT,
     mm_per_deg: float = IDENTIFICATION_MM_PER_DEG,
+    support_scale: FloatArray | None = None,
+    max_support_distance: float | None = None,
     step: Callable[[str], None] | None = None,
 ) -> FloatArray:
     """`budget` sensor positions (N, 3) height mm, translation mm, angle degrees to teach.
 
     `chain`: the nominal chain (or the rig configuration it comes from); `mm_per_deg`:
     the identification's weight of orientation (`[compensation]
-    identification_mm_per_deg`; the shipped value when a caller has no configuration)."""
+    identification_mm_per_deg`; the shipped value when a caller has no configuration);
+    `support_scale`, `max_support_distance`: one step (3,) of the support distance and
+    where the validity refuses (`[compensation] support_scale`, `max_support_distance`;
+    the shipped ones when None). Coverage is measured in those steps, so
+    that a plan spreads where the validity would refuse: in the unit cube a 180° range of
+    θ counted like 400 mm of H, and 12 poses left 22 % of the range unanswered."""
     rig = chain if isinstance(chain, RigConfig) else rig_from_chain(chain)
     if budget < 1:
         raise InputError(f"a plan needs a budget of at least 1 pose, got {budget}")
     low, high = _bounds(working)
-    span = np.where(high > low, high - low, 1.0)
     sample = qmc.Sobol(d=3, scramble=True, seed=seed).random_base2(CANDIDATES_LOG2)
     # The box's corners and edge midpoints belong to the candidates: the lever arms.
     corners = (
@@ -70,7 +92,7 @@ def plan_poses(
     unit = np.vstack([corners, sample])
     candidates = low + unit * (high - low)
     bad, _ = out_of_range(candidates, working)
-    candidates, unit = candidates[~bad], unit[~bad]
+    candidates = candidates[~bad]
     if len(candidates) < budget:
         raise InputError("the working range leaves too few reachable candidate poses")
     jac, _ = jacobian_for_planning(rig, candidates, mm_per_deg=mm_per_deg)
@@ -79,7 +101,14 @@ def plan_poses(
     blocks_t = np.ascontiguousarray(blocks.transpose(0, 2, 1))
     full = np.einsum("cri,crj->ij", blocks, blocks)
     info = np.eye(p) * RIDGE * float(np.trace(full)) / p
-    cube = (candidates - low) / span
+    scale = DEFAULT_SUPPORT_SCALE if support_scale is None else np.asarray(support_scale)
+    if scale.shape != (3,) or not np.all(scale > 0):
+        raise InputError("the support scale must be three positive steps (H, L, θ)")
+    steps = candidates / scale
+    limit = DEFAULT_MAX_SUPPORT if max_support_distance is None else max_support_distance
+    if not limit > 0:
+        raise InputError("the support distance of a plan must be positive")
+    reach = COVER_MARGIN * limit
     chosen: list[int] = []
     nearest = np.full(len(candidates), np.inf)
     available = np.ones(len(candidates), dtype=bool)
@@ -92,12 +121,13 @@ def plan_poses(
         gain = logdet - logdet[available].min()
         score = gain / max(float(gain[available].max()), 1e-300)
         if chosen:
-            score = score + coverage_weight * nearest / max(float(nearest[available].max()), 1e-300)
+            farthest = max(float(nearest[available].max()), 1e-300)
+            weight = coverage_weight * (COVER_FIRST if farthest > reach else 1.0)
+            score = score + weight * nearest / farthest
         score = np.where(available, score, -np.inf)
         best = int(np.argmax(score))
         chosen.append(best)
         available[best] = False
         info = info + blocks[best].T @ blocks[best]
-        nearest = np.minimum(nearest, np.linalg.norm(cube - cube[best], axis=1))
-    del unit
+        nearest = np.minimum(nearest, np.linalg.norm(steps - steps[best], axis=1))
     return np.asarray(candidates[chosen], dtype=np.float64)

@@ -400,6 +400,17 @@ class ResidualModel:
         )
         return cls(np.asarray(sensors, dtype=np.float64), scale, pos, rot)
 
+    def unexplained_position_share(self) -> float:
+        """The share of the kinematic residual's variance the position GP leaves as
+        noise (its noise variance over the residual's, in [0, 1]); 1 where it corrects
+        nothing (zero weights, as `auto` keeps it when only the orientation GP helps)."""
+        parts = self.position.components
+        if all(not np.any(g.alpha) for g in parts):
+            return 1.0
+        noise = sum((g.noise * g.output_scale) ** 2 for g in parts)
+        total = sum(g.output_scale**2 for g in parts)
+        return float(min(max(noise / total, 0.0), 1.0)) if total > 0 else 1.0
+
     def inputs(self, sensors: FloatArray) -> FloatArray:
         """Sensor rows (N, 3) in this model's input units."""
         return normalise(sensors, self.input_scale)

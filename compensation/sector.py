@@ -38,7 +38,13 @@ from scipy.spatial.transform import Rotation
 
 from compensation.errors import InputError, Reason
 from compensation.grid import out_of_range
-from compensation.identification import KinematicModel, forward, orientation_residual_deg
+from compensation.identification import (
+    KinematicModel,
+    central_differences,
+    forward,
+    forward_batch,
+    orientation_residual_deg,
+)
 from compensation.kinematics import Chain
 from compensation.methods import FittedPrediction, RigScales, kinematic_residuals
 from compensation.rotations import zyz_deg_from_matrix
@@ -259,16 +265,15 @@ def _jacobian(kin: KinematicModel, sensors: FloatArray, mm_per_deg: float) -> Fl
     """d(position mm, mm_per_deg · rotation vector °)/d(values) at `kin`, (N, 6, P)."""
     layout, x0 = kin.layout, kin.values
     _, r0 = forward(layout, x0, sensors)
-    steps = layout.steps()
-    cols = []
-    for i in range(layout.size):
-        e = np.zeros_like(x0)
-        e[i] = steps[i]
-        (pa, ra), (pb, rb) = forward(layout, x0 + e, sensors), forward(layout, x0 - e, sensors)
+
+    def per_pose(values: FloatArray) -> FloatArray:  # (B, P) -> (B, 6N), pose-major
+        p, r = forward_batch(layout, values, sensors)
         # R(x) · R(x0)ᵀ as a rotation vector: the residual convention of `identify`.
-        dr = orientation_residual_deg(ra, r0) - orientation_residual_deg(rb, r0)
-        cols.append(np.concatenate([pa - pb, mm_per_deg * dr], axis=1) / (2.0 * steps[i]))
-    return np.stack(cols, axis=-1)
+        d = mm_per_deg * orientation_residual_deg(r, r0)
+        return np.concatenate([p, d], axis=2).reshape(len(values), -1)
+
+    jac = central_differences(per_pose, x0, layout.steps(), len(sensors))
+    return jac.reshape(len(sensors), 6, layout.size)
 
 
 def _shrunk(

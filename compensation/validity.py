@@ -6,16 +6,16 @@ own predictive uncertainty. `compensation.methods` re-exports these names.
   support scale (`RigScales.support`; by default (100 mm, 100 mm, 10°), one step of
   the default sector grid); beyond `[compensation] max_support_distance` a query is
   refused (0x84).
-* Uncertainty: a model that knows its predictive standard deviation (`kinematic+gp`:
-  one sigma of its correction, the norm over the three position outputs in mm and
-  over the three rotation outputs in degrees) is refused beyond `max_std_mm` or
-  `max_std_deg`. A std that is not modelled (None, or NaN where the orientation GP was
-  left out) refuses nothing.
+* Uncertainty: a model that knows its predictive standard deviation is refused beyond
+  `max_std_mm` or `max_std_deg`. In mm it is the position's, the norm over x, y, z:
+  the identification's (`compensation.uncertainty`: what the taught poses leave
+  uncertain in the rig's parameters, large where the model extrapolates) and, for
+  `kinematic+gp`, the GP's of its residual, combined (`combined_std`). In degrees it is
+  the orientation GP's. A std that is not modelled (None, or NaN where the orientation
+  GP was left out, or a model file without the identification's covariance) refuses
+  nothing; the support distance stays in force beside it.
 
-The GP's std is that of the residual it learnt, not of the identification under it:
-far from every taught pose it tends to the residual's prior spread, so it flags the
-regions where the residual is large and unknown, and the support distance stays the
-rule against extrapolating the identification.
+The shipped `max_std_mm` of 1 mm is the gripper's 2 mm tolerance at two sigma.
 """
 
 from __future__ import annotations
@@ -49,6 +49,13 @@ class Bounds:
 
     def as_tuple(self) -> tuple[float, float, float]:
         return self.max_support_distance, self.max_std_mm, self.max_std_deg
+
+
+def combined_std(first: FloatArray | None, second: FloatArray | None) -> FloatArray | None:
+    """The std of the sum of two independent parts (either may be unmodelled: None)."""
+    if first is None or second is None:
+        return second if first is None else first
+    return np.asarray(np.sqrt(first**2 + second**2))
 
 
 def support_distance(support: FloatArray, sensors: FloatArray, scale: FloatArray) -> FloatArray:

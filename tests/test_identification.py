@@ -7,10 +7,19 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from compensation.errors import InputError
-from compensation.identification import KinematicModel, Layout, identify, rig_from_chain
-from compensation.kinematics import Chain
+from compensation.identification import (
+    KinematicModel,
+    Layout,
+    central_differences,
+    forward,
+    forward_batch,
+    identify,
+)
+from compensation.kinematics import Chain, rig_from_chain
 from compensation.planning import plan_poses
 from compensation.rotations import matrix_from_zyz_deg, rotation_angle_deg
 from compensation.teaching import TeachingSet
@@ -152,3 +161,39 @@ def test_rig_from_chain_is_the_same_rig(config: RodfeedConfig, chain: Chain) -> 
     sensors = _random_sensors(100, 11)
     model = KinematicModel(Layout.from_rig(rig), np.zeros(Layout.from_rig(rig).size))
     np.testing.assert_allclose(model.predict(sensors), chain.poses(*sensors.T), atol=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 7), st.integers(1, 40))
+def test_the_batched_chain_is_the_chain_of_each_parameter_vector(
+    config: RodfeedConfig, seed: int, batch: int, poses: int
+) -> None:
+    # One evaluation for a whole Jacobian (issue 12): the same chain, vector by vector.
+    layout = Layout.from_rig(config.rig)
+    rng = np.random.default_rng(seed)
+    values = rng.normal(0.0, 1.0, (batch, layout.size)) * layout.prior_sigma()
+    sensors = _random_sensors(poses, seed)
+    position, rotation = forward_batch(layout, values, sensors)
+    assert position.shape == (batch, poses, 3)
+    assert rotation.shape == (batch, poses, 3, 3)
+    for b in range(batch):
+        one_position, one_rotation = forward(layout, values[b], sensors)
+        np.testing.assert_allclose(position[b], one_position, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(rotation[b], one_rotation, rtol=0, atol=1e-12)
+    # Zero corrections are the configured rig.
+    nominal, _ = forward(layout, np.zeros(layout.size), sensors)
+    np.testing.assert_allclose(
+        nominal, Chain.from_config(config.rig).poses(*sensors.T)[:, :3], atol=1e-9
+    )
+
+
+def test_central_differences_in_batches_are_the_derivative() -> None:
+    # A known function, cut into batches of one row (rows beyond BATCH_POSES).
+    def f(x: np.ndarray) -> np.ndarray:
+        return np.stack([np.sin(x[:, 0]) * x[:, 1], x[:, 1] ** 3, np.exp(x[:, 0])], axis=1)
+
+    x = np.array([0.3, -1.2])
+    for rows in (1, 10**9):
+        jac = central_differences(f, x, np.array([1e-6, 1e-6]), rows)
+        exact = np.array([[np.cos(0.3) * -1.2, np.sin(0.3)], [0.0, 3 * 1.2**2], [np.exp(0.3), 0.0]])
+        np.testing.assert_allclose(jac, exact, rtol=1e-8, atol=1e-9)

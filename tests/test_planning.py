@@ -7,9 +7,10 @@ import pytest
 
 from compensation.errors import InputError
 from compensation.grid import out_of_range
-from compensation.identification import jacobian_for_planning
 from compensation.kinematics import Chain
 from compensation.planning import plan_poses
+from compensation.uncertainty import jacobian_for_planning
+from compensation.validity import support_distance
 from config import RodfeedConfig
 from config.schema import Exclusion, Interval
 from tests.conftest import random_sensors
@@ -72,3 +73,45 @@ def test_coverage_term_spreads_the_plan(config: RodfeedConfig, chain: Chain) -> 
 def test_budget_must_be_positive(config: RodfeedConfig, chain: Chain) -> None:
     with pytest.raises(InputError):
         plan_poses(0, chain, config.working_range)
+
+
+@pytest.mark.parametrize("budget", [12, 24])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_small_plans_leave_no_part_of_the_range_unanswered(
+    config: RodfeedConfig, chain: Chain, budget: int, seed: int
+) -> None:
+    # Issue 12: coverage in the validity's own unit. In the unit cube 12 poses left 22 %
+    # of the range beyond the support distance.
+    c = config.compensation
+    scale = np.array(c.support_scale.as_tuple())
+    plan = plan_poses(budget, chain, config.working_range, seed=seed, support_scale=scale)
+    probe = random_sensors(4000, np.random.default_rng(seed + 10))
+    answered = support_distance(plan, probe, scale) <= c.max_support_distance
+    assert answered.mean() >= 0.98
+
+
+def test_a_tighter_support_distance_spreads_the_plan(config: RodfeedConfig, chain: Chain) -> None:
+    scale = np.array(config.compensation.support_scale.as_tuple())
+    probe = random_sensors(4000, np.random.default_rng(5))
+    within = {}
+    for limit in (3.0, 5.0):
+        plan = plan_poses(24, chain, config.working_range, seed=0, max_support_distance=limit)
+        within[limit] = float((support_distance(plan, probe, scale) <= 3.0).mean())
+    assert within[3.0] > within[5.0] + 0.02
+
+
+@pytest.mark.parametrize(
+    "keywords",
+    [
+        {"support_scale": np.array([100.0, 0.0, 10.0])},
+        {"support_scale": np.array([100.0, 10.0])},
+        {"support_scale": np.array([100.0, -1.0, 10.0])},
+        {"max_support_distance": 0.0},
+        {"max_support_distance": float("nan")},
+    ],
+)
+def test_a_bad_support_unit_is_refused(
+    config: RodfeedConfig, chain: Chain, keywords: dict[str, object]
+) -> None:
+    with pytest.raises(InputError):
+        plan_poses(12, chain, config.working_range, **keywords)  # type: ignore[arg-type]
