@@ -45,6 +45,9 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--held-out", type=int, default=1000)
     parser.add_argument("--markdown", type=Path, default=None)
+    parser.add_argument(
+        "--coverage-weight", type=float, default=None, help="the plan's (default: the shipped)"
+    )
     args = parser.parse_args()
     config, chain, grid = shipped_rig()
     setup = registry.MethodSetup.from_config(config)
@@ -61,13 +64,27 @@ def main() -> None:
             grid_s = within_working_range(taught_sensors(grid, rng))
             sets.append(("paper", "380 (grid)", TeachingSet(grid_s, truth.teach(grid_s, rng))))
             for budget in BUDGETS:
-                plan = plan_poses(budget, chain, config.working_range, seed=seed)
+                plan = plan_poses(
+                    budget,
+                    chain,
+                    config.working_range,
+                    seed=seed,
+                    support_scale=np.array(config.compensation.support_scale.as_tuple()),
+                    max_support_distance=config.compensation.max_support_distance,
+                    **(
+                        {}
+                        if args.coverage_weight is None
+                        else {"coverage_weight": args.coverage_weight}
+                    ),
+                )
                 sets.append(("auto", f"{budget} (plan)", TeachingSet(plan, truth.teach(plan, rng))))
             for name, label, teaching in sets:
                 model = registry.fit(name, teaching, setup)
                 answer = model.compile(setup).predict(held, weights)
                 ok = answer.answered
                 pos, ang = point_errors(answer.corrected[ok], held_truth[ok])
+                if not ok.any():  # all refused: no error to state
+                    pos = ang = np.array([np.nan])
                 rows.setdefault((structure, f"{name} {label}"), []).append(
                     (
                         float(np.sqrt(np.mean(pos**2))),
@@ -94,7 +111,9 @@ def main() -> None:
                 continue
             v = np.array([r[:4] for r in values])
             picked = ", ".join(sorted({r[4] for r in values}))
-            cells = [f"{np.median(v[:, k]):.3f}, {v[:, k].max():.3f}" for k in range(3)]
+            # Over the seeds that answered anything (a seed whose model refused every
+            # held-out pose has no error; its coverage, 0 %, says so).
+            cells = [f"{np.nanmedian(v[:, k]):.3f}, {np.nanmax(v[:, k]):.3f}" for k in range(3)]
             cells.append(f"{np.median(v[:, 3]):.1%}, {v[:, 3].min():.1%}")
             cells.append(f"{int(np.sum(v[:, 0] <= ref))} of {len(ref)}")
             out.append(f"| {structure} | {label} | {picked} | " + " | ".join(cells) + " |")

@@ -403,7 +403,7 @@ def build_parser(commands: Mapping[str, Command]) -> Parser:
         type=_int_in(0, None, "a number of poses"),
         default=5,
         metavar="N",
-        help="keep every N-th pose back to check the fit (0: none; default 5)",
+        help="keep one pose in N back to check the fit, those best covered (0: none; default 5)",
     )
     p.add_argument("--key-file", type=Path, metavar="K", help="sign with this command key")
     p.set_defaults(run=commands["commission"])

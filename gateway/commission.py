@@ -356,7 +356,12 @@ def load(config: RodfeedConfig, options: GuideOptions) -> Session:
     except OSError as exc:
         raise BadInputError(f"commission: {options.plan_path}: {exc.strerror or exc}") from exc
     try:
-        plan = guide.load_plan(data, str(options.plan_path), options.keep_back_every)
+        plan = guide.load_plan(
+            data,
+            str(options.plan_path),
+            options.keep_back_every,
+            config.compensation.support_scale.as_tuple(),
+        )
     except ValueError as exc:  # TeachingDataError is a CompensationError: main says it
         raise BadInputError(f"commission: --keep-back-every: {exc}") from exc
     if not plan.teach:

@@ -12,8 +12,13 @@ first 8 hex digits of the SHA-256 of the plan file's bytes, ``<i>`` its row in t
 from 1). The teaching file holds the labels, so progress is recovered from the teaching
 data itself, and `teach` is idempotent by label: no restart repeats or loses a pose.
 
-The split is deterministic: every `keep_back_every`-th pose of the plan (i % n == 0) is
-kept back; 0 keeps none back (then there is no check, and no "ready" verdict).
+The split is deterministic: one pose in every `keep_back_every` of the plan is kept back
+(⌊N / keep_back_every⌋ of them; 0 keeps none back: then there is no check, and no
+"ready" verdict), and those are the ones the taught poses around them cover best: one
+by one, the pose nearest (in steps of the support scale) to the poses still to be
+taught, the lower row on a tie. A plan spread for coverage (`rodfeed plan`) has no pose
+to spare at its corners: kept back there, the model refuses it, and the check says
+nothing of where the model answers.
 The order: every pose for the fit in plan order, then the fit, then the kept-back poses.
 """
 
@@ -24,6 +29,8 @@ import math
 from collections.abc import Collection, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Literal
+
+import numpy as np
 
 from compensation.teaching import parse_query_csv
 
@@ -38,6 +45,8 @@ GRIPPER_ANGLE_DEG = 1.0
 # A handful of kept-back poses underestimates the worst case over the working range:
 # "ready" needs the worst of them within this fraction of the gripper's tolerance.
 READY_MARGIN = 0.75
+# `[compensation] support_scale` as shipped: the unit of "nearest" for the kept-back poses.
+SUPPORT_SCALE = (100.0, 100.0, 10.0)
 
 
 @dataclass(frozen=True)
@@ -93,9 +102,32 @@ def plan_id(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()[:8]
 
 
-def load_plan(data: bytes, source: str, keep_back_every: int = 5) -> Plan:
+def kept_back(
+    sensors: Sequence[Sequence[float]], count: int, support_scale: Sequence[float]
+) -> set[int]:
+    """The rows (from 0) of the `count` poses to keep back (see the module)."""
+    steps = np.asarray(sensors, dtype=np.float64).reshape(-1, 3) / np.asarray(support_scale)
+    distance = np.linalg.norm(steps[:, None] - steps[None], axis=2)
+    np.fill_diagonal(distance, np.inf)
+    back: list[int] = []
+    for _ in range(min(count, len(steps) - 1)):
+        nearest = distance.min(axis=1)
+        nearest[back] = np.inf
+        pick = int(np.argmin(nearest))  # the first of equals: the lower row
+        back.append(pick)
+        distance[:, pick] = np.inf  # no longer taught: covers nothing
+    return set(back)
+
+
+def load_plan(
+    data: bytes,
+    source: str,
+    keep_back_every: int = 5,
+    support_scale: Sequence[float] = SUPPORT_SCALE,
+) -> Plan:
     """The plan of a query CSV's bytes; TeachingDataError (file and line) when it is not
-    one, ValueError for a split that leaves nothing to fit."""
+    one, ValueError for a split that leaves nothing to fit. `support_scale`: H mm, L mm,
+    θ degrees of one step (`[compensation] support_scale`)."""
     if keep_back_every < 0 or keep_back_every == 1:
         raise ValueError("keep-back-every must be 0 (none kept back) or at least 2")
     try:
@@ -104,9 +136,12 @@ def load_plan(data: bytes, source: str, keep_back_every: int = 5) -> Plan:
         text = data.decode("utf-8", errors="replace")  # the parser then names the line
     queries = parse_query_csv(text, source)
     pid = plan_id(data)
+    sensors = queries.sensors.tolist()
+    count = len(sensors) // keep_back_every if keep_back_every else 0
+    back = kept_back(sensors, count, support_scale)
     poses = []
-    for i, (h, tr, a) in enumerate(queries.sensors.tolist(), start=1):
-        kind: Kind = "check" if keep_back_every and i % keep_back_every == 0 else "teach"
+    for i, (h, tr, a) in enumerate(sensors, start=1):
+        kind: Kind = "check" if i - 1 in back else "teach"
         prefix = CHECK_PREFIX if kind == "check" else TEACH_PREFIX
         poses.append(PlannedPose(i, f"{prefix}-{pid}-{i}", kind, h, tr, a))
     return Plan(pid, tuple(poses))

@@ -15,12 +15,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from rich.console import Console
 
+from compensation.kinematics import Chain
+from compensation.planning import plan_poses
 from compensation.teaching import (
     TeachingSet,
     format_query_csv,
     format_teaching_csv,
     parse_teaching_csv,
 )
+from compensation.validity import support_distance
+from config import RodfeedConfig
 from drivers.efort.telegram import Pose
 from gateway import guide
 from gateway.commission_tui import render
@@ -44,19 +48,58 @@ def plan_bytes(n: int, seed: int = 0) -> bytes:
 # --- the pure core ----------------------------------------------------------------------
 
 
-def test_plan_labels_name_the_plan_file_and_keep_every_fifth_back() -> None:
+def test_plan_labels_name_the_plan_file_and_keep_one_in_five_back() -> None:
     data = plan_bytes(12)
     plan = guide.load_plan(data, "plan.csv", keep_back_every=5)
-    assert [p.index for p in plan.check] == [5, 10]
+    assert len(plan.check) == 2
     assert len(plan.teach) == 10
-    assert plan.poses[0].label == f"plan-{plan.plan_id}-1"
-    assert plan.poses[4].label == f"check-{plan.plan_id}-5"
+    for pose in plan.poses:
+        prefix = "check" if pose.kind == "check" else "plan"
+        assert pose.label == f"{prefix}-{plan.plan_id}-{pose.index}"
+    assert [p.index for p in plan.poses] == list(range(1, 13))  # the plan's order
     assert guide.load_plan(data, "again.csv", 5) == plan  # deterministic, by content
     other = guide.load_plan(plan_bytes(12, seed=1), "plan.csv", 5)
     assert other.plan_id != plan.plan_id
     assert not guide.load_plan(data, "plan.csv", keep_back_every=0).check
     with pytest.raises(ValueError, match="keep-back-every"):
         guide.load_plan(data, "plan.csv", keep_back_every=1)
+
+
+SCALE = np.array([100.0, 100.0, 10.0])
+
+
+@settings(max_examples=200, deadline=None)
+@given(n=st.integers(2, 40), every=st.sampled_from([2, 3, 5, 7]), seed=st.integers(0, 2**16))
+def test_the_kept_back_poses_are_the_ones_best_covered(n: int, every: int, seed: int) -> None:
+    sensors = np.random.default_rng(seed).uniform(0, 1, (n, 3)) * [400, 880, 180] - [0, 440, 90]
+    count = n // every
+    back = guide.kept_back(sensors.tolist(), count, SCALE)
+    assert len(back) == min(count, n - 1)
+    # One at a time: the first is the pose nearest to any other (the lower row on a tie),
+    # and each further one keeps the earlier ones back.
+    steps = sensors / SCALE
+    distance = np.linalg.norm(steps[:, None] - steps[None], axis=2) + np.diag([np.inf] * n)
+    first = guide.kept_back(sensors.tolist(), 1, SCALE)
+    assert first == {int(np.argmin(distance.min(axis=1)))}
+    for k in range(1, len(back)):
+        assert guide.kept_back(sensors.tolist(), k, SCALE) < guide.kept_back(
+            sensors.tolist(), k + 1, SCALE
+        )
+
+
+def test_a_coverage_plan_keeps_back_poses_the_rest_covers(
+    config: RodfeedConfig, chain: Chain
+) -> None:
+    # `rodfeed plan` spreads its poses for coverage: the kept-back ones must still be
+    # within the support distance of the rest, or the check would be refused. (12 poses
+    # have none to spare: the two kept back are at 4.9-5.3 steps from the other ten.)
+    for seed in range(5):
+        sensors = plan_poses(15, chain, config.working_range, seed=seed)
+        plan = guide.load_plan(format_query_csv(sensors).encode(), "p", 5)
+        taught = np.array([[p.height_mm, p.translation_mm, p.angle_deg] for p in plan.teach])
+        checks = np.array([[p.height_mm, p.translation_mm, p.angle_deg] for p in plan.check])
+        distance = support_distance(taught, checks, SCALE)
+        assert np.all(distance <= config.compensation.max_support_distance)
 
 
 @settings(max_examples=200, deadline=None)
@@ -285,7 +328,9 @@ def test_a_commissioning_run_through_the_guide_survives_being_killed(
 ) -> None:
     broker: Broker = broker_factory(credentials=OPERATOR)
     plan_path = tmp_path / "plan.csv"
-    rodfeed("plan", "--budget", "12", "--out", plan_path)
+    # 15 poses, 3 kept back: a plan spread for coverage has no pose to spare in 12 (the
+    # two kept back would be at the edge of what the other ten support).
+    rodfeed("plan", "--budget", "15", "--out", plan_path)
     plan = guide.load_plan(plan_path.read_bytes(), str(plan_path), 5)
     model_path = tmp_path / "model.json"
     teach_file = tmp_path / "state" / "teach.csv"
@@ -310,18 +355,18 @@ def test_a_commissioning_run_through_the_guide_survives_being_killed(
     labels = teaching_labels(teach_file)
     # Every pose of the plan exactly once: none lost, none repeated.
     assert sorted(labels) == sorted(p.label for p in plan.poses)
-    assert len(labels) == len(set(labels)) == 12
+    assert len(labels) == len(set(labels)) == 15
     # The fit came before the kept-back poses were taught, and left them out.
-    assert [label.split("-")[0] for label in labels[-2:]] == ["check", "check"]
+    assert [label.split("-")[0] for label in labels[-3:]] == ["check"] * 3
     document = json.loads(model_path.read_text())
     assert document["method"] == "kinematic"
-    assert document["provenance"]["rows_used"] == 10, document["provenance"]
+    assert document["provenance"]["rows_used"] == 12, document["provenance"]
     # The restarted guide began where the first had stopped.
     assert lines[0]["k"] >= 4
     assert lines[0]["plan_id"] == plan.plan_id
     assert json.loads(outputs["killed"].splitlines()[0])["k"] == 0
     verdict = lines[-1]["verdict"]
-    assert verdict["checked"] == 2, verdict
+    assert verdict["checked"] == 3, verdict
     assert 0 < verdict["position_mm"]["max"] < 2.0
     assert verdict["angle_deg"]["max"] < 1.0
     assert "expected error" in lines[-1]["line"]
