@@ -18,10 +18,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from compensation import registry
-from compensation.evaluation import pose_errors
+from compensation.errors import Reason
+from compensation.evaluation import point_errors, pose_errors
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
-from compensation.methods import Step
+from compensation.methods import FittedPredictor, Step
 from compensation.planning import plan_poses
 from compensation.teaching import (
     SENSOR_COLUMNS,
@@ -39,7 +40,7 @@ from drivers.sim.sensors import SensorTruth
 from drivers.sim.truth import GroundTruth, Structure, teach_positions
 from gateway import offline
 from gateway.offline import BadInputError, number
-from gateway.report import ReportData
+from gateway.report import Refusals, ReportData
 
 if TYPE_CHECKING:
     pass
@@ -101,6 +102,8 @@ def plan(
         config.working_range,
         seed,
         mm_per_deg=config.compensation.identification_mm_per_deg,
+        support_scale=np.array(config.compensation.support_scale.as_tuple()),
+        max_support_distance=config.compensation.max_support_distance,
         step=None if progress is None else progress(budget),
     )
 
@@ -165,6 +168,7 @@ def evaluate(
         _line("theoretical", theoretical, heldout.poses, {"taught_poses": 0})
     ]
     predicted: dict[str, np.ndarray] = {"theoretical": theoretical}
+    refusals: dict[str, Refusals] = {}
     for name in method_names:
         if name not in offline.METHODS:
             raise BadInputError(
@@ -201,8 +205,25 @@ def evaluate(
         refused = {int(r): int(np.sum(result.reason == r)) for r in np.unique(result.reason) if r}
         if refused:
             extra["refused_by_reason"] = refused
+        if isinstance(predictor, FittedPredictor):
+            refusals[label] = _refusals(predictor, heldout, result.reason)
         lines.append(_line(name, result.corrected, heldout.poses, extra))
-    return lines, ReportData(heldout, teaching, predicted)
+    return lines, ReportData(heldout, teaching, predicted, refusals)
+
+
+def _refusals(predictor: FittedPredictor, heldout: TeachingSet, reason: np.ndarray) -> Refusals:
+    """What a fitted method would have answered where its validity refused (0x84): the
+    evidence that it refuses where it would have been wrong. Never for a feed."""
+    unchecked = predictor.unchecked(heldout.sensors)
+    position_mm, _ = point_errors(unchecked.corrected, heldout.poses)
+    return Refusals(
+        position_mm,
+        np.asarray(reason == int(Reason.NO_COMPENSATION)),
+        unchecked.support_distance,
+        unchecked.uncertainty_mm,
+        predictor.max_support_distance,
+        predictor.max_std_mm,
+    )
 
 
 def _labelled(step: Step, name: str) -> Step:

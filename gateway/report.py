@@ -7,7 +7,11 @@ PNG plots), made from what `gateway.commissioning.evaluate` computed.
   the gripper's 2 mm tolerance marked on the scale, the taught poses in the legend, and
   the held-out poses a method refused drawn as such (a grey ×), not left blank;
 * the binned median and 95th percentile of the position and orientation errors against
-  the distance to the nearest taught pose, with the tolerances (2 mm, 1°) drawn.
+  the distance to the nearest taught pose, with the tolerances (2 mm, 1°) drawn;
+* where a fitted method refused (0x84): the error it would have made there against
+  its predictive std (or its support distance, where it has no std), with its bound, and
+  the RMS of the refused against the answered: the evidence that it refuses where it
+  would have been wrong.
 
 All file writes are atomic; matplotlib loads only here.
 """
@@ -16,7 +20,7 @@ from __future__ import annotations
 
 import datetime as dt
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -41,13 +45,31 @@ MAX_BINS = 12
 
 
 @dataclass(frozen=True)
+class Refusals:
+    """One fitted method's validity on the held-out poses (N,): the position error of
+    its prediction had it not refused, which it refused (0x84), and why."""
+
+    position_mm: np.ndarray
+    refused: np.ndarray  # bool
+    support_distance: np.ndarray
+    std_mm: np.ndarray | None
+    max_support_distance: float
+    max_std_mm: float
+
+    def rms(self, which: np.ndarray) -> float | None:
+        values = self.position_mm[which]
+        return float(np.sqrt(np.mean(values**2))) if len(values) else None
+
+
+@dataclass(frozen=True)
 class ReportData:
-    """What the report plots: both sets, and each method's predicted held-out poses (NaN
-    rows where a method refused)."""
+    """What the report plots: both sets, each method's predicted held-out poses (NaN
+    rows where a method refused), and the fitted methods' refusals."""
 
     heldout: TeachingSet
     teaching: TeachingSet
     predicted: dict[str, np.ndarray]
+    refusals: dict[str, Refusals] = field(default_factory=dict)
 
 
 def _fmt(value: float | None) -> str:
@@ -213,6 +235,72 @@ def _against_distance(config: RodfeedConfig, data: ReportData, directory: Path) 
     _save(fig, directory / "error-vs-distance.png")
 
 
+def refusal_section(data: ReportData, directory: Path) -> list[str]:
+    """The refused against the answered, per fitted method that refused anything: a plot
+    (refusals.png: error against support distance, and against the predictive std where
+    the method has one) and the page's lines; none when no method refused."""
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    shown = {label: r for label, r in data.refusals.items() if r.refused.any()}
+    if not shown:
+        return []
+    fig, axes = plt.subplots(
+        len(shown), 2, figsize=(11, 4.2 * len(shown)), constrained_layout=True, squeeze=False
+    )
+    rows = []
+    for (by_distance, by_std), (label, r) in zip(axes, shown.items(), strict=True):
+        known = np.isfinite(r.position_mm)
+        far = known & r.refused & ~(r.support_distance <= r.max_support_distance)
+        groups = (
+            ("answered", known & ~r.refused, "C0", "."),
+            ("refused: beyond the support", far, "0.5", "x"),
+            ("refused: beyond the std bound", known & r.refused & ~far, "C3", "x"),
+        )
+        std = r.std_mm if r.std_mm is not None and np.isfinite(r.std_mm).any() else None
+        panels = [(by_distance, r.support_distance, r.max_support_distance,
+                   "distance to the nearest taught pose (support steps)")]  # fmt: skip
+        if std is not None:
+            panels.append((by_std, std, r.max_std_mm, "predictive std of the position (mm)"))
+        else:
+            by_std.set_axis_off()
+        for ax, x, bound, xlabel in panels:
+            for what, which, colour, marker in groups:
+                if which.any():
+                    n, rms = int(which.sum()), _fmt(r.rms(which))
+                    ax.scatter(x[which], r.position_mm[which], s=10, color=colour, marker=marker,
+                               label=f"{what}: {n}, RMS {rms} mm")  # fmt: skip
+            if np.isfinite(bound):
+                ax.axvline(bound, color="black", linewidth=0.8, linestyle=":")
+            ax.axhline(TOLERANCE_MM, color="grey", linewidth=0.8, linestyle="--")
+            ax.set_xlabel(xlabel)
+            ax.set_ylabel("position error had it answered (mm)")
+            ax.set_ylim(bottom=0.0)
+            ax.set_title(label, fontsize=9)
+            ax.legend(fontsize=7)
+        rows.append(
+            f"| {label} | "
+            + " | ".join(f"{int(w.sum())}, {_fmt(r.rms(w))}" for _, w, _, _ in groups)
+            + " |"
+        )
+    _save(fig, directory / "refusals.png")
+    return [
+        "## Where the models refuse",
+        "",
+        "The position error a method would have made at the held-out poses it refused",
+        "(0x84), against the error where it answered: a refusal belongs where the error",
+        "would have been large. Count and position RMS (mm) of each group; on the plots",
+        "the dotted line is the bound (`max_support_distance`, `max_std_mm`), the dashed",
+        "one the tolerance.",
+        "",
+        "| method | answered | refused: beyond the support | refused: beyond the std bound |",
+        "|---|---|---|---|",
+        *rows,
+        "",
+        "![refusals](refusals.png)",
+        "",
+    ]
+
+
 def _rows(lines: list[dict[str, Any]]) -> list[str]:
     rows = []
     for line in lines:
@@ -277,6 +365,7 @@ def write_report(
         "",
         "![error vs distance](error-vs-distance.png)",
         "",
+        *refusal_section(data, directory),
     ]
     path = directory / "report.md"
     write_atomic(path, "\n".join(page))

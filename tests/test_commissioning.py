@@ -221,3 +221,35 @@ def test_replay_and_the_gateway_use_a_fitted_model(sets: dict[str, Path], tmp_pa
             assert system.gateway.model_info["method"] in ("kinematic", "kinematic+gp")
 
     run(body())
+
+
+def test_the_report_shows_that_refused_poses_are_the_ones_with_large_errors(
+    sets: dict[str, Path],
+) -> None:
+    # The paper's layout: one sector, 16 poses; held-out over the whole range. Away from
+    # the sector the identification extrapolates: its std refuses near it, the support
+    # distance farther out, and both where the error would have been large.
+    root = sets["root"]
+    sector = root / "sector.csv"
+    rows = [
+        f"{h},{length},{t}" for h in (100, 200) for t in (10, 20) for length in (-110, 0, 220, 440)
+    ]
+    sector.write_text("height_mm,translation_mm,angle_deg\n" + "\n".join(rows) + "\n")
+    taught = root / "sector-taught.csv"
+    rodfeed("simulate", sector, "--out", taught, "--structure", "compliant")
+    report = root / "sector-report"
+    rodfeed("evaluate", taught, sets["heldout"], "--method", "kinematic", "--report", report)
+    page = (report / "report.md").read_text()
+    assert "## Where the models refuse" in page
+    section = page.split("## Where the models refuse")[1]
+    row = next(line for line in section.splitlines() if line.startswith("| kinematic | "))
+    cells = [cell.strip() for cell in row.strip("|").split("|")]
+    groups = [cell.split(", ") for cell in cells[1:]]
+    (answered, answered_rms), (far, far_rms), (unsure, unsure_rms) = groups
+    assert int(answered) + int(far) + int(unsure) == 300
+    assert int(far) > 0 and int(unsure) > 0
+    assert int(answered) > 0
+    assert float(answered_rms) < 1.0
+    assert float(unsure_rms) > 1.5 * float(answered_rms)
+    assert float(far_rms) > 2 * float(unsure_rms)
+    assert (report / "refusals.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
