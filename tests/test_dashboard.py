@@ -273,7 +273,8 @@ def test_a_hash_checks_its_password_and_no_other(password: str, other: str) -> N
     assert auth.check_password(other, stored) == (other == password)
     # The configuration takes it; the password itself is never in it.
     assert DashboardConfig(operator_password_hash=text).operator_password_hash == text
-    assert password not in text.split("$")
+    # (After the scheme and its three cost numbers, which a password "1" may equal.)
+    assert password not in text.split("$")[4:]
 
 
 def test_the_default_cost_and_a_fresh_salt() -> None:
