@@ -241,6 +241,22 @@ def _cross_validate(
     }
 
 
+@dataclass
+class FitCache:
+    """What fits of several methods to one teaching set share (`rodfeed evaluate` fits
+    them all): the identification and the residual GP, each fitted once. The same
+    numbers as fitting each method alone (the fits are deterministic); a cache is
+    for one teaching set, and refuses another."""
+
+    teaching: TeachingSet
+    kinematic: KinematicModel | None = None
+    residuals: dict[tuple[int, int, int], ResidualModel] = field(default_factory=dict)
+
+    def check(self, teaching: TeachingSet) -> None:
+        if teaching is not self.teaching:
+            raise InputError("a fit cache belongs to the teaching set it was made for")
+
+
 def fit_method(  # noqa: PLR0917 - the common protocol of every method
     name: str,
     teaching: TeachingSet,
@@ -254,6 +270,7 @@ def fit_method(  # noqa: PLR0917 - the common protocol of every method
     seed: int = 0,
     gp_max_points: int = HYPER_MAX_POINTS,
     step: Step = _no_step,
+    cache: FitCache | None = None,
 ) -> FittedMethod | LocalModel:
     """Fit one method (`kinematic`, `kinematic+gp`, `kinematic+local` or `auto`) to a
     teaching set (`kinematic+local`: `compensation.sector`).
@@ -282,7 +299,14 @@ def fit_method(  # noqa: PLR0917 - the common protocol of every method
     support = np.asarray(teaching.sensors, dtype=np.float64).copy()
     support_scale = np.asarray(scales.support, dtype=np.float64)
     step("identification of the kinematic parameters")
-    kin = identify(teaching, rig, mm_per_deg=scales.mm_per_deg)
+    if cache is not None:
+        cache.check(teaching)
+    if cache is not None and cache.kinematic is not None:
+        kin = cache.kinematic
+    else:
+        kin = identify(teaching, rig, mm_per_deg=scales.mm_per_deg)
+        if cache is not None:
+            cache.kinematic = kin
     if name == "kinematic":
         return FittedMethod("kinematic", kin, None, support, support_scale)
     local_note: dict[str, object] = {}
@@ -315,16 +339,24 @@ def fit_method(  # noqa: PLR0917 - the common protocol of every method
             },
         )
     rp, rr = kinematic_residuals(kin, teaching)
-    residual = ResidualModel.fit(
-        teaching.sensors,
-        rp,
-        rr,
-        input_scale=scales.gp_input,
-        restarts=restarts,
-        seed=seed,
-        max_points=gp_max_points,
-        step=step,
-    )
+    key = (restarts, seed, gp_max_points)
+    residual = None if cache is None else cache.residuals.get(key)
+    if residual is None:
+        residual = ResidualModel.fit(
+            teaching.sensors,
+            rp,
+            rr,
+            input_scale=scales.gp_input,
+            restarts=restarts,
+            seed=seed,
+            max_points=gp_max_points,
+            step=step,
+        )
+        if cache is not None:
+            cache.residuals[key] = residual
+    else:
+        step("Gaussian process of the position residuals")  # as many steps as a fit
+        step("Gaussian process of the orientation residuals")
     if name == "kinematic+gp":
         return FittedMethod("kinematic+gp", kin, residual, support, support_scale)
     cv = _cross_validate(

@@ -25,7 +25,6 @@ from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import qmc
 
 from compensation.errors import InputError
 from compensation.grid import out_of_range
@@ -84,6 +83,9 @@ def plan_poses(
     if budget < 1:
         raise InputError(f"a plan needs a budget of at least 1 pose, got {budget}")
     low, high = _bounds(working)
+    # scipy.stats takes 0.4-0.8 s to import (every distribution): only when planning.
+    from scipy.stats import qmc  # noqa: PLC0415
+
     sample = qmc.Sobol(d=3, scramble=True, seed=seed).random_base2(CANDIDATES_LOG2)
     # The box's corners and edge midpoints belong to the candidates: the lever arms.
     corners = (

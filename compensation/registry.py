@@ -35,6 +35,7 @@ from compensation.methods import (
     AUTO_MIN_GAIN,
     AUTO_MIN_POSES,
     FITTED_NAMES,
+    FitCache,
     FittedMethod,
     FittedPredictor,
     RigScales,
@@ -319,12 +320,15 @@ class Method:
 
     name: MethodName
     summary: str
-    fit: Callable[[TeachingSet, MethodSetup, Step], FittedModel]
+    fit: Callable[[TeachingSet, MethodSetup, Step, FitCache | None], FittedModel]
     # None: its models are stored under another entry's name (`auto`).
     load: Callable[[ModelDocument, MethodSetup, str], FittedModel] | None = None
 
 
-def _fit_paper(teaching: TeachingSet, setup: MethodSetup, step: Step) -> FittedModel:
+def _fit_paper(
+    teaching: TeachingSet, setup: MethodSetup, step: Step, cache: FitCache | None
+) -> FittedModel:
+    del cache  # nothing to share: the paper's method fits its lines on its own
     step("boundary-line fits")
     grid = SectorGrid.from_config(setup.sectors, setup.working)
     model = paper.fit(
@@ -348,8 +352,12 @@ def _load_paper(document: ModelDocument, setup: MethodSetup, source: str) -> Fit
     return PaperFit(paper_model_from_file(document, setup.rig, setup.sectors, source))
 
 
-def _fitter(name: MethodName) -> Callable[[TeachingSet, MethodSetup, Step], FittedModel]:
-    def fit(teaching: TeachingSet, setup: MethodSetup, step: Step) -> FittedModel:
+def _fitter(
+    name: MethodName,
+) -> Callable[[TeachingSet, MethodSetup, Step, FitCache | None], FittedModel]:
+    def fit(
+        teaching: TeachingSet, setup: MethodSetup, step: Step, cache: FitCache | None
+    ) -> FittedModel:
         fitted = fit_method(
             name,
             teaching,
@@ -359,6 +367,7 @@ def _fitter(name: MethodName) -> Callable[[TeachingSet, MethodSetup, Step], Fitt
             setup.working,
             scales=setup.scales,
             step=step,
+            cache=cache,
         )
         if isinstance(fitted, sector.LocalModel):
             return LocalFit(fitted)
@@ -449,11 +458,16 @@ def describe_methods() -> list[dict[str, str]]:
 
 
 def fit(
-    name: str, teaching: TeachingSet, setup: MethodSetup, step: Step | None = None
+    name: str,
+    teaching: TeachingSet,
+    setup: MethodSetup,
+    step: Step | None = None,
+    cache: FitCache | None = None,
 ) -> FittedModel:
     """Method `name` fitted to a teaching set, in memory; `step` is told what comes next,
-    `fit_steps(name, len(teaching))` times."""
-    return method(name).fit(teaching, setup, step or _no_step)
+    `fit_steps(name, len(teaching))` times; `cache` shares the identification and the GP
+    between fits of several methods to the same set (`methods.FitCache`)."""
+    return method(name).fit(teaching, setup, step or _no_step, cache)
 
 
 def fit_steps(name: str, poses: int) -> int:

@@ -22,7 +22,7 @@ from compensation.errors import Reason
 from compensation.evaluation import point_errors, pose_errors
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
-from compensation.methods import FittedPredictor, Step
+from compensation.methods import FitCache, FittedPredictor, Step
 from compensation.planning import plan_poses
 from compensation.teaching import (
     SENSOR_COLUMNS,
@@ -176,6 +176,7 @@ def evaluate(
             )
     total = sum(registry.fit_steps(name, len(teaching)) + 1 for name in method_names)
     step = None if progress is None else progress(total)
+    cache = FitCache(teaching)  # one identification, one GP, for every method
     for name in method_names:
         started = time.perf_counter()
         # In memory, with the checks a model file gets on load (interfaces §14).
@@ -186,6 +187,7 @@ def evaluate(
                 name,
                 str(teach_path),
                 None if step is None else _labelled(step, name),
+                cache=cache,
             )
         except BadInputError as exc:
             lines.append({"method": name, "error": str(exc)})

@@ -24,7 +24,7 @@ from compensation.errors import InputError, ModelFileError, Reason, UnfittableEr
 from compensation.grid import out_of_range
 from compensation.kinematics import POSE_KEYS, Chain
 from compensation.limits import TargetLimits, refuse_beyond_limits
-from compensation.methods import Step
+from compensation.methods import FitCache, Step
 from compensation.model_file import Provenance, model_to_text, parse_model_text
 from compensation.registry import FittedModel, MethodSetup
 from compensation.sensors import corrected_value, factory_error_percent, two_point_calibration
@@ -138,12 +138,15 @@ def fit_model(
     method: str,
     source: str,
     step: Step | None = None,
+    *,
+    cache: FitCache | None = None,
 ) -> FittedModel:
     """`method` fitted to a teaching set, in memory; `source` names the set in errors;
-    `step` is told what the fit does next (`registry.fit_steps` times)."""
+    `step` is told what the fit does next (`registry.fit_steps` times); `cache` shares
+    the fits' common parts between methods (`methods.FitCache`)."""
     _known_method(method)
     try:
-        return registry.fit(method, teaching, MethodSetup.from_config(config), step)
+        return registry.fit(method, teaching, MethodSetup.from_config(config), step, cache)
     except UnfittableError as exc:
         raise BadInputError(f"{source}: {exc}") from exc
 
@@ -182,7 +185,27 @@ def save_fit(
         requested_method=method,
     )
     write_atomic(out_path, document)
-    return {"model": str(out_path), **fitted.summary(method, len(teaching), number)}
+    summary = fitted.summary(method, len(teaching), number)
+    answers = answered_share(config, build_predictor(config, fitted))
+    return {"model": str(out_path), **summary, "answers_of_working_range": number(answers)}
+
+
+# Probes of `answered_share` per axis: a 13 x 13 x 13 lattice over the working range box.
+COVERAGE_PROBES = 13
+
+
+def answered_share(config: RodfeedConfig, predictor: Predictor) -> float:
+    """The share of the working range (without its exclusions) where `predictor`
+    answers, on a fixed lattice of probes: where the validity (support, std) lets it."""
+    w = config.working_range
+    axes = [
+        np.linspace(b.min, b.max, COVERAGE_PROBES)
+        for b in (w.height_mm, w.translation_mm, w.angle_deg)
+    ]
+    probes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    answer = predictor.predict(probes, config.compensation.paper)
+    inside = answer.reason != int(Reason.OUT_OF_RANGE)
+    return float(np.mean(answer.reason[inside] == 0)) if inside.any() else 0.0
 
 
 def fit(

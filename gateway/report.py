@@ -42,6 +42,10 @@ TOLERANCE_DEG = 1.0
 # Bins of the distance plot: equal counts of held-out poses, at least this many each.
 MIN_PER_BIN = 12
 MAX_BINS = 12
+# The error maps' fixed layout (figure fractions): three maps, the colour bar at the
+# right, the legend below.
+MAP_GRID = {"left": 0.05, "right": 0.89, "bottom": 0.21, "top": 0.86, "wspace": 0.06}
+MAP_COLOURBAR = (0.905, 0.21, 0.013, 0.65)  # left, bottom, width, height
 
 
 @dataclass(frozen=True)
@@ -124,7 +128,9 @@ def _error_maps(config: RodfeedConfig, data: ReportData, directory: Path) -> lis
     top_mm = colour_scale_mm([e for label, e in errors.items() if label != "theoretical"])
     images: list[tuple[str, str]] = []
     for label, position in errors.items():
-        fig, axes = plt.subplots(1, 3, figsize=(13, 4.2), sharey=True, layout="constrained")
+        # A fixed layout: matplotlib's constrained one took 40 % of the report's time.
+        fig = plt.figure(figsize=(13, 4.6))
+        axes = fig.subplots(1, 3, sharey=True, gridspec_kw=MAP_GRID)
         refused = ~np.isfinite(position)
         scatter = None
         for ax, lo, hi in zip(axes, bands[:-1], bands[1:], strict=True):
@@ -166,11 +172,11 @@ def _error_maps(config: RodfeedConfig, data: ReportData, directory: Path) -> lis
             for handle, text in zip(*ax.get_legend_handles_labels(), strict=True):
                 handles.setdefault(text, handle)
         if handles:
-            fig.legend(list(handles.values()), list(handles), loc="outside lower center", ncols=2)
+            fig.legend(list(handles.values()), list(handles), loc="lower center", ncols=2)
         assert scatter is not None
         bar = fig.colorbar(
             scatter,
-            ax=axes,
+            cax=fig.add_axes(MAP_COLOURBAR),
             label=f"position error (mm); white line: the {TOLERANCE_MM:g} mm tolerance",
             extend="max",
         )

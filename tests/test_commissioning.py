@@ -247,9 +247,14 @@ def test_the_report_shows_that_refused_poses_are_the_ones_with_large_errors(
     groups = [cell.split(", ") for cell in cells[1:]]
     (answered, answered_rms), (far, far_rms), (unsure, unsure_rms) = groups
     assert int(answered) + int(far) + int(unsure) == 300
-    assert int(far) > 0 and int(unsure) > 0
+    assert int(far) > 0
+    assert int(unsure) > 0
     assert int(answered) > 0
     assert float(answered_rms) < 1.0
     assert float(unsure_rms) > 1.5 * float(answered_rms)
     assert float(far_rms) > 2 * float(unsure_rms)
     assert (report / "refusals.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # `fit` says how little of the range such a model answers; a 48-pose plan, all of it.
+    fitted = lines(rodfeed("fit", taught, "--out", root / "sector.json", "--method", "kinematic"))
+    assert 0 < fitted[0]["answers_of_working_range"] < 0.3
+    assert json.loads(sets["fit"].read_text())["answers_of_working_range"] >= 0.98

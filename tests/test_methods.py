@@ -15,9 +15,11 @@ from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
 from compensation.methods import (
     AUTO_MIN_POSES,
+    FitCache,
     FittedMethod,
     RigScales,
     fit_method,
+    fit_steps,
     support_distance,
     validity_reasons,
 )
@@ -238,3 +240,36 @@ def test_point_errors_per_pose_with_refusals() -> None:
     assert angle[0] == pytest.approx(2.0)
     assert np.isnan(position[1])
     assert np.isnan(angle[1])
+
+
+def test_a_shared_fit_cache_changes_no_number(config: RodfeedConfig, chain: Chain) -> None:
+    # `rodfeed evaluate` fits every method to one set with one identification and GP.
+    truth = GroundTruth.from_seed(config.rig, 1, structure="compliant")
+    plan = plan_poses(40, chain, config.working_range, seed=2)
+    teaching = TeachingSet(plan, truth.teach(plan, np.random.default_rng(4)))
+    cache = FitCache(teaching)
+    steps: dict[str, list[str]] = {}
+    for name in ("kinematic", "kinematic+gp", "kinematic+local", "auto"):
+        alone = fit_method(name, teaching, chain, config.rig, scales=_scales(config), restarts=1)
+        told: list[str] = []
+        shared = fit_method(
+            name,
+            teaching,
+            chain,
+            config.rig,
+            scales=_scales(config),
+            restarts=1,
+            cache=cache,
+            step=told.append,
+        )
+        assert json.dumps(shared.to_parameters()) == json.dumps(alone.to_parameters())
+        steps[name] = told
+    assert cache.kinematic is not None
+    assert len(cache.residuals) == 1
+    # A progress bar still gets every step it was promised.
+    assert [len(steps[n]) for n in ("kinematic", "kinematic+gp")] == [
+        fit_steps(n, len(teaching)) for n in ("kinematic", "kinematic+gp")
+    ]
+    other = TeachingSet(plan.copy(), teaching.poses.copy())
+    with pytest.raises(InputError, match="fit cache"):
+        fit_method("kinematic", other, chain, config.rig, scales=_scales(config), cache=cache)
