@@ -32,7 +32,7 @@ Pure: numpy in, numpy out.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -41,9 +41,9 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from compensation.covariance import checked_covariance, covariance_of_fit
 from compensation.errors import InputError
 from compensation.kinematics import VARIABLES, Chain
+from compensation.linearisation import central_differences, checked_covariance, covariance_of_fit
 from compensation.rotations import axis_rotation, matrix_from_zyz_deg, zyz_deg_from_matrix
 from compensation.teaching import TeachingSet
 from config.base import JOINT_VARIABLES, SENSOR_NAMES
@@ -229,25 +229,6 @@ def _pose_residuals(
     p, r = forward_batch(layout, values, sensors)
     d = mm_per_deg * orientation_residual_deg(r, rotations)
     return np.concatenate([(p - positions).reshape(len(p), -1), d.reshape(len(p), -1)], axis=1)
-
-
-# A Jacobian evaluates its central differences in batches of at most this many poses
-# (parameter vectors × poses): a few MB of rotation matrices at a time.
-BATCH_POSES = 40_000
-
-
-def central_differences(
-    f: Callable[[FloatArray], FloatArray], x: FloatArray, steps: FloatArray, rows: int
-) -> FloatArray:
-    """Central differences of `f`, which maps B points (B, P) to B rows (B, R), at `x`:
-    exact to round-off for these smooth, nearly linear models. `rows`: poses per
-    evaluation (the batch size follows from it)."""
-    shift = np.diag(steps)
-    points = np.concatenate([x + shift, x - shift])  # (2P, P): all + first, then all −
-    chunk = max(1, BATCH_POSES // max(rows, 1))
-    values = np.concatenate([f(points[i : i + chunk]) for i in range(0, len(points), chunk)])
-    plus, minus = values[: len(x)], values[len(x) :]
-    return np.asarray(((plus - minus) / (2.0 * steps[:, None])).T, dtype=np.float64)
 
 
 def _normalise_columns(jac: FloatArray) -> tuple[FloatArray, FloatArray]:

@@ -18,8 +18,9 @@ world-frame rotation vector; Euler angles appear only at output (canonical Z-Y-Z
 as `Chain.poses`).
 
 Validity: each fitted model keeps its support, the taught sensor positions; a query
-too far from them, or where `kinematic+gp`'s predictive std exceeds its bounds, is
-refused (0x84): `compensation.validity`, whose names this module re-exports.
+too far from them, or where its predictive std (the identification's,
+`compensation.uncertainty`, and `kinematic+gp`'s GP's) exceeds its bounds, is refused
+(0x84): `compensation.validity`, whose names this module re-exports.
 
 The rig's units of sensor space (that support scale, the residual GP's input spans and
 the identification's weight of degrees against mm) come from the configuration, in
@@ -38,13 +39,14 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from compensation.crossval import AUTO_FOLDS, CV_MAX_POINTS, cross_validate, kinematic_residuals
 from compensation.errors import InputError, Reason
 from compensation.grid import out_of_range
-from compensation.identification import KinematicModel, identify, orientation_residual_deg
+from compensation.identification import KinematicModel, identify
 from compensation.kinematics import Chain
 from compensation.paper import METHOD as PAPER
 from compensation.residual import HYPER_MAX_POINTS, ResidualModel
-from compensation.rotations import matrix_from_zyz_deg, zyz_deg_from_matrix
+from compensation.rotations import zyz_deg_from_matrix
 from compensation.teaching import TeachingSet
 from compensation.uncertainty import StdLattice
 from compensation.validity import Bounds, combined_std, why_invalid
@@ -70,9 +72,6 @@ FITTED_NAMES: tuple[FittedName, ...] = get_args(FittedName)
 AUTO_MIN_POSES = 30
 # ... if it lowers the cross-validated error by at least this fraction.
 AUTO_MIN_GAIN = 0.05
-AUTO_FOLDS = 5
-# In cross-validation the GP hyperparameters are refitted on at most this many poses.
-CV_MAX_POINTS = 120
 
 
 @dataclass(frozen=True)
@@ -163,19 +162,6 @@ class FittedMethod:
         )
 
 
-def kinematic_residuals(
-    model: KinematicModel, teaching: TeachingSet
-) -> tuple[FloatArray, FloatArray]:
-    """Taught − kinematic: positions (N, 3) mm and δ = log(R_taught · R_kinᵀ) (N, 3) degrees."""
-    position, rotation = model.frames(teaching.sensors)
-    taught = matrix_from_zyz_deg(teaching.poses[:, 3:])
-    return teaching.poses[:, :3] - position, orientation_residual_deg(taught, rotation)
-
-
-def _subset(teaching: TeachingSet, rows: NDArray[np.intp]) -> TeachingSet:
-    return TeachingSet(teaching.sensors[rows], teaching.poses[rows])
-
-
 def _no_step(what: str) -> None:
     del what
 
@@ -190,55 +176,6 @@ def fit_steps(name: str, poses: int) -> int:
     if name == "kinematic+gp":
         return 3
     return 3 + AUTO_FOLDS
-
-
-def _cross_validate(
-    teaching: TeachingSet,
-    rig: RigConfig,
-    *,
-    full: KinematicModel,
-    scales: RigScales,
-    seed: int,
-    max_points: int = CV_MAX_POINTS,
-    step: Step = _no_step,
-) -> dict[str, float]:
-    """K-fold RMS errors of positions (mm) and orientations (°), without and with the GP.
-
-    Each fold refits everything on its training part: the identification (warm-started)
-    and the GP with its hyperparameters (one start, on at most `max_points` poses), so
-    that a GP that only learnt the noise does not look better than it is."""
-    n = len(teaching)
-    order = np.random.default_rng(seed).permutation(n)
-    sq: dict[str, list[FloatArray]] = {"kp": [], "kr": [], "gp": [], "gr": []}
-    for fold in range(AUTO_FOLDS):
-        step(f"cross-validation, fold {fold + 1} of {AUTO_FOLDS}")
-        test = np.sort(order[fold::AUTO_FOLDS])
-        train = np.setdiff1d(np.arange(n), test)
-        train_set, test_set = _subset(teaching, train), _subset(teaching, test)
-        kin = identify(train_set, rig, mm_per_deg=scales.mm_per_deg, initial=full.values)
-        rp, rr = kinematic_residuals(kin, train_set)
-        tp, tr = kinematic_residuals(kin, test_set)
-        gp = ResidualModel.fit(
-            train_set.sensors,
-            rp,
-            rr,
-            input_scale=scales.gp_input,
-            restarts=1,
-            seed=seed + fold,
-            max_points=max_points,
-        )
-        gp_p, gp_r, _, _ = gp.predict(test_set.sensors)
-        sq["kp"].append(np.sum(tp**2, axis=1))
-        sq["gp"].append(np.sum((tp - gp_p) ** 2, axis=1))
-        sq["kr"].append(np.sum(tr**2, axis=1))
-        sq["gr"].append(np.sum((tr - gp_r) ** 2, axis=1))
-    out = {key: float(np.sqrt(np.mean(np.concatenate(v)))) for key, v in sq.items() if v}
-    return {
-        "position_kinematic_mm": out["kp"],
-        "position_gp_mm": out["gp"],
-        "orientation_kinematic_deg": out["kr"],
-        "orientation_gp_deg": out["gr"],
-    }
 
 
 @dataclass
@@ -359,11 +296,12 @@ def fit_method(  # noqa: PLR0917 - the common protocol of every method
         step("Gaussian process of the orientation residuals")
     if name == "kinematic+gp":
         return FittedMethod("kinematic+gp", kin, residual, support, support_scale)
-    cv = _cross_validate(
+    cv = cross_validate(
         teaching,
         rig,
         full=kin,
-        scales=scales,
+        mm_per_deg=scales.mm_per_deg,
+        gp_input=scales.gp_input,
         seed=seed,
         max_points=min(gp_max_points, CV_MAX_POINTS),
         step=step,

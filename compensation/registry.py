@@ -27,11 +27,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from compensation import paper, sector
+from compensation.crossval import AUTO_FOLDS
 from compensation.errors import InputError, ModelFileError, UnfittableError
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
 from compensation.methods import (
-    AUTO_FOLDS,
     AUTO_MIN_GAIN,
     AUTO_MIN_POSES,
     FITTED_NAMES,

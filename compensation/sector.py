@@ -36,17 +36,18 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from compensation.crossval import kinematic_residuals
 from compensation.errors import InputError, Reason
 from compensation.grid import out_of_range
 from compensation.identification import (
     KinematicModel,
-    central_differences,
     forward,
     forward_batch,
     orientation_residual_deg,
 )
 from compensation.kinematics import Chain
-from compensation.methods import FittedPrediction, RigScales, kinematic_residuals
+from compensation.linearisation import central_differences
+from compensation.methods import FittedPrediction, RigScales
 from compensation.rotations import zyz_deg_from_matrix
 from compensation.teaching import TeachingSet
 from compensation.validity import (

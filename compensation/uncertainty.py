@@ -2,7 +2,7 @@
 the plan conditions.
 
 An identification knows the covariance of its parameters (`KinematicModel.covariance`,
-`compensation.covariance`: the sandwich of the fit at the solution, from the residual
+`compensation.linearisation`: the sandwich of the fit at the solution, from the residual
 variances of positions and of orientations, so that a misfit the chain cannot
 represent widens it too). Propagated to a query it is the predictive std of the
 identified position there: small among the taught poses, growing where the model
@@ -33,11 +33,11 @@ from compensation.identification import (
     Layout,
     _as_sensors,
     _select_identifiable,
-    central_differences,
     forward,
     forward_batch,
     orientation_residual_deg,
 )
+from compensation.linearisation import central_differences
 from config.schema import IDENTIFICATION_MM_PER_DEG, RigConfig, WorkingRangeConfig
 
 FloatArray = NDArray[np.float64]

@@ -14,12 +14,12 @@ from compensation.errors import InputError
 from compensation.identification import (
     KinematicModel,
     Layout,
-    central_differences,
     forward,
     forward_batch,
     identify,
 )
 from compensation.kinematics import Chain, rig_from_chain
+from compensation.linearisation import central_differences
 from compensation.planning import plan_poses
 from compensation.rotations import matrix_from_zyz_deg, rotation_angle_deg
 from compensation.teaching import TeachingSet

@@ -1,7 +1,10 @@
-"""The covariance of an identification's parameters (`compensation.identification`):
-made from the fit, checked when read from a model file. Pure: numpy in, numpy out."""
+"""The linearisation of a fit (`compensation.identification`): its Jacobian by central
+differences, and the covariance of its parameters, made from the fit and checked when
+read from a model file. Pure: numpy in, numpy out."""
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -9,6 +12,24 @@ from numpy.typing import NDArray
 from compensation.errors import InputError
 
 FloatArray = NDArray[np.float64]
+
+# A Jacobian evaluates its central differences in batches of at most this many poses
+# (parameter vectors × poses): a few MB of rotation matrices at a time.
+BATCH_POSES = 40_000
+
+
+def central_differences(
+    f: Callable[[FloatArray], FloatArray], x: FloatArray, steps: FloatArray, rows: int
+) -> FloatArray:
+    """Central differences of `f`, which maps B points (B, P) to B rows (B, R), at `x`:
+    exact to round-off for these smooth, nearly linear models. `rows`: poses per
+    evaluation (the batch size follows from it)."""
+    shift = np.diag(steps)
+    points = np.concatenate([x + shift, x - shift])  # (2P, P): all + first, then all −
+    chunk = max(1, BATCH_POSES // max(rows, 1))
+    values = np.concatenate([f(points[i : i + chunk]) for i in range(0, len(points), chunk)])
+    plus, minus = values[: len(x)], values[len(x) :]
+    return np.asarray(((plus - minus) / (2.0 * steps[:, None])).T, dtype=np.float64)
 
 
 def covariance_of_fit(jac: FloatArray, data_residual: FloatArray, free: int) -> FloatArray:
