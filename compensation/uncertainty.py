@@ -22,7 +22,7 @@ smooth, a quadratic form of the chain's derivatives). Pure: numpy in, numpy out.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -78,6 +78,16 @@ class StdLattice:
     step: FloatArray  # (3,) a cell's size
     cells: NDArray[np.intp]  # (3,) cells per axis
     cell_std_mm: FloatArray  # (cells H, cells L, cells θ): largest std at its corners
+    # The same on floats and lists, for `std_one_mm` (a feed: a microsecond, not four).
+    one: tuple[tuple[float, ...], tuple[float, ...], tuple[int, ...], list[list[list[float]]]] = (
+        field(init=False, repr=False, compare=False)
+    )
+
+    def __post_init__(self) -> None:
+        low = tuple(float(v) for v in self.low)
+        step = tuple(float(v) for v in self.step)
+        last = tuple(int(n) - 1 for n in self.cells)
+        object.__setattr__(self, "one", (low, step, last, self.cell_std_mm.tolist()))
 
     @classmethod
     def build(
@@ -126,14 +136,13 @@ class StdLattice:
         return np.asarray(self.cell_std_mm[index[:, 0], index[:, 1], index[:, 2]])
 
     def std_one_mm(self, height_mm: float, translation_mm: float, angle_deg: float) -> float:
-        """`std_mm` of one query, on floats (the feed's path)."""
-        index = []
-        for value, low, step, cells in zip(
-            (height_mm, translation_mm, angle_deg), self.low, self.step, self.cells, strict=True
-        ):
-            k = math.floor((value - float(low)) / float(step))
-            index.append(min(max(k, 0), int(cells) - 1))
-        return float(self.cell_std_mm[index[0], index[1], index[2]])
+        """`std_mm` of one query, on floats (the feed's path; a finite query, as the range
+        check lets through)."""
+        (h0, l0, t0), (dh, dl, dt), (nh, nl, nt), table = self.one
+        i = min(max(math.floor((height_mm - h0) / dh), 0), nh)
+        j = min(max(math.floor((translation_mm - l0) / dl), 0), nl)
+        k = min(max(math.floor((angle_deg - t0) / dt), 0), nt)
+        return table[i][j][k]
 
 
 def jacobian_for_planning(
