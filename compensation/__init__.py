@@ -1,16 +1,17 @@
 """The numerical core of rodfeed: pure, vectorised, no I/O.
 
-Sensor correction (`sensors`), the kinematic chain (`kinematics`), rotations
-and Z-Y-Z Euler angles (`rotations`), teaching data (`teaching`), the sector
-grid (`grid`), the Kabsch fit (`kabsch`), the paper's compensation method
-(`paper`), the kinematic identification (`identification`, its Jacobian and
-covariance in `linearisation`, the uncertainty it leaves in `uncertainty`) with its
-residual GP (`residual`), `auto`'s cross-validation (`crossval`), the methods built on
-them (`methods`; few poses in one region: `sector`; where a model may answer:
-`validity`; one query on floats: `scalar`, `paper_scalar`, `fitted_scalar`), the plan of
-poses to teach (`planning`), the table of all methods and the `Predictor` every one
-compiles into (`registry`), and the model file format (`model_file`). Files and sockets are the callers' business: this package takes and
-returns text, arrays and models, and a rig's constants come in with its configuration.
+Sensor correction (`sensors`), the kinematic chain (`kinematics`), rotations and Z-Y-Z
+Euler angles (`rotations`), teaching data (`teaching`), the sector grid (`grid`), the
+Kabsch fit (`kabsch`), the paper's compensation method (`paper`), the kinematic
+identification (`identification`, its Jacobian and covariance in `linearisation`, the
+uncertainty it leaves in `uncertainty`) with its residual GP (`residual`), `auto`'s
+cross-validation (`crossval`), the methods built on them (`methods`; few poses in one
+region: `sector`; where a model may answer: `validity`; one query on floats: `scalar`,
+`paper_scalar`, `fitted_scalar`), the plan of poses to teach (`planning`), the table of
+all methods and the `Predictor` every one compiles into (`registry`), and the model file
+format (`model_file`). Files and sockets are the callers' business: this package takes
+and returns text, arrays and models, and a rig's constants come in with its
+configuration.
 
 Error tree::
 
