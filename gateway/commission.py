@@ -39,6 +39,7 @@ The guide's progress, retained on ``rodfeed/<rig>/commissioning`` (for the dashb
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import json
 import time
@@ -61,7 +62,13 @@ from drivers.mqtt.commands import sign
 from drivers.mqtt.errors import MqttCommandTimeout, MqttConfigError
 from drivers.mqtt.link import load_command_key
 from gateway import guide
-from gateway.offline import BadInputError, load_predictor, read_input, target_limits
+from gateway.offline import (
+    BadInputError,
+    answered_share,
+    load_predictor,
+    read_input,
+    target_limits,
+)
 
 TEACH_TIMEOUT_S = 15.0
 REFIT_TIMEOUT_S = 300.0  # a GP fit takes tens of seconds on the rig's computer
@@ -193,7 +200,12 @@ class Session:
             return
         if prog.phase == "done":
             if self.verdict is None:
-                self.verdict = guide.verdict(list(self.results.values()))
+                verdict = guide.verdict(list(self.results.values()))
+                try:  # where the model answers at all: the check saw a few poses only
+                    share: float | None = answered_share(self.config, self.predictor())
+                except GuideError:
+                    share = None
+                self.verdict = dataclasses.replace(verdict, answers_of_working_range=share)
             return
         pose = prog.next
         assert pose is not None

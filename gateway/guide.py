@@ -266,6 +266,8 @@ class Verdict:
     position_max_mm: float | None
     angle_rms_deg: float | None
     angle_max_deg: float | None
+    # The share of the working range the model answers (its validity), when known.
+    answers_of_working_range: float | None = None
 
     def as_json(self) -> dict[str, object]:
         def r(v: float | None) -> float | None:
@@ -277,21 +279,24 @@ class Verdict:
             "checked": self.checked,
             "position_mm": {"rms": r(self.position_rms_mm), "max": r(self.position_max_mm)},
             "angle_deg": {"rms": r(self.angle_rms_deg), "max": r(self.angle_max_deg)},
+            "answers_of_working_range": r(self.answers_of_working_range),
             "line": self.line(),
         }
 
     def line(self) -> str:
         """The sentence an operator reads."""
+        share = self.answers_of_working_range
+        where = "" if share is None else f" (the model answers {share:.0%} of the working range)"
         if self.position_max_mm is None or self.angle_max_deg is None:
-            return f"not ready for automatic feeding: {self.reason}"
+            return f"not ready for automatic feeding: {self.reason}{where}"
         error = (
             f"expected error {self.position_rms_mm:.2f} mm RMS (max {self.position_max_mm:.2f} "
             f"mm), {self.angle_rms_deg:.2f}° RMS (max {self.angle_max_deg:.2f}°) on "
             f"{self.checked} kept-back poses"
         )
         if self.ready:
-            return f"{error}: ready for automatic feeding"
-        return f"{error}: not ready for automatic feeding: {self.reason}"
+            return f"{error}: ready for automatic feeding{where}"
+        return f"{error}: not ready for automatic feeding: {self.reason}{where}"
 
 
 def _rms(values: Iterable[float]) -> float:

@@ -370,5 +370,7 @@ def test_a_commissioning_run_through_the_guide_survives_being_killed(
     assert 0 < verdict["position_mm"]["max"] < 2.0
     assert verdict["angle_deg"]["max"] < 1.0
     assert "expected error" in lines[-1]["line"]
+    assert 0.9 < verdict["answers_of_working_range"] <= 1.0
+    assert "of the working range" in lines[-1]["line"]
     assert " mm" in lines[-1]["line"]
     print(f"commissioning run: {time.monotonic() - started:.1f} s; {lines[-1]['line']}")
