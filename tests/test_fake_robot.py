@@ -180,6 +180,23 @@ def test_refused_listeners_refuse_and_come_back_on_the_same_ports() -> None:
     run(body())
 
 
+def test_faults_applied_twice_at_once_reopen_the_listener_once() -> None:
+    # CI saw "address already in use": the tick loop applied the faults while
+    # set_faults did, and the second opener lost the race for the port.
+    async def body() -> None:
+        async with FakeRobot(faults=Faults(refuse_modbus=True)) as robot:
+            port = robot.modbus_port
+            await asyncio.gather(
+                robot.set_faults(refuse_modbus=False), robot.apply_faults(), robot.apply_faults()
+            )
+            assert robot.modbus_port == port
+            client = AsyncModbusTcpClient("127.0.0.1", port=port, reconnect_delay=0)
+            assert await client.connect()
+            client.close()
+
+    run(body())
+
+
 # -- the robot program behind the mailbox ---------------------------------------------
 
 

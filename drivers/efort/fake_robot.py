@@ -162,6 +162,7 @@ class FakeRobot(RobotProgram[Faults], AsyncLifecycle):
         self._modbus_port: int | None = None
         self._tick_task: asyncio.Task[None] | None = None
         self._running = False
+        self._applying = asyncio.Lock()
 
     # -- lifecycle -------------------------------------------------------------------
 
@@ -225,7 +226,13 @@ class FakeRobot(RobotProgram[Faults], AsyncLifecycle):
         await self.apply_faults()
 
     async def apply_faults(self) -> None:
-        """Open or close the listeners to match the refusal faults."""
+        """Open or close the listeners to match the refusal faults. One at a time: the
+        tick loop applies faults set as plain attributes, and a second opener racing the
+        first to its port fails with "address already in use" (seen in CI)."""
+        async with self._applying:
+            await self._apply_faults()
+
+    async def _apply_faults(self) -> None:
         if not self._running:
             return
         if self.faults.refuse_status and self._status_server is not None:
