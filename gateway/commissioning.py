@@ -22,7 +22,7 @@ from compensation.errors import Reason
 from compensation.evaluation import point_errors, pose_errors
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
-from compensation.methods import FitCache, FittedPredictor, Step
+from compensation.methods import FitCache, FittedPrediction, FittedPredictor, Step
 from compensation.planning import plan_poses
 from compensation.teaching import (
     SENSOR_COLUMNS,
@@ -207,22 +207,28 @@ def evaluate(
         refused = {int(r): int(np.sum(result.reason == r)) for r in np.unique(result.reason) if r}
         if refused:
             extra["refused_by_reason"] = refused
-        if isinstance(predictor, FittedPredictor):
-            refusals[label] = _refusals(predictor, heldout, result.reason)
+        if isinstance(predictor, FittedPredictor) and isinstance(result, FittedPrediction):
+            refusals[label] = _refusals(predictor, heldout, result)
         lines.append(_line(name, result.corrected, heldout.poses, extra))
     return lines, ReportData(heldout, teaching, predicted, refusals)
 
 
-def _refusals(predictor: FittedPredictor, heldout: TeachingSet, reason: np.ndarray) -> Refusals:
+def _refusals(
+    predictor: FittedPredictor, heldout: TeachingSet, result: FittedPrediction
+) -> Refusals:
     """What a fitted method would have answered where its validity refused (0x84): the
-    evidence that it refuses where it would have been wrong. Never for a feed."""
-    unchecked = predictor.unchecked(heldout.sensors)
-    position_mm, _ = point_errors(unchecked.corrected, heldout.poses)
+    evidence that it refuses where it would have been wrong. Never for a feed. Only the
+    refused poses are predicted again, unchecked; out-of-range ones (0x82) stay out."""
+    refused = np.asarray(result.reason == int(Reason.NO_COMPENSATION))
+    corrected = result.corrected.copy()
+    if refused.any():
+        corrected[refused] = predictor.unchecked(heldout.sensors[refused]).corrected
+    position_mm, _ = point_errors(corrected, heldout.poses)
     return Refusals(
         position_mm,
-        np.asarray(reason == int(Reason.NO_COMPENSATION)),
-        unchecked.support_distance,
-        unchecked.uncertainty_mm,
+        refused,
+        result.support_distance,
+        result.uncertainty_mm,
         predictor.max_support_distance,
         predictor.max_std_mm,
     )
