@@ -30,6 +30,7 @@ from compensation.errors import InputError
 from compensation.grid import out_of_range
 from compensation.kinematics import Chain, rig_from_chain
 from compensation.uncertainty import jacobian_for_planning
+from compensation.validity import SHIPPED_SUPPORT_SCALE
 from config.schema import (
     IDENTIFICATION_MM_PER_DEG,
     CompensationConfig,
@@ -42,8 +43,6 @@ FloatArray = NDArray[np.float64]
 CANDIDATES_LOG2 = 11  # 2048 Sobol candidates
 RIDGE = 1e-6  # relative to the mean diagonal of the full candidate information
 COVERAGE_WEIGHT = 1.0
-# `[compensation] support_scale` as shipped: H mm, L mm, θ degrees.
-DEFAULT_SUPPORT_SCALE = np.array(CompensationConfig().support_scale.as_tuple())
 DEFAULT_MAX_SUPPORT = CompensationConfig().max_support_distance
 # Until every candidate is within this share of the support distance of a chosen pose,
 # coverage weighs this many times more: first a plan the validity answers everywhere,
@@ -103,7 +102,7 @@ def plan_poses(
     blocks_t = np.ascontiguousarray(blocks.transpose(0, 2, 1))
     full = np.einsum("cri,crj->ij", blocks, blocks)
     info = np.eye(p) * RIDGE * float(np.trace(full)) / p
-    scale = DEFAULT_SUPPORT_SCALE if support_scale is None else np.asarray(support_scale)
+    scale = np.asarray(SHIPPED_SUPPORT_SCALE if support_scale is None else support_scale)
     if scale.shape != (3,) or not np.all(scale > 0):
         raise InputError("the support scale must be three positive steps (H, L, θ)")
     steps = candidates / scale

@@ -27,8 +27,13 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from compensation.errors import Reason
+from config.schema import CompensationConfig
 
 FloatArray = NDArray[np.float64]
+
+# `[compensation] support_scale` as shipped, H mm, L mm, θ °: for callers without a
+# configuration (the plan of poses, the guide's kept-back poses).
+SHIPPED_SUPPORT_SCALE = CompensationConfig().support_scale.as_tuple()
 
 
 @dataclass(frozen=True)

@@ -33,6 +33,7 @@ from typing import Literal
 import numpy as np
 
 from compensation.teaching import parse_query_csv
+from compensation.validity import SHIPPED_SUPPORT_SCALE
 
 Kind = Literal["teach", "check"]
 Phase = Literal["teaching", "fitting", "checking", "done"]
@@ -45,8 +46,6 @@ GRIPPER_ANGLE_DEG = 1.0
 # A handful of kept-back poses underestimates the worst case over the working range:
 # "ready" needs the worst of them within this fraction of the gripper's tolerance.
 READY_MARGIN = 0.75
-# `[compensation] support_scale` as shipped: the unit of "nearest" for the kept-back poses.
-SUPPORT_SCALE = (100.0, 100.0, 10.0)
 
 
 @dataclass(frozen=True)
@@ -123,7 +122,7 @@ def load_plan(
     data: bytes,
     source: str,
     keep_back_every: int = 5,
-    support_scale: Sequence[float] = SUPPORT_SCALE,
+    support_scale: Sequence[float] = SHIPPED_SUPPORT_SCALE,
 ) -> Plan:
     """The plan of a query CSV's bytes; TeachingDataError (file and line) when it is not
     one, ValueError for a split that leaves nothing to fit. `support_scale`: H mm, L mm,
