@@ -25,8 +25,11 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from tests.conftest import paper_sector_csv
+
 RODFEED = [sys.executable, "-m", "gateway.cli"]
-SECTOR = [(h, length, t) for h in (100, 200) for t in (10, 20) for length in (-110, 0, 220, 440)]
 
 
 def rodfeed(*args: object) -> None:
@@ -47,8 +50,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as scratch:
         work = Path(scratch)
         sector = work / "sector.csv"
-        rows = "\n".join(f"{h},{length},{t}" for h, length, t in SECTOR)
-        sector.write_text(f"height_mm,translation_mm,angle_deg\n{rows}\n")
+        sector.write_text(paper_sector_csv())
         rodfeed("plan", "--budget", 24, "--out", work / "plan24.csv")
         rodfeed("plan", "--random", 2000, "--seed", 5, "--out", work / "held.csv")
         truth = ("--structure", "compliant", "--seed", args.seed)

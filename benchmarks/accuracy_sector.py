@@ -37,28 +37,12 @@ from compensation import paper
 from compensation.evaluation import point_errors
 from compensation.methods import RigScales, fit_method
 from compensation.teaching import TeachingSet, parse_teaching_csv
-from drivers.sim.truth import TEACHING_JITTER, GroundTruth
-from tests.conftest import shipped_rig
+from drivers.sim.truth import GroundTruth
+from tests.conftest import paper_sector_sensors, shipped_rig
 
 METHODS = ("kinematic", "kinematic+gp", "kinematic+local", "auto")
 STRUCTURES = ("geometric", "compliant")
-NODES = ((100.0, 20.0), (100.0, 10.0), (200.0, 10.0), (200.0, 20.0))  # L1…L4 of the paper
-TRANSLATIONS_MM = (-110.0, 0.0, 220.0, 440.0)
 NOISE_MM, NOISE_DEG = 0.7, 0.1
-
-
-def sector_sensors(rng: np.random.Generator) -> np.ndarray:
-    return np.array(
-        [
-            (
-                h + rng.uniform(-TEACHING_JITTER.height_mm, TEACHING_JITTER.height_mm),
-                translation,
-                t + rng.uniform(-TEACHING_JITTER.angle_deg, TEACHING_JITTER.angle_deg),
-            )
-            for h, t in NODES
-            for translation in TRANSLATIONS_MM
-        ]
-    )
 
 
 def queries(n: int, rng: np.random.Generator) -> np.ndarray:
@@ -113,7 +97,7 @@ def one_sector(args: argparse.Namespace) -> list[str]:
         picked: dict[str, set[str]] = {}
         for draw in range(args.draws):
             rng = np.random.default_rng(10_000 * args.seed + draw)
-            s = sector_sensors(rng)
+            s = paper_sector_sensors(rng)
             teaching = TeachingSet(s, truth.teach(s, rng))
             q = queries(args.queries, rng)
             q_truth = truth.pose(q)

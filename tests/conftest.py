@@ -22,11 +22,37 @@ from scipy.spatial.transform import Rotation
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
 from compensation.rotations import matrix_from_zyz_deg, zyz_deg_from_matrix
-from compensation.teaching import TeachingSet, format_teaching_csv
+from compensation.teaching import TeachingSet, format_query_csv, format_teaching_csv
 from config import RodfeedConfig, load_config
 from drivers.sim.truth import TEACHING_JITTER
+from gateway.commissioning import PAPER_TEACH_L_MM
 
-PAPER_TEACH_L_MM = (-110.0, 0.0, 220.0, 440.0)
+# The paper's own layout (Table 4): four boundary lines of one sector, L1…L4 as (H mm,
+# θ °) nodes, each taught at the four translations.
+PAPER_SECTOR_NODES = ((100.0, 20.0), (100.0, 10.0), (200.0, 10.0), (200.0, 20.0))
+
+
+def paper_sector_sensors(rng: np.random.Generator | None = None) -> np.ndarray:
+    """The 16 sensor positions (16, 3) of the paper's one sector: at the nodes, or with
+    `rng` where an operator stops near them (within the teaching jitter)."""
+    rows = []
+    for h, t in PAPER_SECTOR_NODES:
+        for translation in PAPER_TEACH_L_MM:
+            if rng is None:
+                rows.append((h, translation, t))
+            else:
+                dh = rng.uniform(-TEACHING_JITTER.height_mm, TEACHING_JITTER.height_mm)
+                dt = rng.uniform(-TEACHING_JITTER.angle_deg, TEACHING_JITTER.angle_deg)
+                rows.append((h + dh, translation, t + dt))
+    return np.array(rows, dtype=np.float64)
+
+
+def paper_sector_csv() -> str:
+    """The sector's nodes as a query CSV for `rodfeed simulate`, by H, then θ, then L
+    (the order the refusal figure and its test were made in: `simulate` draws the
+    teaching noise row by row)."""
+    nodes = paper_sector_sensors()
+    return format_query_csv(nodes[np.lexsort((nodes[:, 1], nodes[:, 2], nodes[:, 0]))])
 
 
 # --- the envelope suites (tests/envelope.py): --long, and example counts ------------------

@@ -12,6 +12,7 @@ import pytest
 from compensation.teaching import parse_query_csv, parse_teaching_csv
 from config import RodfeedConfig
 from drivers.can.frames import PlcCommand
+from tests.conftest import paper_sector_csv
 from tests.gateway_harness import run, running_system
 from tests.test_cli import lines, rodfeed
 
@@ -231,10 +232,7 @@ def test_the_report_shows_that_refused_poses_are_the_ones_with_large_errors(
     # distance farther out, and both where the error would have been large.
     root = sets["root"]
     sector = root / "sector.csv"
-    rows = [
-        f"{h},{length},{t}" for h in (100, 200) for t in (10, 20) for length in (-110, 0, 220, 440)
-    ]
-    sector.write_text("height_mm,translation_mm,angle_deg\n" + "\n".join(rows) + "\n")
+    sector.write_text(paper_sector_csv())
     taught = root / "sector-taught.csv"
     rodfeed("simulate", sector, "--out", taught, "--structure", "compliant")
     report = root / "sector-report"

@@ -5,7 +5,6 @@ kept in the model file, and refuses (0x84) where the support is thin."""
 
 from __future__ import annotations
 
-import itertools
 import json
 
 import numpy as np
@@ -21,16 +20,10 @@ from compensation.teaching import TeachingSet
 from compensation.uncertainty import StdLattice, position_std_mm
 from config import RodfeedConfig
 from drivers.sim.truth import GroundTruth
-from tests.conftest import WORKING_HIGH, WORKING_LOW
+from tests.conftest import WORKING_HIGH, WORKING_LOW, paper_sector_sensors
 
 # The paper's layout: one sector, 16 poses (H 100/200 mm, θ 10/20°, four L).
-SECTOR = np.array(
-    [
-        (h, length, t)
-        for h, t, length in itertools.product((100, 200), (10, 20), (-110, 0, 220, 440))
-    ],
-    dtype=np.float64,
-)
+SECTOR = paper_sector_sensors()
 INSIDE = (150.0, 165.0, 15.0)
 FAR = (400.0, -440.0, -90.0)
 NOISE_MM = 0.3  # per axis, on positions only

@@ -20,25 +20,17 @@ from compensation.planning import plan_poses
 from compensation.teaching import TeachingSet, parse_teaching_csv
 from config import RodfeedConfig
 from drivers.sim.truth import GroundTruth
-from tests.conftest import taught_sensors, within_working_range
+from tests.conftest import (
+    PAPER_TEACH_L_MM,
+    paper_sector_sensors,
+    taught_sensors,
+    within_working_range,
+)
 
 FIXTURES = Path(__file__).parent / "fixtures"
-NODES = ((100.0, 20.0), (100.0, 10.0), (200.0, 10.0), (200.0, 20.0))
-TRANSLATIONS_MM = (-110.0, 0.0, 220.0, 440.0)
 PROVENANCE = Provenance(
     teaching_file="teach.csv", sha256="0" * 64, rows=16, rows_used=16, created_at="2026-01-01"
 )
-
-
-def _sector_sensors(rng: np.random.Generator) -> np.ndarray:
-    """The paper's layout: four lines of one sector, near each node (±0.3 mm, ±0.2°)."""
-    return np.array(
-        [
-            (h + rng.uniform(-0.3, 0.3), tr, t + rng.uniform(-0.2, 0.2))
-            for h, t in NODES
-            for tr in TRANSLATIONS_MM
-        ]
-    )
 
 
 def _sector_teaching(config: RodfeedConfig, seed: int) -> TeachingSet:
@@ -48,7 +40,7 @@ def _sector_teaching(config: RodfeedConfig, seed: int) -> TeachingSet:
         teaching_noise_deg=0.1,
     )
     rng = np.random.default_rng(seed)
-    s = _sector_sensors(rng)
+    s = paper_sector_sensors(rng)
     return TeachingSet(s, truth.teach(s, rng))
 
 
@@ -172,10 +164,10 @@ def test_the_papers_taught_poses_fit_and_answer_at_every_one(
 @given(st.integers(0, 2**31 - 1))
 def test_lines_are_found_and_every_taught_pose_is_inside_the_region(seed: int) -> None:
     rng = np.random.default_rng(seed)
-    s = _sector_sensors(rng)[rng.permutation(16)]
+    s = paper_sector_sensors(rng)[rng.permutation(16)]
     scale = np.array([100.0, 100.0, 10.0])
     groups = sector.line_groups(s, scale)
     assert len(np.unique(groups)) == 4
     for g in np.unique(groups):  # each group is one node's four translations
-        assert sorted(s[groups == g, 1]) == sorted(TRANSLATIONS_MM)
+        assert sorted(s[groups == g, 1]) == sorted(PAPER_TEACH_L_MM)
     assert sector.region_candidate(s, scale)
