@@ -28,8 +28,13 @@ Error tree (everything this package raises derives from `CanError`)::
     └── CanopenError           the CANopen layer (interfaces §9)
         ├── CanopenEdsError    the encoder's EDS cannot be read
         └── SdoError           one SDO transfer failed
-            ├── SdoAbortError  the transfer was aborted (`abort_code`, CiA 301)
-            └── SdoTimeoutError the node did not answer within can.sdo_timeout_ms
+            ├── SdoAbortError  the node aborted the transfer (`abort_code`, CiA 301)
+            ├── SdoTimeoutError the node did not answer within can.sdo_timeout_ms
+            └── SdoProtocolError the node answered, but not as CiA 301 allows (a value
+                │               of the wrong size, another object, a broken segment),
+                │               or canopen failed on its answer; `abort_code`: the abort
+                │               the master sent it (None: none was due)
+                └── SdoBoundError the transfer outgrew its bound (bytes, segments, time)
 
 Not raised, reported as data:
 
@@ -40,9 +45,9 @@ Not raised, reported as data:
 * what identifying a node found (an abort, no answer, a wrong serial) is a
   `devices.DeviceReport`, judged by the reducer; `SdoError` never leaves `master`.
 
-python-can exceptions are translated at the edge of `bus`, canopen's at the edge of
-`master` and `canopen_link`, with ``raise ... from``; no `can.Message` leaves this
-package: the port speaks `frames.Frame`.
+python-can exceptions are translated at the edge of `bus`, canopen's in one place
+(`canopen_link.canopen_errors`, around every call into the library), with ``raise ...
+from``; no `can.Message` leaves this package: the port speaks `frames.Frame`.
 """
 
 from __future__ import annotations
@@ -104,6 +109,29 @@ class SdoTimeoutError(SdoError):
     """The node did not answer in time."""
 
 
+class SdoProtocolError(SdoError):
+    """The node answered, but not as CiA 301 allows; `abort_code` is the abort the master
+    sent it (None: its side of the transfer was done)."""
+
+    def __init__(
+        self,
+        message: str,
+        abort_code: int | None = None,
+        *,
+        index: int | None = None,
+        subindex: int = 0,
+    ) -> None:
+        super().__init__(message)
+        self.abort_code = abort_code
+        # The object of the transfer (None: not known).
+        self.index = index
+        self.subindex = subindex
+
+
+class SdoBoundError(SdoProtocolError):
+    """The transfer outgrew its bound (bytes, segments or time) and was aborted."""
+
+
 __all__ = [
     "CanBusError",
     "CanBusOffError",
@@ -116,6 +144,8 @@ __all__ = [
     "CanopenEdsError",
     "CanopenError",
     "SdoAbortError",
+    "SdoBoundError",
     "SdoError",
+    "SdoProtocolError",
     "SdoTimeoutError",
 ]

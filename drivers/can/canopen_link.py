@@ -14,23 +14,99 @@ The port (`drivers.can.bus.PythonCanPort`) owns the python-can bus and its reade
   link's sender task.
 
 Use as ``async with CanopenLink(port) as link``, inside the event loop that runs the port.
+
+What canopen raises becomes this package's errors in one place, `canopen_errors`, which
+wraps every call the master makes into the library for a transfer (as python-can's own
+`error_check` does for its backends). canopen logs at ERROR each abort its SDO client
+sends (a node that does not answer, which is also how a node not powered yet looks):
+`quiet_canopen_logs` lowers those to DEBUG, since rodfeed says it itself (the node's
+report and event).
 """
 
 from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import contextlib
 import logging
 import threading
+from collections.abc import Iterator
 
 import canopen
+from canopen.objectdictionary import ObjectDictionaryError
 
-from drivers.can import CanClosedError, CanError, CanSendError
+from drivers.can import (
+    CanClosedError,
+    CanError,
+    CanSendError,
+    SdoAbortError,
+    SdoProtocolError,
+    SdoTimeoutError,
+)
 from drivers.can.bus import CanPort
+from drivers.can.devices import describe_abort
 from drivers.can.frames import Frame
 from drivers.lifecycle import AsyncLifecycle
 
 log = logging.getLogger(__name__)
+
+# What canopen's client says when the node did not answer at all (else: a protocol error).
+_NO_RESPONSE = "No SDO response"
+
+
+@contextlib.contextmanager
+def canopen_errors(what: str, *, timeout_s: float | None = None) -> Iterator[None]:
+    """Run a call into canopen for `what` (an SDO transfer, a value's decoding): what the
+    library raises leaves as this package's error, chained.
+
+    canopen documents SdoAbortedError (the node aborted), SdoCommunicationError (no
+    answer in `timeout_s`, or one it did not expect) and ObjectDictionaryError (a value
+    of the wrong size); its internals also raise built-in errors on answers they do not
+    expect (struct.error on a short frame, IndexError, ValueError, ...), undocumented
+    and version by version. So everything else it raises is a `SdoProtocolError` naming
+    the type: the node answered something canopen could not take. This package's own
+    errors raised through canopen (the link could not send) pass as they are.
+    """
+    try:
+        yield
+    except CanError:
+        raise
+    except canopen.SdoAbortedError as exc:
+        code = int(exc.code)
+        raise SdoAbortError(f"{what} aborted: {describe_abort(code)}", code) from exc
+    except canopen.SdoCommunicationError as exc:
+        if _NO_RESPONSE in str(exc):
+            within = "" if timeout_s is None else f" within {timeout_s * 1000:.0f} ms"
+            raise SdoTimeoutError(f"{what}: no answer{within}") from exc
+        raise SdoProtocolError(f"{what}: {exc}") from exc
+    except ObjectDictionaryError as exc:
+        raise SdoProtocolError(f"{what}: {exc}") from exc
+    except Exception as exc:  # foreign code: see the docstring
+        raise SdoProtocolError(f"{what}: canopen failed: {type(exc).__name__}: {exc}") from exc
+
+
+class _ExpectedSdoConditions(logging.Filter):
+    """canopen's SDO client logs the aborts it sends at ERROR and its retries at WARNING;
+    rodfeed reports both conditions itself. Lowered to DEBUG, and kept only when the
+    logger is enabled for DEBUG (a handler's level would let a lowered record through)."""
+
+    EXPECTED = ("Transfer aborted by client", _NO_RESPONSE)
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno > logging.DEBUG and record.getMessage().startswith(self.EXPECTED):
+            record.levelno, record.levelname = logging.DEBUG, "DEBUG"
+            return logging.getLogger(record.name).isEnabledFor(logging.DEBUG)
+        return True
+
+
+CANOPEN_SDO_CLIENT_LOGGER = "canopen.sdo.client"
+
+
+def quiet_canopen_logs() -> None:
+    """Install the filter of canopen's expected SDO conditions (once)."""
+    logger = logging.getLogger(CANOPEN_SDO_CLIENT_LOGGER)
+    if not any(isinstance(f, _ExpectedSdoConditions) for f in logger.filters):
+        logger.addFilter(_ExpectedSdoConditions())
 
 
 class _PortNetwork(canopen.Network):
