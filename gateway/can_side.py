@@ -4,29 +4,33 @@
     can          frames in; a failed port ends the gateway (GatewayFault)
     can-watch    time passes on a silent bus: NMT restarts of silent nodes
     can-devices  each node's SDO identification and configuration in a worker thread
-                 (`drivers.can.master`), its report back to the reducer (interfaces §9)
+                 (`drivers.can.master`), its report back to the reducer (interfaces §9);
+                 what fails in one identification is that node's, never the task's
 
 A feed or unload request goes to the feed cycle (or is refused busy), an abort ends the
 cycle's requests, a retransmission gets the answers already given. Nothing here waits
 for the robot or for an SDO transfer: a request is answered from the current state.
+Every NMT start is logged (debug) with its reason.
 """
 
 from __future__ import annotations
 
 import asyncio
+import logging
 from collections.abc import Callable
 from typing import Any, Protocol, assert_never
 
 from config.schema import RodfeedConfig
 from drivers.can import CanError
 from drivers.can.bus import CanPort
-from drivers.can.devices import Identify
+from drivers.can.devices import CheckErrors, DeviceReport, Identify, ObjectFailure
 from drivers.can.frames import Frame, Outcome, PlcRequest
 from drivers.can.master import CanopenMaster
 from drivers.can.reducer import (
     Abort,
     BusChanged,
     CanReducer,
+    DeviceErrorsRead,
     DeviceJudged,
     EmergencyReceived,
     ForMaster,
@@ -36,9 +40,11 @@ from drivers.can.reducer import (
     Serve,
 )
 from gateway.cycle import FeedCycle
-from gateway.device_events import emergency_event, judged_events
+from gateway.device_events import emergency_event, errors_event, judged_events
 from gateway.errors import GatewayFault
 from gateway.metrics import GatewayMetrics
+
+log = logging.getLogger("rodfeed.gateway")
 
 
 class Announcer(Protocol):
@@ -70,7 +76,7 @@ class CanSide:
         self._metrics = metrics
         self._say = announcer
         self._clock = clock
-        self._identify_queue: asyncio.Queue[Identify] = asyncio.Queue()
+        self._identify_queue: asyncio.Queue[Identify | CheckErrors] = asyncio.Queue()
         self.failure: str | None = None  # why the port failed, once it has
 
     async def send(self, frame: Frame, what: str) -> None:
@@ -108,14 +114,40 @@ class CanSide:
         master = self._devices
         assert master is not None
 
-        async def identify(request: Identify) -> None:
-            report = await master.identify(request)
-            await self._act(self._reducer.identified(report, self._clock()))
+        async def identify(request: Identify | CheckErrors) -> None:
+            try:
+                if isinstance(request, Identify):
+                    report = await master.identify(request)
+                    outputs = self._reducer.identified(report, self._clock())
+                else:
+                    checked = await master.check_errors(request)
+                    outputs = self._reducer.errors_checked(checked, self._clock())
+                await self._act(outputs)
+            except Exception as exc:
+                # The master answers with a report, never an exception: one all the same
+                # is a bug, and costs this node's identification, not the service.
+                await self._device_fault(request, exc)
 
         async with asyncio.TaskGroup() as group:
             while True:
                 request = await self._identify_queue.get()
                 group.create_task(identify(request), name=f"identify-{request.node_id:#04x}")
+
+    async def _device_fault(self, request: Identify | CheckErrors, exc: Exception) -> None:
+        """An identification that raised: logged with its traceback, a `fault` event, and
+        the node judged as one that could not be identified (so it is not left pending)."""
+        what = f"identification of node {request.node_id:#04x} ({request.reason})"
+        message = f"{what} failed: {type(exc).__name__}: {exc}"
+        log.error("%s", message, exc_info=exc)
+        self._say.event("fault", what="can-devices", message=message)
+        if isinstance(request, Identify):
+            failure = ObjectFailure(None, 0, f"internal error: {type(exc).__name__}: {exc}")
+            report = DeviceReport(request.node_id, request.generation, None, failure=failure)
+            try:
+                await self._act(self._reducer.identified(report, self._clock()))
+            except Exception:
+                log.exception("judging node %#04x after its failed identification", request.node_id)
+        self._say.state_changed()
 
     # --- the reducer's outputs ------------------------------------------------------------
 
@@ -123,6 +155,7 @@ class CanSide:
         for output in outputs:
             match output:
                 case Send():
+                    log.debug("NMT start of node %#04x: %s", output.frame.data[1], output.why)
                     await self.send(output.frame, "nmt")
                 case Serve():
                     await self._on_serve(output)
@@ -139,7 +172,7 @@ class CanSide:
                     kind, fields = emergency_event(output)
                     self._say.event(kind, **fields)
                     self._say.state_changed()
-                case Identify():
+                case Identify() | CheckErrors():
                     # Never awaited here: the transfers run on the can-devices task.
                     self._identify_queue.put_nowait(output)
                 case ForMaster():
@@ -147,6 +180,10 @@ class CanSide:
                         self._devices.notify(output.frame)
                 case DeviceJudged():
                     self._on_device_judged(output)
+                case DeviceErrorsRead():
+                    kind, fields = errors_event(output)
+                    self._say.event(kind, **fields)
+                    self._say.state_changed()
                 case _:
                     assert_never(output)
 

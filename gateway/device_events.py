@@ -3,18 +3,26 @@ emergency and of a node's identification, as (kind, fields) pairs. Pure: the gat
 publishes them (`gateway.publish`).
 
     emergency             an EMCY raised (active) or reset (not active)
-    device-identified     the identity read, the verdict, what was written and read back
-    device-mismatch       not the node configured: both serials named; it is not used
-    device-config-failed  no SDO answer, a write aborted or not read back as written, or
-                          a value the object cannot hold; the node is used as it is
+    device-identified     the identity and errors read, the verdict, what was written and
+                          read back
+    device-mismatch       not the node configured: both device types and serials named;
+                          it is not used
+    device-config-failed  no SDO answer from a node heard on the bus, an answer that is
+                          not CiA 301's, a write aborted or not read back as written, or a
+                          value the object cannot hold; the node is used as it is (unless
+                          a serial is expected of it)
+    device-absent         a configured node never heard on the bus: identified when it
+                          boots, not started before
+    device-error          the node's error register is set (it will not start until that
+                          clears), or it changed, read when the node stays pre-operational
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from drivers.can.devices import VerdictKind, describe_abort, report_json
-from drivers.can.reducer import DeviceJudged, EmergencyReceived
+from drivers.can.devices import DeviceErrors, VerdictKind, describe_abort, report_json
+from drivers.can.reducer import DeviceErrorsRead, DeviceJudged, EmergencyReceived
 
 Event = tuple[str, dict[str, Any]]
 
@@ -34,12 +42,58 @@ def emergency_event(output: EmergencyReceived) -> Event:
     )
 
 
+def _errors_fields(sensor: str, node: int, errors: DeviceErrors) -> dict[str, Any]:
+    return {
+        "sensor": sensor,
+        "node": node,
+        **errors.as_json(),
+        "message": f"{sensor} sensor: {errors.describe(node)}",
+    }
+
+
+def errors_event(output: DeviceErrorsRead) -> Event:
+    """The errors of a node that stays pre-operational after its start, read again."""
+    return ("device-error", _errors_fields(output.sensor, output.node_id, output.errors))
+
+
+def _used(usable: bool, message: str) -> str:
+    return "used as it is" if usable else "not used: " + message
+
+
 def judged_events(output: DeviceJudged, expected_serial: int | None) -> list[Event]:
     """The events of one finished identification, in the order they are published."""
     report, verdict, sensor = output.report, output.verdict, output.sensor
     node = report.node_id
     events: list[Event] = []
-    if report.identity is None:
+    failure = report.failure
+    if verdict.kind is VerdictKind.ABSENT:
+        events.append(
+            (
+                "device-absent",
+                {
+                    "sensor": sensor,
+                    "node": node,
+                    "message": f"{sensor} sensor (node {node:#04x}): {verdict.message}",
+                },
+            )
+        )
+    elif failure is not None:
+        events.append(
+            (
+                "device-config-failed",
+                {
+                    "sensor": sensor,
+                    "node": node,
+                    "object": failure.object,
+                    "abort_code": failure.abort_code,
+                    "abort": None
+                    if failure.abort_code is None
+                    else describe_abort(failure.abort_code),
+                    "message": f"{failure.message}; {_used(verdict.usable, verdict.message)}",
+                },
+            )
+        )
+    elif report.identity is None:
         events.append(
             (
                 "device-config-failed",
@@ -49,7 +103,7 @@ def judged_events(output: DeviceJudged, expected_serial: int | None) -> list[Eve
                     "object": None,
                     "abort_code": None,
                     "message": f"no SDO answer ({report.unanswered}); "
-                    + ("used as it is" if verdict.usable else "not used: " + verdict.message),
+                    + _used(verdict.usable, verdict.message),
                 },
             )
         )
@@ -69,11 +123,15 @@ def judged_events(output: DeviceJudged, expected_serial: int | None) -> list[Eve
                         "node": node,
                         "expected_serial": expected_serial,
                         "found_serial": report.identity.serial_number,
+                        "expected_device_type": report.expected_device_type,
+                        "found_device_type": report.identity.device_type,
                         "message": f"{sensor} sensor (node {node:#04x}): {verdict.message}; "
                         "not used",
                     },
                 )
             )
+        if report.errors is not None and report.errors.active:
+            events.append(("device-error", _errors_fields(sensor, node, report.errors)))
     for result in report.config_failures:
         events.append(
             (

@@ -243,10 +243,13 @@ def test_with_a_serial_a_node_is_not_believed_until_identified(config: RodfeedCo
 
 
 def test_a_node_that_does_not_answer(config: RodfeedConfig) -> None:
-    """No SDO answer: without a serial it is started as it is; with one it is not used,
-    and it is asked again when it is next heard of (at most once per retry time)."""
+    """No SDO answer from a node heard on the bus (its heartbeat): without a serial it is
+    started as it is; with one it is not used, and it is asked again when it is next
+    heard of (at most once per retry time). A node never heard of is not started at all:
+    tests/test_canopen_boundaries.py."""
     plain = _reducer(config)
     asked = {o.node_id: o for o in plain.start(0.0) if isinstance(o, Identify)}
+    assert plain.step(encode_heartbeat(LIFT, NmtState.PRE_OPERATIONAL), 0.1) == []
     silent = DeviceReport(LIFT, asked[LIFT].generation, None, unanswered="timeout")
     judged, start = plain.identified(silent, 0.5)
     assert isinstance(judged, DeviceJudged)
@@ -255,6 +258,7 @@ def test_a_node_that_does_not_answer(config: RodfeedConfig) -> None:
 
     strict = _reducer(config, serials=True)
     asked = {o.node_id: o for o in strict.start(0.0) if isinstance(o, Identify)}
+    strict.step(encode_heartbeat(LIFT, NmtState.PRE_OPERATIONAL), 0.1)
     silent = DeviceReport(LIFT, asked[LIFT].generation, None, unanswered="timeout")
     (judged,) = strict.identified(silent, 0.5)
     assert isinstance(judged, DeviceJudged)
@@ -264,6 +268,29 @@ def test_a_node_that_does_not_answer(config: RodfeedConfig) -> None:
     (first_seen,) = strict.step(encode_tpdo(LIFT, 0), 1.1)
     assert isinstance(first_seen, Identify)
     assert first_seen.reason == "first seen"
+
+
+def test_no_nmt_start_goes_to_a_node_never_heard_of(config: RodfeedConfig) -> None:
+    """The attack pass: 97 NMT frames, some to 0x12/0x13 that never existed. Only the
+    lift node is on the bus here; in 30 s of polling, starts go to it alone, never to a
+    configured node never heard of, never to node 0 (all); one of them that boots later
+    is identified, then started."""
+    reducer = _reducer(config)
+    asked = {o.node_id: o for o in reducer.start(0.0) if isinstance(o, Identify)}
+    reducer.step(encode_heartbeat(LIFT, NmtState.PRE_OPERATIONAL), 0.05)
+    out = reducer.identified(DeviceReport(LIFT, asked[LIFT].generation, _identity(1)), 0.1)
+    for node in (TRANSLATION, ANGLE):
+        silent = DeviceReport(node, asked[node].generation, None, unanswered="no answer")
+        out += reducer.identified(silent, 0.6)
+    for k in range(1, 300):
+        out += reducer.tick(0.6 + 0.1 * k)
+        if k % 2 == 0:  # the lift node stays pre-operational: it is started again
+            out += reducer.step(encode_heartbeat(LIFT, NmtState.PRE_OPERATIONAL), 0.6 + 0.1 * k)
+    started = [o.frame.data[1] for o in out if isinstance(o, Send)]
+    assert set(started) == {LIFT}
+    assert 25 <= len(started) <= 32  # once a second
+    booted = reducer.step(encode_heartbeat(TRANSLATION, NmtState.BOOT_UP), 31.0)
+    assert [type(o) for o in booted] == [Identify]
 
 
 def test_an_emcy_refuses_until_the_error_reset_also_in_replay(config: RodfeedConfig) -> None:

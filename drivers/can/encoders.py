@@ -154,6 +154,9 @@ class _NodeState:
     device_health: SensorHealth | None = None
     device_detail: str = ""
     identity: DeviceIdentity | None = None
+    # Set by device management: said after the detail while the sensor is not OK (a
+    # node not on the bus yet, the error register that keeps it from starting).
+    device_note: str = ""
 
 
 class EncoderTracker:
@@ -212,6 +215,15 @@ class EncoderTracker:
         state.identity = identity
         state.device_health = health
         state.device_detail = detail
+
+    def set_device_note(self, node_id: int, note: str) -> None:
+        """What device management adds to the detail of a sensor that is not OK."""
+        self._nodes[node_id].device_note = note
+
+    def heartbeat_state(self, node_id: int) -> NmtState | None:
+        """What the node's last heartbeat said, unless a PDO came since."""
+        state = self._nodes[node_id]
+        return None if state.pdo_since_heartbeat else state.heartbeat_state
 
     def note_start(self, node_id: int, now_s: float) -> None:
         """An NMT start went to the node outside `observe`/`poll` (after identifying it)."""
@@ -352,6 +364,8 @@ class EncoderTracker:
             now_s=now_s,
             start_s=start_s,
         )
+        if health is not SensorHealth.OK and state.device_note:
+            detail = f"{detail}; {state.device_note}"
         emcy = state.emergency
         return SensorReading(
             name=name,

@@ -23,11 +23,14 @@ a CANopen master) a node that boots, or that the gateway starts up with, or that
 first heard of after it answered nothing, is not started at once: the output is
 `Identify`, the caller runs the SDO transfers off the feed path and hands the report to
 `identified`, which judges it (`DeviceJudged`) and then outputs the NMT start, or none
-for a node that is not used. SDO responses come out as `ForMaster` (the caller's
-CANopen master must see them). `rodfeed replay` has no SDO: without device management
-every node is started as before.
+for a node that is not used or was never heard on the bus (`devices.DeviceBook`). A
+node that stays pre-operational after its start has its errors read again
+(`CheckErrors`, the report to `errors_checked`; `DeviceErrorsRead` when they changed).
+SDO responses come out as `ForMaster` (the caller's CANopen master must see them).
+`rodfeed replay` has no SDO: without device management every node is started as before.
 
-    outputs = reducer.identified(report, now_s)   # a node's identification is done
+    outputs = reducer.identified(report, now_s)       # a node's identification is done
+    outputs = reducer.errors_checked(report, now_s)   # its errors read again
 """
 
 from __future__ import annotations
@@ -39,8 +42,11 @@ from config.base import SENSOR_NAMES, SensorName
 from config.links import CanConfig
 from config.schema import SensorsConfig
 from drivers.can.devices import (
+    CheckErrors,
     DeviceBook,
+    DeviceErrors,
     DeviceReport,
+    ErrorsReport,
     Identify,
     Verdict,
     VerdictKind,
@@ -128,6 +134,16 @@ class DeviceJudged:
     verdict: Verdict
 
 
+@dataclass(frozen=True, slots=True)
+class DeviceErrorsRead:
+    """A node that stays pre-operational after its start had its errors read again, and
+    they changed."""
+
+    sensor: SensorName
+    node_id: int
+    errors: DeviceErrors
+
+
 Output = (
     Send
     | Serve
@@ -136,8 +152,10 @@ Output = (
     | BusChanged
     | EmergencyReceived
     | Identify
+    | CheckErrors
     | ForMaster
     | DeviceJudged
+    | DeviceErrorsRead
 )
 
 # The kinds of frames counted (for diagnostics and metrics), by event type.
@@ -190,20 +208,48 @@ class CanReducer:
     def snapshot(self, now_s: float) -> SensorSnapshot:
         return self.tracker.snapshot(now_s)
 
+    def _start(self, node_id: int, why: str, now_s: float) -> Send:
+        """The one place an NMT start is made: to one configured node, never node 0."""
+        if self.devices is not None:
+            self.devices.started(node_id, now_s)
+        return Send(encode_nmt_start(node_id, self.layout), why)
+
     def _starts(self, actions: tuple[NmtStart, ...], now_s: float) -> list[Output]:
         if self.devices is None:
-            return [Send(encode_nmt_start(a.node_id, self.layout), a.reason) for a in actions]
+            return [self._start(a.node_id, a.reason, now_s) for a in actions]
         out: list[Output] = []
         for action in actions:
+            node_id = action.node_id
             if action.reason == "boot-up":
-                out.append(self._ask(action.node_id, "boot-up", now_s))
-            elif self.devices.may_start(action.node_id):
-                out.append(Send(encode_nmt_start(action.node_id, self.layout), action.reason))
-            else:
-                again = self._heard(action.node_id, now_s)
+                out.append(self._ask(node_id, "boot-up", now_s))
+            elif self.devices.may_start(node_id):
+                if self.tracker.heartbeat_state(node_id) is NmtState.PRE_OPERATIONAL:
+                    # Still pre-operational a while after its start: why, says the node.
+                    check = self.devices.check_due(node_id, now_s)
+                    if check is not None:
+                        out.append(check)
+                out.append(self._start(node_id, action.reason, now_s))
+            elif action.reason != "no PDO":
+                # Heard of (a heartbeat) and not startable: identified, if it gave no
+                # identity. A silent node ("no PDO") is not asked: it may not be there.
+                again = self._heard(node_id, now_s)
                 if again is not None:
                     out.append(again)
         return out
+
+    def _note(self, node_id: int) -> None:
+        """What the sensor's health says besides (while it is not OK): a node not on the
+        bus yet, or the error register that keeps it from starting."""
+        assert self.devices is not None
+        verdict = self.devices.verdict(node_id)
+        errors = self.devices.errors(node_id)
+        note = ""
+        if verdict is not None and verdict.kind is VerdictKind.ABSENT:
+            if not self.devices.heard(node_id):
+                note = verdict.message
+        elif errors is not None and errors.active:
+            note = errors.describe(node_id)
+        self.tracker.set_device_note(node_id, note)
 
     def _ask(self, node_id: int, reason: str, now_s: float) -> Identify:
         assert self.devices is not None
@@ -243,19 +289,52 @@ class CanReducer:
         sensor = self.tracker.sensor_of(report.node_id)
         if verdict is None or sensor is None:
             return []  # an older request's report: a newer one is running
-        health = None
+        health, detail = None, verdict.message
+        expected = self.devices.expected[report.node_id]
         if verdict.kind is VerdictKind.WRONG_DEVICE:
             health = SensorHealth.WRONG_DEVICE
         elif verdict.kind is VerdictKind.NOT_IDENTIFIED:
             health = SensorHealth.NOT_IDENTIFIED
+        elif verdict.kind is VerdictKind.ABSENT and expected is not None:
+            # Why it is absent is the note; not believed until identified, as at start-up.
+            health, detail = (
+                SensorHealth.NOT_IDENTIFIED,
+                f"not identified: serial {expected} expected",
+            )
         self.tracker.set_device(
-            report.node_id, identity=report.identity, health=health, detail=verdict.message
+            report.node_id, identity=report.identity, health=health, detail=detail
         )
+        self._note(report.node_id)
         out: list[Output] = [DeviceJudged(sensor, report, verdict)]
-        if verdict.usable:
+        if self.devices.may_start(report.node_id):
             self.tracker.note_start(report.node_id, now_s)
-            out.append(Send(encode_nmt_start(report.node_id, self.layout), "identified"))
+            out.append(self._start(report.node_id, "identified", now_s))
         return out
+
+    def errors_checked(self, report: ErrorsReport, now_s: float) -> list[Output]:
+        """The errors of a node that stays pre-operational, read again: said in its
+        health (whatever they are: a clear register says it is not that), and an output
+        when the register changed to or from an error."""
+        if self.devices is None:
+            return []
+        change = self.devices.note_errors(report)
+        sensor = self.tracker.sensor_of(report.node_id)
+        if change is None or sensor is None:
+            return []
+        before, errors = change
+        self.tracker.set_device_note(report.node_id, errors.describe(report.node_id))
+        was = None if before is None else before.error_register
+        if errors.error_register == was or not (errors.active or was):
+            return []
+        return [DeviceErrorsRead(sensor, report.node_id, errors)]
+
+    def _heard_emergency(self, event: Emergency) -> None:
+        """An EMCY: the node is on the bus, and its error register is as the EMCY says."""
+        if self.devices is None or self.tracker.sensor_of(event.node_id) is None:
+            return
+        self.devices.hear(event.node_id)
+        self.devices.note_register(event.node_id, event.error_register)
+        self._note(event.node_id)
 
     def tick(self, now_s: float) -> list[Output]:
         """Time passes: start again nodes that send no PDOs, once per poll period."""
@@ -274,6 +353,8 @@ class CanReducer:
         event = classify(frame, self.layout)
         self.frames[_KIND[type(event)]] += 1
         if isinstance(event, TpdoPosition | Heartbeat):
+            if self.devices is not None:
+                self.devices.hear(event.node_id)
             starts = self.tracker.observe(event, now_s)
             if starts:
                 out += self._starts(starts, now_s)
@@ -285,8 +366,10 @@ class CanReducer:
                     out.append(first)
         elif isinstance(event, SdoResponse):
             if self.devices is not None:
+                self.devices.hear(event.node_id)
                 out.append(ForMaster(frame))
         elif isinstance(event, Emergency):
+            self._heard_emergency(event)
             self.tracker.observe(event, now_s)
             sensor = self.tracker.sensor_of(event.node_id)
             if sensor is not None:
