@@ -11,9 +11,10 @@ Live, the encoder nodes are also CANopen slaves (`drivers.sim.canopen_nodes`): t
 answer SDO from the encoder's EDS, and their heartbeat and TPDO1 follow what their
 0x1017 and 0x1800 sub 5 say now (`_LiveSchedule`), so a master that configures them
 sees the effect; while running they can be told (`commands`) to become another device,
-to raise and clear an EMCY, to abort writes, to answer SDO late. Offline there is no
-SDO: the schedule's periods are the rig's fields (`_schedule`), and the logs it writes
-are what they were.
+to raise and clear an EMCY, to abort writes, to answer SDO late. A node with an error
+(`boot_errors`, or an EMCY raised) refuses NMT start until it clears, as CANopenNode
+does. Offline there is no SDO: the schedule's periods are the rig's fields
+(`_schedule`), and the logs it writes are what they were.
 
 Times: `t_s` is seconds since the rig powered up; frames carry `epoch_s + t_s`, computed
 on whole microseconds so that a candump log (six decimals) round-trips exactly.
@@ -116,12 +117,14 @@ class _Node:
     # NMT starts before this are ignored (a PreOperationalDrop that is not over yet).
     deaf_until_s: float = -math.inf
     reboot_pending: bool = False
+    # Live: the node's CANopen slave refuses a start now (its error register is set).
+    refuses_start: Callable[[], bool] = lambda: False
 
     def on_nmt(self, command: int, t_s: float) -> None:
         if self.mode is _NodeMode.OFF:
             return
         if command == NMT_START_REMOTE_NODE:
-            if t_s >= self.deaf_until_s:
+            if t_s >= self.deaf_until_s and not self.refuses_start():
                 self.mode = _NodeMode.OPERATIONAL
         elif command == _NMT_STOP:
             self.mode = _NodeMode.STOPPED
@@ -188,6 +191,7 @@ class RigOptions(TypedDict, total=False):
     heartbeat_period_s: float
     boot_s: float
     serial_numbers: Mapping[SensorName, int]
+    boot_errors: Mapping[SensorName, tuple[int, int]]
 
 
 @dataclass
@@ -214,6 +218,9 @@ class SimulatedRig:
     # Live only: the serial each encoder node reports in 0x1018 sub 4 (default
     # DEFAULT_SERIAL_BASE + node id; `from_config` takes the configured ones).
     serial_numbers: Mapping[SensorName, int] = field(default_factory=dict)
+    # Live only: (error code, error register) a node has from power-up: its boot EMCY
+    # says it, 0x1001/0x1003 hold it, and it refuses NMT start until it clears.
+    boot_errors: Mapping[SensorName, tuple[int, int]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.pdo_cycle_s <= 0:
@@ -462,7 +469,7 @@ class SimulatedRig:
         def timing_of(index: int) -> Callable[[], None]:
             return lambda: on_timing(index)
 
-        return [
+        slaves = [
             EncoderSlave(
                 encoder.node_id,
                 self.serial_number(encoder.name),
@@ -473,6 +480,9 @@ class SimulatedRig:
             )
             for index, encoder in enumerate(self.sensors.encoders)
         ]
+        for name, (error_code, error_register) in self.boot_errors.items():
+            slaves[self._index(name)].power_up_with_error(error_code, error_register)
+        return slaves
 
     async def run(
         self,
@@ -512,6 +522,8 @@ class SimulatedRig:
             wake.set()
 
         slaves = self._slaves(t_now, on_timing)
+        for node, slave in zip(nodes, slaves, strict=True):
+            node.refuses_start = slave.refuses_start
         by_node = {slave.node_id: slave for slave in slaves}
         schedule = _LiveSchedule(self, slaves)
         loop = asyncio.get_running_loop()
@@ -570,6 +582,8 @@ class SimulatedRig:
                             await port.send(frame)
                             if on_sent is not None:
                                 on_sent(frame, emission.t_us / _US_PER_S)
+                        if event.kind is _Kind.BOOT:
+                            slaves[event.node_index].boot_emergency()
                 finally:
                     receiver.cancel()
                     if teller is not None:
