@@ -88,6 +88,8 @@ class System:
     events: list[tuple[str, dict[str, Any]]] = field(default_factory=list)
     # Device faults for the simulated rig while it runs (drivers.sim.faults.RigCommand).
     rig_commands: asyncio.Queue[RigCommand] = field(default_factory=asyncio.Queue)
+    # `gateway.run()` itself: a test of what must never stop the service watches it.
+    gateway_task: asyncio.Task[None] | None = None
 
     def events_of(self, kind: str) -> list[dict[str, Any]]:
         return [fields for k, fields in self.events if k == kind]
@@ -165,7 +167,15 @@ async def running_system(
     can_extra: str = "",
     compensation_extra: str = "",
     motion: Motion | None = None,
+    rig_commands: Sequence[RigCommand] = (),
+    rig_lead_s: float = 0.0,
+    rig_config: Callable[[RodfeedConfig], RodfeedConfig] | None = None,
 ) -> AsyncIterator[System]:
+    """The system running; `rig_commands` are told to the rig before anything else
+    happens (before the gateway's first frame), `rig_lead_s` is how long the rig runs
+    before the gateway starts (its boot-up and boot EMCYs then go unheard), and
+    `rig_config` gives the rig a configuration of its own (other node ids: the
+    gateway's configured nodes that are not on the bus)."""
     channel = channel or f"rodfeed-test-{next(_channels)}"
     async with FakeRobot(
         faults=faults, speed_mm_s=20_000.0, speed_deg_s=3_000.0, judge=judge
@@ -190,14 +200,17 @@ async def running_system(
         gateway = Gateway(config, links)
         options: RigOptions = {"heartbeat_period_s": 0.2, "faults": rig_faults}
         options.update(rig_options or {})
+        rig_at = config if rig_config is None else rig_config(config)
         rig = SimulatedRig.from_config(
-            config,
+            rig_at,
             motion or Motion(at, [Hold(3600.0)]),
-            sensors=SensorTruth.exact(config.sensors),
+            sensors=SensorTruth.exact(rig_at.sensors),
             **options,
         )
         rig_port = PythonCanPort(CanConfig(interface=interface, channel=channel))
         system = System(config, gateway, robot, rig_port)
+        for command in rig_commands:
+            system.rig_commands.put_nowait(command)
         publish = gateway.publisher.event
 
         def record(kind: str, **fields: Any) -> None:
@@ -215,7 +228,10 @@ async def running_system(
             rig_task = asyncio.create_task(
                 rig.run(rig_port, on_event=on_event, commands=system.rig_commands), name="rig"
             )
+            if rig_lead_s > 0:
+                await asyncio.sleep(rig_lead_s)
             gateway_task = asyncio.create_task(gateway.run(stop), name="gateway")
+            system.gateway_task = gateway_task
             try:
                 if wait_ready:
                     await wait_for(
