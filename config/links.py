@@ -42,7 +42,8 @@ class CanConfig(Frozen):
     # A repeated sequence number within this window is a retransmission.
     retransmission_window_s: float = Field(default=10.0, gt=0, le=3600, allow_inf_nan=False)
     receive_queue_frames: int = Field(default=4096, ge=16, le=1_000_000)
-    # One SDO transfer of device management (interfaces §9) waits this long for its node.
+    # Device management (interfaces §9) waits this long for each SDO answer of a node; a
+    # whole transfer takes at most 3 answers (drivers.can.sdo.MAX_EXCHANGES).
     sdo_timeout_ms: Millis = 500.0
 
 

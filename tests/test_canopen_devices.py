@@ -53,6 +53,7 @@ from tests.canopen_tap import ANGLE, LIFT, NODES, SERIALS, TRANSLATION
 def test_the_eds_describes_the_cia406_objects_and_ships_in_the_package() -> None:
     from canopen.objectdictionary import (  # noqa: PLC0415
         INTEGER32,
+        UNSIGNED8,
         UNSIGNED16,
         UNSIGNED32,
         ODRecord,
@@ -71,6 +72,10 @@ def test_the_eds_describes_the_cia406_objects_and_ships_in_the_package() -> None
 
     assert var(0x1000).data_type == UNSIGNED32
     assert var(0x1000).default & 0xFFFF == 406  # the CiA 406 profile
+    # The node's own errors: 0x1001 (CiA 301 requires it), 0x1003 newest first.
+    assert var(0x1001).data_type == UNSIGNED8
+    assert var(0x1003, 0).data_type == UNSIGNED8
+    assert var(0x1003, 1).data_type == UNSIGNED32
     assert var(0x1017).data_type == UNSIGNED16
     assert var(0x1017).writable
     assert isinstance(od[0x1018], ODRecord)
