@@ -162,7 +162,12 @@ class Session:
         payload: dict[str, Any] = {"id": uuid.uuid4().hex, **fields}
         if self.key is not None:
             payload = sign(
-                name, payload, self.key, now=dt.datetime.now(dt.UTC), nonce=uuid.uuid4().hex
+                name,
+                payload,
+                self.key,
+                rig=self.config.rig_id,
+                now=dt.datetime.now(dt.UTC),
+                nonce=uuid.uuid4().hex,
             )
         return await send_command(
             self.config.mqtt,

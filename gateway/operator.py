@@ -2,12 +2,13 @@
 
 One command for operators and scripts: the fields are validated here with the same
 models the gateway uses (a bad field is bad input, exit 2, before anything is sent),
-signed when a key file is given, published on ``rodfeed/<rig>/cmd/<name>``, and the
-gateway's result is printed as one JSON line. Exit 0 when the gateway carried the
-command out, 1 when it refused it or no answer came (or the broker cannot be reached),
-2 for bad input (unknown command, bad field, unreadable key file, a TLS file of `[mqtt]`
-that cannot be used). With `[mqtt] tls` it connects as the gateway does: the same CA,
-client certificate and host name check.
+signed when a key file is given (for the configuration's `rig_id`: the signed text
+names the rig, and no other rig carries it out), published on
+``rodfeed/<rig>/cmd/<name>``, and the gateway's result is printed as one JSON line.
+Exit 0 when the gateway carried the command out, 1 when it refused it or no answer came
+(or the broker cannot be reached), 2 for bad input (unknown command, bad field,
+unreadable key file, a TLS file of `[mqtt]` that cannot be used). With `[mqtt] tls` it
+connects as the gateway does: the same CA, client certificate and host name check.
 """
 
 from __future__ import annotations
@@ -65,8 +66,10 @@ def json_safe(value: object) -> bool:
 
 
 def build_payload(
-    name: str, pairs: list[str], key: bytes | None, now: dt.datetime
+    name: str, pairs: list[str], key: bytes | None, now: dt.datetime, *, rig: str
 ) -> dict[str, Any]:
+    """The payload of `name` for rig `rig`, signed with `key` if given (it then names
+    the command and the rig: a signed command is carried out by that rig alone)."""
     if name not in COMMAND_NAMES:
         known = ", ".join(sorted(COMMAND_NAMES))
         raise BadInputError(f"command: unknown command {name!r} (known: {known})")
@@ -80,9 +83,15 @@ def build_payload(
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first["loc"])
         raise BadInputError(f"command {name}: {where}: {first['msg']}") from None
+    if fields.get("rig", rig) != rig:
+        raise BadInputError(
+            f"command: rig {fields['rig']!r} is not the configuration's rig_id {rig!r}"
+        )
+    if fields.get("command", name) != name:
+        raise BadInputError(f"command: field command {fields['command']!r} is not {name!r}")
     payload = {"id": command_id, **fields}
     if key is not None and name != "abort":
-        payload = sign(name, payload, key, now=now, nonce=uuid.uuid4().hex)
+        payload = sign(name, payload, key, rig=rig, now=now, nonce=uuid.uuid4().hex)
     return payload
 
 
@@ -94,7 +103,7 @@ def run_command(config: RodfeedConfig, args: argparse.Namespace) -> tuple[int, d
         tls = build_tls_context(config.mqtt)
     except MqttConfigError as exc:
         raise BadInputError(f"command: {exc}") from exc
-    payload = build_payload(args.name, args.fields, key, dt.datetime.now(dt.UTC))
+    payload = build_payload(args.name, args.fields, key, dt.datetime.now(dt.UTC), rig=config.rig_id)
     try:
         result = asyncio.run(
             send_command(

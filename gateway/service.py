@@ -43,6 +43,8 @@ from drivers.can.encoders import SensorSnapshot
 from drivers.can.frames import BusState, Outcome, PlcRequest
 from drivers.can.reducer import CanReducer
 from drivers.http import HttpEndpoint, HttpError
+from drivers.mqtt.commands import MAX_CLOCK_SKEW_S
+from drivers.mqtt.nonces import NONCE_FILE
 from drivers.systemd import Notifier
 from gateway import __version__
 from gateway.can_side import CanSide
@@ -405,6 +407,17 @@ class Gateway:
         """Before serving: the state directory, the zero points, the model (blocking; the
         links are not open yet)."""
         self.store.prepare()
+        if self.links.mqtt is not None:
+            # Before any command can arrive: a signed one accepted before a restart is
+            # refused after it (drivers.mqtt.nonces).
+            lost = self.links.mqtt.keep_nonces(self.state_dir / NONCE_FILE)
+            if lost is not None:
+                log.warning(
+                    "command nonces: %s; signed commands timed less than %g s from now "
+                    "are refused (they could be replays)",
+                    lost,
+                    MAX_CLOCK_SKEW_S,
+                )
         self.zeros.use(self.store.read_calibration())
         self._use_model(read_model(self.config))
         log.info("%s", model_line(self.model.info, self.model.problem))

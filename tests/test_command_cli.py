@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import subprocess
+import textwrap
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 from drivers.mqtt import MqttLink
-from tests.broker import Broker, broker, broker_factory
+from tests.broker import Broker, Observer, Received, broker, broker_factory
 from tests.gateway_harness import run, running_system, wait_for
 from tests.test_cli import RODFEED
 
@@ -106,3 +109,129 @@ def test_no_broker_is_a_runtime_failure(tmp_path: Path) -> None:
     )
     assert result.returncode == 1
     assert "cannot connect" in json.loads(result.stdout)["error"]
+
+
+# -- a signed command is its rig's, once, over restarts --------------------------------------
+
+
+def _service_config(tmp_path: Path, broker: Broker, rig: str, key_file: Path) -> Path:
+    path = tmp_path / f"{rig}.toml"
+    path.write_text(
+        textwrap.dedent(f"""
+        rig_id = "{rig}"
+        [can]
+        interface = "virtual"
+        channel = "replay-{os.getpid()}-{rig}"
+        [robot]
+        host = "127.0.0.1"
+        status_port = 9
+        modbus_port = 9
+        [mqtt]
+        enabled = true
+        host = "{broker.host}"
+        port = {broker.port}
+        allow_commissioning_commands = true
+        command_key_file = "{key_file}"
+        [paths]
+        state_dir = "{tmp_path / rig / "state"}"
+        [compensation]
+        model = "{tmp_path / rig / "no-model.json"}"
+        """)
+    )
+    return path
+
+
+def _start(config: Path) -> subprocess.Popen[str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RODFEED_")}
+    return subprocess.Popen(
+        [RODFEED, "run", "--config", str(config)],
+        text=True,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+
+
+async def _status(broker: Broker, rig: str, text: str) -> None:
+    """Until the rig's (retained) status says `text`."""
+    with Observer(broker).connect(f"rodfeed/{rig}/status") as observer:
+        await observer.wait_for(
+            lambda ms: [m.text() for m in ms][-1:] == [text], 30.0, f"{rig} {text}"
+        )
+
+
+async def _result(observer: Observer, rig: str, name: str, command_id: object) -> dict[str, Any]:
+    topic = f"rodfeed/{rig}/cmd/{name}/result"
+
+    def answered(messages: list[Received]) -> bool:
+        return any(
+            m.topic == topic and json.loads(m.payload).get("id") == command_id for m in messages
+        )
+
+    found = await observer.wait_for(answered, 15.0, f"the result of {command_id} on {rig}")
+    return next(
+        json.loads(m.payload)
+        for m in found
+        if m.topic == topic and json.loads(m.payload).get("id") == command_id
+    )
+
+
+def test_a_signed_command_is_carried_out_by_its_rig_once_even_over_a_restart(
+    tmp_path: Path, broker: Broker
+) -> None:
+    """Two `rodfeed run` sharing one key (as the dashboard signs for every rig): what
+    `rodfeed command` signed for rig-a is refused by rig-b, and by rig-a itself once
+    killed (-9) and started again within the clock skew."""
+    key_file = tmp_path / "command.key"
+    key_file.write_text(KEY + "\n")
+    operator = tmp_path / "operator.toml"
+    operator.write_text(
+        f'rig_id = "rig-a"\n[mqtt]\nenabled = true\nhost = "{broker.host}"\nport = {broker.port}\n'
+    )
+    configs = {rig: _service_config(tmp_path, broker, rig, key_file) for rig in ("rig-a", "rig-b")}
+    services = {rig: _start(config) for rig, config in configs.items()}
+
+    async def body() -> None:
+        for rig in services:
+            await _status(broker, rig, "online")
+        with Observer(broker).connect("rodfeed/+/cmd/#") as observer:
+            sent = await _command(
+                "reload", "--key-file", key_file, "--config", operator, "--timeout", "15"
+            )
+            assert sent.returncode == 0, sent.stdout + sent.stderr
+            captured = observer.on("rodfeed/rig-a/cmd/reload")
+            assert len(captured) == 1
+            payload = captured[0].payload
+            command_id = json.loads(payload)["id"]
+
+            # The same bytes on another rig's topic: that rig refuses them.
+            observer.publish("rodfeed/rig-b/cmd/reload", payload)
+            other = await _result(observer, "rig-b", "reload", command_id)
+            assert other["ok"] is False, other
+            assert "another rig" in other["error"]
+
+            # rig-a killed and started again: the nonce it accepted is still known.
+            services["rig-a"].kill()
+            services["rig-a"].wait(timeout=10)
+            await _status(broker, "rig-a", "offline")  # its will: the old process is gone
+            services["rig-a"] = _start(configs["rig-a"])
+            await _status(broker, "rig-a", "online")
+            before = len(observer.on("rodfeed/rig-a/cmd/reload/result"))
+            observer.publish("rodfeed/rig-a/cmd/reload", payload)
+            await observer.wait_for(
+                lambda _: len(observer.on("rodfeed/rig-a/cmd/reload/result")) > before,
+                15.0,
+                "the replay's result",
+            )
+            again = json.loads(observer.on("rodfeed/rig-a/cmd/reload/result")[-1].payload)
+            assert again["id"] == command_id
+            assert again["ok"] is False, again
+            assert "used before" in again["error"]
+
+    try:
+        run(body())
+    finally:
+        for process in services.values():
+            process.kill()
+            _, err = process.communicate(timeout=10)
+            assert "Traceback" not in err, err

@@ -30,6 +30,7 @@ from tests.envelope import envelope
 
 NOW = dt.datetime(2026, 12, 15, 20, 0, 0, tzinfo=dt.UTC)
 KEY = b"0123456789abcdef0123456789abcdef"
+RIG = "zdy4500lk-01"
 NAMES = st.sampled_from([*sorted(COMMAND_NAMES), "fly", "", "feed/x", "zero#"])
 
 json_scalars = (
@@ -81,6 +82,7 @@ def _gates() -> st.SearchStrategy[CommandGate]:
         allow_commissioning=st.booleans(),
         has_credentials=st.booleans(),
         key=st.sampled_from([None, KEY]),
+        rig_id=st.just(RIG),
     )
 
 
@@ -143,6 +145,7 @@ def signed_commands(draw: st.DrawFn) -> tuple[str, dict[str, Any]]:
         name,
         {"id": draw(st.integers(0, 10**6)), **fields},
         KEY,
+        rig=RIG,
         now=NOW + dt.timedelta(seconds=skew_s),
         nonce=draw(st.text(min_size=1, max_size=32)),
     )
@@ -150,18 +153,25 @@ def signed_commands(draw: st.DrawFn) -> tuple[str, dict[str, Any]]:
 
 
 @envelope(examples=400)
-@given(command=signed_commands(), tamper=st.sampled_from(["none", "field", "id", "name", "time"]))
+@given(
+    command=signed_commands(),
+    tamper=st.sampled_from(["none", "field", "id", "name", "time", "rig"]),
+)
 def test_a_signed_command_passes_and_any_change_to_it_does_not(
     command: tuple[str, dict[str, Any]], tamper: str
 ) -> None:
     name, payload = command
-    gate = CommandGate(allow_motion=True, allow_commissioning=True, has_credentials=True, key=KEY)
+    gate = CommandGate(
+        allow_motion=True, allow_commissioning=True, has_credentials=True, key=KEY, rig_id=RIG
+    )
     if tamper == "field":
         payload = {**payload, "extra": 1}
     elif tamper == "id":
         payload = {**payload, "id": payload["id"] + 1}
     elif tamper == "name":
         payload = {**payload, "command": "abort" if name != "abort" else "feed"}
+    elif tamper == "rig":
+        payload = {**payload, "rig": "zdy4500lk-02"}  # the same command, another rig
     elif tamper == "time":
         # A millisecond later, well within the skew: refused because the time is signed.
         later = dt.datetime.fromisoformat(payload["auth"]["time"]) + dt.timedelta(milliseconds=1)
@@ -176,6 +186,46 @@ def test_a_signed_command_passes_and_any_change_to_it_does_not(
             assert "used before" in again.error
     else:
         assert isinstance(parsed, CommandRefusal), (tamper, parsed)
+
+
+surrogates = st.characters(min_codepoint=0xD800, max_codepoint=0xDFFF)
+
+
+@envelope(examples=300)
+@given(
+    name=NAMES,
+    where=st.sampled_from(["nonce", "hmac", "time", "label", "key", "id", "rig"]),
+    text=st.lists(surrogates | st.characters(max_codepoint=0x7F), min_size=1, max_size=8).map(
+        "".join
+    ),
+    keyed=st.booleans(),
+)
+def test_a_lone_surrogate_anywhere_is_refused_and_never_raises(
+    name: str, where: str, text: str, keyed: bool
+) -> None:
+    """JSON may escape a lone surrogate ("\\ud800"), which no UTF-8 text can hold: the
+    signature's canonical text could not be made of it."""
+    if not any(0xD800 <= ord(c) <= 0xDFFF for c in text):
+        text += "\ud800"
+    payload: dict[str, Any] = {
+        "id": text if where == "id" else 1,
+        "command": name,
+        "label" if where != "key" else text: text if where == "label" else "x",
+        "auth": {"time": NOW.isoformat(), "nonce": "n", "hmac": "00"},
+    }
+    if where in ("nonce", "hmac", "time"):
+        payload["auth"][where] = text
+    if where == "rig":
+        payload["rig"] = text
+    gate = CommandGate(
+        allow_motion=True,
+        allow_commissioning=True,
+        has_credentials=True,
+        key=KEY if keyed else None,
+        rig_id=RIG,
+    )
+    parsed = gate.parse(name, json.dumps(payload).encode(), now=NOW)
+    assert isinstance(parsed, CommandRefusal), parsed
 
 
 @envelope(examples=300)
@@ -219,13 +269,15 @@ def test_what_rodfeed_command_sends_the_gateway_accepts(
     key = KEY if signed else None
     refused: BadInputError | None = None
     try:
-        payload = build_payload(name, pairs, key, NOW)
+        payload = build_payload(name, pairs, key, NOW, rig=RIG)
     except BadInputError as exc:
         refused = exc
     if refused is not None:
         assert str(refused).startswith("command")
         return
-    gate = CommandGate(allow_motion=True, allow_commissioning=True, has_credentials=True, key=key)
+    gate = CommandGate(
+        allow_motion=True, allow_commissioning=True, has_credentials=True, key=key, rig_id=RIG
+    )
     parsed = gate.parse(name, json.dumps(payload).encode(), now=NOW)
     assert isinstance(parsed, Command), parsed
     assert parsed.id == payload["id"]

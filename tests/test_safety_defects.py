@@ -222,7 +222,7 @@ def test_state_changing_commands_are_off_by_default(
 def _signed(name: str, fields: dict[str, Any], *, key: bytes = KEY, **kw: Any) -> dict[str, Any]:
     now = kw.pop("now", dt.datetime.now(dt.UTC))
     nonce = kw.pop("nonce", uuid.uuid4().hex)
-    return sign(name, fields, key, now=now, nonce=nonce)
+    return sign(name, fields, key, rig=RIG, now=now, nonce=nonce)
 
 
 def test_with_a_key_only_signed_commands_are_carried_out(

@@ -32,11 +32,13 @@ def has_credentials(config: MqttConfig) -> bool:
     return bool(config.username) or (config.tls and bool(config.cert_file))
 
 
-def command_gate(config: MqttConfig) -> CommandGate:
-    """What `config` lets through, with the key read from `command_key_file` if set."""
+def command_gate(config: MqttConfig, rig_id: str) -> CommandGate:
+    """What `config` lets through on rig `rig_id`'s topics, with the key read from
+    `command_key_file` if set (a signed command must name `rig_id`)."""
     return CommandGate(
         allow_motion=config.allow_motion_commands,
         allow_commissioning=config.allow_commissioning_commands,
         has_credentials=has_credentials(config),
         key=load_command_key(config.command_key_file) if config.command_key_file else None,
+        rig_id=rig_id,
     )

@@ -33,7 +33,12 @@ async def send_command(
     timeout_s: float = 60.0,
     tls_context: ssl.SSLContext | None = None,
 ) -> dict[str, Any]:
-    """Publish `payload` on ``cmd/<name>`` and return the result with its id."""
+    """Publish `payload` on ``cmd/<name>`` and return the result with its id.
+
+    `ValueError` before connecting for a signed payload that names another rig (it would
+    be refused: `commands.sign` binds a command to one rig)."""
+    if "auth" in payload and payload.get("rig") != rig_id:
+        raise ValueError(f"the payload is signed for rig {payload.get('rig')!r}, not {rig_id!r}")
     base = f"rodfeed/{rig_id}"
     where = transport.broker_url(config)
     client = await transport.connect(

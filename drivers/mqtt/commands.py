@@ -6,24 +6,38 @@ answer on ``cmd/<name>/result``. In order, a message is refused when
 
 1. it is larger than `MAX_COMMAND_BYTES` or nested deeper than `MAX_NESTING` levels
    (checked on the bytes, before any parsing: no payload can exhaust the parser);
-2. it is not a JSON object with a usable ``id``;
+2. it is not a JSON object with a usable ``id``, or holds text that is not Unicode (a
+   lone surrogate such as ``"\\ud800"``, which JSON allows and UTF-8 cannot carry);
 3. the command is unknown, or the message was retained (a retained command would be
    carried out again on every reconnect);
 4. the command is not enabled: ``feed``/``unload`` need ``allow_motion_commands`` and
    broker credentials, ``teach``/``zero``/``refit``/``reload`` need
    ``allow_commissioning_commands``; ``abort`` is always accepted;
-5. with a command key, a command other than ``abort`` is not signed, or its signature,
-   time (more than `MAX_CLOCK_SKEW_S` off) or nonce (seen before) is wrong;
-6. its fields do not validate (unknown or missing fields, wrong types: strict).
+5. with a command key, a command other than ``abort`` is not signed, is signed for
+   another rig, or its signature, time (more than `MAX_CLOCK_SKEW_S` off) or nonce
+   (seen before, in this run or an earlier one) is wrong;
+6. its fields do not validate (unknown or missing fields, wrong types: strict), or it
+   names a rig (``"rig"``) other than the gateway's.
 
 Signing: ``auth = {"time": <ISO 8601 UTC>, "nonce": <string>, "hmac": <hex>}``, the
 HMAC-SHA256 with the key over the command's canonical JSON (`canonical_json`: sorted
-keys, no spaces, UTF-8, ``auth.hmac`` left out). Two things go beyond the letter of
-interfaces §14, on purpose: the time and the nonce are signed too (``auth`` without its
-``hmac`` stays in the signed text), because unsigned ones could simply be rewritten on a
-captured command to replay it later; and a signed command names itself in a field
-``"command": <name>``, which must match the topic, so that a signed ``feed`` cannot be
-replayed as an ``unload``. `sign` builds such a payload (the `rodfeed command` side).
+keys, no spaces, UTF-8, ``auth.hmac`` left out). A signed command names itself,
+``"command": <name>``, which must match the topic (a signed ``feed`` cannot be replayed
+as an ``unload``), and its rig, ``"rig": <rig id>``, which must be the gateway's (one key
+may serve a fleet, as a dashboard's does: a command signed for one rig cannot be replayed
+on another). The time and the nonce are signed too (``auth`` without its ``hmac`` stays in
+the signed text): unsigned ones could simply be rewritten on a captured command to
+replay it later. `sign` builds such a payload (the `rodfeed command` and dashboard side).
+
+Replays across a restart: the gate keeps the nonces it accepted in a `NonceStore` until
+their time is more than the skew old (then the time check refuses the command anyway).
+`NonceCache` keeps them in memory only; the gateway gives its link a
+`drivers.mqtt.nonces.NonceFile` in the state directory, which appends and fsyncs each
+accepted nonce before the command is carried out, so a command accepted before a restart
+is still refused after it. A store that lost its history (the file could not be read)
+says since when it knows (`refuse_before_s`); a signed command whose time is earlier is
+refused, because its nonce may have been used: for at most the skew after the start.
+A nonce that cannot be recorded durably refuses its command (`NonceStoreError`).
 """
 
 from __future__ import annotations
@@ -34,8 +48,8 @@ import hmac
 import json
 import math
 from collections import OrderedDict
-from dataclasses import dataclass
-from typing import Annotated, Any, Literal
+from dataclasses import dataclass, field
+from typing import Annotated, Any, Literal, Protocol
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -68,6 +82,7 @@ class CommandFields(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
 
     command: str | None = None  # the command's own name; required when signed
+    rig: str | None = None  # the rig it is meant for; required when signed
 
 
 class MotionFields(CommandFields):
@@ -145,11 +160,16 @@ def signature(payload: dict[str, Any], key: bytes) -> str:
 
 
 def sign(
-    name: str, payload: dict[str, Any], key: bytes, *, now: dt.datetime, nonce: str
+    name: str, payload: dict[str, Any], key: bytes, *, rig: str, now: dt.datetime, nonce: str
 ) -> dict[str, Any]:
-    """The payload, naming its command, with an `auth` block made with `key`."""
+    """The payload, naming its command and its rig, with an `auth` block made with `key`.
+
+    `ValueError` when the payload already names another command or another rig."""
     body = {k: v for k, v in payload.items() if k != "auth"}
-    body["command"] = name
+    for name_of, value in (("command", name), ("rig", rig)):
+        if body.get(name_of, value) != value:
+            raise ValueError(f"the payload names {name_of} {body[name_of]!r}, not {value!r}")
+        body[name_of] = value
     stamp = now.astimezone(dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
     body["auth"] = {"time": stamp, "nonce": nonce}
     body["auth"]["hmac"] = signature(body, key)
@@ -164,8 +184,33 @@ def read_key(text: bytes) -> bytes:
     return key
 
 
+class NonceStoreError(Exception):
+    """A nonce could not be recorded durably (its command is refused)."""
+
+
+class NonceStore(Protocol):
+    """The nonces accepted while their time is within the skew (keyed by `nonce_key`)."""
+
+    refuse_before_s: float | None
+    """Signed commands timed before this (POSIX seconds) may have been accepted by an
+    earlier run whose nonces were lost: refused. None: the history is complete."""
+
+    def seen(self, key: str, now_s: float) -> bool: ...
+
+    def remember(self, key: str, expires_s: float) -> None:
+        """Keep `key` until `expires_s`; `NonceStoreError` if it cannot be kept."""
+
+
+def nonce_key(nonce: str) -> str:
+    """What a store keeps of a nonce: its SHA-256 (fixed width, any characters)."""
+    return hashlib.sha256(nonce.encode("utf-8")).hexdigest()
+
+
 class NonceCache:
-    """Nonces seen within the clock skew, each remembered until its time is too old."""
+    """Nonces seen within the clock skew, each remembered until its time is too old; in
+    memory only (a restart forgets them: `drivers.mqtt.nonces.NonceFile` does not)."""
+
+    refuse_before_s: float | None = None
 
     def __init__(self, max_entries: int = MAX_REMEMBERED_NONCES) -> None:
         self._expiry: OrderedDict[str, float] = OrderedDict()
@@ -174,13 +219,21 @@ class NonceCache:
     def __len__(self) -> int:
         return len(self._expiry)
 
-    def seen(self, nonce: str, now_s: float) -> bool:
+    def live(self) -> list[tuple[str, float]]:
+        """(key, expiry) of what is remembered, oldest first."""
+        return list(self._expiry.items())
+
+    def seen(self, key: str, now_s: float) -> bool:
+        self.forget_expired(now_s)
+        # Only the oldest are forgotten above; one behind a later expiry may be due too.
+        return self._expiry.get(key, -math.inf) >= now_s
+
+    def forget_expired(self, now_s: float) -> None:
         while self._expiry and next(iter(self._expiry.values())) < now_s:
             self._expiry.popitem(last=False)
-        return nonce in self._expiry
 
-    def remember(self, nonce: str, expires_s: float) -> None:
-        self._expiry[nonce] = expires_s
+    def remember(self, key: str, expires_s: float) -> None:
+        self._expiry[key] = expires_s
         while len(self._expiry) > self._max:
             self._expiry.popitem(last=False)
 
@@ -251,18 +304,31 @@ def _utc_time(text: object) -> dt.datetime | None:
     return stamp
 
 
+def _unicode(data: object) -> bool:
+    """Whether every string in `data` (keys too) can be UTF-8 (no lone surrogates)."""
+    try:
+        json.dumps(data, ensure_ascii=False).encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
 @dataclass
 class CommandGate:
-    """What the configuration allows, and the state signatures need (seen nonces)."""
+    """What the configuration allows, and the state signatures need: the rig they must
+    name (`rig_id`, required with a key) and the nonces seen (`nonces`)."""
 
     allow_motion: bool = False
     allow_commissioning: bool = False
     has_credentials: bool = False
     key: bytes | None = None
     max_clock_skew_s: float = MAX_CLOCK_SKEW_S
+    rig_id: str | None = None
+    nonces: NonceStore = field(default_factory=NonceCache)
 
     def __post_init__(self) -> None:
-        self.nonces = NonceCache()
+        if self.key is not None and not self.rig_id:
+            raise ValueError("a command gate with a key needs the rig id the commands name")
 
     def parse(
         self, name: str, raw: bytes, *, retained: bool = False, now: dt.datetime
@@ -279,6 +345,10 @@ class CommandGate:
         if not isinstance(data, dict):
             return CommandRefusal(
                 name, None, f"payload must be a JSON object, got {type(data).__name__}"
+            )
+        if not _unicode(data):
+            return CommandRefusal(
+                name, None, "payload is not JSON: a string holds a lone surrogate (\\ud800-\\udfff)"
             )
         if "id" not in data:
             return CommandRefusal(name, None, "missing field 'id'")
@@ -299,7 +369,12 @@ class CommandGate:
             return CommandRefusal(
                 name, command_id, f"the payload names command {fields.command!r}, not {name!r}"
             )
+        if fields.rig is not None and self.rig_id is not None and fields.rig != self.rig_id:
+            return CommandRefusal(name, command_id, self._other_rig(fields.rig))
         return Command(name, command_id, fields, signed=self.key is not None and name != "abort")
+
+    def _other_rig(self, rig: object) -> str:
+        return f"the command is for rig {rig!r}, not this rig {self.rig_id!r}"
 
     def _admit(
         self,
@@ -336,6 +411,8 @@ class CommandGate:
             return "command must be signed: auth {time, nonce, hmac} missing or malformed"
         if data.get("command") != name:
             return f'a signed command must name itself: "command": {name!r}'
+        if "rig" not in data:
+            return f'a signed command must name its rig: "rig": {self.rig_id!r}'
         stamp = _utc_time(auth["time"])
         if stamp is None:
             return "auth.time must be an ISO 8601 time in UTC"
@@ -344,14 +421,32 @@ class CommandGate:
             return f"auth.nonce must be a string of 1 to {MAX_NONCE_CHARS} chars"
         if not isinstance(mac, str) or not hmac.compare_digest(mac, signature(data, self.key)):
             return "auth.hmac does not match the command: wrong key or changed payload"
+        # After the signature: only a signed rig is worth naming in the answer.
+        if data["rig"] != self.rig_id:
+            return f"signed for another rig: {self._other_rig(data['rig'])}"
         skew_s = abs((now - stamp).total_seconds())
         if not skew_s <= self.max_clock_skew_s:
             return (
                 f"auth.time is {skew_s:.0f} s off the gateway's clock "
                 f"(more than {self.max_clock_skew_s:g} s)"
             )
-        now_s = now.timestamp()
-        if self.nonces.seen(nonce, now_s):
+        since = self.nonces.refuse_before_s
+        if since is not None and stamp.timestamp() < since:
+            return (
+                "auth.time is before the gateway's record of used nonces begins "
+                f"({_iso(since)}; the earlier record was lost): it may be a replay; "
+                "sign and send it again"
+            )
+        key = nonce_key(nonce)
+        if self.nonces.seen(key, now.timestamp()):
             return "auth.nonce was used before: a replayed command"
-        self.nonces.remember(nonce, stamp.timestamp() + self.max_clock_skew_s)
+        try:
+            self.nonces.remember(key, stamp.timestamp() + self.max_clock_skew_s)
+        except NonceStoreError as exc:
+            return f"refused, since it could be replayed after a restart: {exc}"
         return None
+
+
+def _iso(posix_s: float) -> str:
+    stamp = dt.datetime.fromtimestamp(posix_s, dt.UTC).isoformat(timespec="seconds")
+    return stamp.replace("+00:00", "Z")

@@ -59,6 +59,7 @@ import ssl
 import uuid
 from collections import deque
 from collections.abc import AsyncIterator, Callable, Mapping
+from pathlib import Path
 from typing import Any
 
 from config.links import MqttConfig
@@ -68,6 +69,7 @@ from drivers.mqtt import transport
 from drivers.mqtt.access import CommandKeyError, command_gate, has_credentials, load_command_key
 from drivers.mqtt.commands import Command, CommandGate, CommandRefusal
 from drivers.mqtt.errors import MqttConnectionLostError, MqttLinkError, MqttTlsError
+from drivers.mqtt.nonces import NonceFile
 from drivers.mqtt.outbox import (
     Message,
     MqttLinkStats,
@@ -142,7 +144,7 @@ class MqttLink(AsyncLifecycle):
         )
         self.broker = transport.broker_url(config)
         self.has_credentials = has_credentials(config)
-        self._gate = gate if gate is not None else command_gate(config)
+        self._gate = gate if gate is not None else command_gate(config, rig_id)
         self._wall = wall_clock
         self._outbox = Outbox(queue_size, event_buffer)
         self._commands: asyncio.Queue[Command] = asyncio.Queue(maxsize=command_queue_size)
@@ -250,6 +252,20 @@ class MqttLink(AsyncLifecycle):
 
     # -- commands ------------------------------------------------------------------------
 
+    def keep_nonces(self, path: Path) -> str | None:
+        """Keep the nonces of accepted signed commands in `path` too (`nonces.NonceFile`),
+        so that a command accepted before a restart is refused after it; blocking (call
+        before the link runs). Without a command key, nothing (no file). Returns why the
+        file's history was lost (the gate then refuses commands signed before the skew
+        has passed), or None."""
+        if self._gate.key is None:
+            return None
+        store = NonceFile.load(
+            path, self._wall().timestamp(), max_clock_skew_s=self._gate.max_clock_skew_s
+        )
+        self._gate.nonces = store
+        return store.problem
+
     async def commands(self) -> AsyncIterator[Command]:
         """Validated commands, in arrival order; ends once the link is closed."""
         while True:
@@ -306,6 +322,8 @@ class MqttLink(AsyncLifecycle):
     async def close(self) -> None:
         """Publish retained `offline`, disconnect cleanly and end `run()`."""
         self._closing.set()
+        if isinstance(self._gate.nonces, NonceFile):
+            self._gate.nonces.close()  # every line is on disk already
         task = self._run_task
         if task is None or task.done():
             return

@@ -57,7 +57,8 @@ def build(
         raise ActionError(f"{name}: {where}: {first['msg']}") from None
     payload: dict[str, Any] = {"id": f"dashboard-{uuid.uuid4().hex[:12]}", **given}
     if key is not None and name != "abort":
-        payload = sign(name, payload, key, now=now, nonce=uuid.uuid4().hex)
+        # For this rig alone: the page signs for every rig with one key.
+        payload = sign(name, payload, key, rig=rig, now=now, nonce=uuid.uuid4().hex)
     return rig, payload
 
 
