@@ -105,6 +105,7 @@ class Commands:
             found = find_taught(path, label, sensors_cfg)
             if found is None:
                 c.store.append_taught(sensors, pose.as_tuple(), label=label, taught_at=taught_at)
+                self._teaching.refresh()  # here, off the loop: the next state counts the row
             return found
 
         existing = await c.persist(record)

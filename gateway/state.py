@@ -9,6 +9,13 @@ the reasons (what the retained `state` topic, the systemd STATUS= line and the
 dashboards say). `state_document` builds the JSON of the retained `state` topic, at full
 precision (`gateway.publish` rounds what it publishes); a sensor's corrected value is
 ``value_mm`` or ``value_deg``, by its unit.
+
+The document's JSON is at most `MAX_STATE_BYTES`, whatever the files, the devices and
+the links hold, by construction: each part is fitted to a budget of its own
+(`BUDGETS`, `gateway.bounded.fit`: long text ends in ``…``, long lists end early), so
+that the state, the reasons and the robot's e-stop always fit, and the teaching summary
+comes fitted by its maker (`gateway.taught.TEACHING_BYTES`). A dashboard drops a
+message over 256 KiB: one that did would keep showing the last state it took.
 """
 
 from __future__ import annotations
@@ -20,7 +27,32 @@ from typing import Any
 
 from drivers.can.encoders import SensorSnapshot
 from drivers.efort.telegram import RobotStatus
+from gateway.bounded import fit, json_size
 from gateway.payloads import value_key
+from gateway.taught import TEACHING_BYTES
+
+MAX_STATE_BYTES = 128 * 1024
+"""The most the `state` document's JSON takes: half what a dashboard takes in."""
+# The budget of each part, in bytes of JSON; an `extra` part not named here shares
+# OTHER_EXTRA_BYTES with the others like it (their number is the code's, not the data's).
+BUDGETS: dict[str, int] = {
+    "state": 64,
+    "why": 8 * 1024,
+    "time": 64,
+    "sensors": 3 * 2 * 1024,
+    "robot": 2 * 1024,
+    "can": 2 * 1024,
+    "model": 4 * 1024,
+    "warnings": 4 * 1024,
+    "last_feed": 4 * 1024,
+    "version": 128,
+    "mqtt": 2 * 1024,
+    "teaching": TEACHING_BYTES,
+}
+OTHER_EXTRA_BYTES = 4 * 1024
+SENSOR_BYTES = 2 * 1024
+# All but the teaching summary: what fits in this as it is needs no part cut.
+REST_BYTES = sum(b for k, b in BUDGETS.items() if k != "teaching") + OTHER_EXTRA_BYTES
 
 
 class GatewayState(StrEnum):
@@ -92,7 +124,34 @@ class StateView:
     extra: Mapping[str, Any] = field(default_factory=dict)
 
 
+def _fitted(document: dict[str, Any]) -> dict[str, Any]:
+    rest = {k: v for k, v in document.items() if k != "teaching"}
+    if fit(rest, REST_BYTES) is rest:  # the common case: all of it fits as it is
+        if "teaching" not in document:
+            return document
+        teaching = fit(document["teaching"], BUDGETS["teaching"])
+        return document if teaching is document["teaching"] else {**rest, "teaching": teaching}
+    out: dict[str, Any] = {}
+    others = OTHER_EXTRA_BYTES
+    for key, value in document.items():
+        if key == "sensors":
+            out[key] = {
+                name: fit(reading, SENSOR_BYTES, text_bytes=512) for name, reading in value.items()
+            }
+        elif key in BUDGETS:
+            out[key] = fit(value, BUDGETS[key])
+        else:
+            out[key] = fit(value, min(others, BUDGETS["mqtt"]))
+            others -= json_size(key) + 2 + json_size(out[key])
+    return out
+
+
 def state_document(view: StateView) -> dict[str, Any]:
+    """The retained `state`; its JSON at most `MAX_STATE_BYTES` (see the module)."""
+    return _fitted(_document(view))
+
+
+def _document(view: StateView) -> dict[str, Any]:
     status = view.robot.status
     return {
         "state": view.state.value,

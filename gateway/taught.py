@@ -1,6 +1,6 @@
 """What the teaching file already holds, by label: for `teach` to be idempotent and for
 the `state` document's summary (``"teaching": {"rows": n, "labels": [...], "poses": [...],
-"poses_truncated": false}``).
+"poses_truncated": false}``, with ``"labels_truncated": true`` when labels were left out).
 
 A commissioning guide names each pose it teaches (`gateway.guide`); a label already in
 the file is answered with its row instead of a second row, so a guide that restarts, or
@@ -10,6 +10,14 @@ the taught poses: ``poses`` are the sensor positions ``[height_mm, translation_m
 angle_deg]`` of the last `MAX_SUMMARY_POSES` rows, in file order, rounded to 0.001
 (``poses_truncated`` says when older rows were left out).
 
+The summary's JSON is at most `TEACHING_BYTES` whatever the file holds (100 000 rows,
+labels of any length and any characters): the poses take at most `POSES_BYTES` (the
+last rows that fit), the labels `LABELS_BYTES` (the last ones that fit, each cut to
+`LABEL_BYTES`; ``labels_truncated`` says when older ones were left out), the problem
+`PROBLEM_BYTES`. A commissioning guide's plan is a few dozen labels of 20 characters:
+they fit many times over, and the guide teaches again (answered ``already_taught``) a
+label it cannot see.
+
 `find_taught` is blocking (the gateway runs it on its persistence task, in order with
 the appends); `TeachingSummary` stats the file on every call and reads it again only
 when it changed, since the state document is built several times a second.
@@ -17,6 +25,8 @@ when it changed, since the state document is built several times a second.
 
 from __future__ import annotations
 
+import asyncio
+import logging
 import os
 from pathlib import Path
 from typing import Any
@@ -26,12 +36,21 @@ from compensation.teaching import TeachingSet, parse_teaching_csv
 from config.base import SENSOR_VALUE_KEYS
 from config.schema import SensorsConfig
 from drivers.files import FileStoreError, read_text
+from gateway.bounded import Fitted, fit, json_size
 from gateway.errors import CommandError
 from gateway.offline import pose_json
+
+log = logging.getLogger("rodfeed.gateway")
 
 LABEL_COLUMN = "label"
 MAX_SUMMARY_POSES = 2000
 """The most taught positions the state document carries (the last rows of the file)."""
+POSES_BYTES = 60 * 1024
+LABELS_BYTES = 24 * 1024
+LABEL_BYTES = 64 * 12 + 2  # the longest label `teach` takes, in the worst escapes
+PROBLEM_BYTES = 1024
+TEACHING_BYTES = POSES_BYTES + LABELS_BYTES + PROBLEM_BYTES + 3 * 1024
+"""The most the summary's JSON takes (what is not poses, labels or problem: < 200 B)."""
 
 
 def _parsed(text: str, source: str, sensors: SensorsConfig | None) -> TeachingSet | None:
@@ -72,8 +91,25 @@ def find_taught(path: Path, label: str, sensors: SensorsConfig | None) -> dict[s
     }
 
 
-def _empty(rows: int | None = 0) -> dict[str, Any]:
-    return {"rows": rows, "labels": [], "poses": [], "poses_truncated": False}
+def _empty(rows: int | None = 0, problem: str | None = None) -> Fitted:
+    summary: dict[str, Any] = {"rows": rows, "labels": [], "poses": [], "poses_truncated": False}
+    if problem is not None:
+        summary["problem"] = fit(problem, PROBLEM_BYTES)
+    return Fitted(summary, json_size(summary))
+
+
+def _last_that_fit(items: list[Any], budget: int) -> list[Any]:
+    """The last of `items` (already fitted) whose JSON list fits `budget`, in order."""
+    kept: list[Any] = []
+    used = 2
+    for item in reversed(items):
+        size = json_size(item) + (2 if kept else 0)
+        if used + size > budget:
+            break
+        kept.append(item)
+        used += size
+    kept.reverse()
+    return kept
 
 
 def _position(value: float) -> float:
@@ -83,40 +119,80 @@ def _position(value: float) -> float:
 
 class TeachingSummary:
     """``{"rows": n, "labels": [non-empty labels, in file order], "poses": [[h, l, θ], …],
-    "poses_truncated": bool}``, or with ``"problem"`` when the file cannot be read (then
-    rows is None: unknown, not zero). Computed when the file changes, not per call."""
+    "poses_truncated": bool}`` (and ``"labels_truncated": true`` when older labels were
+    left out), or with ``"problem"`` when the file cannot be read (then rows is None:
+    unknown, not zero). Computed when the file changes, not per call.
+
+    `get` never reads the file on the event loop (100 000 rows take seconds to parse): in
+    a running loop it starts the read in a thread and answers the last summary until the
+    read is done (rows None before the first); outside a loop it reads. `refresh` reads
+    now, blocking: what `teach` calls after its append, on the persistence task, so the
+    state that follows the answer already counts the new row."""
 
     def __init__(self, path: Path, sensors: SensorsConfig | None) -> None:
         self._path = path
         self._sensors = sensors
-        self._key: tuple[int, int] | None = None
-        self._summary: dict[str, Any] = _empty()
+        # (the file's (mtime, size) when read, its summary): swapped whole, from any thread.
+        self._read_as: tuple[tuple[int, int] | None, dict[str, Any]] = (None, _empty(None))
+        self._pending: asyncio.Future[dict[str, Any]] | None = None
 
     def get(self) -> dict[str, Any]:
         try:
             stat = os.stat(self._path)
         except FileNotFoundError:
-            self._key = None
-            return _empty()
+            self._read_as = (None, _empty())
+            return self._read_as[1]
         except OSError as exc:
-            return {**_empty(None), "problem": f"{self._path}: {exc.strerror}"}
-        key = (stat.st_mtime_ns, stat.st_size)
-        if key != self._key:
-            self._key = key
-            self._summary = self._read()
-        return self._summary
+            return _empty(None, f"{self._path}: {exc.strerror}")
+        known, summary = self._read_as
+        if (stat.st_mtime_ns, stat.st_size) == known:
+            return summary
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:
+            return self.refresh()
+        if self._pending is None or self._pending.done():
+            self._pending = loop.run_in_executor(None, self.refresh)
+        return summary
+
+    def refresh(self) -> dict[str, Any]:
+        """Read the file now (blocking) and keep its summary."""
+        try:
+            stat = os.stat(self._path)
+        except FileNotFoundError:
+            self._read_as = (None, _empty())
+            return self._read_as[1]
+        except OSError as exc:
+            return _empty(None, f"{self._path}: {exc.strerror}")
+        try:
+            summary = self._read()
+        except Exception as exc:
+            # In a thread nobody awaits: a bug here must be said, not lost, and the state
+            # must still be published.
+            log.exception("teaching summary of %s", self._path)
+            summary = _empty(None, f"internal error: {exc!r}")
+        self._read_as = ((stat.st_mtime_ns, stat.st_size), summary)
+        return summary
 
     def _read(self) -> dict[str, Any]:
         try:
             teaching = _parsed(read_text(self._path), str(self._path), self._sensors)
         except (FileStoreError, TeachingDataError) as exc:
-            return {**_empty(None), "problem": str(exc)}
+            return _empty(None, str(exc))
         if teaching is None:
             return _empty()
-        kept = teaching.sensors[-MAX_SUMMARY_POSES:]
-        return {
+        rows = teaching.sensors[-MAX_SUMMARY_POSES:].tolist()
+        poses = _last_that_fit([[_position(v) for v in row] for row in rows], POSES_BYTES)
+        labels = [label for label in _labels(teaching) if label]
+        # Only as many as could fit at all are cut and measured (a label is ≥ 4 bytes).
+        recent = [fit(label, LABEL_BYTES) for label in labels[-(LABELS_BYTES // 4) :]]
+        kept = _last_that_fit(recent, LABELS_BYTES)
+        summary: dict[str, Any] = {
             "rows": len(teaching),
-            "labels": [label for label in _labels(teaching) if label],
-            "poses": [[_position(v) for v in row] for row in kept.tolist()],
-            "poses_truncated": len(teaching) > len(kept),
+            "labels": kept,
+            "poses": poses,
+            "poses_truncated": len(teaching) > len(poses),
         }
+        if len(labels) > len(kept):
+            summary["labels_truncated"] = True
+        return Fitted(summary, json_size(summary))
