@@ -344,6 +344,11 @@ class Observer:
         info = self._client.publish(topic, payload, qos=qos, retain=retain)
         info.wait_for_publish(timeout=5)
 
+    @property
+    def client(self) -> paho.Client:
+        """The paho client itself, for what a test does beyond `publish`."""
+        return self._client
+
     def close(self) -> None:
         self._client.disconnect()
         self._client.loop_stop()

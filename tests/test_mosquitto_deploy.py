@@ -6,7 +6,8 @@ The files are used as shipped; only what must differ on a test machine is put in
 test's certificates and password file for the paths under ``/etc/mosquitto/``, loopback
 ports for the listeners and for the mine broker's address, the test's bridge password
 (each replacement must find its text, so a change of the shipped files shows here). The
-ACL file is the shipped one itself.
+ACL file is the shipped one with its rig block copied for a second rig, ``other-rig``,
+as the README says to do on the mine's broker.
 
 The mine network going away is a TCP proxy between the bridge and the mine's broker that
 is cut and restored, with both brokers running throughout.
@@ -17,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import re
 from collections.abc import AsyncIterator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -60,6 +62,22 @@ def creds(user: str) -> tuple[str, str]:
     return user, USERS[user]
 
 
+def rig_block(acl: str) -> str:
+    """The shipped ACL's block for the rig `RIG` (its own lines, to copy per rig)."""
+    start, end = f"# >>> rig {RIG}\n", f"# <<< rig {RIG}\n"
+    if start not in acl:
+        return ""  # an ACL that grants by pattern needs no block per rig
+    return acl[acl.index(start) : acl.index(end) + len(end)]
+
+
+def fleet_acl(directory: Path, rigs: tuple[str, ...] = ("other-rig",)) -> Path:
+    """The shipped ACL, with the rig's block copied for each of `rigs`."""
+    acl = (SHIPPED / "rodfeed.acl").read_text()
+    path = directory / "rodfeed.acl"
+    path.write_text(acl + "".join("\n" + rig_block(acl).replace(RIG, r) for r in rigs))
+    return path
+
+
 def localize(text: str, replacements: dict[str, str]) -> str:
     for old, new in replacements.items():
         assert old in text, f"the shipped file no longer has {old!r}"
@@ -101,7 +119,7 @@ def install(
         {
             "listener 8883\n": f"listener {port} 127.0.0.1\n",
             "listener 8884\n": f"listener {mutual} 127.0.0.1\n",
-            "/etc/mosquitto/rodfeed.acl": str(SHIPPED / "rodfeed.acl"),
+            "/etc/mosquitto/rodfeed.acl": str(fleet_acl(directory)),
             "/etc/mosquitto/rodfeed.passwd": str(directory / "passwords"),
             "/etc/mosquitto/": f"{etc}/",
         },
@@ -255,6 +273,68 @@ def test_only_the_commissioning_user_publishes_the_guides_progress(
     deadline.run_link(body())
 
 
+PERSONS = ("dashboard", "operator", "commissioning")
+
+
+def rig_topics(name: str) -> list[str]:
+    """Every topic a rig called `name` publishes (and the Home Assistant configs)."""
+    base = f"rodfeed/{name}"
+    return [
+        *(f"{base}/{t}" for t in ("status", "state", "sensors", "target", "events", "bridge")),
+        f"{base}/cmd/feed/result",
+        *(f"homeassistant/sensor/{name}_{s}/config" for s in ("lift", "state", "last_feed")),
+        f"homeassistant/binary_sensor/{name}_robot_ready/config",
+    ]
+
+
+def test_no_person_publishes_a_rig_of_its_own_name(
+    sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority
+) -> None:
+    """A user who is not a rig cannot make one appear: `dashboard` publishing
+    rodfeed/dashboard/state was a rig on every page and in Home Assistant."""
+    site = rig_broker(sites, tmp_path, rig_ca)
+    b = site.broker
+
+    async def body() -> list[str]:
+        with Observer(b, credentials=creds("dashboard")).connect(
+            "rodfeed/#", "homeassistant/#"
+        ) as watcher:
+            for user in PERSONS:
+                with Observer(b, credentials=creds(user)).connect() as client:
+                    for topic in rig_topics(user):
+                        client.publish(topic, json.dumps({"fake": user}), retain=True)
+            # Last, and allowed: once it is in, everything before it has been decided.
+            with Observer(b, credentials=creds("other-rig")).connect() as rig:
+                rig.publish("rodfeed/other-rig/state", '{"state": "ready"}', retain=True)
+            await watcher.wait_topic("rodfeed/other-rig/state")
+            return [m.topic for m in watcher.messages]
+
+    topics = deadline.run_link(body())
+    assert topics == ["rodfeed/other-rig/state"]
+    denied = [line for line in full_log(b) if "Denied PUBLISH" in line]
+    assert len(denied) == len(PERSONS) * len(rig_topics("x"))
+
+
+def test_commissioning_writes_the_progress_of_the_rigs_the_acl_names_alone(
+    sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority
+) -> None:
+    site = rig_broker(sites, tmp_path, rig_ca)
+    b = site.broker
+    listed = [f"rodfeed/{RIG}/commissioning", "rodfeed/other-rig/commissioning"]
+    unlisted = ["rodfeed/not-a-rig/commissioning", "rodfeed/dashboard/commissioning"]
+
+    async def body() -> set[str]:
+        with Observer(b, credentials=creds("dashboard")).connect("rodfeed/+/commissioning") as w:
+            with Observer(b, credentials=creds("commissioning")).connect() as engineer:
+                for topic in [*unlisted, *listed]:
+                    engineer.publish(topic, '{"phase": "teaching"}', retain=True)
+            await w.wait_for(lambda ms: {m.topic for m in ms} >= set(listed), 5.0, "progress")
+            await asyncio.sleep(0.3)  # what the broker would still pass on
+            return {m.topic for m in w.messages}
+
+    assert deadline.run_link(body()) == set(listed)
+
+
 def test_a_dashboard_cannot_feed_and_an_operator_can(
     sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority, model: Path
 ) -> None:
@@ -307,7 +387,7 @@ def test_a_rig_writes_its_own_discovery_configs_and_dashboards_read_them(
             for user in ("other-rig", "dashboard", "operator", "commissioning"):
                 with Observer(b, credentials=creds(user)).connect() as client:
                     client.publish(forged, '{"forged": true}', retain=True)
-            # %u inside a topic level: every rig may write its own, under its own name.
+            # Every rig with a block of its own writes its own, under its own name.
             with Observer(b, credentials=creds("other-rig")).connect() as client:
                 client.publish(other, '{"name": "other"}', retain=True)
             link = gateway_link(site)
@@ -495,3 +575,161 @@ def test_the_bridge_queues_events_while_the_mine_network_is_away(
                     assert json.loads(answer[0].payload)["id"] == "from-mine"
 
     deadline.run(body(), 90.0)
+
+
+# -- packet sizes ------------------------------------------------------------------------
+
+MAX_PACKET_BYTES = 262144  # rodfeed.conf's max_packet_size
+LARGEST_STATE_BYTES = 128 * 1024  # gateway.state.MAX_STATE_BYTES
+
+
+def shipped_setting(name: str, text: str) -> int:
+    found = re.search(rf"^{name} (\d+)$", text, re.MULTILINE)
+    assert found is not None, f"no {name}"
+    return int(found.group(1))
+
+
+def test_every_shipped_file_bounds_the_packet_size() -> None:
+    conf = (SHIPPED / "rodfeed.conf").read_text()
+    bridge = (SHIPPED / "bridge-to-mine.conf").read_text()
+    assert shipped_setting("max_packet_size", conf) == MAX_PACKET_BYTES
+    assert shipped_setting("bridge_max_packet_size", bridge) == MAX_PACKET_BYTES
+    from drivers.mqtt.link import MAX_PUBLISH_BYTES  # noqa: PLC0415
+    from gateway.state import MAX_STATE_BYTES  # noqa: PLC0415
+
+    # The largest message rodfeed sends, with room: the state, and any publish at all.
+    assert MAX_STATE_BYTES == LARGEST_STATE_BYTES
+    assert MAX_STATE_BYTES * 2 == MAX_PACKET_BYTES
+    assert MAX_STATE_BYTES < MAX_PUBLISH_BYTES < MAX_PACKET_BYTES - 1024
+
+
+def blast(broker: Broker, topic: str, size: int, **observer: Any) -> bool:
+    """Publish `size` bytes on `topic` (QoS 1) as a client of its own; whether the
+    broker took it (False: it closed the connection instead)."""
+    client = Observer(broker, **observer).connect()
+    try:
+        info = client.client.publish(topic, b"{" + b" " * (size - 2) + b"}", qos=1)
+        with contextlib.suppress(RuntimeError, ValueError):
+            info.wait_for_publish(timeout=5)
+        return info.is_published()
+    finally:
+        with contextlib.suppress(Exception):
+            client.close()
+
+
+@pytest.mark.parametrize("listener", ["password", "mutual-tls"])
+def test_an_oversize_command_is_refused_by_the_broker_not_read_by_the_gateway(
+    sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority, listener: str
+) -> None:
+    site = rig_broker(sites, tmp_path, rig_ca)
+    b = site.broker
+    if listener == "password":
+        sender: dict[str, Any] = {"credentials": creds("operator")}
+    else:
+        leaf = rig_ca.issue("operator", client=True)
+        sender = {"port": site.mutual_port, "client_cert": (leaf.cert, leaf.key)}
+
+    async def body() -> list[Any]:
+        with Observer(b, credentials=creds("dashboard")).connect(f"{BASE}/cmd/#") as watcher:
+            async with gateway_link(site) as link:
+                await deadline.eventually(lambda: link.connected, 5.0, "the gateway's link")
+                received: list[Command] = []
+                reader = asyncio.create_task(collect(link, received))
+                took = await asyncio.to_thread(
+                    blast, b, f"{BASE}/cmd/feed", MAX_PACKET_BYTES + 1, **sender
+                )
+                assert not took
+                with Observer(b, credentials=creds("operator")).connect() as operator:
+                    operator.publish(f"{BASE}/cmd/abort", command("abort", "after"))
+                await deadline.eventually(lambda: bool(received), 5.0, "the abort after it")
+                reader.cancel()
+                assert link.connected  # the gateway itself was never disconnected
+            assert [c.id for c in received] == ["after"]
+            return [(m.topic, len(m.payload)) for m in watcher.messages]
+
+    # Not passed on to anyone: the gateway had nothing to refuse (no result at all).
+    assert deadline.run_link(body()) == [(f"{BASE}/cmd/abort", len(command("abort", "after")))]
+    assert any("disconnected due to oversize packet" in line for line in full_log(b))
+
+
+def test_the_gateway_never_sends_what_would_get_it_disconnected(
+    sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority
+) -> None:
+    site = rig_broker(sites, tmp_path, rig_ca)
+    b = site.broker
+
+    async def body() -> None:
+        with Observer(b, credentials=creds("dashboard")).connect(f"{BASE}/#") as watcher:
+            async with gateway_link(site) as link:
+                await deadline.eventually(lambda: link.connected, 5.0, "the gateway's link")
+                big = {"state": "ready", "pad": "x" * (MAX_PACKET_BYTES + 10)}
+                link.publish_retained("state", big)
+                link.publish_event({"event": "after"})
+                await watcher.wait_topic(f"{BASE}/events")
+                assert link.connected
+                assert link.reconnects == 0
+                assert link.dropped == 1
+            assert watcher.on(f"{BASE}/state") == []
+
+    deadline.run_link(body())
+
+
+def test_the_largest_state_crosses_the_bridge_and_an_oversize_message_does_not(
+    sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority
+) -> None:
+    mine_ca = CertificateAuthority.create(tmp_path / "pki", "mine CA")
+    mine = install(tmp_path / "mine", mine_ca)
+    sites.append(mine)
+    mine.broker.start()
+    largest = {"state": "ready", "pad": ""}
+    largest["pad"] = "x" * (LARGEST_STATE_BYTES - len(json.dumps(largest)))
+
+    async def body() -> None:
+        rig = rig_broker(sites, tmp_path, rig_ca, bridge_to=(mine.broker.port, mine_ca))
+        with Observer(mine.broker, credentials=creds("dashboard")).connect(f"{BASE}/#") as at_mine:
+            await at_mine.wait_for(lambda _: bridge_state(at_mine) == "1", 15.0, "bridge")
+            async with gateway_link(rig) as link:
+                await deadline.eventually(lambda: link.connected, 5.0, "the gateway's link")
+                link.publish_retained("state", largest)
+                got = await at_mine.wait_topic(f"{BASE}/state", timeout_s=10.0)
+                assert json.loads(got[-1].payload) == largest
+            # Over the limit, from the rig's own user on the rig's broker: never at the mine.
+            assert not await asyncio.to_thread(
+                blast, rig.broker, f"{BASE}/events", MAX_PACKET_BYTES + 1, credentials=creds(RIG)
+            )
+            # And at the mine, for the rig's commands: never over the bridge to the rig.
+            assert not await asyncio.to_thread(
+                blast,
+                mine.broker,
+                f"{BASE}/cmd/feed",
+                MAX_PACKET_BYTES + 1,
+                credentials=creds("operator"),
+            )
+            await asyncio.sleep(0.5)
+            assert at_mine.on(f"{BASE}/events") == []
+            assert bridge_state(at_mine) == "1"
+
+    deadline.run(body(), 60.0)
+
+
+def test_the_guides_progress_crosses_the_bridge_to_the_mine(
+    sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority
+) -> None:
+    """`rodfeed commission` on the rig's broker: the mine's dashboards see its progress,
+    which the bridge publishes there as the rig's user."""
+    mine_ca = CertificateAuthority.create(tmp_path / "pki", "mine CA")
+    mine = install(tmp_path / "mine", mine_ca)
+    sites.append(mine)
+    mine.broker.start()
+    topic = f"{BASE}/commissioning"
+
+    async def body() -> None:
+        rig = rig_broker(sites, tmp_path, rig_ca, bridge_to=(mine.broker.port, mine_ca))
+        with Observer(mine.broker, credentials=creds("dashboard")).connect(f"{BASE}/#") as at_mine:
+            await at_mine.wait_for(lambda _: bridge_state(at_mine) == "1", 15.0, "bridge")
+            with Observer(rig.broker, credentials=creds("commissioning")).connect() as guide:
+                guide.publish(topic, '{"phase": "teaching", "k": 3}', retain=True)
+            got = await at_mine.wait_topic(topic, timeout_s=10.0)
+            assert json.loads(got[-1].payload) == {"phase": "teaching", "k": 3}
+
+    deadline.run(body(), 60.0)

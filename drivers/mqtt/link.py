@@ -25,10 +25,11 @@ always verified; a failed handshake is `MqttTlsError`, whose message says which 
 failed and names the broker, and it is retried like any other failure, never bypassed.
 
 Publishing (`publish_retained`, `publish_discovery`, `publish`, `publish_event`, `answer`)
-never blocks and
-never raises because the broker is away: it only puts a message into the `Outbox`, the
-one bounded queue the publisher task consumes, sequentially (many concurrent QoS 1
-publishes time out in aiomqtt).
+never blocks and never raises because the broker is away: it only puts a message into
+the `Outbox`, the one bounded queue the publisher task consumes, sequentially (many
+concurrent QoS 1 publishes time out in aiomqtt). A payload over `MAX_PUBLISH_BYTES` is
+not sent (counted in `dropped`, logged once per topic; a result becomes an error
+answer): the broker would disconnect the gateway for it, on every reconnect.
 
 Commands come out of ``async for command in link.commands()`` as validated `Command`
 values; `commands.CommandGate` decides what is a command (interfaces §6, §14). A payload
@@ -91,6 +92,10 @@ __all__ = [
     "load_command_key",
 ]
 
+MAX_PUBLISH_BYTES = 192 * 1024
+"""The largest payload the link publishes. The broker's `max_packet_size` (256 KiB,
+deploy/mosquitto/rodfeed.conf) disconnects a client that sends more; the largest
+message, the `state`, is at most 128 KiB (gateway.state)."""
 STATUS_ONLINE = "online"
 STATUS_OFFLINE = "offline"
 
@@ -161,6 +166,7 @@ class MqttLink(AsyncLifecycle):
         self.connections = 0
         self.last_error: MqttLinkError | None = None
         self._in_flight: asyncio.Future[None] | None = None  # the publish now out
+        self._oversize: set[str] = set()  # topics an oversize message was refused on
         self.recent_backoffs_s: deque[float] = self._backoff.recent_s
         """The last waits before reconnecting, in seconds (for diagnostics and tests)."""
 
@@ -197,10 +203,29 @@ class MqttLink(AsyncLifecycle):
 
     # -- publishing API (never blocks, never raises for the broker's sake) ---------------
 
+    def _fits(self, topic: str, data: bytes) -> bool:
+        """Whether `data` may go out: nothing over `MAX_PUBLISH_BYTES` (the broker would
+        disconnect the gateway for it, and again after every reconnect). Dropped and
+        counted otherwise, said once per topic."""
+        if len(data) <= MAX_PUBLISH_BYTES:
+            return True
+        self._outbox.dropped += 1
+        if topic not in self._oversize:
+            self._oversize.add(topic)
+            _log.error(
+                "MQTT: a %d-byte message on %s is not sent (at most %d bytes)",
+                len(data),
+                topic,
+                MAX_PUBLISH_BYTES,
+            )
+        return False
+
     def publish_retained(self, suffix: str, payload_json: Payload) -> None:
         """Set the retained payload of ``<base>/<suffix>``; kept and re-sent on reconnect."""
         check_suffix(suffix)
-        self._outbox.put_retained(suffix, _encode(payload_json))
+        data = _encode(payload_json)
+        if self._fits(suffix, data):
+            self._outbox.put_retained(suffix, data)
 
     def publish_discovery(self, topic: str, payload_json: Payload) -> None:
         """Set the retained payload of `topic`, a whole topic under ``[mqtt]
@@ -209,7 +234,9 @@ class MqttLink(AsyncLifecycle):
         way out of the base topic, and only under that prefix: the broker's ACL grants the
         rig no more (deploy/mosquitto/rodfeed.acl)."""
         check_discovery_topic(topic, self._config.discovery_prefix)
-        self._outbox.put_retained(topic, _encode(payload_json), absolute=True)
+        data = _encode(payload_json)
+        if self._fits(topic, data):
+            self._outbox.put_retained(topic, data, absolute=True)
 
     def publish(self, suffix: str, payload: Payload, qos: int = 0) -> None:
         """Non-retained publish; dropped (and counted) while the broker is away."""
@@ -220,11 +247,14 @@ class MqttLink(AsyncLifecycle):
         if not self.connected:
             self._outbox.dropped += 1
             return
-        self._outbox.put_other(Message("other", suffix, data, qos, False))
+        if self._fits(suffix, data):
+            self._outbox.put_other(Message("other", suffix, data, qos, False))
 
     def publish_event(self, payload: Payload) -> None:
         """An event on ``<base>/events`` at QoS 1; buffered while the broker is away."""
-        self._outbox.put_event(Message("event", "events", _encode(payload), 1, False))
+        data = _encode(payload)
+        if self._fits("events", data):
+            self._outbox.put_event(Message("event", "events", data, 1, False))
 
     async def answer(
         self,
@@ -248,7 +278,12 @@ class MqttLink(AsyncLifecycle):
         self._result(command.name, body)
 
     def _result(self, name: str, body: Mapping[str, Any]) -> None:
-        self._outbox.put_other(Message("other", f"cmd/{name}/result", _encode(body), 1, False))
+        data = _encode(body)
+        if len(data) > MAX_PUBLISH_BYTES:
+            # The commander still learns what became of its command.
+            error = f"the result is {len(data)} bytes, more than {MAX_PUBLISH_BYTES}: not sent"
+            data = _encode({"id": body.get("id"), "ok": False, "error": error})
+        self._outbox.put_other(Message("other", f"cmd/{name}/result", data, 1, False))
 
     # -- commands ------------------------------------------------------------------------
 
