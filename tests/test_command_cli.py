@@ -86,6 +86,8 @@ def test_a_signed_command_is_carried_out_and_an_unsigned_one_is_not(
         (["teach", "label=a", "label=b"], "given twice"),
         (["reload", "--key-file", "/nonexistent/key"], "command key file"),
         (["reload", "--timeout", "0"], "greater than"),
+        (["reload", "rig=another-rig"], "rig_id"),
+        (["reload", "command=zero"], "command"),
     ],
 )
 def test_bad_input_is_refused_before_anything_is_sent(args: list[str], fragment: str) -> None:
