@@ -157,6 +157,10 @@ class Broker:
         self.config_path.write_text("\n".join(lines) + "\n")
 
     @property
+    def pid(self) -> int | None:
+        return None if self._process is None else self._process.pid
+
+    @property
     def running(self) -> bool:
         return self._process is not None and self._process.poll() is None
 

@@ -57,7 +57,7 @@ def test_a_teaching_file_of_100000_long_labels_keeps_the_state_a_dashboard_takes
     async def body() -> dict[str, Any]:
         link = MqttLink(broker.mqtt_config(), RIG)
         with Observer(broker).connect(f"rodfeed/{RIG}/state") as observer:
-            async with running_system(tmp_path, model=None, mqtt=link):
+            async with running_system(tmp_path, model=None, mqtt=link, wait_ready=False):
 
                 def read(messages: list[Any]) -> bool:
                     return any(b'"rows": 100000' in m.payload for m in messages)
