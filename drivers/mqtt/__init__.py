@@ -3,7 +3,11 @@
 Modules, pure first:
 
 * `commands`  — the command schema of ``cmd/<name>``: size, nesting, fields, what the
-                configuration allows, signatures (`CommandGate`, `sign`); no broker.
+                configuration allows, signatures bound to a rig (`CommandGate`, `sign`);
+                no broker.
+* `nonces`    — `NonceFile`: the nonces of accepted signed commands in the state
+                directory, appended and fsynced before the command runs, so a restart
+                does not forget them.
 * `outbox`    — the bounded queue between the publishing API and the publisher.
 * `transport` — the edge to aiomqtt: the TLS context, the client factory, the connect
                 and the error translation; the only module that imports aiomqtt.
@@ -30,7 +34,9 @@ Error tree (everything this package raises for the broker's sake derives from
     └── MqttCommandTimeout           a command was published but no result came in time
 
 aiomqtt's `MqttError` and `OSError` are translated at the edge (`transport`) with
-``raise ... from``. A refused command is data (`commands.CommandRefusal`), not an error.
+``raise ... from``. A refused command is data (`commands.CommandRefusal`), not an error;
+so is a nonce that cannot be kept on disk (`commands.NonceStoreError`, raised by the
+store and turned into its command's refusal by the gate, never out of it).
 """
 
 from __future__ import annotations
