@@ -237,3 +237,28 @@ def test_a_signed_command_is_carried_out_by_its_rig_once_even_over_a_restart(
             process.kill()
             _, err = process.communicate(timeout=10)
             assert "Traceback" not in err, err
+
+
+@pytest.mark.parametrize(
+    ("content", "fragment"), [(None, "No such file"), ("too short\n", "at least 16")]
+)
+def test_a_command_key_file_that_cannot_be_used_stops_the_start(
+    tmp_path: Path, broker: Broker, content: str | None, fragment: str
+) -> None:
+    key_file = tmp_path / "command.key"
+    if content is not None:
+        key_file.write_text(content)
+    config = _service_config(tmp_path, broker, "rig-a", key_file)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RODFEED_")}
+    done = subprocess.run(
+        [RODFEED, "run", "--config", str(config)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+        env=env,
+    )
+    assert done.returncode == 2, done.stderr
+    assert "command key file" in done.stderr
+    assert fragment in done.stderr
+    assert "Traceback" not in done.stderr
