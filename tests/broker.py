@@ -157,6 +157,10 @@ class Broker:
         self.config_path.write_text("\n".join(lines) + "\n")
 
     @property
+    def pid(self) -> int | None:
+        return None if self._process is None else self._process.pid
+
+    @property
     def running(self) -> bool:
         return self._process is not None and self._process.poll() is None
 
@@ -343,6 +347,11 @@ class Observer:
     ) -> None:
         info = self._client.publish(topic, payload, qos=qos, retain=retain)
         info.wait_for_publish(timeout=5)
+
+    @property
+    def client(self) -> paho.Client:
+        """The paho client itself, for what a test does beyond `publish`."""
+        return self._client
 
     def close(self) -> None:
         self._client.disconnect()

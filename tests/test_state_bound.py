@@ -1,0 +1,80 @@
+"""The retained `state` stays under its bound whatever the files and the links hold.
+
+A dashboard drops a message over 256 KiB (`gateway.dashboard.fields.MAX_PAYLOAD_BYTES`):
+a state that grew past it once the teaching file was large (every label was in it) left
+every page showing the last state it took, `ready` and e-stop clear included. The
+document is now fitted part by part (`gateway.state.BUDGETS`, `gateway.bounded`). Here
+the whole gateway, on a real broker, with a teaching file of 100 000 rows of the worst
+labels; generated documents, summaries and values: tests/test_envelope_state.py.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from compensation.teaching import TEACHING_COLUMNS
+from drivers.mqtt import MqttLink
+from gateway.payloads import tidy
+from tests.broker import Broker, Observer, broker, broker_factory
+from tests.gateway_harness import run, running_system
+
+__all__ = ["broker", "broker_factory"]  # fixtures, re-exported for pytest
+
+RIG = "zdy4500lk-01"
+MAX_STATE_BYTES = 128 * 1024  # gateway.state.MAX_STATE_BYTES (tests/test_envelope_state.py)
+PAGE_LIMIT_BYTES = 256 * 1024  # what a dashboard takes in (gateway.dashboard.fields)
+# The worst a label of 64 characters can be in JSON: astral characters, two \uXXXX each.
+WORST_LABEL = "\U0001f600" * 40 + "é\u2028\x7f" * 8
+
+
+def published(document: dict[str, Any]) -> bytes:
+    """The `state` as `gateway.publish` writes it."""
+    return json.dumps(tidy(json.loads(json.dumps(document, default=str)))).encode()
+
+
+def teaching_file(path: Path, rows: int, label: str) -> None:
+    header = ",".join((*TEACHING_COLUMNS, "label", "taught_at"))
+    line = "{h:.3f},{t:.3f},{a:.3f},1.0,1345.0,900.0,0.0,155.0,-90.0,{label},2026-12-01T00:00:00"
+    with path.open("w", encoding="utf-8") as out:
+        out.write(header + "\n")
+        for i in range(rows):
+            h, t, a = 100 + (i % 400) * 0.731, (i % 300) * 0.5 - 75, (i % 90) - 45.0001
+            out.write(line.format(h=h, t=t, a=a, label=f"{label[:59]}{i:05d}") + "\n")
+
+
+# -- end to end: a teaching file of 100 000 rows ----------------------------------------
+
+
+def test_a_teaching_file_of_100000_long_labels_keeps_the_state_a_dashboard_takes(
+    tmp_path: Path, broker: Broker
+) -> None:
+    state_dir = tmp_path / "state"
+    state_dir.mkdir()
+    teaching_file(state_dir / "teach.csv", 100_000, WORST_LABEL)
+
+    async def body() -> dict[str, Any]:
+        link = MqttLink(broker.mqtt_config(), RIG)
+        with Observer(broker).connect(f"rodfeed/{RIG}/state") as observer:
+            async with running_system(tmp_path, model=None, mqtt=link, wait_ready=False):
+
+                def read(messages: list[Any]) -> bool:
+                    return any(b'"rows": 100000' in m.payload for m in messages)
+
+                found = await observer.wait_for(read, 60.0, "a state that counts the rows")
+        sizes = [len(m.payload) for m in found]
+        assert max(sizes) <= MAX_STATE_BYTES < PAGE_LIMIT_BYTES, sizes
+        last: dict[str, Any] = json.loads(found[-1].payload)
+        return last
+
+    state = run(body(), 120.0)
+    teaching = state["teaching"]
+    assert teaching["rows"] == 100_000
+    assert teaching["poses_truncated"] is True
+    assert teaching["labels_truncated"] is True
+    # The newest labels, whole and in file order: what a guide recovers its progress from.
+    assert teaching["labels"][-1] == f"{WORST_LABEL[:59]}99999"
+    numbers = [int(label[-5:]) for label in teaching["labels"]]
+    assert numbers == list(range(100_000 - len(numbers), 100_000))
+    assert state["state"] in ("ready", "degraded")
