@@ -8,17 +8,22 @@ uncertainty it leaves in `uncertainty`) with its residual GP (`residual`), `auto
 cross-validation (`crossval`), the methods built on them (`methods`; few poses in one
 region: `sector`; where a model may answer: `validity`; one query on floats: `scalar`,
 `paper_scalar`, `fitted_scalar`), the plan of poses to teach (`planning`), the table of
-all methods and the `Predictor` every one compiles into (`registry`), and the model file
-format (`model_file`). Files and sockets are the callers' business: this package takes
-and returns text, arrays and models, and a rig's constants come in with its
-configuration.
+all methods and the `Predictor` every one compiles into (`registry`), the model file
+format (`model_file`) and the keys that sign it (`signing`), and the one JSON writer of
+rodfeed, which writes no NaN and no infinity (`finite_json`). Files and sockets are the
+callers' business: this package takes and returns text, arrays and models, and a rig's
+constants come in with its configuration.
 
 Error tree::
 
     CompensationError
     ├── InputError (ValueError)      an argument or value that cannot be used
     │   ├── TeachingDataError        a CSV row or header, with its line number
-    │   ├── ModelFileError           a model file that is broken or for another rig
+    │   ├── ModelFileError           a model file that is broken, for another rig, or
+    │   │                            not signed by the configured key
+    │   ├── KeyFileError             a key that is not the kind asked for (`signing`)
+    │   ├── NonFiniteError           NaN or infinity where a file must hold a number
+    │   │                            (`finite_json`, strict)
     │   └── UnfittableError          a teaching set that gives a method nothing to fit
     └── Refusal                      a query that cannot be answered, with a Reason
                                      (0x82 out of range, 0x84 no compensation, ...)

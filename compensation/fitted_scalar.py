@@ -61,6 +61,8 @@ def predict_one(
     if not distance <= predictor.max_support_distance:
         return None
     lattice = compiled.identification_std
+    if lattice is None and compiled.residual is None:
+        return None  # no position std at all: the vectorised path refuses and says why
     sk = math.nan if lattice is None else lattice.std_one_mm(*query)
     if sk > predictor.max_std_mm:  # NaN: not modelled
         return None
@@ -71,7 +73,9 @@ def predict_one(
         dp, dr, sp, sr = compiled.residual.predict(query)
         if lattice is not None:
             sp = math.sqrt(sp**2 + sk**2)  # `validity.combined_std`
-        if sp > predictor.max_std_mm or sr > predictor.max_std_deg:  # NaN: not modelled
+        # A NaN position std is refused (the vectorised path says so); an orientation
+        # std of NaN is not modelled.
+        if not sp <= predictor.max_std_mm or sr > predictor.max_std_deg:
             return None
         position = (position[0] + dp[0], position[1] + dp[1], position[2] + dp[2])
         rotation = matmul(rotvec_matrix(dr), rotation)

@@ -456,7 +456,8 @@ def identify(
     data_jac = jac[:n_data]
     normed, _ = _normalise_columns(data_jac)
     sv = np.linalg.svd(normed, compute_uv=False)
-    condition = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
+    # None (JSON null): singular, the condition number is unbounded.
+    condition = float(sv[0] / sv[-1]) if sv[-1] > 0 else None
     res = full_residual(values[None])[0]
     pos_res = res[: 3 * len(sensors)].reshape(-1, 3)
     rot_res = res[3 * len(sensors) :].reshape(-1, 3) / mm_per_deg

@@ -12,6 +12,10 @@ A target may be written to the robot only when it is
 `violations` says, per pose, which limit a target breaks (None where it keeps them all);
 the gateway, `rodfeed replay`, `rodfeed predict` and the model checks on load all call
 it, and the mailbox calls `workspace_violations` once more right before it writes.
+
+A taught pose has a limit of its own: `[teaching] max_deviation_mm` and
+`max_deviation_deg` from the theoretical pose at its sensor values (`too_far`); the live
+`teach` refuses such a pose and `rodfeed fit` such rows (unless `--allow-far`).
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from numpy.typing import NDArray
 from compensation.errors import Reason
 from compensation.evaluation import point_errors
 from config.links import RobotConfig
-from config.schema import CompensationConfig
+from config.schema import CompensationConfig, TeachingConfig
 
 FloatArray = NDArray[np.float64]
 AXES = ("x", "y", "z")
@@ -126,3 +130,30 @@ def refuse_beyond_limits(
             reason[i] = int(Reason.NO_COMPENSATION)
             message[i] = problem
     return reason, message
+
+
+def too_far(
+    theoretical: FloatArray, taught: FloatArray, teaching: TeachingConfig
+) -> list[str | None]:
+    """Per taught pose (N, 6, with the theoretical poses at its sensor values): why it
+    is too far from its theoretical pose to be one of this rig's (None where it is not)."""
+    th = np.atleast_2d(np.asarray(theoretical, dtype=np.float64))
+    t = np.atleast_2d(np.asarray(taught, dtype=np.float64))
+    if th.shape != t.shape or t.shape[-1] != 6:
+        raise ValueError(f"theoretical {th.shape} and taught {t.shape} must both be (N, 6)")
+    distance_mm, angle_deg = point_errors(t, th)
+    out: list[str | None] = []
+    for mm, deg in zip(distance_mm, angle_deg, strict=True):
+        if not mm <= teaching.max_deviation_mm:
+            out.append(
+                f"the taught pose is {mm:.1f} mm from the theoretical pose, more than "
+                f"teaching.max_deviation_mm ({teaching.max_deviation_mm:g})"
+            )
+        elif not deg <= teaching.max_deviation_deg:
+            out.append(
+                f"the taught pose is turned {deg:.2f}° from the theoretical pose, more than "
+                f"teaching.max_deviation_deg ({teaching.max_deviation_deg:g})"
+            )
+        else:
+            out.append(None)
+    return out

@@ -365,18 +365,22 @@ class FittedPrediction:
     def detail(self, i: int, number: Callable[[float], float]) -> dict[str, object]:
         """How answer `i` came about, JSON-ready; `number` rounds the computed values.
         `std_mm`, `std_deg`: one predictive standard deviation of the correction (null
-        where the method has none)."""
+        where the method has none); `max_std_mm`, `max_std_deg`: the bounds (null where
+        there is none)."""
 
         def std(values: FloatArray | None) -> float | None:
             return None if values is None or np.isnan(values[i]) else number(values[i])
+
+        def bound(value: float) -> float | None:
+            return value if np.isfinite(value) else None  # null: no such bound
 
         return {
             "support_distance": number(self.support_distance[i]),
             "max_support_distance": self.max_support_distance,
             "std_mm": std(self.uncertainty_mm),
             "std_deg": std(self.uncertainty_deg),
-            "max_std_mm": self.max_std_mm,
-            "max_std_deg": self.max_std_deg,
+            "max_std_mm": bound(self.max_std_mm),
+            "max_std_deg": bound(self.max_std_deg),
             "choice": dict(self.choice) or None,
         }
 
@@ -446,8 +450,11 @@ class FittedPredictor:
         theoretical = self.chain.poses(safe[:, 0], safe[:, 1], safe[:, 2])
         result = self.unchecked(safe)
         reason = np.where(bad, int(Reason.OUT_OF_RANGE), 0).astype(np.int64)
-        bounds = Bounds(self.max_support_distance, self.max_std_mm, self.max_std_deg)
-        far = ~bad & (validity_reasons(result, *bounds.as_tuple()) != 0)
+        bounds = Bounds(
+            self.max_support_distance, self.max_std_mm, self.max_std_deg, std_required=True
+        )
+        reasons = validity_reasons(result, *bounds.as_tuple(), std_required=True)
+        far = ~bad & (reasons != 0)
         for i in np.flatnonzero(far):
             messages[i] = (
                 f"no compensation for height {q[i, 0]:g} mm, translation {q[i, 1]:g} mm, "

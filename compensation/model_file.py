@@ -5,14 +5,27 @@
      "rig": {"model": "ZDY4500LK", "fingerprint": "<sha256 of the rig geometry>"},
      "provenance": {"teaching_file": "…", "sha256": "…", "rows": N, "created_at": "…", …},
      "parameters": {…method-specific…},
-     "content_sha256": "<sha256 of the canonical JSON of everything else>"}
+     "content_sha256": "<sha256 of the canonical JSON of everything else>",
+     "signature": {"scheme": "ed25519", "key_id": "…", "value": "<base64>"}}
 
-`content_sha256` is the SHA-256 of the document without that key, as canonical JSON
-(sorted keys, no spaces, UTF-8): a model edited by hand, truncated or damaged on disk
-is refused before any of its numbers is used. Every number must be finite (JSON's
-`NaN`, `Infinity` and overflowing literals such as `1e400` are refused), and a model
-fitted for other rig geometry is refused, because its errors were measured against
-another chain. Version 1 files (without the checksum) are refused: fit again.
+`content_sha256` is the SHA-256 of the document without that key and without the
+signature, as canonical JSON (sorted keys, no spaces, UTF-8): a model truncated or
+damaged on disk is refused before any of its numbers is used. Every number must be
+finite (JSON's `NaN`, `Infinity` and overflowing literals such as `1e400` are
+refused), and a model fitted for other rig geometry is refused, because its errors
+were measured against another chain. Version 1 files (without the checksum) are
+refused: fit again.
+
+The checksum is not a seal: whoever edits a model can compute it again. The optional
+`signature` is (`compensation.signing`): Ed25519 by the commissioning authority's
+private key over `SIGNED_PREFIX` and the canonical JSON of the document without the
+signature (the checksum included). With a `VerifyKey` (`[compensation]
+model_key_file`), `parse_model_text` refuses a model that is unsigned, signed with
+another key or by an unknown scheme, or whose content no longer matches its
+signature. A signed model read without a key is used as an unsigned one.
+
+Limits: a model file is at most `MAX_MODEL_BYTES` (a GP model of thousands of poses
+is a few MB); the reader refuses a larger one before reading it.
 
 Pure: text in, text out. Writing it atomically is the caller's job
 (`drivers.files.write_atomic`).
@@ -20,6 +33,8 @@ Pure: text in, text out. Writing it atomically is the caller's job
 
 from __future__ import annotations
 
+import base64
+import binascii
 import hashlib
 import json
 import math
@@ -30,6 +45,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from compensation.errors import ModelFileError
+from compensation.finite_json import NonFiniteError, dumps
 from compensation.grid import SectorGrid
 from compensation.kabsch import RigidFit
 from compensation.methods import FITTED_NAMES, FittedMethod, FittedName
@@ -37,12 +53,17 @@ from compensation.paper import METHOD as PAPER
 from compensation.paper import LineFit, PaperModel
 from compensation.sector import METHOD as LOCAL
 from compensation.sector import LocalModel
+from compensation.signing import SCHEME, SigningKey, VerifyKey
 from config.base import LineFitName
 from config.schema import RigConfig, SectorGridConfig
 
 FORMAT = "rodfeed-compensation-model"
 VERSION = 2
 CHECKSUM_KEY = "content_sha256"
+SIGNATURE_KEY = "signature"
+# Before the signed JSON: a signature of a model is never one of anything else.
+SIGNED_PREFIX = b"rodfeed-compensation-model signature v1\n"
+MAX_MODEL_BYTES = 32 << 20
 # Deeper than this is no model of ours; refusing it keeps json's recursion in bounds.
 MAX_NESTING = 32
 # No number in a model is larger; beyond float64 it would overflow wherever it is used.
@@ -54,6 +75,15 @@ Vector3 = tuple[float, float, float]
 
 class _Strict(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class ModelSignature(_Strict):
+    """Who signed the model (`compensation.signing`): the scheme, the key's id, the
+    signature (base64)."""
+
+    scheme: str = Field(max_length=64)
+    key_id: str = Field(max_length=128)
+    value: str = Field(max_length=1024)
 
 
 class RigStamp(_Strict):
@@ -104,6 +134,7 @@ class ModelFile(_Strict):
     provenance: Provenance
     parameters: PaperParameters
     content_sha256: str = ""
+    signature: ModelSignature | None = None
 
 
 class FittedModelFile(_Strict):
@@ -120,6 +151,7 @@ class FittedModelFile(_Strict):
     provenance: Provenance
     parameters: dict[str, Any]
     content_sha256: str = ""
+    signature: ModelSignature | None = None
 
 
 # A model file's document: the paper's layout, or the one of the fitted methods.
@@ -128,19 +160,57 @@ ModelDocument = ModelFile | FittedModelFile
 
 def canonical_json(document: dict[str, Any]) -> str:
     """Sorted keys, no spaces, no NaN: the text the checksum is taken over."""
-    return json.dumps(document, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return dumps(document, strict=True, sort_keys=True, separators=(",", ":"))
 
 
 def content_checksum(document: dict[str, Any]) -> str:
-    """SHA-256 of the document without its checksum key."""
-    body = {k: v for k, v in document.items() if k != CHECKSUM_KEY}
+    """SHA-256 of the document without its checksum and its signature."""
+    body = {k: v for k, v in document.items() if k not in (CHECKSUM_KEY, SIGNATURE_KEY)}
     return hashlib.sha256(canonical_json(body).encode("utf-8")).hexdigest()
 
 
-def _signed_text(document: ModelDocument, indent: int) -> str:
-    data = document.model_dump(mode="json", exclude={"content_sha256"})
-    data[CHECKSUM_KEY] = content_checksum(data)
-    return json.dumps(data, indent=indent, allow_nan=False) + "\n"
+def signed_message(document: dict[str, Any]) -> bytes:
+    """What a model's signature is over: the prefix and the canonical JSON of the
+    document without its signature (its checksum included)."""
+    body = {k: v for k, v in document.items() if k != SIGNATURE_KEY}
+    return SIGNED_PREFIX + canonical_json(body).encode("utf-8")
+
+
+def _with_signature(data: dict[str, Any], key: SigningKey) -> dict[str, Any]:
+    body = {k: v for k, v in data.items() if k != SIGNATURE_KEY}
+    value = base64.b64encode(key.sign(signed_message(body))).decode("ascii")
+    return {**body, SIGNATURE_KEY: {"scheme": SCHEME, "key_id": key.id, "value": value}}
+
+
+def _indent(method: object) -> int:
+    # The paper's models: two spaces; the fitted ones one (their GP weights are long).
+    return 2 if method == PAPER else 1
+
+
+def _document_text(data: dict[str, Any], source: str) -> str:
+    try:
+        return dumps(data, strict=True, indent=_indent(data.get("method"))) + "\n"
+    except NonFiniteError as exc:
+        raise ModelFileError(f"{source}: not written: {exc}") from exc
+
+
+def _checksummed_text(document: ModelDocument, signing_key: SigningKey | None) -> str:
+    data = document.model_dump(mode="json", exclude={"content_sha256", "signature"})
+    try:
+        data[CHECKSUM_KEY] = content_checksum(data)
+    except NonFiniteError as exc:
+        raise ModelFileError(f"the fitted model: not written: {exc}") from exc
+    if signing_key is not None:
+        data = _with_signature(data, signing_key)
+    return _document_text(data, "the fitted model")
+
+
+def sign_model_text(text: str, key: SigningKey, source: str = "model") -> str:
+    """The model of `text`, signed with `key` (a signature it had is replaced); the
+    model is checked first (`parse_model_text`): only a whole model is signed."""
+    parse_model_text(text, source)
+    raw = json.loads(text)
+    return _document_text(_with_signature(raw, key), source)
 
 
 def _check_structure(raw: Any, source: str) -> None:
@@ -206,8 +276,10 @@ def model_to_text(
     provenance: Provenance,
     created_at: str,
     requested_method: str,
+    signing_key: SigningKey | None = None,
 ) -> str:
-    """The signed model file of a fitted model's parameters (its `to_parameters`).
+    """The model file of a fitted model's parameters (its `to_parameters`), with its
+    checksum, and signed with `signing_key` if one is given.
 
     The paper's models keep their own layout: parameters validated field by field, two
     spaces of indent, no requested method (it is always itself). The fitted methods'
@@ -224,7 +296,7 @@ def model_to_text(
             provenance=provenance,
             parameters=PaperParameters.model_validate(dict(parameters)),
         )
-        return _signed_text(paper_document, indent=2)
+        return _checksummed_text(paper_document, signing_key)
     fitted_document = FittedModelFile.model_validate(
         {
             "format": FORMAT,
@@ -237,7 +309,7 @@ def model_to_text(
             "parameters": dict(parameters),
         }
     )
-    return _signed_text(fitted_document, indent=1)
+    return _checksummed_text(fitted_document, signing_key)
 
 
 def paper_parameters(model: PaperModel) -> PaperParameters:
@@ -277,8 +349,11 @@ def _first_error(exc: ValidationError) -> str:
     return f"{loc}: {first['msg']}"
 
 
-def parse_model_text(text: str, source: str = "model") -> ModelDocument:
-    """The validated model document; ModelFileError names what is wrong."""
+def parse_model_text(
+    text: str, source: str = "model", *, verify_key: VerifyKey | None = None
+) -> ModelDocument:
+    """The validated model document; ModelFileError names what is wrong. With
+    `verify_key`, only a model signed with that key (see the module)."""
     try:
         raw: Any = json.loads(text, parse_constant=_reject_constant)
     except (json.JSONDecodeError, ValueError) as exc:
@@ -312,7 +387,42 @@ def parse_model_text(text: str, source: str = "model") -> ModelDocument:
             f"{source}: {CHECKSUM_KEY} does not match the content: the file was changed "
             "or damaged after it was written; fit it again"
         )
+    if verify_key is not None:
+        check_signature(raw, document, verify_key, source)
     return document
+
+
+def check_signature(
+    raw: dict[str, Any], document: ModelDocument, key: VerifyKey, source: str
+) -> None:
+    """The document is signed with `key` over its content; ModelFileError says which
+    check fails."""
+    signature = document.signature
+    if signature is None:
+        raise ModelFileError(
+            f"{source}: signature: the model is not signed, and [compensation] "
+            "model_key_file requires a model signed by the commissioning authority "
+            "(rodfeed sign-model)"
+        )
+    if signature.scheme != SCHEME:
+        raise ModelFileError(
+            f"{source}: signature: unknown scheme {signature.scheme!r} (this rodfeed "
+            f"verifies {SCHEME})"
+        )
+    if signature.key_id != key.id:
+        raise ModelFileError(
+            f"{source}: signature: signed with key {signature.key_id!r}, not with the key "
+            f"of [compensation] model_key_file ({key.id})"
+        )
+    try:
+        value = base64.b64decode(signature.value, validate=True)
+    except (binascii.Error, ValueError):
+        value = b""
+    if not key.verifies(value, signed_message(raw)):
+        raise ModelFileError(
+            f"{source}: signature: does not match the content: the model was changed "
+            "after it was signed; sign it again (rodfeed sign-model) or fit it again"
+        )
 
 
 def _check_rig(document: ModelDocument, rig: RigConfig, source: str) -> None:
@@ -358,7 +468,17 @@ def fitted_from_file(
         raise ModelFileError(
             f"{source}: method {document.method!r} but parameters of {fitted.method!r}"
         )
+    _check_covariance(fitted.kinematic.covariance, source)
     return fitted
+
+
+def _check_covariance(covariance: object, source: str) -> None:
+    # Without it the model knows no std, and nothing bounds its error (max_std_mm).
+    if covariance is None:
+        raise ModelFileError(
+            f"{source}: parameters.kinematic: no covariance (a model written before the "
+            "identification had one): its error cannot be bounded by max_std_mm; fit it again"
+        )
 
 
 def local_from_file(
@@ -373,9 +493,11 @@ def local_from_file(
     if document.method != LOCAL:
         raise ModelFileError(f"{source}: method {document.method!r}, not {LOCAL!r}")
     try:
-        return LocalModel.from_parameters(document.parameters, rig, support_scale)
+        local = LocalModel.from_parameters(document.parameters, rig, support_scale)
     except (ValueError, KeyError, TypeError, IndexError) as exc:
         raise ModelFileError(f"{source}: parameters: {exc}") from exc
+    _check_covariance(local.kinematic.covariance, source)
+    return local
 
 
 def paper_model_from_file(

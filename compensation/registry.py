@@ -288,8 +288,14 @@ class LocalFit:
         return self.model.to_parameters()
 
     def compile(self, setup: MethodSetup) -> Predictor:
+        c = setup.compensation
         return sector.LocalPredictor(
-            self.model, setup.chain, setup.working, setup.compensation.max_support_distance
+            self.model,
+            setup.chain,
+            setup.working,
+            c.max_support_distance,
+            c.max_std_mm,
+            c.max_std_deg,
         )
 
     def taught_queries(self) -> FloatArray:

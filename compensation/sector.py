@@ -20,14 +20,20 @@ identification alone: the same folds say whether the local model helps at all, a
 
 Validity: the model answers inside its region only, the box its taught poses span
 widened by `REGION_MARGIN` steps of the support scale (a low-order model extrapolates
-badly), and within the support distance like the other fitted methods; outside, a
-caller refuses with 0x84 (`compensation.registry` does).
+badly), within the support distance like the other fitted methods, and where its
+predictive std of the position is within `max_std_mm`: the identification's std
+(`compensation.uncertainty`, from the covariance of the identification before it was
+shrunk, which a shrinkage toward the nominal rig only narrows: an upper bound), at its
+full variance (the low-order correction learns from the same residual and states no
+std of its own). Outside, `LocalPredictor` refuses with 0x84.
 
 Pure: numpy in, numpy out.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Literal
@@ -50,6 +56,7 @@ from compensation.linearisation import central_differences
 from compensation.methods import FittedPrediction, RigScales
 from compensation.rotations import zyz_deg_from_matrix
 from compensation.teaching import TeachingSet
+from compensation.uncertainty import StdLattice
 from compensation.validity import (
     Bounds,
     MethodPrediction,
@@ -358,7 +365,9 @@ def fit_local(
     ident = float("inf")  # the identification alone: no shrinkage, no correction
     values = x0 + _shrunk(jac, y, x0, prior, alpha)
     report = {**kinematic.report, "shrinkage": None if not np.isfinite(alpha) else alpha}
-    shrunk = KinematicModel(kinematic.layout, values, report)
+    # The covariance of the identification before the shrinkage: the shrunk one's is
+    # narrower, so its std is an upper bound of the shrunk model's (the validity's).
+    shrunk = KinematicModel(kinematic.layout, values, report, kinematic.covariance)
     rp, rr = kinematic_residuals(shrunk, teaching)
     chosen: dict[str, LocalGroup] = {}
     for group, res, unit in (("position", rp, 1.0), ("orientation", rr, w)):
@@ -448,16 +457,25 @@ def auto_verdict(model: LocalModel, min_gain: float) -> tuple[bool, dict[str, ob
 class LocalPredictor:
     """A local model with the checks every answer needs: working range, then its region
     (refused 0x84 outside it: a low-order model does not extrapolate), then the
-    support distance and whatever else `compensation.methods.validity_reasons` checks."""
+    support distance and the std bound (`compensation.validity.validity_reasons`)."""
 
     model: LocalModel
     chain: Chain
     working: WorkingRangeConfig
     max_support_distance: float
+    max_std_mm: float = np.inf
+    # The local model has no orientation std: the bound is carried for the answer's
+    # account, and `max_correction_deg` bounds the orientation before any target.
+    max_std_deg: float = np.inf
 
     @property
     def method(self) -> str:
         return self.model.method
+
+    @functools.cached_property
+    def identification_std(self) -> StdLattice | None:
+        """The identification's position std over the working range (None: unknown)."""
+        return StdLattice.build(self.model.kinematic, self.working, self.model.support_scale)
 
     def predict(self, sensors: FloatArray, params: object = None) -> FittedPrediction:
         """Answers for queries (N, 3); `params` is unused (the paper's weights)."""
@@ -469,10 +487,16 @@ class LocalPredictor:
         safe = np.where(bad[:, None], 0.0, q) if bad.any() else q
         theoretical = self.chain.poses(safe[:, 0], safe[:, 1], safe[:, 2])
         result = self.model.predict(safe)
+        lattice = self.identification_std
+        if lattice is not None:
+            result = dataclasses.replace(result, uncertainty_mm=lattice.std_mm(safe))
         reason = np.where(bad, int(Reason.OUT_OF_RANGE), 0).astype(np.int64)
         outside = ~bad & self.model.outside(safe)
-        bounds = Bounds(self.max_support_distance)  # no std: a low-order fit has none
-        far = ~bad & ~outside & (validity_reasons(result, *bounds.as_tuple()) != 0)
+        bounds = Bounds(
+            self.max_support_distance, self.max_std_mm, self.max_std_deg, std_required=True
+        )
+        reasons = validity_reasons(result, *bounds.as_tuple(), std_required=True)
+        far = ~bad & ~outside & (reasons != 0)
         lo, hi = self.model.region_low, self.model.region_high
         for i in np.flatnonzero(outside | far):
             why = (
@@ -492,8 +516,11 @@ class LocalPredictor:
             np.where(answered[:, None], result.corrected, np.nan),
             reason,
             messages,
-            None,
+            result.uncertainty_mm,
             result.support_distance,
             self.max_support_distance,
             self.model.choice,
+            None,
+            self.max_std_mm,
+            self.max_std_deg,
         )

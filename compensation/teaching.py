@@ -7,6 +7,13 @@ Teaching CSV, one taught pose per row, with a header:
 Further columns (`label`, `taught_at`, …) are kept, in order, when the set is
 written again. Query CSVs have the first three columns only (more are ignored).
 Every row is validated; errors name the source and the line.
+
+Limits: a teaching file is at most `MAX_TEACHING_BYTES` and `MAX_TEACHING_ROWS` taught
+poses (a commissioning teaches hundreds; the simulator's rows are ~170 bytes), a query
+file at most `MAX_QUERY_BYTES` and `MAX_QUERY_ROWS` (`rodfeed plan --random` writes a
+million at most). The readers refuse a larger file before reading it whole
+(`drivers.files`); the parsers refuse more rows, naming the line where the limit is
+passed; an append that would pass either limit of the teaching file is refused.
 """
 
 from __future__ import annotations
@@ -31,6 +38,10 @@ SENSOR_FOR_COLUMN = SENSOR_OF_VALUE_KEY
 # Robot poses beyond these cannot be a feed position of this kind of rig.
 MAX_ABS_POSITION_MM = 1.0e5
 MAX_ABS_ANGLE_DEG = 360.0
+MAX_TEACHING_BYTES = 64 << 20
+MAX_TEACHING_ROWS = 200_000
+MAX_QUERY_BYTES = 128 << 20
+MAX_QUERY_ROWS = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -192,8 +203,15 @@ def teaching_append_text(
     if body.strip():
         rows = _rows(body, source)
         names, _ = _header(rows, TEACHING_COLUMNS, source)
-        if next(rows, None) is not None:  # a header alone is a valid empty file
-            parse_teaching_csv(body, source, sensors_cfg)
+        # A header alone is a valid empty file; rows must parse, and leave room for one.
+        taught = (
+            0 if next(rows, None) is None else len(parse_teaching_csv(body, source, sensors_cfg))
+        )
+        if taught >= MAX_TEACHING_ROWS:
+            raise TeachingDataError(
+                f"holds {MAX_TEACHING_ROWS} taught poses, the most a teaching file may",
+                source=source,
+            )
         if not body.endswith(("\n", "\r")):
             prefix = "\n"
     else:
@@ -204,7 +222,14 @@ def teaching_append_text(
     csv.writer(out, lineterminator="\n").writerow(
         [values.get(name, extra.get(name, "")) for name in names]
     )
-    return prefix + out.getvalue()
+    text = prefix + out.getvalue()
+    if len((existing or "").encode("utf-8")) + len(text.encode("utf-8")) > MAX_TEACHING_BYTES:
+        raise TeachingDataError(
+            f"one more row would make it larger than the {MAX_TEACHING_BYTES >> 20} MiB a "
+            "teaching file may be",
+            source=source,
+        )
+    return text
 
 
 def parse_teaching_csv(
@@ -219,6 +244,12 @@ def parse_teaching_csv(
     extra_rows: list[tuple[str, ...]] = []
     lines: list[int] = []
     for line, row in rows:
+        if len(sensor_rows) >= MAX_TEACHING_ROWS:
+            raise TeachingDataError(
+                f"more than {MAX_TEACHING_ROWS} taught poses, the most a teaching file may hold",
+                line=line,
+                source=source,
+            )
         if len(row) != len(names):
             raise TeachingDataError(
                 f"{len(row)} fields, the header has {len(names)}", line=line, source=source
@@ -275,6 +306,12 @@ def parse_query_csv(text: str, source: str = "queries") -> QuerySet:
     values: list[list[float]] = []
     lines: list[int] = []
     for line, row in rows:
+        if len(values) >= MAX_QUERY_ROWS:
+            raise TeachingDataError(
+                f"more than {MAX_QUERY_ROWS} queries, the most a query file may hold",
+                line=line,
+                source=source,
+            )
         if len(row) != len(names):
             raise TeachingDataError(
                 f"{len(row)} fields, the header has {len(names)}", line=line, source=source

@@ -11,9 +11,12 @@ own predictive uncertainty. `compensation.methods` re-exports these names.
   the identification's (`compensation.uncertainty`: what the taught poses leave
   uncertain in the rig's parameters, large where the model extrapolates) and, for
   `kinematic+gp`, the GP's of its residual, combined (`combined_std`). In degrees it is
-  the orientation GP's. A std that is not modelled (None, or NaN where the orientation
-  GP was left out, or a model file without the identification's covariance) refuses
-  nothing; the support distance stays in force beside it.
+  the orientation GP's. An orientation std that is not modelled (None, or NaN where
+  the orientation GP was left out) refuses nothing; the support distance, and
+  `max_correction_deg` before any target, stay in force beside it. A position std is
+  required (`Bounds.std_required`, which every fitted method's predictor sets): where a
+  model knows none (a model without the identification's covariance, which the model
+  file reader refuses already), nothing bounds its error, and it is refused.
 
 The shipped `max_std_mm` of 1 mm is the gripper's 2 mm tolerance at two sigma.
 """
@@ -51,6 +54,8 @@ class Bounds:
     max_support_distance: float
     max_std_mm: float = np.inf
     max_std_deg: float = np.inf
+    # Refuse where the position std is not known (None, NaN) rather than let it pass.
+    std_required: bool = False
 
     def as_tuple(self) -> tuple[float, float, float]:
         return self.max_support_distance, self.max_std_mm, self.max_std_deg
@@ -76,10 +81,15 @@ def validity_reasons(
     max_support_distance: float,
     max_std_mm: float = np.inf,
     max_std_deg: float = np.inf,
+    *,
+    std_required: bool = False,
 ) -> NDArray[np.int64]:
     """0 where the query is within the support threshold and, where the model knows its
-    predictive std, within the std bounds; else Reason.NO_COMPENSATION."""
+    predictive std, within the std bounds; else Reason.NO_COMPENSATION. `std_required`:
+    a position std that is not known (None, NaN) refuses too."""
     far = ~(prediction.support_distance <= max_support_distance)  # NaN: refused too
+    if std_required:
+        far |= _std_unknown(prediction)
     for std, bound in (
         (prediction.uncertainty_mm, max_std_mm),
         (prediction.uncertainty_deg, max_std_deg),
@@ -89,6 +99,13 @@ def validity_reasons(
     return np.where(far, int(Reason.NO_COMPENSATION), 0).astype(np.int64)
 
 
+def _std_unknown(prediction: MethodPrediction) -> NDArray[np.bool_]:
+    n = len(prediction.support_distance)
+    if prediction.uncertainty_mm is None:
+        return np.ones(n, dtype=bool)
+    return np.asarray(np.isnan(prediction.uncertainty_mm))
+
+
 def why_invalid(prediction: MethodPrediction, i: int, bounds: Bounds) -> str:
     """Why query `i` is beyond the validity (`validity_reasons`): the support, then the std."""
     distance = prediction.support_distance[i]
@@ -96,6 +113,12 @@ def why_invalid(prediction: MethodPrediction, i: int, bounds: Bounds) -> str:
         return (
             f"{distance:.2f} grid steps from the nearest taught pose, beyond the model's "
             f"validity ({bounds.max_support_distance:g})"
+        )
+    if bounds.std_required and _std_unknown(prediction)[i]:
+        return (
+            "the predictive std of the correction is not known (a model without the "
+            "identification's covariance), so nothing bounds its error (max_std_mm); fit "
+            "it again"
         )
     for std, bound, unit, key in (
         (prediction.uncertainty_mm, bounds.max_std_mm, "mm", "max_std_mm"),

@@ -265,6 +265,19 @@ class CompensationConfig(Frozen):
     # beyond it is a broken model, not a rig (interfaces §14).
     max_correction_mm: float = Field(default=30.0, gt=0, le=1000, allow_inf_nan=False)
     max_correction_deg: float = Field(default=3.0, gt=0, le=180, allow_inf_nan=False)
+    # The commissioning authority's public key (PEM, Ed25519); set, a model must be
+    # signed with its private key or it is not used (interfaces §15). Empty: not checked.
+    model_key_file: str = ""
+
+
+class TeachingConfig(Frozen):
+    """Taught poses, live and in the teaching file `rodfeed fit` reads."""
+
+    # Farther than these from the theoretical pose at its sensor values, a taught pose
+    # is refused (the robot was elsewhere, or a sensor reads wrong): the paper's poses
+    # are at most 20.4 mm and 2.14° off, simulated rigs at most 61 mm and 3.6°.
+    max_deviation_mm: float = Field(default=100.0, gt=0, le=1e5, allow_inf_nan=False)
+    max_deviation_deg: float = Field(default=10.0, gt=0, le=180, allow_inf_nan=False)
 
 
 class PathsConfig(Frozen):
@@ -298,6 +311,7 @@ class RodfeedConfig(Frozen):
     working_range: WorkingRangeConfig
     sectors: SectorGridConfig
     compensation: CompensationConfig = CompensationConfig()
+    teaching: TeachingConfig = TeachingConfig()
     can: CanConfig = CanConfig()
     robot: RobotConfig = RobotConfig()
     mqtt: MqttConfig = MqttConfig()

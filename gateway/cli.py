@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import json
 import logging
 import math
 import os
@@ -25,6 +24,7 @@ from typing import Any, NoReturn
 import numpy as np
 
 from compensation.errors import CompensationError, InputError
+from compensation.finite_json import dumps
 from config import ConfigError, RodfeedConfig
 from config.loader import load_layers
 from drivers.files import FileStoreError
@@ -52,7 +52,9 @@ _SURROGATE = re.compile("[\ud800-\udfff]")
 
 
 def _emit(obj: dict[str, Any]) -> None:
-    text = json.dumps(obj, ensure_ascii=False, allow_nan=False)
+    # NaN and infinity become null (compensation.finite_json): an answer never dies on
+    # a number, and no reader gets a token JSON does not have.
+    text = dumps(obj, ensure_ascii=False)
     # UTF-8 cannot carry a lone surrogate: it goes out as its JSON escape, which a
     # reader decodes back to the same string.
     sys.stdout.write(_SURROGATE.sub(lambda m: f"\\u{ord(m.group()):04x}", text) + "\n")
@@ -86,9 +88,24 @@ def _cmd_fit(config: RodfeedConfig, args: argparse.Namespace) -> int:
             raise UsageError(f"rodfeed fit: --line-fit is the paper method's, not {method}'s")
         compensation = config.compensation.model_copy(update={"line_fit": args.line_fit})
         config = config.model_copy(update={"compensation": compensation})
+    # The key first: a fit of minutes is not lost to a key that cannot sign.
+    key = None if args.sign_key is None else offline.read_signing_key(args.sign_key)
     with bar(f"fit {method}") as progress:
-        fitted = offline.fit(config, args.teaching, args.out, method, progress=progress)
+        fitted = offline.fit(
+            config,
+            args.teaching,
+            args.out,
+            method,
+            progress=progress,
+            allow_far=args.allow_far,
+            signing_key=key,
+        )
     _emit(fitted)
+    return EXIT_OK
+
+
+def _cmd_sign_model(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    _emit(offline.sign_model(args.model, offline.read_signing_key(args.key)))
     return EXIT_OK
 
 
@@ -415,6 +432,7 @@ def build_parser() -> Parser:
         "calibrate": _cmd_calibrate,
         "fit": _cmd_fit,
         "predict": _cmd_predict,
+        "sign-model": _cmd_sign_model,
         "replay": _cmd_replay,
         "run": _cmd_run,
         "health": _cmd_health,

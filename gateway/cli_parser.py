@@ -194,7 +194,34 @@ def build_parser(commands: Mapping[str, Command]) -> Parser:
         help="the paper method's boundary-line fit (default: [compensation] line_fit, "
         "regularized); as-printed is the paper's Kabsch exactly as printed",
     )
+    p.add_argument(
+        "--sign-key",
+        type=Path,
+        metavar="KEY.pem",
+        help="sign the model with this private key (Ed25519 PEM, the commissioning authority's)",
+    )
+    p.add_argument(
+        "--allow-far",
+        action="store_true",
+        help="fit rows farther from their theoretical pose than [teaching] "
+        "max_deviation_mm/_deg (refused otherwise, each named)",
+    )
     p.set_defaults(run=commands["fit"])
+
+    p = sub.add_parser(
+        "sign-model",
+        parents=[common],
+        help="sign a compensation model in place with the authority's key",
+    )
+    p.add_argument("model", type=Path, metavar="MODEL.json")
+    p.add_argument(
+        "--key",
+        type=Path,
+        required=True,
+        metavar="KEY.pem",
+        help="the commissioning authority's private key (Ed25519 PEM, mode 600)",
+    )
+    p.set_defaults(run=commands["sign-model"])
 
     p = sub.add_parser("predict", parents=[common], help="compensated feed poses")
     p.add_argument("model", type=Path, metavar="MODEL.json")

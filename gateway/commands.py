@@ -27,7 +27,7 @@ from drivers.files import FileStoreError
 from drivers.mqtt.commands import Command, MotionFields, TeachFields, ZeroFields
 from gateway.cycle import FeedCycle
 from gateway.errors import CommandError
-from gateway.offline import pose_json
+from gateway.offline import pose_json, too_far_to_teach
 from gateway.refit import fit_apart
 from gateway.store import StateStore, ZeroRecord, identity_fields
 from gateway.taught import TeachingSummary, find_taught
@@ -67,8 +67,13 @@ class Commands:
         self._teaching = TeachingSummary(context.store.teaching_path, context.config.sensors)
 
     def teaching_summary(self) -> dict[str, Any]:
-        """The teaching file's rows, labels and taught positions, for the `state` document."""
+        """The teaching file's rows, labels and taught positions, for the `state` document
+        (as the last `refresh_teaching` read them: no I/O)."""
         return self._teaching.get()
+
+    def refresh_teaching(self) -> None:
+        """Read the teaching file again if it changed (blocking: in a thread)."""
+        self._teaching.refresh()
 
     # -- teach -------------------------------------------------------------------------
 
@@ -97,6 +102,17 @@ class Commands:
             raise CommandError("cannot teach: the robot is moving")
         pose = status.pose
         sensors = [float(r.value) for r in snapshot.readings if r.value is not None]
+        far = too_far_to_teach(c.config, sensors, pose.as_tuple())
+        if far is not None:
+            where = dict(zip(SENSOR_VALUE_KEYS, sensors, strict=True))
+            c.event(
+                "teach-refused",
+                label=label,
+                reason=far,
+                sensors=where,
+                pose=pose_json(pose.as_tuple()),
+            )
+            raise CommandError(f"cannot teach: {far}; nothing was written")
         taught_at = c.wall().isoformat(timespec="seconds")
 
         def record() -> dict[str, Any] | None:
@@ -105,6 +121,7 @@ class Commands:
             found = find_taught(path, label, sensors_cfg)
             if found is None:
                 c.store.append_taught(sensors, pose.as_tuple(), label=label, taught_at=taught_at)
+                self._teaching.refresh()
             return found
 
         existing = await c.persist(record)
@@ -133,6 +150,14 @@ class Commands:
 
     async def refit(self) -> dict[str, Any]:
         c = self._c
+        if c.config.compensation.model_key_file:
+            # The rig holds only the public key: what it fitted could not be signed, and
+            # would replace the signed model in use with one that is refused.
+            raise CommandError(
+                "refit refused: [compensation] model_key_file is set and the rig cannot "
+                "sign a model; fit and sign it on the authority's machine (rodfeed fit "
+                "--sign-key), install it, then reload"
+            )
         teach_path = c.store.teaching_path
         model_path = Path(c.config.compensation.model)
 

@@ -53,6 +53,7 @@ import numpy as np
 from compensation.errors import CompensationError
 from compensation.evaluation import point_errors
 from compensation.limits import refuse_beyond_limits
+from compensation.model_file import MAX_MODEL_BYTES
 from config.base import SENSOR_NAMES
 from config.schema import RodfeedConfig
 from drivers.files import FileStoreError
@@ -288,7 +289,7 @@ class Session:
             path = Path(self.config.compensation.model)
             state_model = (self.live.state or {}).get("model") or {}
             try:
-                document = json.loads(read_input(path))
+                document = json.loads(read_input(path, MAX_MODEL_BYTES))
                 predictor = load_predictor(self.config, path)
             except (CompensationError, FileStoreError, ValueError) as exc:
                 raise GuideError(f"cannot read the model to check it: {exc}") from exc

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import sys
 import uuid
 from collections.abc import Callable
@@ -19,6 +18,7 @@ from rich.progress_bar import ProgressBar
 from rich.table import Table
 from rich.text import Text
 
+from compensation.finite_json import dumps
 from config.schema import RodfeedConfig
 from drivers.mqtt import transport
 from drivers.mqtt.errors import MqttConnectionLostError, MqttLinkError
@@ -163,9 +163,7 @@ async def _loop(
         key = step_key(doc)
         now = loop.time()
         if key != last_key or now - published_at >= PUBLISH_PERIOD_S:
-            await client.publish(
-                f"{base}/commissioning", json.dumps(doc).encode(), qos=1, retain=True
-            )
+            await client.publish(f"{base}/commissioning", dumps(doc).encode(), qos=1, retain=True)
             published_at = now
         emit(doc, key != last_key)
         last_key = key
@@ -185,7 +183,7 @@ def run_commission(config: RodfeedConfig, options: GuideOptions) -> tuple[int, s
         if live is not None:
             live.update(render(doc))  # every tick: the live distance moves
         elif new_step:
-            print(json.dumps(doc, ensure_ascii=False), flush=True)
+            print(dumps(doc, ensure_ascii=False), flush=True)
 
     async def main() -> dict[str, Any]:
         stop_enter = _watch_enter(session) if sys.stdin.isatty() or not options.auto else None
@@ -207,5 +205,5 @@ def run_commission(config: RodfeedConfig, options: GuideOptions) -> tuple[int, s
     if interactive:
         console.print(line)
     else:
-        print(json.dumps({"verdict": doc["verdict"], "line": line}, ensure_ascii=False))
+        print(dumps({"verdict": doc["verdict"], "line": line}, ensure_ascii=False))
     return 0, None

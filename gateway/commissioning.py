@@ -25,6 +25,8 @@ from compensation.kinematics import Chain
 from compensation.methods import FitCache, FittedPrediction, FittedPredictor, Step
 from compensation.planning import plan_poses
 from compensation.teaching import (
+    MAX_QUERY_BYTES,
+    MAX_TEACHING_BYTES,
     SENSOR_COLUMNS,
     QuerySet,
     TeachingSet,
@@ -128,7 +130,7 @@ def simulate(
     zero errors, corrected with the configured calibration); the poses are the truth,
     plus teaching noise unless `exact` (then it is a held-out set: its poses ARE truth).
     """
-    queries = parse_query_csv(offline.read_input(queries_path), str(queries_path))
+    queries = parse_query_csv(offline.read_input(queries_path, MAX_QUERY_BYTES), str(queries_path))
     _check_reachable(queries, config, str(queries_path))
     true_values = queries.sensors
     truth = GroundTruth.from_seed(config.rig, seed, structure)
@@ -158,9 +160,11 @@ def evaluate(
 ) -> tuple[list[dict[str, Any]], ReportData]:
     """One JSON-ready line per method, and the data the report plots. `progress`, given
     the number of steps (each method's fit steps and its prediction), is told each."""
-    teaching = parse_teaching_csv(offline.read_input(teach_path), str(teach_path), config.sensors)
+    teaching = parse_teaching_csv(
+        offline.read_input(teach_path, MAX_TEACHING_BYTES), str(teach_path), config.sensors
+    )
     heldout = parse_teaching_csv(
-        offline.read_input(heldout_path), str(heldout_path), config.sensors
+        offline.read_input(heldout_path, MAX_TEACHING_BYTES), str(heldout_path), config.sensors
     )
     chain = Chain.from_config(config.rig)
     theoretical = chain.poses(*heldout.sensors.T)

@@ -1,8 +1,9 @@
 """What the gateway knows of its rig besides the live links: the compensation model in
 use and the sensors' zero points, each with the reason it cannot be used, if it cannot.
 
-`read_model` is blocking (it reads and checks the model file; the service runs it in a
-thread when the daemon is already serving); `ZeroPoints` applies recorded zero points to
+`read_model` is blocking (it reads and checks the model file, and its signature when
+`[compensation] model_key_file` is set; the service runs it in a thread when the daemon
+is already serving); `ZeroPoints` applies recorded zero points to
 the encoder tracker and says which sensors' calibration is old (a warning) or unknown
 (blocking feeds: 0x85), by the paper's field lessons (method §2).
 """
@@ -10,7 +11,7 @@ the encoder tracker and says which sensors' calibration is old (a warning) or un
 from __future__ import annotations
 
 import datetime as dt
-import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,8 +20,8 @@ from compensation.errors import CompensationError
 from config.base import SENSOR_NAMES, SensorName
 from config.schema import RodfeedConfig
 from drivers.can.encoders import EncoderTracker
-from drivers.files import FileStoreError, read_text
-from gateway.offline import Predictor, load_predictor
+from drivers.files import FileStoreError
+from gateway.offline import Predictor, checked_predictor, load_document, read_model_document
 from gateway.store import CalibrationRecords, ZeroRecord
 
 
@@ -40,18 +41,20 @@ class LoadedModel:
 def read_model(config: RodfeedConfig) -> LoadedModel:
     """The configured model, after every check of interfaces §14; blocking."""
     path = Path(config.compensation.model)
-    if not path.exists():
+    if not os.path.lexists(path):
         return LoadedModel(None, None, f"no compensation model at {path}")
     try:
-        predictor = load_predictor(config, path)
-        document = json.loads(read_text(path))
+        # Read once: the predictor and what `state` says of it are of the same text.
+        document = read_model_document(config, path, regular_only=True)
+        model = load_document(config, document, str(path))
+        predictor = checked_predictor(config, model, str(path))
     except (CompensationError, FileStoreError, ValueError) as exc:
         return LoadedModel(None, None, f"compensation model not used: {exc}")
     info = {
         "path": str(path),
-        "method": document.get("method"),
-        "id": str(document.get("content_sha256", ""))[:12],
-        "created_at": document.get("created_at"),
+        "method": document.method,
+        "id": document.content_sha256[:12],
+        "created_at": document.created_at,
     }
     return LoadedModel(predictor, info, None)
 

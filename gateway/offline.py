@@ -23,14 +23,28 @@ from compensation import registry
 from compensation.errors import InputError, ModelFileError, Reason, UnfittableError
 from compensation.grid import out_of_range
 from compensation.kinematics import POSE_KEYS, Chain
-from compensation.limits import TargetLimits, refuse_beyond_limits
+from compensation.limits import TargetLimits, refuse_beyond_limits, too_far
 from compensation.methods import FitCache, Step
-from compensation.model_file import Provenance, model_to_text, parse_model_text
+from compensation.model_file import (
+    MAX_MODEL_BYTES,
+    ModelDocument,
+    Provenance,
+    model_to_text,
+    parse_model_text,
+    sign_model_text,
+)
 from compensation.registry import FittedModel, MethodSetup
 from compensation.sensors import corrected_value, factory_error_percent, two_point_calibration
-from compensation.teaching import TeachingSet, parse_query_csv, parse_teaching_csv
+from compensation.signing import MAX_KEY_BYTES, SigningKey, VerifyKey
+from compensation.teaching import (
+    MAX_QUERY_BYTES,
+    MAX_TEACHING_BYTES,
+    TeachingSet,
+    parse_query_csv,
+    parse_teaching_csv,
+)
 from config.schema import PaperWeights, RodfeedConfig
-from drivers.files import FileStoreError, read_text, write_atomic
+from drivers.files import FileStoreError, read_file, read_text, write_atomic
 
 # Every method's compiled model; the gateway's modules (service, replay) take it from here.
 Predictor: TypeAlias = registry.Predictor
@@ -59,12 +73,57 @@ def pose_json(pose: Sequence[float] | np.ndarray) -> dict[str, float]:
     return dict(zip(POSE_KEYS, values, strict=True))
 
 
-def read_input(path: Path) -> str:
-    """A file the user named, as text; unreadable is bad input (exit 2)."""
+def read_input(path: Path, max_bytes: int, *, regular_only: bool = False) -> str:
+    """A file the user named, as text, of at most `max_bytes` (the limit of its kind:
+    `MAX_TEACHING_BYTES`, `MAX_QUERY_BYTES`, `MAX_MODEL_BYTES`); unreadable or larger is
+    bad input (exit 2). `regular_only`: a FIFO or a device is refused too (the gateway's
+    files: a read that waits for a writer would hold up a reload or a refit)."""
     try:
-        return read_text(path)
+        return read_text(path, max_bytes=max_bytes, regular_only=regular_only)
     except FileStoreError as exc:
         raise BadInputError(str(exc)) from exc
+
+
+# --- the keys that sign models (compensation.signing) -----------------------------
+
+
+def _read_key(path: Path, what: str) -> tuple[bytes, int]:
+    try:
+        data, info = read_file(path, max_bytes=MAX_KEY_BYTES, regular_only=True)
+    except FileStoreError as exc:
+        raise BadInputError(f"{what}: {exc}") from exc
+    return data, info.st_mode
+
+
+def read_signing_key(path: Path) -> SigningKey:
+    """The authority's private key from a PEM file that only its owner can read."""
+    data, mode = _read_key(path, "--key")
+    key = SigningKey.from_pem(data, str(path))
+    if mode & 0o077:
+        raise BadInputError(
+            f"{path}: a private key that others than its owner can read or write (mode "
+            f"{mode & 0o777:04o}); make it private: chmod 600 {path}"
+        )
+    return key
+
+
+def read_verify_key(path: Path) -> VerifyKey:
+    """The public key of `[compensation] model_key_file`, from a PEM file that not
+    everyone can replace."""
+    data, mode = _read_key(path, "compensation.model_key_file")
+    key = VerifyKey.from_pem(data, str(path))
+    if mode & 0o002:
+        raise BadInputError(
+            f"{path}: anyone can write this key file (mode {mode & 0o777:04o}), and with it "
+            f"sign models; chmod o-w {path}"
+        )
+    return key
+
+
+def verify_key(config: RodfeedConfig) -> VerifyKey | None:
+    """The key models must be signed with (None: `model_key_file` is not set)."""
+    name = config.compensation.model_key_file
+    return read_verify_key(Path(name)) if name else None
 
 
 # --- pose -------------------------------------------------------------------
@@ -161,8 +220,10 @@ def save_fit(
     text: str,
     now: dt.datetime | None = None,
     step: Step | None = None,
+    signing_key: SigningKey | None = None,
 ) -> dict[str, Any]:
-    """Fit in memory and write the model file atomically; what `rodfeed fit` reports.
+    """Fit in memory and write the model file atomically (signed with `signing_key`,
+    if given); what `rodfeed fit` reports.
 
     `text` is what `teaching` was parsed from and `source` where it came from: the
     model's provenance."""
@@ -183,11 +244,18 @@ def save_fit(
         provenance=provenance,
         created_at=stamp,
         requested_method=method,
+        signing_key=signing_key,
     )
     write_atomic(out_path, document)
     summary = fitted.summary(method, len(teaching), number)
     answers = answered_share(config, build_predictor(config, fitted))
-    return {"model": str(out_path), **summary, "answers_of_working_range": number(answers)}
+    signed = None if signing_key is None else {"scheme": "ed25519", "key_id": signing_key.id}
+    return {
+        "model": str(out_path),
+        **summary,
+        "answers_of_working_range": number(answers),
+        "signature": signed,
+    }
 
 
 # Probes of `answered_share` per axis: a 13 x 13 x 13 lattice over the working range box.
@@ -216,18 +284,28 @@ def fit(
     now: dt.datetime | None = None,
     *,
     progress: Callable[[int], Step] | None = None,
+    allow_far: bool = False,
+    signing_key: SigningKey | None = None,
+    regular_only: bool = False,
 ) -> dict[str, Any]:
     """`rodfeed fit`: read and parse the teaching file once, fit, write the model.
 
+    Rows farther from their theoretical pose than `[teaching] max_deviation_mm` or
+    `max_deviation_deg` are refused, each named (`far_rows`), unless `allow_far`.
     `progress`, given the number of steps the fit will report, returns what to tell
-    them to (a progress bar; `gateway.progress`)."""
+    them to (a progress bar; `gateway.progress`). `signing_key` signs the model;
+    `regular_only`: the teaching file must be a regular file (the gateway's refit)."""
     _known_method(method)
     if _same_file(teaching_path, out_path):
         raise BadInputError(
             f"--out {out_path} is the teaching file itself; fit never overwrites its input"
         )
-    text = read_input(teaching_path)
+    text = read_input(teaching_path, MAX_TEACHING_BYTES, regular_only=regular_only)
     teaching = parse_teaching_csv(text, str(teaching_path), config.sensors)
+    if not allow_far:
+        problem = far_rows(config, teaching, str(teaching_path))
+        if problem is not None:
+            raise BadInputError(problem)
     step = None if progress is None else progress(registry.fit_steps(method, len(teaching)))
     return save_fit(
         config,
@@ -238,7 +316,52 @@ def fit(
         text=text,
         now=now,
         step=step,
+        signing_key=signing_key,
     )
+
+
+# A teaching file's far rows named in one error line, at most this many.
+MAX_FAR_ROWS_NAMED = 20
+
+
+def far_rows(config: RodfeedConfig, teaching: TeachingSet, source: str) -> str | None:
+    """Why the teaching set cannot be fitted as it is: each row (file and line) farther
+    from its theoretical pose than `[teaching]` allows; None when there is none."""
+    theoretical = Chain.from_config(config.rig).poses(*teaching.sensors.T)
+    found = [
+        f"{source}:{line}: {problem}"
+        for line, problem in zip(
+            teaching.source_lines,
+            too_far(theoretical, teaching.poses, config.teaching),
+            strict=True,
+        )
+        if problem is not None
+    ]
+    if not found:
+        return None
+    more = len(found) - MAX_FAR_ROWS_NAMED
+    named = "; ".join(found[:MAX_FAR_ROWS_NAMED]) + (f"; and {more} more" if more > 0 else "")
+    return (
+        f"{len(found)} taught pose(s) too far from the theoretical pose to be this rig's: "
+        f"{named} (correct or remove them; --allow-far fits them all the same)"
+    )
+
+
+def too_far_to_teach(
+    config: RodfeedConfig, sensors: Sequence[float], pose: Sequence[float]
+) -> str | None:
+    """Why a live taught pose is refused (`[teaching]`), or None: the `teach` command's
+    check, the same as `far_rows`'."""
+    theoretical = Chain.from_config(config.rig).poses(*(np.array([v]) for v in sensors))
+    return too_far(theoretical, np.array([pose], dtype=np.float64), config.teaching)[0]
+
+
+def sign_model(model_path: Path, key: SigningKey) -> dict[str, Any]:
+    """`rodfeed sign-model`: the model file signed in place, atomically (its other
+    content as it was; a signature it had is replaced)."""
+    text = read_input(model_path, MAX_MODEL_BYTES)
+    write_atomic(model_path, sign_model_text(text, key, str(model_path)))
+    return {"model": str(model_path), "signature": {"scheme": "ed25519", "key_id": key.id}}
 
 
 def _same_file(a: Path, b: Path) -> bool:
@@ -258,9 +381,21 @@ class Answer:
     message: str | None
 
 
+def read_model_document(
+    config: RodfeedConfig, model_path: Path, *, regular_only: bool = False
+) -> ModelDocument:
+    """The model file's document, after every check of its own (checksum, numbers, and
+    the signature when `[compensation] model_key_file` is set)."""
+    text = read_input(model_path, MAX_MODEL_BYTES, regular_only=regular_only)
+    return parse_model_text(text, str(model_path), verify_key=verify_key(config))
+
+
 def load_model(config: RodfeedConfig, model_path: Path) -> FittedModel:
-    document = parse_model_text(read_input(model_path), str(model_path))
-    return registry.load(document, MethodSetup.from_config(config), str(model_path))
+    return load_document(config, read_model_document(config, model_path), str(model_path))
+
+
+def load_document(config: RodfeedConfig, document: ModelDocument, source: str) -> FittedModel:
+    return registry.load(document, MethodSetup.from_config(config), source)
 
 
 def build_predictor(config: RodfeedConfig, model: FittedModel) -> Predictor:
@@ -349,4 +484,4 @@ def predict(
 
 
 def read_queries(path: Path) -> np.ndarray:
-    return parse_query_csv(read_input(path), str(path)).sensors
+    return parse_query_csv(read_input(path, MAX_QUERY_BYTES), str(path)).sensors

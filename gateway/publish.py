@@ -2,7 +2,9 @@
 and `target` topics, the rate-limited `sensors` topic, and systemd's STATUS= line.
 
 Every event carries `time` (ISO 8601 UTC) and `seq`, which grows by one per event, so a
-dashboard sees a lost or repeated event. What is published is rounded to what it means
+dashboard sees a lost or repeated event. Every payload is JSON without NaN or infinity
+(`compensation.finite_json`: such a number goes out as null). What is published is
+rounded to what it means
 (`gateway.payloads.tidy`: 0.001 mm, 0.001°, 1 ms) and names its units (a sensor's
 ``value_mm``/``value_deg``); the gateway's own values stay at full precision. Home
 Assistant's discovery configs (`gateway.discovery`) go out once, retained; the link re-sends
@@ -22,6 +24,7 @@ import logging
 from collections.abc import Callable
 from typing import Any
 
+from compensation.finite_json import dumps
 from drivers.can.encoders import SensorSnapshot
 from drivers.mqtt import MqttLink
 from drivers.systemd import Notifier
@@ -60,7 +63,7 @@ class Publisher:
         self._seq += 1
         payload = {"event": kind, "seq": self._seq, "time": self.now_text(), **fields}
         # default=str first (tuples, dates, paths), then the rounding of §12.
-        text = json.dumps(tidy(json.loads(json.dumps(payload, default=str))))
+        text = dumps(tidy(json.loads(json.dumps(payload, default=str))))
         log.info("%s", text)
         if self._mqtt is not None:
             self._mqtt.publish_event(text)
@@ -91,24 +94,24 @@ class Publisher:
     def _state_text(self, document: dict[str, Any]) -> str:
         teaching = document.get("teaching")
         if not isinstance(teaching, dict):
-            return json.dumps(tidy(json.loads(json.dumps(document, default=str))))
+            return dumps(tidy(json.loads(json.dumps(document, default=str))))
         rest = {k: v for k, v in document.items() if k != "teaching"}
         if self._teaching is None or self._teaching[0] is not teaching:
             plain = json.loads(json.dumps(teaching, default=str))
-            self._teaching = (teaching, json.dumps(tidy(plain)))
-        text = json.dumps(tidy(json.loads(json.dumps(rest, default=str))))
+            self._teaching = (teaching, dumps(tidy(plain)))
+        text = dumps(tidy(json.loads(json.dumps(rest, default=str))))
         return f'{text[:-1]}{", " if rest else ""}"teaching": {self._teaching[1]}}}'
 
     def target(self, payload: dict[str, Any]) -> None:
         if self._mqtt is not None:
             document = tidy({"time": self.now_text(), **payload})
-            self._mqtt.publish_retained("target", json.dumps(document))
+            self._mqtt.publish_retained("target", dumps(document))
 
     def discovery(self, configs: dict[str, dict[str, Any]]) -> None:
         """Home Assistant's discovery configs (topic → config), retained."""
         if self._mqtt is not None:
             for topic, config in configs.items():
-                self._mqtt.publish_discovery(topic, json.dumps(config, ensure_ascii=False))
+                self._mqtt.publish_discovery(topic, dumps(config, ensure_ascii=False))
 
     def sensors(self, snapshot: SensorSnapshot) -> None:
         if self._mqtt is None:
@@ -121,4 +124,4 @@ class Publisher:
                 "age_ms": r.age_ms,
                 "health": r.health.value,
             }
-        self._mqtt.publish("sensors", json.dumps(tidy(payload)))
+        self._mqtt.publish("sensors", dumps(tidy(payload)))

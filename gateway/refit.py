@@ -46,7 +46,7 @@ def _fit_in_child(
     config: RodfeedConfig, teaching: Path, model: Path, method: str
 ) -> dict[str, Any]:
     try:
-        return fit(config, teaching, model, method)
+        return fit(config, teaching, model, method, regular_only=True)
     except CompensationError as exc:
         # The subclasses' constructors take other arguments: their text is what crosses.
         raise CompensationError(str(exc)) from None

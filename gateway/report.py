@@ -13,12 +13,15 @@ PNG plots), made from what `gateway.commissioning.evaluate` computed.
   the RMS of the refused against the answered: the evidence that it refuses where it
   would have been wrong.
 
-All file writes are atomic; matplotlib loads only here.
+All file writes are atomic, and none goes through a symbolic link planted in DIR (a
+link at a file's name is replaced by the file); matplotlib loads only here.
 """
 
 from __future__ import annotations
 
 import datetime as dt
+import io
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -77,18 +80,22 @@ class ReportData:
 
 
 def _fmt(value: float | None) -> str:
-    return "—" if value is None else f"{value:.3f}"
+    # No "nan" or "inf" on the page: a number that is not one is shown as none.
+    return "—" if value is None or not math.isfinite(value) else f"{value:.3f}"
 
 
 def _save(fig: Figure, path: Path) -> None:
+    """The figure as a PNG at `path`, written as every file of the report is: rendered in
+    memory, then atomically (a link planted at `path` is replaced, never written
+    through)."""
     import matplotlib.pyplot as plt  # noqa: PLC0415
 
+    image = io.BytesIO()
     try:
-        fig.savefig(path, dpi=90)
-    except OSError as exc:
-        raise FileStoreError(f"cannot write {path}: {exc.strerror or exc}") from exc
+        fig.savefig(image, format="png", dpi=90)
     finally:
         plt.close(fig)
+    write_atomic(path, image.getvalue())
 
 
 def colour_scale_mm(errors: Sequence[np.ndarray]) -> float:

@@ -383,6 +383,8 @@ class Gateway:
         while True:
             now = self._clock()
             if now >= next_state:
+                # The teaching file is parsed off the loop (it can be many MB).
+                await asyncio.to_thread(self.commands.refresh_teaching)
                 self.state_changed()
                 self._write_health()
                 next_state = now + state_period_s
@@ -417,6 +419,9 @@ class Gateway:
     async def run(self, stop: asyncio.Event) -> None:
         """Serve until `stop` is set (SIGTERM); raise GatewayFault if CAN fails."""
         self._start_up()
+        # Before the first state: what a guide recovers its progress from (a thread: the
+        # teaching file can be many MB).
+        await asyncio.to_thread(self.commands.refresh_teaching)
         async with contextlib.AsyncExitStack() as stack:
             await stack.enter_async_context(self.links.can)
             if self.links.devices is not None:

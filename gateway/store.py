@@ -4,6 +4,14 @@
 * ``teach.csv``: every taught pose, appended (interfaces §3);
 * ``health.json``: what `rodfeed health` (the container's health check) reads.
 
+These are the gateway's own files: each is read only if it is a regular file at its
+path (a symbolic link or a FIFO planted there is refused, naming the path) and no
+larger than its limit (`MAX_CALIBRATION_BYTES`, `MAX_HEALTH_BYTES`; the teaching file
+`compensation.teaching.MAX_TEACHING_BYTES`). Writes never go through a link
+(`drivers.files`): the calibration records and the health file are replaced by a
+rename, which replaces a planted link; an append to a teaching file that is a link is
+refused.
+
 Read defensively (interfaces §14): a corrupt or malformed file never raises out of a
 read. It is reported (`CalibrationRecords.problem`, naming the file and what is wrong),
 left exactly as it is, and what needs it is refused by the caller. Writes keep the files
@@ -32,7 +40,8 @@ from typing import Annotated, Any, TypeVar
 from pydantic import BaseModel, ConfigDict, Field, RootModel, ValidationError
 
 from compensation.errors import TeachingDataError
-from compensation.teaching import teaching_append_text
+from compensation.finite_json import dumps
+from compensation.teaching import MAX_TEACHING_BYTES, teaching_append_text
 from config.base import SensorName
 from config.schema import SensorsConfig
 from drivers.can.devices import DeviceIdentity
@@ -43,6 +52,10 @@ CALIBRATION_FILE = "calibration.json"
 TEACHING_FILE = "teach.csv"
 HEALTH_FILE = "health.json"
 TEACH_EXTRA_COLUMNS = ("label", "taught_at")
+# Three records of a few hundred bytes each: far more than that is no calibration file.
+MAX_CALIBRATION_BYTES = 64 << 10
+# One line of state, reasons and a time.
+MAX_HEALTH_BYTES = 64 << 10
 _T = TypeVar("_T")
 
 Count = Annotated[int, Field(ge=-(2**31), le=2**31 - 1, strict=True)]
@@ -99,6 +112,11 @@ def _first_error(exc: ValidationError) -> str:
     return f"{where}: {first['msg']}"
 
 
+def read_teaching_file(path: Path) -> str:
+    """The gateway's teaching file, as its own files are read (see the module)."""
+    return read_text(path, max_bytes=MAX_TEACHING_BYTES, regular_only=True, follow_links=False)
+
+
 class StateStore:
     """The files of `state_dir`; every method is blocking I/O."""
 
@@ -125,10 +143,12 @@ class StateStore:
 
     def read_calibration(self) -> CalibrationRecords:
         path = self.calibration_path
-        if not path.exists():
+        if not os.path.lexists(path):
             return CalibrationRecords({})
         try:
-            text = read_text(path)
+            text = read_text(
+                path, max_bytes=MAX_CALIBRATION_BYTES, regular_only=True, follow_links=False
+            )
         except FileStoreError as exc:
             return CalibrationRecords({}, f"{exc}; the zero points recorded there are unknown")
         try:
@@ -158,7 +178,7 @@ class StateStore:
         """Append one taught pose as a row that keeps the teaching file valid, fsynced."""
         path = self.teaching_path
         try:
-            existing = read_text(path) if path.exists() else None
+            existing = read_teaching_file(path) if os.path.lexists(path) else None
         except FileStoreError as exc:
             raise CommandError(f"cannot teach: {exc}") from exc
         try:
@@ -180,12 +200,8 @@ class StateStore:
     def write_health(self, state: str, why: str | None = None) -> None:
         """For `rodfeed health`: the state and that the loop is alive (not fsynced: it is
         rewritten every period, and flash wears)."""
-        path = self.health_path
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(
-            json.dumps({"state": state, "why": why, "pid": os.getpid(), "time": time.time()})
-        )
-        os.replace(tmp, path)
+        health = {"state": state, "why": why, "pid": os.getpid(), "time": time.time()}
+        write_atomic(self.health_path, dumps(health), durable=False)
 
 
 # The health file's state once `rodfeed run` has stopped cleanly (not a GatewayState: the
@@ -199,9 +215,11 @@ def read_health(path: Path) -> dict[str, Any]:
     """The health file, checked: a dict with a finite `time` and, if any, a text
     `state`; ValueError otherwise."""
     try:
-        health = json.loads(path.read_text())
-    except OSError as exc:
-        raise ValueError(f"{path}: {exc.strerror or exc}") from exc
+        health = json.loads(
+            read_text(path, max_bytes=MAX_HEALTH_BYTES, regular_only=True, follow_links=False)
+        )
+    except FileStoreError as exc:
+        raise ValueError(str(exc)) from exc
     except (ValueError, RecursionError) as exc:  # not UTF-8, not JSON, nested, 5000 digits
         raise ValueError(f"{path}: not a health file: {exc}") from exc
     stamp = health.get("time") if isinstance(health, dict) else None

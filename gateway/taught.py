@@ -11,13 +11,17 @@ angle_deg]`` of the last `MAX_SUMMARY_POSES` rows, in file order, rounded to 0.0
 (``poses_truncated`` says when older rows were left out).
 
 `find_taught` is blocking (the gateway runs it on its persistence task, in order with
-the appends); `TeachingSummary` stats the file on every call and reads it again only
-when it changed, since the state document is built several times a second.
+the appends). `TeachingSummary.get` does no I/O (the state document is built several
+times a second, on the event loop); `refresh`, blocking, stats the file and reads it
+again only when it changed: the gateway calls it in a thread each state period and in
+the job that appends a taught pose, so that a teaching file of many MB is never parsed
+on the event loop.
 """
 
 from __future__ import annotations
 
 import os
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -25,9 +29,10 @@ from compensation.errors import TeachingDataError
 from compensation.teaching import TeachingSet, parse_teaching_csv
 from config.base import SENSOR_VALUE_KEYS
 from config.schema import SensorsConfig
-from drivers.files import FileStoreError, read_text
+from drivers.files import FileStoreError
 from gateway.errors import CommandError
 from gateway.offline import pose_json
+from gateway.store import read_teaching_file
 
 LABEL_COLUMN = "label"
 MAX_SUMMARY_POSES = 2000
@@ -54,7 +59,7 @@ def find_taught(path: Path, label: str, sensors: SensorsConfig | None) -> dict[s
     if not label or not path.exists():
         return None
     try:
-        teaching = _parsed(read_text(path), str(path), sensors)
+        teaching = _parsed(read_teaching_file(path), str(path), sensors)
     except (FileStoreError, TeachingDataError) as exc:
         # The append would refuse such a file too: the same words, nothing written.
         raise CommandError(f"cannot teach: {exc}; nothing was written") from exc
@@ -91,24 +96,34 @@ class TeachingSummary:
         self._sensors = sensors
         self._key: tuple[int, int] | None = None
         self._summary: dict[str, Any] = _empty()
+        # A refresh in the publisher's thread and one in the persistence task's.
+        self._lock = threading.Lock()
 
     def get(self) -> dict[str, Any]:
-        try:
-            stat = os.stat(self._path)
-        except FileNotFoundError:
-            self._key = None
-            return _empty()
-        except OSError as exc:
-            return {**_empty(None), "problem": f"{self._path}: {exc.strerror}"}
-        key = (stat.st_mtime_ns, stat.st_size)
-        if key != self._key:
-            self._key = key
-            self._summary = self._read()
+        """The summary as the last `refresh` found it (no I/O)."""
         return self._summary
+
+    def refresh(self) -> dict[str, Any]:
+        """Stat the file, read it again if it changed; the summary (blocking)."""
+        with self._lock:
+            try:
+                stat = os.stat(self._path)
+            except FileNotFoundError:
+                self._key, self._summary = None, _empty()
+                return self._summary
+            except OSError as exc:
+                self._key = None
+                self._summary = {**_empty(None), "problem": f"{self._path}: {exc.strerror}"}
+                return self._summary
+            key = (stat.st_mtime_ns, stat.st_size)
+            if key != self._key:
+                self._key = key
+                self._summary = self._read()
+            return self._summary
 
     def _read(self) -> dict[str, Any]:
         try:
-            teaching = _parsed(read_text(self._path), str(self._path), self._sensors)
+            teaching = _parsed(read_teaching_file(self._path), str(self._path), self._sensors)
         except (FileStoreError, TeachingDataError) as exc:
             return {**_empty(None), "problem": str(exc)}
         if teaching is None:

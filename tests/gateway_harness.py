@@ -13,11 +13,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from compensation.kinematics import Chain
 from config import RodfeedConfig, load_config
 from config.links import CanConfig
 from drivers.can.bus import PythonCanPort
 from drivers.can.frames import CanLayout, PlcAnswer, PlcCommand, encode_plc_request
 from drivers.efort.fake_robot import FakeRobot, Faults
+from drivers.efort.telegram import Pose
 from drivers.sim.faults import Fault, RigCommand
 from drivers.sim.motion import Hold, Motion
 from drivers.sim.sensors import SensorTruth
@@ -184,6 +186,9 @@ async def running_system(
             ),
             environ={},
         )
+        # The robot rests at the theoretical feed pose of where the rig stands: a pose a
+        # `teach` takes (`[teaching] max_deviation_mm`), unlike the fake's home far away.
+        robot.pose = Pose(*Chain.from_config(config.rig).poses(*at).tolist())
         links = Links.from_config(config)
         if mqtt is not None:
             links.mqtt = mqtt

@@ -55,6 +55,8 @@ FAST_TESTS: dict[str, tuple[str, ...]] = {
     "matplotlib": (
         "tests/test_commissioning.py::test_evaluate_prints_one_line_per_method_and_writes_a_report",
     ),
+    # Models signed and checked with Ed25519 keys openssl made.
+    "cryptography": ("tests/test_model_signing.py",),
     "numpy": ("tests/test_kinematics.py", "tests/test_kabsch.py"),
     "scipy": ("tests/test_rotations.py", "tests/test_kabsch.py"),
 }

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +26,6 @@ from compensation.teaching import (
 )
 from compensation.validity import support_distance
 from config import RodfeedConfig
-from drivers.efort.telegram import Pose
 from gateway import guide
 from gateway.commission_tui import render
 from gateway.taught import MAX_SUMMARY_POSES, TeachingSummary
@@ -225,17 +225,19 @@ def test_teach_by_a_known_label_appends_nothing_and_answers_the_row(tmp_path: Pa
             gateway = system.gateway
             first = await gateway.teach("plan-abc-1")
             assert first["already_taught"] is False
-            system.robot.pose = Pose(1.0, 2.0, 3.0, 0.0, 0.0, 0.0)  # another pose now
+            moved_x = first["pose"]["x"] + 5.0  # another pose now
+            system.robot.pose = replace(system.robot.pose, x_mm=moved_x)
             status = gateway.links.status
             await wait_for(
-                lambda: status.latest is not None and status.latest.pose.x_mm == 1.0, 3.0
+                lambda: status.latest is not None and abs(status.latest.pose.x_mm - moved_x) < 0.01,
+                3.0,
             )
             again = await gateway.teach("plan-abc-1")
             assert again["already_taught"] is True
             assert again["pose"] == first["pose"]
             assert again["sensors"] == first["sensors"]
             other = await gateway.teach("plan-abc-2")
-            assert other["pose"]["x"] == pytest.approx(1.0)
+            assert other["pose"]["x"] == pytest.approx(moved_x, abs=0.01)
             summary = gateway.state_json()["teaching"]
             assert summary == {
                 "rows": 2,
@@ -262,15 +264,17 @@ def test_the_teaching_summary_carries_the_last_positions_read_once_per_change(
     teaching = TeachingSet(sensors, np.zeros((rows, 6)), ("label",), labels)
     path.write_text(format_teaching_csv(teaching))
     summary = TeachingSummary(path, None)
-    got = summary.get()
+    assert summary.get()["rows"] == 0  # no I/O until a refresh
+    got = summary.refresh()
+    assert summary.get() is got
     assert (got["rows"], got["poses_truncated"]) == (rows, True)
     assert len(got["poses"]) == MAX_SUMMARY_POSES
     assert got["poses"][0] == [round(sensors[5, 0], 3), 0.0, round(sensors[5, 2], 3)]
     assert got["poses"][-1] == [400.0, 0.0, 90.0]  # no -0.0
     assert len(got["labels"]) == rows  # the guide's memory: every label
-    assert summary.get() is got  # not read again while the file is the same
+    assert summary.refresh() is got  # not read again while the file is the same
     path.write_text(format_teaching_csv(TeachingSet(sensors[:2], np.zeros((2, 6)))))
-    again = summary.get()
+    again = summary.refresh()
     assert again == {
         "rows": 2,
         "labels": [],
@@ -278,7 +282,7 @@ def test_the_teaching_summary_carries_the_last_positions_read_once_per_change(
         "poses_truncated": False,
     }
     path.unlink()
-    assert summary.get() == {"rows": 0, "labels": [], "poses": [], "poses_truncated": False}
+    assert summary.refresh() == {"rows": 0, "labels": [], "poses": [], "poses_truncated": False}
 
 
 # --- a commissioning run ----------------------------------------------------------------

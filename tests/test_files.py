@@ -49,7 +49,7 @@ def test_append_fsyncs_before_returning(tmp_path: Path, monkeypatch: pytest.Monk
 
 def test_read_errors_name_the_file(tmp_path: Path) -> None:
     with pytest.raises(FileStoreError, match=r"nope\.csv"):
-        read_text(tmp_path / "nope.csv")
+        read_text(tmp_path / "nope.csv", max_bytes=1024)
     (tmp_path / "bin.csv").write_bytes(b"\xff\xfe\x00")
     with pytest.raises(FileStoreError, match="not UTF-8"):
-        read_text(tmp_path / "bin.csv")
+        read_text(tmp_path / "bin.csv", max_bytes=1024)

@@ -167,19 +167,21 @@ def test_the_covariance_survives_the_model_file(
     np.testing.assert_array_equal(first.uncertainty_mm, second.uncertainty_mm)
 
 
-def test_a_model_without_a_covariance_refuses_by_support_only(
+def test_a_model_without_a_covariance_is_refused_for_want_of_a_std(
     config: RodfeedConfig, chain: Chain, sector_fitted: FittedMethod
 ) -> None:
-    # A model file of before issue 12: no covariance, no identification std.
+    # Parameters of before the identification had a covariance: no std, so nothing bounds
+    # the error: refused everywhere (the model file reader refuses such a file on load).
     scale = np.array(config.compensation.support_scale.as_tuple())
     document = json.loads(json.dumps(sector_fitted.to_parameters()))
     del document["kinematic"]["covariance"]
     old = FittedMethod.from_parameters(document, config.rig, scale)
     predictor = sector_predictor(config, chain, old)
     assert predictor.identification_std is None
-    answer = predictor.predict(np.array([(150.0, 165.0, 35.0)]))
-    assert answer.reason[0] == 0
-    assert answer.uncertainty_mm is None
+    for queries in (np.array([INSIDE]), np.array([INSIDE, (150.0, 165.0, 35.0)])):
+        answer = predictor.predict(queries)  # the one-query path and the batch
+        assert set(answer.reason.tolist()) == {Reason.NO_COMPENSATION}
+        assert "std of the correction is not known" in str(answer.message[0])
 
 
 def damaged(covariance: list[list[float]], how: str) -> object:

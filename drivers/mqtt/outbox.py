@@ -15,11 +15,12 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-import json
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
+
+from compensation.finite_json import dumps
 
 Payload = str | bytes | Mapping[str, Any]
 
@@ -181,6 +182,7 @@ def encode(payload: Payload) -> bytes:
     if isinstance(payload, str):
         return payload.encode("utf-8")
     try:
-        return json.dumps(payload, separators=(",", ":"), allow_nan=False).encode("utf-8")
+        # NaN and infinity go out as null (compensation.finite_json), never dropped.
+        return dumps(payload, separators=(",", ":")).encode("utf-8")
     except (TypeError, ValueError) as exc:
         raise ValueError(f"payload is not JSON-serialisable: {exc}") from exc
