@@ -189,9 +189,16 @@ def _indent(method: object) -> int:
 
 def _document_text(data: dict[str, Any], source: str) -> str:
     try:
-        return dumps(data, strict=True, indent=_indent(data.get("method"))) + "\n"
+        text = dumps(data, strict=True, indent=_indent(data.get("method"))) + "\n"
     except NonFiniteError as exc:
         raise ModelFileError(f"{source}: not written: {exc}") from exc
+    size = len(text.encode("utf-8"))
+    if size > MAX_MODEL_BYTES:  # a model no reader would take
+        raise ModelFileError(
+            f"{source}: not written: {size} bytes, more than the {MAX_MODEL_BYTES} a model "
+            "file may be (a GP keeps every taught pose: teach fewer, or fit kinematic)"
+        )
+    return text
 
 
 def _checksummed_text(document: ModelDocument, signing_key: SigningKey | None) -> str:

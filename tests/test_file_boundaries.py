@@ -19,7 +19,7 @@ from typing import Any
 import pytest
 
 from compensation import teaching as teaching_module
-from compensation.errors import TeachingDataError
+from compensation.errors import ModelFileError, TeachingDataError
 from compensation.teaching import TEACHING_COLUMNS, parse_query_csv, parse_teaching_csv
 from drivers.files import FileStoreError, append_durable, read_text, write_atomic
 from gateway.errors import CommandError
@@ -27,9 +27,9 @@ from gateway.store import StateStore
 from tests.gateway_harness import run, running_system, wait_for
 from tests.test_cli import rodfeed
 
-PAPER_DATA = Path("/work/shared/data/paper-table4-taught.csv")
-PAPER = PAPER_DATA.read_text() if PAPER_DATA.exists() else None
-needs_paper = pytest.mark.skipif(PAPER is None, reason="the paper's data is not here")
+# The paper's 16 taught poses (Table 4), as ../shared/data has them.
+PAPER_DATA = Path(__file__).parent / "fixtures" / "paper-table4-taught.csv"
+PAPER = PAPER_DATA.read_text()
 VICTIM = "a file rodfeed must never write\n"
 # The limits as the modules state them (test_the_limits_are_the_stated_ones checks).
 MAX_TEACHING_BYTES = 64 << 20
@@ -57,10 +57,9 @@ def plant(link: Path, victim: Path, content: str = VICTIM) -> None:
 # --- no write through a link --------------------------------------------------------
 
 
-@needs_paper
 def test_evaluate_report_replaces_planted_links_and_leaves_their_victims(tmp_path: Path) -> None:
     teach = tmp_path / "teach.csv"
-    teach.write_text(PAPER or "")
+    teach.write_text(PAPER)
     report = tmp_path / "report"
     report.mkdir()
     victims = {}
@@ -160,10 +159,9 @@ def test_write_atomic_gives_the_mode_the_umask_allows(tmp_path: Path, umask_027:
     assert stat.S_IMODE((tmp_path / "teach.csv").stat().st_mode) == 0o640
 
 
-@needs_paper
 def test_a_fitted_model_is_readable_by_the_units_group(tmp_path: Path) -> None:
     teach, model = tmp_path / "teach.csv", tmp_path / "model.json"
-    teach.write_text(PAPER or "")
+    teach.write_text(PAPER)
     # As under the systemd unit: UMask=0027.
     command = [*rodfeed_argv(), "fit", str(teach), "--out", str(model)]
     result = subprocess.run(
@@ -372,3 +370,18 @@ def test_the_teaching_file_is_never_parsed_on_the_event_loop(
     run(body())
     assert on_loop
     assert not any(on_loop), "the teaching file was parsed on the event loop's thread"
+
+
+def test_fit_never_writes_a_model_larger_than_a_reader_takes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, config: Any
+) -> None:
+    import compensation.model_file  # noqa: PLC0415 - of this change
+    from gateway import offline  # noqa: PLC0415
+
+    monkeypatch.setattr(compensation.model_file, "MAX_MODEL_BYTES", 4096)
+    teach = tmp_path / "teach.csv"
+    teach.write_text(PAPER)
+    out = tmp_path / "model.json"
+    with pytest.raises(ModelFileError, match="more than the 4096 a model file may be"):
+        offline.fit(config, teach, out, "kinematic")
+    assert not out.exists()

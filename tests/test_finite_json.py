@@ -32,8 +32,8 @@ from gateway.state import GatewayState
 from tests.conftest import WORKING_HIGH, WORKING_LOW, paper_sector_sensors
 from tests.envelope import envelope
 
-PAPER_DATA = Path("/work/shared/data/paper-table4-taught.csv")
-needs_paper = pytest.mark.skipif(not PAPER_DATA.exists(), reason="the paper's data is not here")
+# The paper's 16 taught poses (Table 4), as ../shared/data has them.
+PAPER_DATA = Path(__file__).parent / "fixtures" / "paper-table4-taught.csv"
 METHODS = tuple(offline.METHODS)
 # Inside the paper's sector (H 100…200, θ 10…20) and far from it, all in the range: the
 # first two beyond the support distance, the last within it (3 steps), where only the
@@ -121,7 +121,6 @@ def predict_everything(
     return seen
 
 
-@needs_paper
 def test_every_method_on_the_papers_poses_writes_only_finite_json(
     capsys: pytest.CaptureFixture[str], tmp_path: Path
 ) -> None:
@@ -160,8 +159,6 @@ def paper_setup(config: RodfeedConfig, max_std_mm: float | None = None) -> Metho
 
 @pytest.fixture(scope="module")
 def paper_teaching() -> TeachingSet:
-    if not PAPER_DATA.exists():
-        pytest.skip("the paper's data is not here")
     return parse_teaching_csv(PAPER_DATA.read_text())
 
 
@@ -311,7 +308,6 @@ def test_mqtt_payloads_carry_null_for_numbers_that_are_not_finite() -> None:
     assert target["corrected"] == {"x": None, "y": 1.0}
 
 
-@needs_paper
 def test_the_report_of_every_method_has_no_nan(
     capsys: pytest.CaptureFixture[str], tmp_path: Path
 ) -> None:

@@ -18,8 +18,8 @@ from gateway.errors import CommandError
 from tests.gateway_harness import run, running_system, wait_for
 from tests.test_cli import lines, rodfeed
 
-PAPER_DATA = Path("/work/shared/data/paper-table4-taught.csv")
-needs_paper = pytest.mark.skipif(not PAPER_DATA.exists(), reason="the paper's data is not here")
+# The paper's 16 taught poses (Table 4), as ../shared/data has them.
+PAPER_DATA = Path(__file__).parent / "fixtures" / "paper-table4-taught.csv"
 
 
 def test_a_live_teach_690_mm_off_is_refused_and_nothing_is_appended(tmp_path: Path) -> None:
@@ -87,7 +87,6 @@ def far_teaching(tmp_path: Path, text: str) -> Path:
     return path
 
 
-@needs_paper
 def test_fit_refuses_far_rows_naming_each(tmp_path: Path) -> None:
     teach = far_teaching(tmp_path, PAPER_DATA.read_text())
     out = tmp_path / "model.json"
@@ -103,7 +102,6 @@ def test_fit_refuses_far_rows_naming_each(tmp_path: Path) -> None:
     assert fitted["rows"] == 18
 
 
-@needs_paper
 def test_the_papers_poses_pass_by_default(tmp_path: Path, config: RodfeedConfig) -> None:
     from compensation.limits import too_far  # noqa: PLC0415
 
@@ -119,7 +117,6 @@ def test_the_papers_poses_pass_by_default(tmp_path: Path, config: RodfeedConfig)
     assert fitted["rows"] == 16
 
 
-@needs_paper
 def test_a_tighter_limit_refuses_the_papers_worst_row(tmp_path: Path) -> None:
     config = tmp_path / "rodfeed.toml"
     config.write_text("[teaching]\nmax_deviation_mm = 20.0\n")
