@@ -19,8 +19,11 @@ they fit many times over, and the guide teaches again (answered ``already_taught
 label it cannot see.
 
 `find_taught` is blocking (the gateway runs it on its persistence task, in order with
-the appends); `TeachingSummary` stats the file on every call and reads it again only
-when it changed, since the state document is built several times a second.
+the appends). `TeachingSummary.get` does no I/O (the state document is built several
+times a second, on the event loop); `refresh`, blocking, stats the file and reads it
+again only when it changed: the gateway calls it in a thread each state period and in
+the job that appends a taught pose, so that a teaching file of many MB is never parsed
+on the event loop.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import os
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -35,10 +39,11 @@ from compensation.errors import TeachingDataError
 from compensation.teaching import TeachingSet, parse_teaching_csv
 from config.base import SENSOR_VALUE_KEYS
 from config.schema import SensorsConfig
-from drivers.files import FileStoreError, read_text
+from drivers.files import FileStoreError
 from gateway.bounded import Fitted, fit, json_size
 from gateway.errors import CommandError
 from gateway.offline import pose_json
+from gateway.store import read_teaching_file
 
 log = logging.getLogger("rodfeed.gateway")
 
@@ -73,7 +78,7 @@ def find_taught(path: Path, label: str, sensors: SensorsConfig | None) -> dict[s
     if not label or not path.exists():
         return None
     try:
-        teaching = _parsed(read_text(path), str(path), sensors)
+        teaching = _parsed(read_teaching_file(path), str(path), sensors)
     except (FileStoreError, TeachingDataError) as exc:
         # The append would refuse such a file too: the same words, nothing written.
         raise CommandError(f"cannot teach: {exc}; nothing was written") from exc
@@ -123,60 +128,57 @@ class TeachingSummary:
     left out), or with ``"problem"`` when the file cannot be read (then rows is None:
     unknown, not zero). Computed when the file changes, not per call.
 
-    `get` never reads the file on the event loop (100 000 rows take seconds to parse): in
-    a running loop it starts the read in a thread and answers the last summary until the
-    read is done (rows None before the first); outside a loop it reads. `refresh` reads
-    now, blocking: what `teach` calls after its append, on the persistence task, so the
-    state that follows the answer already counts the new row."""
+    `get` never reads the file in a running event loop (100 000 rows take seconds to
+    parse): it answers what the last `refresh` read (rows None before the first). The
+    gateway refreshes in a thread before it serves and each state period, and `teach`
+    after its append, on the persistence task, so the state that follows the answer
+    already counts the new row."""
 
     def __init__(self, path: Path, sensors: SensorsConfig | None) -> None:
         self._path = path
         self._sensors = sensors
-        # (the file's (mtime, size) when read, its summary): swapped whole, from any thread.
+        # (the file's (mtime, size) when read, its summary): swapped whole, under the lock.
         self._read_as: tuple[tuple[int, int] | None, dict[str, Any]] = (None, _empty(None))
-        self._pending: asyncio.Future[dict[str, Any]] | None = None
+        # A refresh in the publisher's thread and one in the persistence task's.
+        self._lock = threading.Lock()
 
     def get(self) -> dict[str, Any]:
+        """The summary as the last `refresh` found it: no I/O in a running event loop (the
+        gateway refreshes it in a thread); outside one, it refreshes first."""
         try:
-            stat = os.stat(self._path)
-        except FileNotFoundError:
-            self._read_as = (None, _empty())
-            return self._read_as[1]
-        except OSError as exc:
-            return _empty(None, f"{self._path}: {exc.strerror}")
-        known, summary = self._read_as
-        if (stat.st_mtime_ns, stat.st_size) == known:
-            return summary
-        try:
-            loop = asyncio.get_running_loop()
+            asyncio.get_running_loop()
         except RuntimeError:
             return self.refresh()
-        if self._pending is None or self._pending.done():
-            self._pending = loop.run_in_executor(None, self.refresh)
-        return summary
+        return self._read_as[1]
 
     def refresh(self) -> dict[str, Any]:
-        """Read the file now (blocking) and keep its summary."""
-        try:
-            stat = os.stat(self._path)
-        except FileNotFoundError:
-            self._read_as = (None, _empty())
-            return self._read_as[1]
-        except OSError as exc:
-            return _empty(None, f"{self._path}: {exc.strerror}")
-        try:
-            summary = self._read()
-        except Exception as exc:
-            # In a thread nobody awaits: a bug here must be said, not lost, and the state
-            # must still be published.
-            log.exception("teaching summary of %s", self._path)
-            summary = _empty(None, f"internal error: {exc!r}")
-        self._read_as = ((stat.st_mtime_ns, stat.st_size), summary)
-        return summary
+        """Stat the file, read it again if it changed; the summary (blocking)."""
+        with self._lock:
+            try:
+                stat = os.stat(self._path)
+            except FileNotFoundError:
+                self._read_as = (None, _empty())
+                return self._read_as[1]
+            except OSError as exc:
+                self._read_as = (None, _empty(None, f"{self._path}: {exc.strerror}"))
+                return self._read_as[1]
+            key = (stat.st_mtime_ns, stat.st_size)
+            known, summary = self._read_as
+            if key == known:
+                return summary
+            try:
+                summary = self._read()
+            except Exception as exc:
+                # In a thread nobody awaits: a bug here must be said, not lost, and the
+                # state must still be published.
+                log.exception("teaching summary of %s", self._path)
+                summary = _empty(None, f"internal error: {exc!r}")
+            self._read_as = (key, summary)
+            return summary
 
     def _read(self) -> dict[str, Any]:
         try:
-            teaching = _parsed(read_text(self._path), str(self._path), self._sensors)
+            teaching = _parsed(read_teaching_file(self._path), str(self._path), self._sensors)
         except (FileStoreError, TeachingDataError) as exc:
             return _empty(None, str(exc))
         if teaching is None:
