@@ -264,6 +264,7 @@ def test_the_teaching_summary_carries_the_last_positions_read_once_per_change(
     labels = tuple((f"p{i}",) for i in range(rows))
     teaching = TeachingSet(sensors, np.zeros((rows, 6)), ("label",), labels)
     path.write_text(format_teaching_csv(teaching))
+
     async def in_the_loop() -> dict[str, object]:
         return TeachingSummary(path, None).get()
 
