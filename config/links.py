@@ -132,12 +132,24 @@ class MqttConfig(Frozen):
         return self
 
 
+# What every HTTP listener of rodfeed holds to (drivers.http): its connections, all and
+# from one client address (IPv6: one /64), and how long one may sit outside a request
+# (a request head or body that does not come, a response that is not read, a kept-alive
+# connection between requests) before it is closed. A per-address limit above its total
+# is the total.
+Connections = Annotated[int, Field(ge=1, le=4096)]
+IdleSeconds = Annotated[float, Field(ge=0.1, le=3600, allow_inf_nan=False)]
+
+
 class MetricsConfig(Frozen):
     """The Prometheus text format at http://host:port/metrics (interfaces §11)."""
 
     enabled: bool = False
     host: str = "127.0.0.1"
     port: int = Field(default=9108, ge=1, le=65535)
+    max_connections: Connections = 16
+    max_connections_per_address: Connections = 8
+    idle_timeout_s: IdleSeconds = 10.0
 
 
 # `rodfeed dashboard --hash-password`: scrypt$<n>$<r>$<p>$<salt, base64>$<hash, base64>.
@@ -155,6 +167,41 @@ class DashboardConfig(Frozen):
     port: int = Field(default=8080, ge=1, le=65535)
     allow_commands: bool = False
     operator_password_hash: str = ""
+    # The names (or addresses) a browser may use for the page, as its Host header says;
+    # empty: those that make sense for `host` (gateway.dashboard.hosts). A rebinding page
+    # reaches the dashboard under its own name, and is refused by this.
+    allowed_hosts: tuple[str, ...] = ()
+    # HTTPS with these (PEM; both or neither): the session cookie is then Secure.
+    cert_file: str = ""
+    key_file: str = ""
+    # A browser keeps a connection or two per page, and its event stream.
+    max_connections: Connections = 128
+    max_connections_per_address: Connections = 32
+    idle_timeout_s: IdleSeconds = 15.0
+    # Open event streams (one per browser tab), in all and from one address; a stream
+    # whose browser takes nothing for this long is closed and its place freed.
+    max_streams: Connections = 64
+    max_streams_per_address: Connections = 8
+    stream_send_timeout_s: IdleSeconds = 10.0
+
+    @field_validator("allowed_hosts")
+    @classmethod
+    def _host_names(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        for name in value:
+            if not name or any(c in name for c in "/@?#* \t") or len(name) > 253:
+                raise ValueError(
+                    f"{name!r} is not a host name or address (no port, scheme or wildcard)"
+                )
+        return value
+
+    @model_validator(mode="after")
+    def _tls_files(self) -> DashboardConfig:
+        if bool(self.cert_file) != bool(self.key_file):
+            raise KeysError(
+                "cert_file and key_file go together (HTTPS): give both or neither",
+                ("dashboard.cert_file", "dashboard.key_file"),
+            )
+        return self
 
     @field_validator("operator_password_hash")
     @classmethod

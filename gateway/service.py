@@ -42,7 +42,8 @@ from config.schema import RodfeedConfig
 from drivers.can.encoders import SensorSnapshot
 from drivers.can.frames import BusState, Outcome, PlcRequest
 from drivers.can.reducer import CanReducer
-from drivers.http import HttpEndpoint, HttpError
+from drivers.http import HttpEndpoint, HttpError, HttpLimits
+from drivers.repeats import LoopErrors
 from drivers.systemd import Notifier
 from gateway import __version__
 from gateway.can_side import CanSide
@@ -295,7 +296,14 @@ class Gateway:
         metrics = self.config.metrics
         if not metrics.enabled:
             return
-        endpoint = HttpEndpoint(metrics.host, metrics.port, {"/metrics": self.metrics.page})
+        limits = HttpLimits(
+            max_connections=metrics.max_connections,
+            max_connections_per_address=metrics.max_connections_per_address,
+            idle_timeout_s=metrics.idle_timeout_s,
+        )
+        endpoint = HttpEndpoint(
+            metrics.host, metrics.port, {"/metrics": self.metrics.page}, limits, "metrics"
+        )
         try:
             await stack.enter_async_context(endpoint)
         except HttpError as exc:
@@ -415,7 +423,19 @@ class Gateway:
             self.event("model-warning", message=self.model.problem)
 
     async def run(self, stop: asyncio.Event) -> None:
-        """Serve until `stop` is set (SIGTERM); raise GatewayFault if CAN fails."""
+        """Serve until `stop` is set (SIGTERM); raise GatewayFault if CAN fails. While it
+        serves, the loop says a repeated error once a minute with a count (a listener
+        out of file descriptors retries its accept every second)."""
+        loop = asyncio.get_running_loop()
+        errors = LoopErrors()
+        previous = errors.install(loop)
+        try:
+            await self._serve(stop)
+        finally:
+            errors.flush()
+            loop.set_exception_handler(previous)
+
+    async def _serve(self, stop: asyncio.Event) -> None:
         self._start_up()
         async with contextlib.AsyncExitStack() as stack:
             await stack.enter_async_context(self.links.can)

@@ -6,8 +6,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import os
 import re
+import resource
 import signal
 import socket
 import subprocess
@@ -21,6 +23,7 @@ import pytest
 from prometheus_client import CONTENT_TYPE_LATEST
 from prometheus_client.parser import text_string_to_metric_families
 
+from config.links import MetricsConfig
 from drivers.can.frames import PlcCommand
 from gateway import __version__
 from tests.broker import free_port
@@ -262,3 +265,131 @@ def test_curl_of_metrics_during_the_demo(tmp_path: Path) -> None:
         "rodfeed_sensor_age_seconds",
         "rodfeed_plc_requests_total",
     }
+
+
+# --- resources: a flood of connections, the notify socket, repeated errors --------------------
+
+
+def test_a_flood_of_idle_metrics_connections_under_a_low_file_limit(tmp_path: Path) -> None:
+    """`rodfeed run` with 64 file descriptors (systemd's default is 1024; the flood is
+    scaled to it), 200 idle connections to /metrics: a scrape is still answered, the
+    watchdog pings keep coming, the process holds no more than its limit of connections,
+    and the journal stays small."""
+    port = free_port()
+    config = _config(tmp_path)
+    config.write_text(config.read_text() + f"[metrics]\nenabled = true\nport = {port}\n")
+    limit = 64
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("RODFEED_", "JOURNAL_"))}
+    env |= {"NOTIFY_SOCKET": str(tmp_path / "notify"), "WATCHDOG_USEC": "1500000"}
+    err_path = tmp_path / "stderr"
+
+    def low_limit() -> None:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (limit, limit))
+
+    with notify_socket(tmp_path) as sock, err_path.open("wb") as err:
+        process = subprocess.Popen(
+            [RODFEED, "run", "--config", str(config)],
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+            env=env,
+            preexec_fn=low_limit,  # noqa: PLW1509 - setrlimit only, before exec
+        )
+        idle: list[socket.socket] = []
+        try:
+            _notices(sock, "READY=1")
+            before = len(os.listdir(f"/proc/{process.pid}/fd"))
+            for _ in range(200):
+                conn = socket.socket()
+                conn.settimeout(0.5)
+                with contextlib.suppress(OSError):
+                    conn.connect(("127.0.0.1", port))
+                idle.append(conn)
+            time.sleep(1.0)
+            samples = fetch(port)
+            held = len(os.listdir(f"/proc/{process.pid}/fd"))
+            # Pings at a third of 1.5 s: at least five in three seconds, if the loop lives.
+            lines: list[str] = []
+            deadline = time.monotonic() + 3.0
+            while time.monotonic() < deadline:
+                with contextlib.suppress(TimeoutError):
+                    lines += sock.recv(4096).decode().splitlines()
+            samples_after = fetch(port)
+            process.send_signal(signal.SIGTERM)
+            process.wait(timeout=15)
+        finally:
+            for conn in idle:
+                conn.close()
+            process.kill()
+    assert value(samples, "rodfeed_state", state="degraded") == 1.0
+    assert value(samples_after, "rodfeed_state", state="degraded") == 1.0
+    assert lines.count("WATCHDOG=1") >= 4, lines
+    # The listener's connections and a scrape's, no more.
+    assert held <= before + MetricsConfig().max_connections + 2, (before, held)
+    said = err_path.read_bytes()
+    assert len(said) < 20_000, said[-3000:]
+    assert b"Traceback" not in said, said[-3000:]
+    assert process.returncode == 0
+
+
+def test_the_notify_socket_is_kept_and_opened_again_after_a_failure(tmp_path: Path) -> None:
+    """A process with no file descriptor left still pings the watchdog (one socket for
+    its life), and a notify socket that went away and came back is found again."""
+    from drivers.systemd import Notifier  # noqa: PLC0415
+
+    path = tmp_path / "notify"
+    notifier = Notifier({"NOTIFY_SOCKET": str(path)})
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    with notify_socket(tmp_path) as sock:
+        assert notifier.ready("ready")
+        assert sock.recv(64) == b"READY=1\nSTATUS=ready"
+        taken: list[int] = []
+        resource.setrlimit(resource.RLIMIT_NOFILE, (len(os.listdir("/proc/self/fd")) + 8, hard))
+        try:
+            with contextlib.suppress(OSError):
+                while True:
+                    taken.append(os.open(os.devnull, os.O_RDONLY))
+            for _ in range(20):
+                assert notifier.watchdog(), "no watchdog ping without a free descriptor"
+                assert sock.recv(64) == b"WATCHDOG=1"
+        finally:
+            for fd in taken:
+                os.close(fd)
+            resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+    # systemd away: a failure, said as False, never raised; then found again.
+    path.unlink(missing_ok=True)
+    assert notifier.watchdog() is False
+    with notify_socket(tmp_path) as sock:
+        assert notifier.watchdog()
+        assert _notices(sock, "WATCHDOG=1")
+
+
+def test_a_repeated_loop_error_is_said_once_a_minute_with_a_count(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    from drivers.repeats import LoopErrors  # noqa: PLC0415
+
+    now = [0.0]
+    errors = LoopErrors(clock=lambda: now[0])
+    loop = asyncio.new_event_loop()
+    try:
+        errors.install(loop)
+        exc = OSError(24, "Too many open files")
+        context = {"message": "socket.accept() out of system resource", "exception": exc}
+        with caplog.at_level(logging.ERROR, logger="asyncio"):
+            for _ in range(1000):
+                loop.call_exception_handler(context)
+            assert len(caplog.records) == 1
+            assert caplog.records[0].exc_info is not None  # the first in full
+            now[0] = 61.0
+            loop.call_exception_handler(context)
+            assert len(caplog.records) == 2
+            assert "1000 times in the last 60 s" in caplog.records[1].getMessage()
+            # Another kind is its own.
+            loop.call_exception_handler({"message": "other", "exception": ValueError()})
+            assert len(caplog.records) == 3
+            # What is counted and never followed by another is said all the same.
+            loop.call_exception_handler(context)
+            errors.flush()
+            assert "1 more times" in caplog.records[-1].getMessage()
+    finally:
+        loop.close()

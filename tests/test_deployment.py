@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 
 from config import load_config
+from config.links import MetricsConfig
 from gateway import cli
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -282,3 +283,16 @@ def test_a_mounted_config_file_decides_the_paths_in_the_image(tmp_path: Path) ->
     assert config.paths.state_dir == "/srv/rig/state"
     assert config.paths.log_dir == "/srv/rig/log"
     assert config.compensation.model == "/srv/rig/models/current.json"
+
+
+def test_the_unit_states_a_file_limit_the_listeners_stay_within() -> None:
+    """LimitNOFILE is the unit's own, at most 1024 (python-can's select() on the CAN
+    socket), and above what the gateway holds with its metrics listener full."""
+    unit = configparser.ConfigParser(strict=False, interpolation=None)
+    unit.optionxform = str  # type: ignore[assignment,method-assign]
+    unit.read(ROOT / "deploy" / "rodfeed.service")
+    limit = int(unit["Service"]["LimitNOFILE"])
+    metrics = MetricsConfig()
+    # The gateway's own (measured: about ten at start) with room to spare, and the
+    # listener's: held, let in for their grace, being accepted (drivers.http).
+    assert 64 + 3 * metrics.max_connections <= limit <= 1024

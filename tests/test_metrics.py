@@ -7,6 +7,9 @@ own parser of the text format, over a real socket.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import os
 import socket
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -20,12 +23,13 @@ from prometheus_client import CONTENT_TYPE_LATEST
 from prometheus_client.parser import text_string_to_metric_families
 
 from config import RodfeedConfig
+from config.links import MetricsConfig
 from drivers.can.encoders import EncoderTracker, SensorSnapshot
 from drivers.can.frames import TpdoPosition
 from drivers.http import HttpEndpoint, HttpError
 from gateway.metrics import LATENCY_BUCKETS_S, GatewayMetrics, MqttView
 from gateway.state import GatewayState
-from tests.deadline import run
+from tests.deadline import eventually, run
 
 
 @dataclass
@@ -168,3 +172,154 @@ def test_a_port_in_use_is_a_clear_error(source: Source) -> None:
         port = taken.getsockname()[1]
         with pytest.raises(HttpError, match=f"cannot serve http://127.0.0.1:{port}"):
             run(scenario(port), 20.0)
+
+
+# -- the listener's bounds (drivers.http): connections, idle time ----------------------------
+
+
+def _closed(sock: socket.socket) -> bool:
+    """Whether the server has closed `sock` (without waiting)."""
+    sock.setblocking(False)
+    try:
+        return sock.recv(1) == b""
+    except BlockingIOError:
+        return False
+    except OSError:
+        return True
+
+
+async def _connect(sock: socket.socket, port: int) -> None:
+    """Connect in the loop (the listener accepts while others wait); a handshake beyond a
+    full backlog is the kernel's to retry, and may not end here."""
+    sock.setblocking(False)
+    with contextlib.suppress(OSError, TimeoutError):
+        async with asyncio.timeout(5):
+            await asyncio.get_running_loop().sock_connect(sock, ("127.0.0.1", port))
+
+
+def _descriptors() -> int:
+    return len(os.listdir("/proc/self/fd"))
+
+
+def test_a_crowd_of_idle_connections_leaves_room_for_a_scrape(source: Source) -> None:
+    """More idle connections than the listener holds, from the scraper's own address:
+    the scrape is answered, and the endpoint holds no more descriptors than its limit."""
+    metrics = GatewayMetrics(source)
+    limit = 16  # [metrics] max_connections, as shipped (checked at the end)
+
+    async def scenario() -> None:
+        async with HttpEndpoint("127.0.0.1", 0, {"/metrics": metrics.page}) as endpoint:
+            port = endpoint.bound_port
+            idle = [socket.socket() for _ in range(100)]
+            clients = _descriptors()  # the crowd's own sockets, not yet connected
+            try:
+                await asyncio.gather(*(_connect(sock, port) for sock in idle))
+                await asyncio.sleep(0.5)
+                status, _, text = await _get(f"http://127.0.0.1:{port}/metrics")
+                assert status == 200
+                assert "rodfeed_state" in text
+                await asyncio.sleep(0.2)
+                # What the process holds beyond the crowd is the listener's.
+                assert _descriptors() - clients <= limit + 2
+                assert len(endpoint.guard.connections) <= limit
+                assert MetricsConfig().max_connections == limit
+            finally:
+                for sock in idle:
+                    sock.close()
+
+    run(scenario(), 30.0)
+
+
+def test_a_request_head_sent_a_byte_a_second_is_cut_off(source: Source) -> None:
+    """Slowloris: at the shipped idle timeout (10 s) a connection whose request head never
+    ends is closed, however steadily its bytes come."""
+    metrics = GatewayMetrics(source)
+    head = b"GET /metrics HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: " + b"s" * 40
+
+    async def scenario() -> int:
+        async with HttpEndpoint("127.0.0.1", 0, {"/metrics": metrics.page}) as endpoint:
+            reader, writer = await asyncio.open_connection("127.0.0.1", endpoint.bound_port)
+            sent = 0
+            try:
+                for byte in head:
+                    writer.write(bytes([byte]))
+                    await writer.drain()
+                    sent += 1
+                    with contextlib.suppress(TimeoutError):
+                        async with asyncio.timeout(1.0):
+                            if await reader.read(1) == b"":
+                                return sent
+            except ConnectionError:
+                return sent
+            finally:
+                writer.close()
+            return sent
+
+    sent = run(scenario(), 90.0)
+    assert sent < len(head), "the request head was taken to its end, a byte a second"
+    assert sent <= MetricsConfig().idle_timeout_s + 3
+
+
+def test_a_request_body_that_does_not_come_is_cut_off(source: Source) -> None:
+    from drivers.http import HttpLimits  # noqa: PLC0415
+
+    metrics = GatewayMetrics(source)
+    limits = HttpLimits(idle_timeout_s=0.5)
+
+    async def scenario() -> bytes:
+        async with HttpEndpoint("127.0.0.1", 0, {"/metrics": metrics.page}, limits) as endpoint:
+            reader, writer = await asyncio.open_connection("127.0.0.1", endpoint.bound_port)
+            writer.write(b"GET /metrics HTTP/1.1\r\nHost: x\r\nContent-Length: 100\r\n\r\nabc")
+            await writer.drain()
+            async with asyncio.timeout(10):
+                answer = await reader.read()
+            writer.close()
+            return answer
+
+    answer = run(scenario(), 20.0)
+    # Closed, with or without a 408 first; never the page.
+    assert b"rodfeed_state" not in answer
+
+
+def test_connections_in_a_request_are_never_closed_to_make_room() -> None:
+    """Beyond the limit, idle connections are closed, never one that is in a request: with
+    every other connection busy, the new one (idle) goes, and the busy ones finish."""
+    from aiohttp import web  # noqa: PLC0415
+
+    from drivers.http import ConnectionGuard, GuardedSite, HttpLimits, make_runner  # noqa: PLC0415
+
+    async def scenario() -> None:
+        release = asyncio.Event()
+
+        async def slow(_request: web.Request) -> web.Response:
+            await release.wait()
+            return web.Response(text="done")
+
+        guard = ConnectionGuard(HttpLimits(max_connections=2, max_connections_per_address=2), "t")
+        app = web.Application(middlewares=[guard.middleware])
+        app.router.add_get("/", slow)
+        runner = make_runner(app, guard.limits)
+        await runner.setup()
+        site = GuardedSite(runner, "127.0.0.1", 0, guard)
+        await site.start()
+        port = runner.addresses[0][1]
+        try:
+            busy = [asyncio.create_task(_get_text(f"http://127.0.0.1:{port}/")) for _ in range(2)]
+            await eventually(lambda: sum(c.busy for c in guard.connections) == 2, 5.0, "busy")
+            reader, writer = await asyncio.open_connection("127.0.0.1", port)
+            async with asyncio.timeout(5):
+                assert await reader.read() == b""  # closed: the one not in a request
+            writer.close()
+            assert guard.evicted == 1
+            assert all(c.busy for c in guard.connections)
+            release.set()
+            assert await asyncio.gather(*busy) == ["done", "done"]
+        finally:
+            await runner.cleanup()
+
+    run(scenario(), 30.0)
+
+
+async def _get_text(url: str) -> str:
+    async with aiohttp.ClientSession() as session, session.get(url) as response:
+        return await response.text()
