@@ -229,7 +229,7 @@ def _cmd_dashboard(config: RodfeedConfig, args: argparse.Namespace) -> int:
     port = config.dashboard.port if args.port is None else args.port
     try:
         app.serve(config, host, port)
-    except MqttConfigError as exc:
+    except (MqttConfigError, app.DashboardTlsError) as exc:
         _fail(f"rodfeed dashboard: {exc}")
         return EXIT_BAD_INPUT
     except OSError as exc:

@@ -4,6 +4,7 @@ the page in a real browser are tests/test_dashboard_http.py."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 from pathlib import Path
 from typing import Any
@@ -251,6 +252,102 @@ def test_model_sections_stay_bounded() -> None:
     assert len(model.section(RIG, "log", 0.0)["events"]) == 40
 
 
+READY = {
+    "state": "ready",
+    "why": [],
+    "robot": {"connected": True, "mode": "remote", "servo": True, "estop": False},
+    "sensors": {"lift": {"value_mm": 150.0, "age_ms": 3.0, "health": "ok"}},
+}
+
+
+def test_a_state_too_large_to_read_is_said_and_the_last_state_is_not_shown_as_now() -> None:
+    """The rig reported fault and e-stop in a state above the limit: the page must not
+    go on showing the last state it could read (ready, e-stop clear) as if it were now."""
+    model = Dashboard()  # the shipped state period, 1 s
+    model.apply(f"{BASE}/status", b"online", 0.0)
+    model.apply(f"{BASE}/state", json.dumps(READY).encode(), 1.0)
+    fresh = model.section(RIG, "state", 1.5)
+    assert (fresh["state"], fresh["stale"], fresh["problems"]) == ("ready", False, [])
+    fault = {**READY, "state": "fault", "robot": {"estop": True}, "why": ["x" * 300_000]}
+    changed = model.apply(f"{BASE}/state", json.dumps(fault).encode(), 2.0)
+    assert {(RIG, "state"), (RIG, RIGS)} <= changed
+    shown = model.section(RIG, "state", 12.0)
+    assert shown["stale"] is True
+    [problem] = shown["problems"]
+    assert problem["topic"] == "state"
+    assert problem["text"].startswith("state too large (")
+    assert "256 KiB" in problem["text"]
+    assert problem["since_s_ago"] == 10.0
+    [rig] = model.section("", RIGS, 12.0)
+    assert rig["problem"] is True
+    assert rig["stale"] is True
+    # A state it can read again ends it.
+    model.apply(f"{BASE}/state", json.dumps(READY).encode(), 13.0)
+    again = model.section(RIG, "state", 13.0)
+    assert (again["stale"], again["problems"]) == (False, [])
+    for bad, said in ((b"{not json", "not JSON"), (b"[1]", "not a JSON object")):
+        model.apply(f"{BASE}/state", bad, 14.0)
+        assert said in model.section(RIG, "state", 14.0)["problems"][0]["text"]
+
+
+def test_a_rig_that_says_nothing_goes_stale_after_three_state_periods() -> None:
+    model = Dashboard(state_period_s=0.5)
+    assert model.stale_after_s == 3 * 0.5 + 2.0
+    model.apply(f"{BASE}/status", b"online", 0.0)
+    model.apply(f"{BASE}/state", json.dumps(READY).encode(), 10.0)
+    assert model.sweep(10.0) != set()  # the first sweep says what it found
+    assert model.sweep(11.0) == set()
+    assert model.section(RIG, "state", 13.4)["stale"] is False
+    [lift] = model.section(RIG, "sensors", 13.4)
+    assert lift["stale"] is False
+    assert lift["stale_after_ms"] == 3500
+    # Nothing comes: at 3.5 s the state and its sensors are stale, and a sweep says so.
+    assert model.section(RIG, "state", 13.6)["stale"] is True
+    assert model.section(RIG, "sensors", 13.6)[0]["stale"] is True
+    assert {(RIG, "state"), (RIG, "sensors"), (RIG, RIGS)} <= model.sweep(13.6)
+    assert model.sweep(14.0) == set()
+    # Live sensors keep the sensors fresh, not the state.
+    live = {"lift": {"value_mm": 151.0, "age_ms": 2.0, "health": "ok"}}
+    model.apply(f"{BASE}/sensors", json.dumps(live).encode(), 20.0)
+    assert model.section(RIG, "sensors", 20.5)[0]["stale"] is False
+    assert model.section(RIG, "state", 20.5)["stale"] is True
+    # A gateway that went offline: what it said last is not now.
+    model.apply(f"{BASE}/state", json.dumps(READY).encode(), 21.0)
+    model.apply(f"{BASE}/status", b"offline", 21.0)
+    assert model.section(RIG, "state", 21.0)["stale"] is True
+    assert model.section(RIG, "sensors", 21.0)[0]["stale"] is True
+
+
+def test_large_payloads_are_parsed_off_the_event_loop(monkeypatch: pytest.MonkeyPatch) -> None:
+    from config.links import MqttConfig  # noqa: PLC0415
+    from gateway.dashboard import fields  # noqa: PLC0415
+    from gateway.dashboard.mqtt_side import BrokerWatch  # noqa: PLC0415
+
+    model = Dashboard()
+    watch = BrokerWatch(MqttConfig(), model, lambda _changes: None)
+    threaded: list[int] = []
+    to_thread = asyncio.to_thread
+
+    async def counted(function: Any, *args: Any) -> Any:
+        threaded.append(len(args[0]))
+        return await to_thread(function, *args)
+
+    monkeypatch.setattr(asyncio, "to_thread", counted)
+    big = {**READY, "why": ["y" * 100] * 1000}
+    small = json.dumps(READY).encode()
+    large = json.dumps(big).encode()
+    assert len(small) < fields.THREAD_PARSE_BYTES < len(large) < fields.MAX_PAYLOAD_BYTES
+
+    async def body() -> None:
+        await watch.take(f"{BASE}/state", small)
+        await watch.take(f"{BASE}/state", large)
+        await watch.take(f"{BASE}/status", b"online")
+
+    asyncio.run(body())
+    assert threaded == [len(large)]
+    assert len(model.section(RIG, "state", 0.0)["why"]) == 1000
+
+
 def test_reason_words_cover_every_refusal_of_the_plc_answer() -> None:
     from drivers.can.frames import Outcome  # noqa: PLC0415
 
@@ -313,17 +410,29 @@ def test_the_configuration_refuses_a_password_and_commands_without_a_login(
         load_config(path, environ={})
 
 
-def test_login_limits() -> None:
-    limiter = auth.LoginLimiter(per_client=3, overall=5, window_s=60.0)
-    for t in range(3):
-        assert limiter.wait_s("a", float(t)) == 0
-        limiter.failed("a", float(t))
+def test_login_limits_count_attempts_per_address_and_never_lock_out_others() -> None:
+    limiter = auth.LoginLimiter(per_client=3, window_s=60.0)
+    # Counted when reserved (before the check): three at once are all "a" gets.
+    assert [limiter.reserve("a", 0.0) for _ in range(4)][:3] == [0.0, 0.0, 0.0]
+    assert limiter.reserve("a", 3.0) == pytest.approx(57.0)
     assert limiter.wait_s("a", 3.0) == pytest.approx(57.0)
-    assert limiter.wait_s("b", 3.0) == 0
-    limiter.failed("b", 3.0)
-    limiter.failed("c", 3.0)
-    assert limiter.wait_s("d", 4.0) > 0  # five in all: everyone waits
+    # Any number of other addresses failing never makes "d" wait.
+    for client in "bcefghijkl":
+        for _ in range(3):
+            limiter.reserve(client, 3.0)
+    assert limiter.reserve("d", 4.0) == 0
+    limiter.succeeded("d")
     assert limiter.wait_s("a", 61.0) == 0
+    # The right password clears its address.
+    limiter.succeeded("b")
+    assert limiter.reserve("b", 5.0) == 0
+
+
+def test_the_login_table_is_bounded() -> None:
+    limiter = auth.LoginLimiter(per_client=1, window_s=60.0, max_clients=100)
+    for i in range(1000):
+        limiter.reserve(f"10.0.{i // 256}.{i % 256}", 0.0)
+    assert len(limiter._attempts) == 100
 
 
 def test_sessions_expire_and_close() -> None:

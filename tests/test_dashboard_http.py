@@ -5,17 +5,25 @@ real Mosquitto and the gateway with a simulated rig (tests/dashboard_browser.py)
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import json
 import math
 import os
+import socket
+import ssl
 import subprocess
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Iterator
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote
 
+import aiohttp
 import pytest
 from aiohttp.test_utils import TestClient, TestServer
+from hypothesis import HealthCheck, example, given, settings
+from hypothesis import strategies as st
 
 from config.links import DashboardConfig
 from drivers.can.frames import PlcCommand
@@ -25,7 +33,8 @@ from drivers.sim.motion import Hold, Motion, MoveTo
 from gateway.dashboard import auth, words
 from gateway.dashboard.model import Dashboard
 from gateway.dashboard.server import COOKIE, CSRF_HEADER, DashboardServer, Hub
-from tests.broker import Broker, Observer, broker, broker_factory
+from tests.broker import Broker, Observer, broker, broker_factory, free_port
+from tests.certs import CertificateAuthority
 from tests.dashboard_browser import browser, dashboard_config, dashboard_process, require_chromium
 from tests.gateway_harness import FEED_AT, System, run, running_system, wait_for
 from tests.test_cli import RODFEED
@@ -49,11 +58,18 @@ class Sent:
 
 @asynccontextmanager
 async def client(config: DashboardConfig, sent: Sent | None = None) -> AsyncIterator[TestClient]:
+    """The application on a real socket, and a client that sends what the page sends
+    (its own Origin on a POST, as a browser does)."""
     model = Dashboard()
     model.apply(f"{BASE}/status", b"online", 0.0)
     server = DashboardServer(config, model, Hub(), sent or Sent())
     async with TestClient(TestServer(server.app())) as test_client:
+        test_client.session.headers["Origin"] = origin(test_client)
         yield test_client
+
+
+def origin(test_client: TestClient) -> str:
+    return str(test_client.make_url("/")).rstrip("/")
 
 
 def http(coro: Any) -> Any:
@@ -91,7 +107,7 @@ def test_login_csrf_and_commands() -> None:
         async with client(config, sent) as c:
             wrong = await c.post("/api/login", json={"password": "guess"})
             assert wrong.status == 401
-            assert (await c.post("/api/command/abort", json={"rig": RIG})).status == 401
+            assert (await c.post("/api/command/teach", json={"rig": RIG})).status == 401
             form = await c.post("/api/login", data={"password": PASSWORD})
             assert form.status == 415  # a cross-site form cannot send JSON
             good = await c.post("/api/login", json={"password": PASSWORD})
@@ -101,7 +117,7 @@ def test_login_csrf_and_commands() -> None:
             assert f"{COOKIE}=" in cookie
             assert "HttpOnly" in cookie
             assert "SameSite=Strict" in cookie
-            no_token = await c.post("/api/command/abort", json={"rig": RIG})
+            no_token = await c.post("/api/command/teach", json={"rig": RIG})
             assert no_token.status == 403
             headers = {CSRF_HEADER: csrf}
             bad = await c.post("/api/command/feed", json={"rig": RIG, "fields": {"rod": -1}},
@@ -118,7 +134,7 @@ def test_login_csrf_and_commands() -> None:
             assert (await (await c.get("/api/session")).json())["logged_in"] is True
             assert (await c.post("/api/logout", json={}, headers=headers)).status == 200
             assert (
-                await c.post("/api/command/abort", json={"rig": RIG}, headers=headers)
+                await c.post("/api/command/teach", json={"rig": RIG}, headers=headers)
             ).status == 401
         assert [(rig, name, p["rod"]) for rig, name, p in sent.calls] == [(RIG, "feed", 2)]
 
@@ -386,3 +402,466 @@ def test_screenshots(tmp_path: Path, model: Path, broker: Broker) -> None:
                 await tablet.screenshot(path=str(out / "dashboard-tablet.png"))
 
     run(body(), 120.0)
+
+
+# -- the boundaries: logins, hosts, origins, streams, paths, TLS ----------------------------
+
+
+def _from(address: str, origin_header: str) -> aiohttp.ClientSession:
+    """A client on another loopback address (127.0.0.2, …): another client address for
+    the server's per-address limits."""
+    connector = aiohttp.TCPConnector(local_addr=(address, 0))
+    return aiohttp.ClientSession(connector=connector, headers={"Origin": origin_header})
+
+
+def test_sixty_logins_at_once_from_one_address_are_five_hashes(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Each attempt is counted before its hash is computed: attempts that come together
+    are no more than those that come one after the other."""
+    config = DashboardConfig(allow_commands=True, operator_password_hash=HASH)
+    hashed: list[str] = []
+    check = auth.check_password
+
+    def counted(password: str, stored: auth.PasswordHash) -> bool:
+        hashed.append(password)
+        time.sleep(0.05)  # as long as a real check (n = 2**14): the sixty overlap
+        return check(password, stored)
+
+    monkeypatch.setattr(auth, "check_password", counted)
+
+    async def body() -> list[int]:
+        async with client(config) as c:
+            tries = [c.post("/api/login", json={"password": f"guess {i}"}) for i in range(60)]
+            return sorted(r.status for r in await asyncio.gather(*tries))
+
+    statuses = http(body())
+    assert len(hashed) == auth.MAX_FAILURES
+    assert statuses == [401] * auth.MAX_FAILURES + [429] * (60 - auth.MAX_FAILURES)
+
+
+def test_wrong_logins_from_other_addresses_never_lock_out_the_operator() -> None:
+    config = DashboardConfig(allow_commands=True, operator_password_hash=HASH)
+
+    async def body() -> None:
+        async with client(config) as c:
+            url = c.make_url("/api/login")
+            for i in range(2, 8):  # six addresses, five wrong passwords each
+                async with _from(f"127.0.0.{i}", origin(c)) as other:
+                    for _ in range(auth.MAX_FAILURES):
+                        wrong = await other.post(url, json={"password": "guess"})
+                        assert wrong.status == 401
+                    assert (await other.post(url, json={"password": "guess"})).status == 429
+            good = await c.post("/api/login", json={"password": PASSWORD})
+            assert good.status == 200, await good.text()
+
+    http(body())
+
+
+def test_abort_is_never_behind_a_login_or_a_lockout_but_never_from_another_site() -> None:
+    config = DashboardConfig(allow_commands=True, operator_password_hash=HASH)
+
+    async def body() -> Sent:
+        sent = Sent()
+        async with client(config, sent) as c:
+            for _ in range(auth.MAX_FAILURES):
+                await c.post("/api/login", json={"password": "guess"})
+            locked = await c.post("/api/login", json={"password": PASSWORD})
+            assert locked.status == 429
+            abort = await c.post("/api/command/abort", json={"rig": RIG})
+            assert abort.status == 200, await abort.text()
+            assert (await abort.json())["ok"] is True
+            # What moves the robot still needs the operator.
+            assert (await c.post("/api/command/feed", json={"rig": RIG})).status == 401
+            # Another site's page, or no page at all, cannot abort.
+            for headers in ({"Origin": "http://evil.example"}, {"Origin": "null"}):
+                other = await c.post("/api/command/abort", json={"rig": RIG}, headers=headers)
+                assert other.status == 403, headers
+            form = await c.post("/api/command/abort", data={"rig": RIG})
+            assert form.status == 415
+        return sent
+
+    sent = http(body())
+    assert [(rig, name) for rig, name, _ in sent.calls] == [(RIG, "abort")]
+
+
+def test_a_page_under_another_name_can_neither_read_nor_post() -> None:
+    """DNS rebinding: a page whose name now points at the dashboard sends its own name
+    in Host; and a page on another site sends its own Origin."""
+    config = DashboardConfig(allow_commands=True, operator_password_hash=HASH)
+
+    async def body() -> None:
+        async with client(config) as c:
+            rebound = {"Host": "rebind.evil.example:8080"}
+            for path in ("/", "/events?rig=x", "/api/session", "/static/dashboard.js"):
+                response = await c.get(path, headers=rebound)
+                assert response.status == 421, path
+                assert "allowed_hosts" in (await response.json())["error"]
+            posted = await c.post(
+                "/api/login",
+                json={"password": PASSWORD},
+                headers={**rebound, "Origin": "http://rebind.evil.example:8080"},
+            )
+            assert posted.status == 421
+            assert (await c.get("/", headers={"Host": ""})).status == 421
+            for foreign in ("http://evil.example", "https://127.0.0.1", "null", ""):
+                response = await c.post(
+                    "/api/login", json={"password": PASSWORD}, headers={"Origin": foreign}
+                )
+                assert response.status == 403, foreign
+                assert "Origin" in (await response.json())["error"]
+            port = c.make_url("/").port
+            for name in ("localhost", f"localhost:{port}", "127.0.0.1", f"[::1]:{port}"):
+                assert (await c.get("/", headers={"Host": name})).status == 200, name
+            assert (await c.post("/api/login", json={"password": PASSWORD})).status == 200
+
+    http(body())
+    listed = DashboardConfig(allowed_hosts=("rig-pc.control.example",))
+
+    async def named() -> None:
+        async with client(listed) as c:
+            assert (await c.get("/", headers={"Host": "rig-pc.control.example:80"})).status == 200
+            assert (await c.get("/", headers={"Host": "localhost"})).status == 421
+
+    http(named())
+
+
+def test_one_address_cannot_take_every_event_stream() -> None:
+    async def body() -> None:
+        model = Dashboard()
+        hub = Hub()
+        server = DashboardServer(DashboardConfig(), model, hub, Sent())
+        async with TestClient(TestServer(server.app())) as c:
+            opened = [await c.get(f"/events?rig={RIG}") for _ in range(64)]
+            try:
+                async with _from("127.0.0.2", origin(c)) as other:
+                    response = await other.get(c.make_url("/events"))
+                    assert response.status == 200
+                    assert response.headers["Content-Type"] == "text/event-stream"
+                    response.close()
+                mine = [r for r in opened if r.status == 200]
+                assert len(mine) == DashboardConfig().max_streams_per_address
+                refused = [r for r in opened if r.status != 200]
+                assert {r.status for r in refused} == {429}
+                assert "close a tab" in (await refused[0].json())["error"]
+            finally:
+                for response in opened:
+                    response.close()
+
+    http(body())
+
+
+def test_a_stream_whose_browser_reads_nothing_is_dropped() -> None:
+    # model_copy: a knob of the test, set without the schema (the shipped default is 10 s).
+    config = DashboardConfig().model_copy(update={"stream_send_timeout_s": 1.0})
+
+    async def body() -> None:
+        model = Dashboard()
+        hub = Hub()
+        server = DashboardServer(config, model, hub, Sent())
+        model.apply(f"{BASE}/status", b"online", 0.0)
+        async with TestServer(server.app()) as test_server:
+            sock = socket.socket()
+            # A small window: the server's buffers fill quickly.
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+            sock.setblocking(False)
+            loop = asyncio.get_running_loop()
+            await loop.sock_connect(sock, ("127.0.0.1", test_server.port))
+            request = (
+                f"GET /events?rig={RIG} HTTP/1.1\r\nHost: 127.0.0.1:{test_server.port}\r\n\r\n"
+            )
+            await loop.sock_sendall(sock, request.encode())
+            await wait_for(lambda: len(hub.streams) == 1, 5.0, "the stream")
+            try:
+                deadline = time.monotonic() + 15.0
+                i = 0
+                while hub.streams and time.monotonic() < deadline:
+                    i += 1
+                    why = [f"reason {i}-{k} " + "x" * 200 for k in range(400)]
+                    state = {"state": "degraded", "why": why}
+                    hub.changed(model.apply(f"{BASE}/state", json.dumps(state).encode(), 1.0))
+                    await asyncio.sleep(0.05)
+                assert not hub.streams, "a stream nobody reads still holds its place"
+            finally:
+                sock.close()
+
+    asyncio.run(asyncio.wait_for(body(), 90))
+
+
+class Served:
+    def __init__(self, port: int, log: Path) -> None:
+        self.port = port
+        self.log = log
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
+    """`rodfeed dashboard` as a process (a broker that is not there: retried), with
+    commands on, for requests the tests write byte by byte."""
+    tmp = tmp_path_factory.mktemp("served")
+    config = tmp / "dashboard.toml"
+    config.write_text(
+        f'[mqtt]\nhost = "127.0.0.1"\nport = {free_port()}\n'
+        f'[dashboard]\nallow_commands = true\noperator_password_hash = "{HASH}"\n'
+    )
+    log = tmp / "dashboard.log"
+    with log.open("wb") as err:
+        process = subprocess.Popen(
+            [RODFEED, "dashboard", "--config", str(config), "--port", "0"],
+            stdout=subprocess.PIPE,
+            stderr=err,
+        )
+    try:
+        assert process.stdout is not None
+        line = process.stdout.readline()
+        assert line, log.read_text()
+        port = int(str(json.loads(line)["dashboard"]).rstrip("/").rsplit(":", 1)[1])
+        yield Served(port, log)
+    finally:
+        process.terminate()
+        process.wait(timeout=10)
+
+
+def _raw(port: int, request: bytes) -> tuple[int, bytes]:
+    """The status of one request sent as bytes, and what came with it in the first
+    moments (an event stream never ends)."""
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
+        sock.sendall(request)
+        answer = b""
+        while b"\r\n\r\n" not in answer and (chunk := sock.recv(65536)):
+            answer += chunk
+        sock.settimeout(0.2)
+        with contextlib.suppress(TimeoutError):
+            while chunk := sock.recv(65536):
+                answer += chunk
+    status_line = answer.split(b"\r\n", 1)[0].split()
+    return int(status_line[1]), answer
+
+
+PATH_PREFIXES = ("/", "/static/", "/api/", "/api/command/", "/events?rig=", "/api/session?")
+
+
+@settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    method=st.sampled_from(["GET", "HEAD", "POST", "PUT", "DELETE", "OPTIONS"]),
+    prefix=st.sampled_from(PATH_PREFIXES),
+    text=st.text(max_size=40),
+    raw=st.binary(max_size=12).filter(lambda b: b"\r" not in b and b"\n" not in b),
+    safe=st.sampled_from(["/", "/%", "/%?=&.", ""]),
+)
+@example(method="GET", prefix="/static/", text="\x00", raw=b"", safe="/")
+@example(method="GET", prefix="/static/", text="dashboard.js\x00", raw=b"", safe="/")
+@example(method="GET", prefix="/static/", text="", raw=b"%", safe="/")
+@example(method="GET", prefix="/", text="..", raw=b"/..%2f", safe="/")
+def test_no_path_is_a_server_error(
+    served: Served, method: str, prefix: str, text: str, raw: bytes, safe: str
+) -> None:
+    """Any request target, encoded or not, well-formed or not: an answer below 500 and no
+    traceback, in the answer or in the dashboard's log."""
+    target = prefix.encode() + quote(text, safe=safe).encode() + raw
+    request = (
+        method.encode()
+        + b" "
+        + target
+        + f" HTTP/1.1\r\nHost: 127.0.0.1:{served.port}\r\nConnection: close\r\n"
+        f"Origin: http://127.0.0.1:{served.port}\r\nContent-Type: application/json\r\n"
+        "Content-Length: 2\r\n\r\n{}".encode()
+    )
+    before = served.log.stat().st_size
+    status, answer = _raw(served.port, request)
+    assert 200 <= status < 500, (target, answer[:300])
+    assert b"Traceback" not in answer
+    with served.log.open("rb") as log:
+        log.seek(before)
+        said = log.read().decode(errors="replace")
+    assert "Traceback" not in said, said
+    assert "ERROR" not in said, said
+
+
+def _https_config(tmp_path: Path, extra: str = "") -> tuple[Path, CertificateAuthority]:
+    ca = CertificateAuthority.create(tmp_path / "ca", "dashboard CA")
+    leaf = ca.issue("dashboard", hosts=("127.0.0.1", "localhost"))
+    path = tmp_path / "dashboard.toml"
+    path.write_text(
+        f'[mqtt]\nhost = "127.0.0.1"\nport = {free_port()}\n'
+        f'[dashboard]\nallow_commands = true\noperator_password_hash = "{HASH}"\n'
+        f'cert_file = "{leaf.cert}"\nkey_file = "{leaf.key}"\n{extra}'
+    )
+    return path, ca
+
+
+def test_https_serves_the_page_and_a_secure_cookie(tmp_path: Path) -> None:
+    config, ca = _https_config(tmp_path)
+
+    async def body() -> None:
+        async with dashboard_process(config) as url:
+            assert url.startswith("https://127.0.0.1:"), url
+            page_origin = url.rstrip("/")
+            trust = ssl.create_default_context(cafile=str(ca.cert))
+            port = int(page_origin.rsplit(":", 1)[1])
+            # Connections that never start TLS are connections too: no more are held than
+            # the limit from one address, and a real client still gets through.
+            idle = [socket.create_connection(("127.0.0.1", port)) for _ in range(40)]
+            try:
+                async with aiohttp.ClientSession(headers={"Origin": page_origin}) as s:
+                    page = await s.get(url, ssl=trust)
+                    assert page.status == 200
+                    assert "default-src 'self'" in page.headers["Content-Security-Policy"]
+                    login = await s.post(f"{url}api/login", json={"password": PASSWORD}, ssl=trust)
+                    assert login.status == 200, await login.text()
+                    cookie = login.headers["Set-Cookie"]
+                    assert f"{COOKIE}=" in cookie
+                    assert "Secure" in cookie
+                    assert "HttpOnly" in cookie
+                    abort = await s.post(f"{url}api/command/abort", json={"rig": RIG}, ssl=trust)
+                    assert abort.status == 200
+                await asyncio.sleep(0.5)  # beyond their grace (drivers.http.GRACE_S)
+                closed = sum(_closed(sock) for sock in idle)
+                assert closed >= len(idle) - DashboardConfig().max_connections_per_address
+            finally:
+                for sock in idle:
+                    sock.close()
+            # Plain HTTP on the HTTPS port gets no page.
+            async with aiohttp.ClientSession() as plain:
+                with pytest.raises(aiohttp.ClientError):
+                    await plain.get(url.replace("https://", "http://"))
+
+    run(body(), 60.0)
+
+
+def _closed(sock: socket.socket) -> bool:
+    """Whether the server has closed `sock` (without waiting)."""
+    sock.setblocking(False)
+    try:
+        return sock.recv(1) == b""
+    except BlockingIOError:
+        return False
+    except OSError:
+        return True
+
+
+# -- in a real browser: HTTPS, and what is old or unreadable ---------------------------------
+
+BROWSER_SHOTS = os.environ.get("DASHBOARD_BOUNDARY_SHOTS", "")
+
+
+def test_the_page_over_https_logs_in_with_a_secure_cookie_and_aborts_without(
+    tmp_path: Path, broker: Broker
+) -> None:
+    chromium = require_chromium()
+    config, _ca = _https_config(tmp_path)
+    config.write_text(
+        config.read_text().replace(
+            f'[mqtt]\nhost = "127.0.0.1"\nport = {_port_of(config)}\n',
+            f'[mqtt]\nhost = "{broker.host}"\nport = {broker.port}\n',
+        )
+    )
+
+    async def body() -> None:
+        from playwright.async_api import expect  # noqa: PLC0415
+
+        expect.set_options(timeout=10_000)
+        with Observer(broker).connect() as observer:
+            observer.publish(f"{BASE}/status", "online", retain=True)
+            observer.publish(f"{BASE}/state", json.dumps(STATE_READY), retain=True)
+            async with dashboard_process(config) as url, browser(chromium) as launched:
+                assert url.startswith("https://")
+                # The test's own CA is not the browser's: its errors are ignored, and the
+                # page is still a secure context (a Secure cookie is kept).
+                context = await launched.new_context(ignore_https_errors=True)
+                page = await context.new_page()
+                await page.goto(url)
+                await expect(page.locator("#state-word")).to_have_text("ready")
+                # Abort is there before any login; what moves the robot is not.
+                await expect(page.locator("#cmd-abort")).to_be_visible()
+                await expect(page.locator("#cmd-feed")).to_be_hidden()
+                await page.click("#cmd-abort")
+                await expect(page.locator("#cmd-result")).to_contain_text("abort:")
+                await page.click("#login-open")
+                await page.fill("#password", PASSWORD)
+                await page.click("#login-submit")
+                await expect(page.locator("#cmd-feed")).to_be_visible()
+                [cookie] = [c for c in await context.cookies() if c["name"] == COOKIE]
+                assert cookie["secure"] is True
+                assert cookie["httpOnly"] is True
+                assert cookie["sameSite"] == "Strict"
+                await context.close()
+
+    run(body(), 90.0)
+
+
+def _port_of(config: Path) -> int:
+    return int(config.read_text().split("port = ", 1)[1].split("\n", 1)[0])
+
+
+STATE_READY = {
+    "state": "ready",
+    "why": [],
+    "time": "2026-05-01T10:00:00.000+00:00",
+    "robot": {"connected": True, "mode": "remote", "servo": True, "estop": False, "alarm": False},
+    "sensors": {
+        "lift": {"value_mm": 150.0, "age_ms": 3.0, "health": "ok"},
+        "translation": {"value_mm": 20.0, "age_ms": 3.0, "health": "ok"},
+        "angle": {"value_deg": 12.5, "age_ms": 3.0, "health": "ok"},
+    },
+}
+
+
+def test_the_page_says_a_state_it_cannot_read_and_a_rig_gone_silent(
+    tmp_path: Path, broker: Broker
+) -> None:
+    """A state over the page's limit (the rig in fault, e-stop pressed) is said on the
+    page, with its time, and the last readable one (ready, e-stop clear) is no longer
+    shown as now; a rig whose state stops coming goes to "unknown" on its own."""
+    chromium = require_chromium()
+    # The gateways' state period, as the dashboard reads it: stale after 3 × 0.2 + 2 s.
+    config = dashboard_config(tmp_path, broker, extra="[service]\nstate_period_ms = 200\n")
+    shots = Path(BROWSER_SHOTS) if BROWSER_SHOTS else tmp_path
+
+    async def body() -> None:
+        from playwright.async_api import expect  # noqa: PLC0415
+
+        expect.set_options(timeout=10_000)
+        with Observer(broker).connect() as observer:
+            observer.publish(f"{BASE}/status", "online", retain=True)
+            async with dashboard_process(config) as url, browser(chromium) as launched:
+                page = await launched.new_page(viewport={"width": 1600, "height": 1000})
+                await page.goto(f"{url}#rig={RIG}")
+                observer.publish(f"{BASE}/state", json.dumps(STATE_READY), retain=True)
+                await expect(page.locator("#state-word")).to_have_text("ready")
+                await expect(page.locator("#robot")).to_contain_text("clear")
+                lift = page.locator('[data-sensor="lift"] .v')
+                await expect(lift).to_have_text("150.0")
+
+                fault = {
+                    **STATE_READY,
+                    "state": "fault",
+                    "why": ["e-stop pressed"] + ["label " + "x" * 1000] * 300,
+                    "robot": {**STATE_READY["robot"], "estop": True},
+                }
+                too_large = json.dumps(fault)
+                assert len(too_large) > 256 * 1024
+                observer.publish(f"{BASE}/state", too_large, retain=True)
+                why = page.locator("#why")
+                await expect(why).to_contain_text(f"state of rig {RIG} too large (")
+                await expect(why).to_contain_text(" since ")
+                await expect(page.locator("#state-word")).to_have_text("state unknown")
+                await expect(page.locator("#robot")).not_to_contain_text("clear")
+                await expect(page.locator("#robot")).to_contain_text("unknown")
+                rig = page.locator(f'.rig-btn[data-rig="{RIG}"]')
+                await expect(rig).to_contain_text("state unreadable")
+                await page.screenshot(path=str(shots / "dashboard-state-too-large.png"))
+
+                # A readable state again, then silence.
+                observer.publish(f"{BASE}/state", json.dumps(STATE_READY), retain=True)
+                await expect(page.locator("#state-word")).to_have_text("ready")
+                await expect(why).to_contain_text(f"no state from rig {RIG} for ")
+                await expect(page.locator("#state-word")).to_have_text("state unknown")
+                await expect(lift).to_have_text("—")
+                await expect(page.locator('[data-sensor="lift"] .age')).to_contain_text(
+                    "no value for"
+                )
+                await expect(rig).to_contain_text("no news")
+                await page.screenshot(path=str(shots / "dashboard-rig-silent.png"))
+
+    run(body(), 90.0)

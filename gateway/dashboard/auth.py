@@ -12,9 +12,16 @@ interactive-login parameters. A check compares in constant time (`hmac.compare_d
 
 A session is a random token (the cookie's value, HttpOnly, SameSite=Strict) that maps to
 its own CSRF token, which every POST must carry in the ``X-CSRF-Token`` header; sessions
-end after `SESSION_S` or on logout. Failed logins are limited per client address and
-overall (`LoginLimiter`): after `MAX_FAILURES` in `WINDOW_S` the address waits, so
-that a password cannot be guessed at the page's speed.
+end after `SESSION_S` or on logout.
+
+Logins are limited per client address (`LoginLimiter`): each attempt is counted before
+its password is hashed, as a failure until it proves right, so that `MAX_FAILURES`
+attempts in `WINDOW_S` (at once or one after the other) are all an address gets before
+it waits; the right password clears its address's count. Nothing else refuses a login:
+no failures of other addresses lock out the operator (a global count of failures did:
+six addresses with five guesses each refused the right password to everyone). What
+bounds the work of many addresses together is the number of hashes computed at once
+(`MAX_CONCURRENT_CHECKS`, the server's), and the connections a listener holds.
 """
 
 from __future__ import annotations
@@ -39,7 +46,8 @@ SESSION_S = 8 * 3600.0
 MAX_SESSIONS = 64
 MAX_FAILURES = 5
 WINDOW_S = 60.0
-MAX_FAILURES_OVERALL = 30
+MAX_CONCURRENT_CHECKS = 2
+MAX_CLIENTS = 10_000
 
 
 class PasswordHashError(ValueError):
@@ -189,45 +197,51 @@ class Sessions:
 
 @dataclass
 class LoginLimiter:
-    """At most `per_client` failed logins per address and `overall` in all in `window_s`
-    seconds; `wait_s` says how long a client must wait before it may try again."""
+    """At most `per_client` login attempts per address in `window_s` seconds that did
+    not prove right. `reserve` counts an attempt before its check; `succeeded` clears
+    the address."""
 
     per_client: int = MAX_FAILURES
-    overall: int = MAX_FAILURES_OVERALL
     window_s: float = WINDOW_S
-    _failures: dict[str, deque[float]] = field(default_factory=dict)
-    _all: deque[float] = field(default_factory=deque)
+    max_clients: int = MAX_CLIENTS
+    _attempts: dict[str, deque[float]] = field(default_factory=dict)
 
-    def _trim(self, times: deque[float], now_s: float) -> None:
-        while times and times[0] <= now_s - self.window_s:
-            times.popleft()
+    def _trim(self, client: str, now_s: float) -> deque[float] | None:
+        mine = self._attempts.get(client)
+        if mine is None:
+            return None
+        while mine and mine[0] <= now_s - self.window_s:
+            mine.popleft()
+        if not mine:
+            del self._attempts[client]
+            return None
+        return mine
 
     def wait_s(self, client: str, now_s: float) -> float:
         """0 when `client` may try now, else the seconds until it may."""
-        self._trim(self._all, now_s)
-        mine = self._failures.get(client)
-        if mine is not None:
-            self._trim(mine, now_s)
-            if not mine:
-                del self._failures[client]
-        waits = [0.0]
-        if mine and len(mine) >= self.per_client:
-            waits.append(mine[0] + self.window_s - now_s)
-        if len(self._all) >= self.overall:
-            waits.append(self._all[0] + self.window_s - now_s)
-        return max(waits)
+        mine = self._trim(client, now_s)
+        if mine is None or len(mine) < self.per_client:
+            return 0.0
+        return max(0.0, mine[0] + self.window_s - now_s)
 
-    def failed(self, client: str, now_s: float) -> None:
-        self._failures.setdefault(client, deque()).append(now_s)
-        self._all.append(now_s)
-        # Bounded: only the last `per_client` failures of an address matter.
-        mine = self._failures[client]
-        while len(mine) > self.per_client:
-            mine.popleft()
-        while len(self._all) > self.overall:
-            self._all.popleft()
-        if len(self._failures) > 10_000:
-            self._failures.pop(next(iter(self._failures)))
+    def reserve(self, client: str, now_s: float) -> float:
+        """Count an attempt of `client` now, before its password is checked: 0 when it
+        may go on, else the seconds to wait (and nothing counted)."""
+        wait_s = self.wait_s(client, now_s)
+        if wait_s > 0:
+            return wait_s
+        mine = self._attempts.get(client)
+        if mine is None:
+            while len(self._attempts) >= self.max_clients:
+                # The address seen least recently goes (dicts keep insertion order, and an
+                # address is put back at the end at each attempt).
+                self._attempts.pop(next(iter(self._attempts)))
+            mine = deque()
+        else:
+            del self._attempts[client]
+        mine.append(now_s)
+        self._attempts[client] = mine
+        return 0.0
 
     def succeeded(self, client: str) -> None:
-        self._failures.pop(client, None)
+        self._attempts.pop(client, None)

@@ -9,21 +9,48 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
 MAX_PAYLOAD_BYTES = 256 * 1024
+# Above this a payload is parsed in a thread (mqtt_side), not in the event loop: a few
+# milliseconds of JSON there would delay every stream of every browser.
+THREAD_PARSE_BYTES = 32 * 1024
 
 
-def json_object(payload: bytes) -> dict[str, Any] | None:
+@dataclass(frozen=True)
+class Read:
+    """A payload as read: its object, or why there is none (in words, for the page)."""
+
+    body: dict[str, Any] | None
+    problem: str | None = None
+
+
+def read_json(payload: bytes) -> Read:
     if len(payload) > MAX_PAYLOAD_BYTES:
-        return None
+        size, most = _kib(len(payload)), _kib(MAX_PAYLOAD_BYTES)
+        return Read(None, f"too large ({size}; the dashboard reads at most {most})")
+    if not payload:
+        return Read(None, "empty")
     try:
         # NaN and Infinity are not JSON (the gateway never sends them): refused, so that
         # every section stays JSON for the page.
         body = json.loads(payload, parse_constant=_not_json)
-    except (ValueError, RecursionError):
-        return None
-    return body if isinstance(body, dict) else None
+    except RecursionError:
+        return Read(None, "unreadable (nested too deep)")
+    except ValueError:
+        return Read(None, "unreadable (not JSON)")
+    if not isinstance(body, dict):
+        return Read(None, "unreadable (not a JSON object)")
+    return Read(body)
+
+
+def json_object(payload: bytes) -> dict[str, Any] | None:
+    return read_json(payload).body
+
+
+def _kib(size: int) -> str:
+    return f"{size / 1024:.0f} KiB"
 
 
 def _not_json(token: str) -> None:

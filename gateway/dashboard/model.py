@@ -22,6 +22,16 @@ may carry units: ``value`` or ``value_mm``):
 
 Everything is bounded: the rigs (`MAX_RIGS`), each rig's feeds, log and taught poses,
 and the size of a payload that is parsed (`fields.MAX_PAYLOAD_BYTES`).
+
+Nothing is dropped unsaid: a payload the dashboard cannot take (too large, not JSON) is
+a problem of its rig and topic (`Rig.problems`, shown on the page with the time it
+began) until a readable one comes. And nothing old is shown as new: the gateway sends
+its state every `[service] state_period_ms` (and its sensors more often), so a section
+whose newest message is older than `STALE_PERIODS` periods and `STALE_SLACK_S` (or
+whose newest message could not be read, or whose gateway is offline) is stale: its
+JSON says so (`stale`, `age_s`, `stale_after_s`), and the page shows "unknown" with
+why, never the last value as if it were now (the page also ages what it has by its own
+clock, so a stream that stops leaves no value looking fresh).
 """
 
 from __future__ import annotations
@@ -43,6 +53,8 @@ MAX_RIGS = 256
 MAX_FEEDS = 12
 MAX_LOG = 40
 MAX_TAUGHT = 5000
+STALE_PERIODS = 3.0
+STALE_SLACK_S = 2.0
 UNITS = {"lift": "mm", "translation": "mm", "angle": "°"}
 SENSOR_ORDER = ("lift", "translation", "angle")
 _FINAL = frozenset({"placed", "refused"})
@@ -114,6 +126,14 @@ class Sensor:
     received_s: float = 0.0
 
 
+@dataclass(frozen=True)
+class Problem:
+    """A topic of a rig whose newest message could not be read, since `since_s`."""
+
+    text: str
+    since_s: float
+
+
 @dataclass
 class Rig:
     name: str
@@ -135,12 +155,15 @@ class Rig:
     last_seq: int | None = None
     missed: int = 0
     seen_s: float = 0.0
+    problems: dict[str, Problem] = field(default_factory=dict)
+    stale_said: tuple[bool, ...] = ()  # what the last sweep found (state, each sensor)
 
 
 class Dashboard:
     """Every rig seen on the broker, and what each said last."""
 
-    def __init__(self) -> None:
+    def __init__(self, state_period_s: float = 1.0) -> None:
+        self.stale_after_s = STALE_PERIODS * state_period_s + STALE_SLACK_S
         self.rigs: dict[str, Rig] = {}
         self.ignored = 0
         """Messages that were not for us or not readable (bad JSON, too large)."""
@@ -157,7 +180,11 @@ class Dashboard:
 
     # -- messages in -------------------------------------------------------------------
 
-    def apply(self, topic: str, payload: bytes, now_s: float) -> Changes:
+    def apply(
+        self, topic: str, payload: bytes, now_s: float, read: fields.Read | None = None
+    ) -> Changes:
+        """One message; `read` is the payload already parsed (`fields.read_json`, in a
+        thread for a large one), else it is parsed here."""
         parts = topic.split("/")
         if len(parts) != 3 or parts[0] != "rodfeed" or parts[2] not in TOPICS or not parts[1]:
             self.ignored += 1
@@ -177,14 +204,22 @@ class Dashboard:
                 rig.status = text
                 changes |= {(name, RIGS), (name, "state")}
             return changes
-        body = fields.json_object(payload)
+        if read is None:
+            read = fields.read_json(payload)
+        body = read.body
         if body is None:
             # An empty retained payload clears the topic (the guide ends its progress so).
             if kind == "commissioning" and not payload:
                 rig.commissioning = None
                 return {*changes, (name, "commissioning"), (name, "taught")}
             self.ignored += 1
+            problem = f"{kind} {read.problem or 'unreadable'}"
+            if kind not in rig.problems or rig.problems[kind].text != problem:
+                rig.problems[kind] = Problem(problem, now_s)
+                changes |= {(name, "state"), (name, RIGS), (name, "sensors")}
             return changes
+        if rig.problems.pop(kind, None) is not None:
+            changes |= {(name, "state"), (name, RIGS), (name, "sensors")}
         if kind == "state":
             return changes | self._state(rig, body, now_s)
         if kind == "sensors":
@@ -363,6 +398,20 @@ class Dashboard:
             feed.target = target
         return True
 
+    def sweep(self, now_s: float) -> Changes:
+        """The sections of rigs whose state or sensors went stale (or fresh) since the last
+        sweep: nothing else says so when nothing comes. Called every second or so."""
+        changes: Changes = set()
+        for rig in self.rigs.values():
+            stale = (
+                self._stale(rig, rig.state_s, now_s, "state"),
+                *(self._sensor_stale(rig, s, now_s) for s in rig.sensors.values()),
+            )
+            if stale != rig.stale_said:
+                rig.stale_said = stale
+                changes |= {(rig.name, RIGS), (rig.name, "state"), (rig.name, "sensors")}
+        return changes
+
     # -- sections out ------------------------------------------------------------------
 
     def rigs_json(self, now_s: float) -> list[dict[str, Any]]:
@@ -377,9 +426,31 @@ class Dashboard:
                     "state": fields.text(state.get("state")),
                     "why": fields.texts(state.get("why"))[:5],
                     "seen_s_ago": round(now_s - rig.seen_s, 1),
+                    "age_s": self._age_s(rig.state_s, now_s),
+                    "stale": self._stale(rig, rig.state_s, now_s, "state"),
+                    "problem": "state" in rig.problems,
                 }
             )
         return out
+
+    @staticmethod
+    def _age_s(at_s: float | None, now_s: float) -> float | None:
+        return None if at_s is None else round(max(0.0, now_s - at_s), 1)
+
+    def _sensor_stale(self, rig: Rig, sensor: Sensor, now_s: float) -> bool:
+        # Both the state and the live topic bring values: stale when neither did lately,
+        # or neither can be read now.
+        if rig.status not in (None, "online") or now_s - sensor.received_s > self.stale_after_s:
+            return True
+        return "sensors" in rig.problems and "state" in rig.problems
+
+    def _stale(self, rig: Rig, at_s: float | None, now_s: float, topic: str) -> bool:
+        return (
+            at_s is None
+            or now_s - at_s > self.stale_after_s
+            or topic in rig.problems
+            or rig.status not in (None, "online")
+        )
 
     def section(self, name: str, section: str, now_s: float) -> Any:
         if section == RIGS:
@@ -416,7 +487,13 @@ class Dashboard:
             "state": fields.text(state.get("state")),
             "why": fields.texts(state.get("why")),
             "time": fields.text(state.get("time")),
-            "age_s": None if rig.state_s is None else round(now_s - rig.state_s, 1),
+            "age_s": self._age_s(rig.state_s, now_s),
+            "stale_after_s": self.stale_after_s,
+            "stale": self._stale(rig, rig.state_s, now_s, "state"),
+            "problems": [
+                {"topic": topic, "text": p.text, "since_s_ago": round(now_s - p.since_s, 1)}
+                for topic, p in sorted(rig.problems.items())
+            ],
             "robot": {
                 k: robot.get(k)
                 for k in ("connected", "mode", "servo", "estop", "alarm", "not_ready")
@@ -442,6 +519,8 @@ class Dashboard:
                     # The gateway's age at publishing, plus the time since it came.
                     "age_ms": None if s.age_ms is None else round(s.age_ms + since_ms),
                     "received_ms_ago": round(since_ms),
+                    "stale_after_ms": round(self.stale_after_s * 1e3),
+                    "stale": self._sensor_stale(rig, s, now_s),
                     "health": s.health,
                     "detail": s.detail,
                 }

@@ -3,7 +3,9 @@
 `BrokerWatch.run()` connects with `[mqtt]`'s broker, credentials and TLS
 (`drivers.mqtt.transport.connect`, the gateway's own TLS checks), subscribes to every
 rig's `TOPICS` (``rodfeed/+/status``, ``rodfeed/+/state``, …) and hands each message to
-the model; what the model says changed goes to `on_change` (the page's hub). A lost
+the model (a payload above `fields.THREAD_PARSE_BYTES` parsed in a thread, off the event
+loop; one the model cannot take logged once a minute per rig and topic, and shown on
+the page); what the model says changed goes to `on_change` (the page's hub). A lost
 broker is recorded (`model.set_broker`, shown on the page), logged once per distinct
 failure and retried with `[mqtt]`'s backoff (`drivers.backoff`, as `MqttLink` does); the
 broker's retained messages come again on each connection. It publishes nothing: commands
@@ -25,6 +27,8 @@ from config.links import MqttConfig
 from drivers.backoff import Backoff
 from drivers.mqtt import transport
 from drivers.mqtt.errors import MqttConnectionLostError, MqttLinkError
+from drivers.repeats import Repeats
+from gateway.dashboard import fields
 from gateway.dashboard.model import TOPICS, Changes, Dashboard
 
 log = logging.getLogger("rodfeed.dashboard")
@@ -56,6 +60,7 @@ class BrokerWatch:
         self.client_id = f"rodfeed-dashboard-{uuid.uuid4().hex[:8]}"
         self.connections = 0
         self.last_error: str | None = None
+        self._unreadable = Repeats()
 
     def _say(self, connected: bool, error: str | None) -> None:
         self._on_change(self._model.set_broker(connected, self.url, error))
@@ -82,6 +87,21 @@ class BrokerWatch:
                 log.warning("dashboard: MQTT: %s; retrying (next in %.1f s)", logged, delay)
             await asyncio.sleep(delay)
 
+    async def take(self, topic: str, data: bytes) -> None:
+        """One message into the model (in order: the next waits for a parse in a thread)."""
+        read: fields.Read | None = None  # a status is text, read by the model
+        if not topic.endswith("/status"):
+            if len(data) > fields.THREAD_PARSE_BYTES:
+                read = await asyncio.to_thread(fields.read_json, data)
+            else:
+                read = fields.read_json(data)
+        if read is not None and read.problem is not None and data:
+            unsaid = self._unreadable.occurred(topic, self._clock())
+            if unsaid is not None:
+                more = f" ({unsaid} more since it was last said)" if unsaid else ""
+                log.warning("dashboard: %s: %s; shown on the page%s", topic, read.problem, more)
+        self._on_change(self._model.apply(topic, data, self._clock(), read))
+
     async def _session(self) -> None:
         client = await transport.connect(self._config, self.client_id, tls_context=self._tls)
         try:
@@ -96,7 +116,7 @@ class BrokerWatch:
                 async for message in client.messages:
                     payload = message.payload
                     data = bytes(payload) if isinstance(payload, bytes | bytearray) else b""
-                    self._on_change(self._model.apply(str(message.topic), data, self._clock()))
+                    await self.take(str(message.topic), data)
                 raise MqttConnectionLostError(f"connection to {self.url} lost: stream ended")
         finally:
             with contextlib.suppress(transport.MqttError, OSError):

@@ -11,14 +11,26 @@ Routes::
     POST /api/logout
     POST /api/command/<name>  {"rig": …, "fields": {…}}: abort, feed, unload, teach
 
+Every request must name one of the dashboard's hosts in its Host header (`hosts`:
+``[dashboard] allowed_hosts``), else 421; every POST must come from the page itself
+(Origin: the request's own scheme, host and port), else 403: a page that rebinds its
+name to the dashboard's address can neither read it nor post to it.
+
 Each browser's event stream carries the list of rigs and the broker link for all, and
 the sections of the one rig it asked for (`model.SECTIONS`); changes are coalesced per
 stream (`COALESCE_S`), so a slow browser is sent the newest of each section, never a
-backlog. Read-only unless ``[dashboard] allow_commands``: then every POST but the login
-needs the session cookie (HttpOnly, SameSite=Strict) and its CSRF token in the
-``X-CSRF-Token`` header, and bodies must be JSON (which a cross-site form cannot send).
-Failed logins are rate-limited (`auth.LoginLimiter`); the hash is checked off the event
-loop, in constant time.
+backlog. Streams are limited in all and per client address (``max_streams``,
+``max_streams_per_address``), and one whose browser takes nothing for
+``stream_send_timeout_s`` (its buffers full) is closed, its place freed.
+
+Read-only unless ``[dashboard] allow_commands``: then every POST but the login and
+`abort` needs the session cookie (HttpOnly, SameSite=Strict, Secure under HTTPS) and its
+CSRF token in the ``X-CSRF-Token`` header, and bodies must be JSON (which a cross-site
+form cannot send). `abort` needs no login: stopping is never behind a password or a
+lockout (the gateway always accepts it, interfaces §14); Host, Origin and JSON still
+keep it from other sites. Logins are counted per address before the hash is checked
+(`auth.LoginLimiter`), and at most `auth.MAX_CONCURRENT_CHECKS` hashes are computed at
+once, off the event loop, each in constant time.
 """
 
 from __future__ import annotations
@@ -28,6 +40,8 @@ import contextlib
 import datetime as dt
 import json
 import logging
+import re
+import socket
 import time
 from collections.abc import Awaitable, Callable
 from importlib import resources
@@ -36,7 +50,9 @@ from typing import Any
 from aiohttp import web
 
 from config.links import DashboardConfig
-from gateway.dashboard import actions, auth
+from drivers.http import ConnectionGuard, client_key
+from drivers.repeats import Repeats
+from gateway.dashboard import actions, auth, hosts
 from gateway.dashboard.model import GLOBAL_SECTIONS, RIGS, SECTIONS, Changes, Dashboard
 
 log = logging.getLogger("rodfeed.dashboard")
@@ -45,9 +61,9 @@ COOKIE = "rodfeed_session"
 CSRF_HEADER = "X-CSRF-Token"
 COALESCE_S = 0.1
 KEEPALIVE_S = 15.0
-MAX_STREAMS = 64
 MAX_BODY_BYTES = 16 * 1024
 STATIC_TYPES = {".html": "text/html", ".css": "text/css", ".js": "text/javascript"}
+STATIC_NAME = re.compile(r"[a-z][a-z0-9_-]{0,63}\.(html|css|js)")
 SECURITY_HEADERS = {
     # Everything from this origin, nothing inline, no frames: the page cannot be framed
     # by another site (clickjacking a "feed" button) or run a script injected into data.
@@ -63,21 +79,23 @@ SECURITY_HEADERS = {
 
 
 def static_file(name: str) -> bytes | None:
-    """A file of the page (package data), None for any name that is not one."""
-    if "/" in name or "\\" in name or name.startswith(".") or not name:
+    """A file of the page (package data), None for any name that is not one: only plain
+    names of the page's kinds are looked up at all (a NUL, a slash, a dot first…)."""
+    if STATIC_NAME.fullmatch(name) is None:
         return None
     path = resources.files("gateway.dashboard").joinpath("static", name)
     try:
         return path.read_bytes()
-    except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+    except (OSError, ValueError):
         return None
 
 
 class Stream:
     """One browser's event stream: its rig, and the sections changed since it was sent."""
 
-    def __init__(self, rig: str) -> None:
+    def __init__(self, rig: str, client: str = "?") -> None:
         self.rig = rig
+        self.client = client
         self.dirty: set[str] = {RIGS, *GLOBAL_SECTIONS, *SECTIONS}
         self.wake = asyncio.Event()
         self.wake.set()
@@ -96,6 +114,11 @@ class Hub:
     def __init__(self) -> None:
         self.streams: set[Stream] = set()
         self.closing = asyncio.Event()
+        self.dropped_slow = 0
+        """Streams closed because their browser took nothing for the send timeout."""
+
+    def of(self, client: str) -> int:
+        return sum(1 for stream in self.streams if stream.client == client)
 
     def changed(self, changes: Changes) -> None:
         if changes:
@@ -112,7 +135,8 @@ def _error(status: int, message: str, **headers: str) -> web.Response:
 
 
 def _client(request: web.Request) -> str:
-    return request.remote or "?"
+    """The address per-address limits count (drivers.http.client_key: IPv6 by /64)."""
+    return client_key(request.remote)
 
 
 class DashboardServer:
@@ -127,11 +151,17 @@ class DashboardServer:
         layout: dict[str, Any] | None = None,
         clock: Callable[[], float] = time.monotonic,
         wall: Callable[[], dt.datetime] = lambda: dt.datetime.now(dt.UTC),
+        tls: bool = False,
+        host_policy: hosts.HostPolicy | None = None,
     ) -> None:
         self.config = config
+        self.tls = tls
+        self.hosts = host_policy or hosts.policy_for(
+            config.host, config.allowed_hosts, socket.gethostname()
+        )
         self.model = model
         self.hub = hub
-        self._send = sender
+        self._send_command = sender
         self._key = command_key
         self._layout = layout or {}
         self._clock = clock
@@ -143,11 +173,16 @@ class DashboardServer:
         )
         self.sessions = auth.Sessions()
         self.limiter = auth.LoginLimiter()
+        self._checks = asyncio.Semaphore(auth.MAX_CONCURRENT_CHECKS)
+        self._said = Repeats()
 
     # -- the application ---------------------------------------------------------------
 
-    def app(self) -> web.Application:
-        app = web.Application(middlewares=[self._guard], client_max_size=MAX_BODY_BYTES)
+    def app(self, connections: ConnectionGuard | None = None) -> web.Application:
+        """The application; with `connections`, its listener's guard sees each request
+        (after the Host check: a request for another host is not worth its body)."""
+        middlewares = [self._guard] + ([connections.middleware] if connections else [])
+        app = web.Application(middlewares=middlewares, client_max_size=MAX_BODY_BYTES)
         app.router.add_get("/", self._index)
         app.router.add_get("/static/{name}", self._static)
         app.router.add_get("/events", self._events)
@@ -168,18 +203,57 @@ class DashboardServer:
     async def _guard(
         self, request: web.Request, handler: Callable[[web.Request], Awaitable[web.StreamResponse]]
     ) -> web.StreamResponse:
-        if request.method not in {"GET", "HEAD"}:
-            if not self.config.allow_commands:
-                return _error(403, "read-only: [dashboard] allow_commands is false")
-            if request.content_type != "application/json":
-                return _error(415, "send JSON (Content-Type: application/json)")
-        try:
-            response = await handler(request)
-        except web.HTTPException as exc:
-            response = _error(exc.status, exc.reason)
+        response: web.StreamResponse | None = self._refusal(request)
+        if response is None:
+            try:
+                response = await handler(request)
+            except web.HTTPException as exc:
+                response = _error(exc.status, exc.reason)
         for name, value in SECURITY_HEADERS.items():
             response.headers.setdefault(name, value)
         return response
+
+    def _refusal(self, request: web.Request) -> web.Response | None:
+        """What a request that may not reach its handler gets, None for one that may."""
+        header = request.headers.get("Host")
+        host = hosts.host_of(header)
+        if not self.hosts.allows(host):
+            self._log_once(
+                "host",
+                "dashboard: refused requests for a host that is not its own (%r, from %s); "
+                "its names: %s ([dashboard] allowed_hosts)",
+                header,
+                _client(request),
+                self.hosts.described(),
+            )
+            shown = (header or "")[:64].encode("ascii", "replace").decode()
+            return _error(
+                421,
+                f"this dashboard is not served as {shown!r}: open it by one of its own "
+                "names, or add this one to [dashboard] allowed_hosts",
+            )
+        if request.method in {"GET", "HEAD"}:
+            return None
+        if not self.config.allow_commands:
+            return _error(403, "read-only: [dashboard] allow_commands is false")
+        if not hosts.same_origin(request.headers.get("Origin"), header, self._secure(request)):
+            self._log_once(
+                "origin",
+                "dashboard: refused a POST from another origin (%r, from %s)",
+                request.headers.get("Origin"),
+                _client(request),
+            )
+            return _error(403, "a POST must come from the dashboard's own page (Origin)")
+        if request.content_type != "application/json":
+            return _error(415, "send JSON (Content-Type: application/json)")
+        return None
+
+    def _secure(self, request: web.Request) -> bool:
+        return self.tls or request.secure
+
+    def _log_once(self, kind: str, message: str, *args: object) -> None:
+        if self._said.occurred(kind, self._clock()) is not None:
+            log.warning(message + " (said at most once a minute)", *args)
 
     # -- the page ----------------------------------------------------------------------
 
@@ -208,9 +282,18 @@ class DashboardServer:
         return [(s, self.model.section(stream.rig, s, now)) for s in order if s in dirty]
 
     async def _events(self, request: web.Request) -> web.StreamResponse:
-        if len(self.hub.streams) >= MAX_STREAMS:
+        config = self.config
+        client = _client(request)
+        if len(self.hub.streams) >= config.max_streams:
             return _error(503, "too many open dashboards", **{"Retry-After": "10"})
-        stream = Stream(request.query.get("rig", "")[:64])
+        if self.hub.of(client) >= min(config.max_streams_per_address, config.max_streams):
+            return _error(
+                429,
+                f"too many open dashboards from {client} (at most "
+                f"{config.max_streams_per_address}): close a tab",
+                **{"Retry-After": "10"},
+            )
+        stream = Stream(request.query.get("rig", "")[:64], client)
         response = web.StreamResponse(
             headers={
                 "Content-Type": "text/event-stream",
@@ -221,7 +304,7 @@ class DashboardServer:
         await response.prepare(request)
         self.hub.streams.add(stream)
         try:
-            await response.write(b"retry: 2000\n\n")
+            await self._send(request, response, b"retry: 2000\n\n")
             while not self.hub.closing.is_set():
                 with contextlib.suppress(TimeoutError):
                     async with asyncio.timeout(KEEPALIVE_S):
@@ -229,7 +312,7 @@ class DashboardServer:
                 if self.hub.closing.is_set():
                     break
                 if not stream.wake.is_set():
-                    await response.write(b": keepalive\n\n")
+                    await self._send(request, response, b": keepalive\n\n")
                     continue
                 await asyncio.sleep(COALESCE_S)
                 stream.wake.clear()
@@ -237,12 +320,33 @@ class DashboardServer:
                     f"event: {section}\ndata: {json.dumps(data, allow_nan=False)}\n\n"
                     for section, data in self._sections(stream)
                 ]
-                await response.write("".join(chunks).encode())
-        except (ConnectionResetError, ConnectionError):
+                await self._send(request, response, "".join(chunks).encode())
+        except (ConnectionResetError, ConnectionError, _StalledError):
             pass
         finally:
             self.hub.streams.discard(stream)
         return response
+
+    async def _send(self, request: web.Request, response: web.StreamResponse, data: bytes) -> None:
+        """One write of a stream, that may wait for the browser to take what was sent
+        before for `stream_send_timeout_s`; beyond, the connection is closed (at once:
+        what it holds is never taken) and `_StalledError` ends the stream."""
+        try:
+            async with asyncio.timeout(self.config.stream_send_timeout_s):
+                await response.write(data)
+        except TimeoutError:
+            self.hub.dropped_slow += 1
+            self._log_once(
+                "stalled",
+                "dashboard: closed event streams whose browser took nothing for %.0f s "
+                "(e.g. %s; %d so far)",
+                self.config.stream_send_timeout_s,
+                _client(request),
+                self.hub.dropped_slow,
+            )
+            if request.transport is not None:
+                request.transport.abort()
+            raise _StalledError from None
 
     # -- login and commands ------------------------------------------------------------
 
@@ -270,20 +374,22 @@ class DashboardServer:
 
     async def _login(self, request: web.Request) -> web.Response:
         client = _client(request)
-        wait_s = self.limiter.wait_s(client, self._clock())
-        if wait_s > 0:
-            return _error(
-                429,
-                f"too many failed logins: try again in {wait_s:.0f} s",
-                **{"Retry-After": str(max(1, round(wait_s)))},
-            )
         password = (await self._body(request)).get("password")
         stored = self._hash
         if stored is None or not isinstance(password, str):
             return _error(400, "give the operator's password")
-        good = await asyncio.to_thread(auth.check_password, password, stored)
+        # Counted before the hash is computed: attempts that come together are counted
+        # together (checked first and counted after, sixty at once were all checked).
+        wait_s = self.limiter.reserve(client, self._clock())
+        if wait_s > 0:
+            return _error(
+                429,
+                f"too many failed logins from {client}: try again in {wait_s:.0f} s",
+                **{"Retry-After": str(max(1, round(wait_s)))},
+            )
+        async with self._checks:
+            good = await asyncio.to_thread(auth.check_password, password, stored)
         if not good:
-            self.limiter.failed(client, self._clock())
             log.warning("dashboard: failed operator login from %s", client)
             return _error(401, "wrong password")
         self.limiter.succeeded(client)
@@ -295,7 +401,7 @@ class DashboardServer:
             session.token,
             httponly=True,
             samesite="Strict",
-            secure=request.secure,
+            secure=self._secure(request),
             path="/",
             max_age=int(self.sessions.lifetime_s),
         )
@@ -319,10 +425,14 @@ class DashboardServer:
         return response
 
     async def _command(self, request: web.Request) -> web.Response:
-        session = self._authorised(request)
-        if isinstance(session, web.Response):
-            return session
         name = request.match_info["name"]
+        if name == "abort":
+            # Never behind a login or a lockout; Host, Origin and JSON were checked.
+            session: auth.Session | web.Response | None = self._current(request)
+        else:
+            session = self._authorised(request)
+            if isinstance(session, web.Response):
+                return session
         body = await self._body(request)
         try:
             rig, payload = actions.build(
@@ -330,6 +440,11 @@ class DashboardServer:
             )
         except actions.ActionError as exc:
             return _error(400, str(exc))
-        log.info("dashboard: operator (%s) sends %s to %s", _client(request), name, rig)
-        result = await self._send(rig, name, payload)
+        who = "operator" if session is not None else "not logged in"
+        log.info("dashboard: %s (%s) sends %s to %s", who, _client(request), name, rig)
+        result = await self._send_command(rig, name, payload)
         return _json(result)
+
+
+class _StalledError(Exception):
+    """An event stream whose browser took nothing for the send timeout."""

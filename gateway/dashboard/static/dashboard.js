@@ -3,7 +3,7 @@
 "use strict";
 
 const SVG = "http://www.w3.org/2000/svg";
-const view = { rig: null, source: null, layout: null, session: null, sections: {}, ages: [] };
+const view = { rig: null, source: null, layout: null, session: null, sections: {}, ages: [], at: {}, stale: {} };
 
 // -- small helpers ------------------------------------------------------------------------
 
@@ -64,6 +64,9 @@ function connect() {
     source.addEventListener(name, (e) => {
       const data = JSON.parse(e.data);
       view.sections[name] = data;
+      // When it came, by this page's clock: what it says ages from here, also when
+      // nothing more comes (a stream that stops must not leave a value looking fresh).
+      view.at[name] = performance.now();
       render(data);
     });
   }
@@ -89,13 +92,15 @@ function renderRigs(rigs) {
   }
   for (const r of rigs) {
     const online = r.status === "online";
-    const level = online ? (STATE_LEVEL[r.state] || "unknown") : "bad";
+    // The server says when a rig's state goes stale (model.sweep), for every rig.
+    const old = r.problem || r.stale;
+    const level = online ? (old ? "unknown" : STATE_LEVEL[r.state] || "unknown") : "bad";
     const button = h(
       "button",
       { class: "rig-btn", type: "button", "data-level": level, "data-rig": r.rig, "aria-pressed": r.rig === view.rig ? "true" : "false" },
       h("span", { class: "dot", "aria-hidden": "true" }),
       h("span", { text: r.rig }),
-      h("span", { class: "sub", text: online ? (r.state || "online") : r.status }),
+      h("span", { class: "sub", text: online ? (r.problem ? "state unreadable" : r.age_s === null ? "no state yet" : old ? "no news" : r.state || "online") : r.status }),
     );
     button.addEventListener("click", () => chooseRig(r.rig));
     nav.append(button);
@@ -112,6 +117,36 @@ function renderBroker(b) {
   $("broker").title = b.error || b.url || "";
 }
 
+// Seconds since a section's value was made, by the server's `age` when it was sent and
+// this page's clock since; null when it is within `limit` (fresh), else the age.
+function staleFor(ageS, limitS, section) {
+  if (ageS === null || ageS === undefined) return Infinity;
+  const since = (performance.now() - (view.at[section] || performance.now())) / 1000;
+  const age = ageS + since;
+  return limitS && age > limitS ? age : null;
+}
+
+function sinceText(secondsAgo) {
+  return new Date(Date.now() - secondsAgo * 1000).toLocaleTimeString([], { hour12: false });
+}
+
+function durationText(s) {
+  return s < 120 ? `${Math.round(s)} s` : `${Math.round(s / 60)} min`;
+}
+
+// Why the state shown is not now, in words; null when it is.
+function stateStaleness(st) {
+  const unreadable = (st.problems || []).find((p) => p.topic === "state");
+  if (unreadable) {
+    const since = unreadable.since_s_ago + (performance.now() - (view.at.state || 0)) / 1000;
+    return `state of rig ${st.rig} ${unreadable.text.replace(/^state /, "")} since ${sinceText(since)}`;
+  }
+  if (st.age_s === null || st.age_s === undefined) return `no state from rig ${st.rig} yet`;
+  const age = staleFor(st.age_s, st.stale_after_s, "state");
+  if (age === null) return null;
+  return `no state from rig ${st.rig} for ${durationText(age)} (last at ${sinceText(age)}): what it said then is not shown as now`;
+}
+
 function renderState(st) {
   $("rig-name").textContent = st ? st.rig : "";
   const word = $("state-word");
@@ -122,47 +157,70 @@ function renderState(st) {
   if (!st) {
     word.dataset.level = "unknown";
     word.textContent = "no rig";
+    view.stale.state = null;
     return;
   }
   const offline = st.status !== "online";
-  word.dataset.level = offline ? "bad" : (STATE_LEVEL[st.state] || "unknown");
-  word.textContent = offline ? `offline` : (st.state || "no state yet");
+  const stale = offline ? null : stateStaleness(st);
+  view.stale.state = stale;
+  $("state-card").dataset.stale = stale || offline ? "yes" : "no";
+  word.dataset.level = offline ? "bad" : stale ? "unknown" : (STATE_LEVEL[st.state] || "unknown");
+  word.textContent = offline ? `offline` : stale ? "state unknown" : (st.state || "no state yet");
   if (offline) why.append(h("li", { text: st.state ? `gateway offline; last said: ${st.state}` : "gateway offline" }));
-  for (const w of st.why || []) why.append(h("li", { text: w }));
-  for (const v of Object.values(st.warnings || {})) why.append(h("li", { class: "warning", text: v }));
+  if (stale) why.append(h("li", { class: "stale", text: stale }));
+  if (stale && st.state) why.append(h("li", { class: "muted", text: `last said: ${st.state}${st.time ? ` at ${clock(st.time)}` : ""}` }));
+  for (const p of st.problems || []) {
+    if (p.topic === "state") continue;
+    const since = p.since_s_ago + (performance.now() - (view.at.state || 0)) / 1000;
+    why.append(h("li", { class: "warning", text: `${p.topic} of rig ${st.rig}: ${p.text.replace(`${p.topic} `, "")} since ${sinceText(since)}` }));
+  }
+  if (!stale) for (const w of st.why || []) why.append(h("li", { text: w }));
+  if (!stale) for (const v of Object.values(st.warnings || {})) why.append(h("li", { class: "warning", text: v }));
   const bits = [];
   if (st.model) bits.push(`model ${st.model.method || "?"} ${st.model.id || ""}`);
   else bits.push("no compensation model");
   if (st.version) bits.push(`rodfeed ${st.version}`);
   if (st.time) bits.push(`state at ${clock(st.time)}`);
   meta.textContent = bits.join(" · ");
-  renderRobot(st.robot || {}, offline);
+  renderRobot(st.robot || {}, offline, stale);
 }
 
 const HEALTH_LEVEL = { ok: "ok", stale: "bad", missing: "bad", implausible: "bad", emergency: "bad" };
 const SENSOR_NAMES = { lift: "Lift H", translation: "Translation L", angle: "Angle θ" };
 
+function sensorStale(x) {
+  if (x.stale && !view.at.sensors) return Infinity;
+  const since = (performance.now() - (view.at.sensors || performance.now())) / 1000;
+  const age = x.received_ms_ago / 1000 + since;
+  return x.stale || age * 1000 > x.stale_after_ms ? age : null;
+}
+
 function renderSensors(list) {
   const row = $("sensors");
   row.replaceChildren();
   view.ages = [];
+  view.stale.sensors = null;
   if (!list || !list.length) {
     row.append(h("p", { class: "muted", text: "no sensor values yet" }));
     return;
   }
   const now = performance.now();
+  const offline = view.sections.state && view.sections.state.status !== "online";
   for (const x of list) {
-    const level = HEALTH_LEVEL[x.health] || (x.health ? "warn" : "unknown");
+    const old = sensorStale(x);
+    if (old !== null) view.stale.sensors = old;
+    const level = old !== null ? "unknown" : HEALTH_LEVEL[x.health] || (x.health ? "warn" : "unknown");
     const age = h("div", { class: "age num" });
-    view.ages.push({ el: age, base: x.age_ms, at: now });
+    if (old === null) view.ages.push({ el: age, base: x.age_ms, at: now });
+    else age.textContent = offline ? "gateway offline" : isFinite(old) ? `no value for ${durationText(old)}` : "no value";
     const digits = x.unit === "°" ? 2 : 1;
     row.append(
-      h("div", { class: "sensor", "data-level": level, "data-sensor": x.name },
+      h("div", { class: "sensor", "data-level": level, "data-sensor": x.name, "data-stale": old !== null ? "yes" : "no" },
         h("div", { class: "name", text: SENSOR_NAMES[x.name] || x.name }),
-        h("div", { class: "value num" }, h("span", { class: "v", text: fmt(x.value, digits) }), h("span", { class: "unit", text: x.unit })),
-        h("div", { class: "health mark", text: x.health || "unknown" }),
+        h("div", { class: "value num" }, h("span", { class: "v", text: old !== null ? "—" : fmt(x.value, digits) }), h("span", { class: "unit", text: x.unit })),
+        h("div", { class: "health mark", text: old !== null ? "unknown" : x.health || "unknown" }),
         age,
-        x.detail && x.detail !== x.health && x.detail !== "ok" ? h("div", { class: "detail", text: x.detail }) : null,
+        old === null && x.detail && x.detail !== x.health && x.detail !== "ok" ? h("div", { class: "detail", text: x.detail }) : null,
       ),
     );
   }
@@ -175,6 +233,14 @@ function tickAges() {
   for (const a of view.ages) a.el.textContent = ageText(a.base === null ? null : a.base + (now - a.at));
 }
 
+// What was fresh when it came goes stale by this page's clock: drawn again when it does.
+function tickStale() {
+  const st = view.sections.state;
+  if (st && st.status === "online" && (stateStaleness(st) === null) !== (view.stale.state === null)) renderState(st);
+  const list = view.sections.sensors;
+  if (list && list.some((x) => (sensorStale(x) === null) !== (view.stale.sensors === null))) renderSensors(list);
+}
+
 // The modes in which the gateway may move the robot (drivers/efort/telegram.py).
 const MODE_LEVEL = { remote: "ok", automatic: "ok", manual: "bad" };
 
@@ -183,9 +249,17 @@ function tile(label, level, word, wide = false) {
     h("div", { class: "label", text: label }), h("div", { class: "word mark", text: word }));
 }
 
-function renderRobot(r, offline) {
+function renderRobot(r, offline, stale) {
   const box = $("robot");
   box.replaceChildren();
+  if (stale) {
+    // The interlocks of a state that is not now are not shown: e-stop "clear" from a
+    // minute ago is not an e-stop that is clear.
+    const why = "unknown";
+    for (const label of ["link", "mode", "servo", "e-stop", "alarm", "ready to move"]) box.append(tile(label, "unknown", why));
+    box.append(tile("interlocks", "unknown", "no fresh state from the gateway", true));
+    return;
+  }
   const known = (v) => v !== null && v !== undefined;
   box.append(
     tile("link", r.connected ? "ok" : "bad", r.connected ? "connected" : "not connected"),
@@ -312,7 +386,10 @@ function renderPlot(t) {
 function moveCurrent() {
   const p = view.plot;
   if (!p) return;
-  const c = currentFromSensors() || p.fallback;
+  // Where the rig is now: not drawn from values that are not now.
+  const list = view.sections.sensors || [];
+  const old = list.some((x) => sensorStale(x) !== null);
+  const c = old ? null : currentFromSensors() || p.fallback;
   if (!c) { p.marker.setAttribute("visibility", "hidden"); return; }
   p.marker.setAttribute("transform", `translate(${p.x(c.angle_deg).toFixed(1)} ${p.y(c.height_mm).toFixed(1)})`);
   p.marker.setAttribute("visibility", "visible");
@@ -425,9 +502,12 @@ async function loadSession() {
   const r = await fetch("/api/session", { credentials: "same-origin" });
   view.session = await r.json();
   const on = view.session.commands;
+  const operator = on && view.session.logged_in;
   $("login-open").hidden = !on || view.session.logged_in;
   $("logout").hidden = !on || !view.session.logged_in;
-  $("controls").hidden = !(on && view.session.logged_in);
+  // Abort is for anyone who has the page: stopping is never behind a login.
+  $("controls").hidden = !on;
+  for (const row of document.querySelectorAll(".operator-only")) row.hidden = !operator;
 }
 
 function say(text, ok) {
@@ -490,7 +570,7 @@ async function start() {
   setupControls();
   await loadSession().catch(() => {});
   connect();
-  setInterval(tickAges, 250);
+  setInterval(() => { tickAges(); tickStale(); }, 250);
 }
 
 document.addEventListener("DOMContentLoaded", start);
