@@ -435,6 +435,43 @@ def test_the_login_table_is_bounded() -> None:
     assert len(limiter._attempts) == 100
 
 
+def test_the_hosts_the_page_answers_to() -> None:
+    from gateway.dashboard import hosts  # noqa: PLC0415
+
+    loopback = hosts.policy_for("127.0.0.1", (), "rig-pc")
+    assert all(loopback.allows(hosts.host_of(h)) for h in ("localhost:8080", "[::1]:80"))
+    assert not loopback.allows(hosts.host_of("rig-pc:8080"))
+    assert not loopback.allows(hosts.host_of("10.0.0.5"))
+    one = hosts.policy_for("10.0.0.5", (), "rig-pc")
+    assert one.allows("10.0.0.5")
+    assert not one.allows("10.0.0.6")
+    every = hosts.policy_for("0.0.0.0", (), "Rig-PC")
+    assert every.allows(hosts.host_of("10.0.0.6:8080"))
+    assert every.allows(hosts.host_of("[fe80::1]:8080"))
+    assert every.allows(hosts.host_of("rig-pc."))
+    assert not every.allows(hosts.host_of("rebind.evil.example"))
+    listed = hosts.policy_for("0.0.0.0", ("Rig-PC.control.example",), "rig-pc")
+    assert listed.allows(hosts.host_of("rig-pc.control.example:443"))
+    assert not listed.allows(hosts.host_of("10.0.0.6"))
+    for header in (None, "", "a b", "a/b", "[::1", "::1", "host:port", "a@b", "x" * 400):
+        assert hosts.host_of(header) is None, header
+    assert hosts.same_origin("http://localhost:8080", "localhost:8080", secure=False)
+    assert hosts.same_origin("https://localhost", "localhost:443", secure=True)
+    assert not hosts.same_origin("http://localhost:8080", "localhost:8080", secure=True)
+    assert not hosts.same_origin("http://localhost:8081", "localhost:8080", secure=False)
+    assert not hosts.same_origin("http://evil.example", "localhost:8080", secure=False)
+    assert not hosts.same_origin("http://localhost:99999", "localhost:8080", secure=False)
+
+
+@given(header=st.text(max_size=60), origin=st.text(max_size=60))
+def test_no_host_or_origin_header_breaks_the_check(header: str, origin: str) -> None:
+    from gateway.dashboard import hosts  # noqa: PLC0415
+
+    policy = hosts.policy_for("0.0.0.0", (), "rig-pc")
+    assert isinstance(policy.allows(hosts.host_of(header)), bool)
+    assert isinstance(hosts.same_origin(origin, header, secure=False), bool)
+
+
 def test_sessions_expire_and_close() -> None:
     sessions = auth.Sessions(lifetime_s=10.0, limit=2)
     one = sessions.open(0.0)

@@ -219,6 +219,33 @@ def test_commands_without_a_login_are_a_configuration_error(tmp_path: Path) -> N
     assert "operator_password_hash" in done.stderr
 
 
+@pytest.mark.parametrize(
+    ("lines", "said"),
+    [
+        ('cert_file = "{tmp}/none.pem"\nkey_file = "{tmp}/none.key"\n', "no such file"),
+        ('cert_file = "{tmp}/bad.pem"\nkey_file = "{tmp}/bad.pem"\n', "cannot be used"),
+        ('cert_file = "{tmp}/bad.pem"\n', "give both or neither"),
+        ('allowed_hosts = ["https://rig-pc"]\n', "not a host name"),
+    ],
+)
+def test_an_unusable_certificate_or_host_is_a_configuration_error(
+    tmp_path: Path, lines: str, said: str
+) -> None:
+    (tmp_path / "bad.pem").write_text("not a certificate\n")
+    path = tmp_path / "rig.toml"
+    path.write_text("[dashboard]\n" + lines.format(tmp=tmp_path))
+    done = subprocess.run(
+        [RODFEED, "dashboard", "--config", str(path), "--port", "0"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert done.returncode == 2, done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert said in done.stderr
+
+
 def test_isfinite_guard() -> None:
     assert words.number(math.nan) == "?"
     assert words.number(1.25, 2) == "1.25"

@@ -8,6 +8,7 @@ rigs publish to browsers with server-sent events. Modules, pure first:
 * `guide_view`— the commissioning guide's retained progress, as the page shows it;
 * `model`     — `Dashboard`: every rig seen on the broker, fed message by message;
 * `auth`      — the operator's password hash (scrypt), sessions, CSRF, login limits;
+* `hosts`     — the Host and Origin the page answers (`[dashboard] allowed_hosts`);
 * `actions`   — the commands the page may send (abort, feed, unload, teach);
 * `mqtt_side` — `BrokerWatch`: the broker's messages into the model, reconnecting;
 * `server`    — the aiohttp application: the page, the event streams, the login;
