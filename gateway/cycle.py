@@ -94,6 +94,18 @@ class FeedRecord:
     written_s: float | None = None
     finished_s: float | None = None
 
+    def name_of(self, outcome: Outcome) -> str:
+        """`outcome`'s name in events, `state` and metrics: the decision's own when it
+        refused with that code (an EMCY's 0x81: `sensor_emergency`), else the outcome's."""
+        decision = self.decision
+        if decision is not None and decision.reason == outcome and decision.reason_name:
+            return decision.reason_name
+        return outcome.name.lower()
+
+    @property
+    def outcome_name(self) -> str | None:
+        return None if self.outcome is None else self.name_of(self.outcome)
+
 
 class AbortLatch:
     """Generations of requests: an abort ends every one that arrived before it."""
@@ -261,7 +273,7 @@ class FeedCycle:
         self._report.event(
             "refused",
             reason=int(outcome),
-            reason_name=outcome.name.lower(),
+            reason_name=record.name_of(outcome),
             message=message,
             **record.request.fields(),
         )

@@ -24,6 +24,7 @@ import re
 from typing import Any
 
 from config.schema import RodfeedConfig
+from drivers.can.encoders import SensorHealth
 from drivers.can.frames import Outcome
 from gateway.payloads import SENSOR_UNITS, value_key
 from gateway.state import GatewayState
@@ -32,7 +33,11 @@ Config = dict[str, Any]
 
 # What a dashboard shows for "no feed yet" (an enum sensor needs a value for it).
 NO_FEED = "none"
-LAST_FEED_OPTIONS = [outcome.name.lower() for outcome in Outcome] + [NO_FEED]
+# The outcomes' names, and the refusals that name themselves (an EMCY's 0x81).
+_REFUSAL_NAMES = [h.refusal_name for h in SensorHealth if h.refusal_name is not None]
+LAST_FEED_OPTIONS = list(
+    dict.fromkeys([outcome.name.lower() for outcome in Outcome] + _REFUSAL_NAMES + [NO_FEED])
+)
 # Home Assistant's unit for degrees is the sign itself (homeassistant.const.DEGREE).
 _HA_UNITS = {"mm": "mm", "deg": "°"}
 _SENSOR_TITLES = {"lift": "Lift", "translation": "Translation", "angle": "Angle"}

@@ -61,7 +61,9 @@ class SensorValues:
 
 @dataclass(frozen=True)
 class Decision:
-    """A target (reason None) or a refusal with its interfaces-§4 reason code."""
+    """A target (reason None) or a refusal with its interfaces-§4 reason code, and the
+    refusal's own name when the code's is not the whole truth (`reason_name`: an EMCY's
+    0x81 is `sensor_emergency`, `drivers.can.encoders.SensorHealth.refusal_name`)."""
 
     sensors: SensorValues
     reason: int | None
@@ -69,6 +71,7 @@ class Decision:
     theoretical: np.ndarray | None = None  # (6,) canonical x…c
     target: np.ndarray | None = None
     method: str | None = None
+    reason_name: str | None = None
 
     @property
     def refused(self) -> bool:
@@ -109,7 +112,7 @@ class FeedPlanner:
         values = SensorValues.from_snapshot(snapshot)
         refusal = snapshot.refusal()
         if refusal is not None:
-            return Decision(values, int(refusal.outcome), refusal.message)
+            return Decision(values, int(refusal.outcome), refusal.message, reason_name=refusal.name)
         assert values.height_mm is not None
         assert values.translation_mm is not None
         assert values.angle_deg is not None

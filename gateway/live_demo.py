@@ -75,7 +75,7 @@ class DemoResult:
     def summary(self) -> dict[str, Any]:
         outcomes: dict[str, int] = {}
         for record in self.records:
-            name = "none" if record.outcome is None else record.outcome.name.lower()
+            name = record.outcome_name or "none"
             outcomes[name] = outcomes.get(name, 0) + 1
 
         def stats(verdicts: list[PlacementVerdict]) -> dict[str, float | None]:
@@ -147,7 +147,7 @@ def _view(gateway: Gateway, result: DemoResult, elapsed_s: float, duration_s: fl
         feeds.add_row(
             str(i),
             record.request.command.name.lower(),
-            "-" if record.outcome is None else record.outcome.name.lower(),
+            record.outcome_name or "-",
             "-" if target is None else f"{target.x_mm:.1f} {target.y_mm:.1f} {target.z_mm:.1f}",
             error,
         )
@@ -344,7 +344,7 @@ class _Collector:
                     None if paper_target is None else self._judge(paper_target, at)
                 )
             if not self.interactive:
-                outcome = "-" if record.outcome is None else record.outcome.name.lower()
+                outcome = record.outcome_name or "-"
                 line = (
                     f"{record.request.command.name.lower():6s} rod "
                     f"{record.request.rod:3d}: {outcome}"

@@ -267,7 +267,7 @@ class Gateway:
         decision = record.decision
         return {
             **record.request.fields(),
-            "outcome": None if record.outcome is None else record.outcome.name.lower(),
+            "outcome": record.outcome_name,
             "code": None if record.outcome is None else int(record.outcome),
             "message": record.message,
             "sensors": None if decision is None else decision.sensors.as_json(),
@@ -348,7 +348,7 @@ class Gateway:
     async def finished(self, record: FeedRecord) -> None:
         request = record.request
         if request.plc_sequence is not None and record.outcome is not None:
-            self.metrics.plc_request(request.command.name.lower(), record.outcome.name.lower())
+            self.metrics.plc_request(request.command.name.lower(), record.name_of(record.outcome))
         command = request.mqtt
         if command is None or self.links.mqtt is None:
             return

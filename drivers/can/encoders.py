@@ -63,6 +63,16 @@ class SensorHealth(Enum):
             return Outcome.IMPLAUSIBLE
         return Outcome.SENSOR_STALE
 
+    @property
+    def refusal_name(self) -> str | None:
+        """The refusal's name in the answer's event, `state` and the metrics' `outcome`
+        label: its outcome's, but an EMCY is no stale sensor. The PLC byte stays 0x81
+        (interfaces §4), so the name cannot be the enum's: this is the one place."""
+        if self is SensorHealth.EMERGENCY:
+            return "sensor_emergency"
+        outcome = self.refusal_outcome
+        return None if outcome is None else outcome.name.lower()
+
 
 @dataclass(frozen=True, slots=True)
 class NmtStart:
@@ -92,11 +102,13 @@ class SensorReading:
 
 @dataclass(frozen=True, slots=True)
 class Refusal:
-    """Why a request cannot be served now; `outcome` is the PLC answer's byte 2."""
+    """Why a request cannot be served now; `outcome` is the PLC answer's byte 2, `name`
+    its name (`SensorHealth.refusal_name`)."""
 
     outcome: Outcome
     sensor: SensorName
     message: str
+    name: str = ""
 
 
 @dataclass(frozen=True, slots=True)
@@ -125,10 +137,11 @@ class SensorSnapshot:
             return None
         failing.sort(key=lambda r: r.health is SensorHealth.IMPLAUSIBLE)
         first = failing[0]
-        outcome = first.health.refusal_outcome
+        outcome, name = first.health.refusal_outcome, first.health.refusal_name
         assert outcome is not None
+        assert name is not None
         message = "; ".join(f"{r.name} sensor (node {r.node_id:#04x}): {r.detail}" for r in failing)
-        return Refusal(outcome, first.name, message)
+        return Refusal(outcome, first.name, message, name)
 
 
 # Counts of quantisation a PDO may move beyond the axis's rate without being a jump.
