@@ -44,6 +44,9 @@ class CanConfig(Frozen):
     receive_queue_frames: int = Field(default=4096, ge=16, le=1_000_000)
     # One SDO transfer of device management (interfaces §9) waits this long for its node.
     sdo_timeout_ms: Millis = 500.0
+    # A sensor refused for its node's traffic (two senders on its TPDO, an EMCY flood with
+    # an error in it) is believed again once that traffic has been clean this long.
+    traffic_clear_ms: Millis = 5000.0
 
 
 class RobotConfig(Frozen):

@@ -110,6 +110,9 @@ class SensorConfig(Frozen):
     # Faster than the axis can move (mm/s or °/s): a reading that jumps so is implausible
     # until readings agree again (interfaces §14).
     max_rate_per_s: float = Field(gt=0, le=1e6, allow_inf_nan=False)
+    # Counts two readings at rest may differ by and still be noise: PDOs that reverse by
+    # more, again and again, are two senders on one TPDO (drivers.can.watch).
+    noise_counts: int = Field(default=3, ge=0, le=1_000_000)
     last_calibrated: dt.date | None = None
     # Set when the sensor was swapped: feeds are refused until it is zeroed after this.
     replaced_at: dt.date | None = None

@@ -28,15 +28,15 @@ from drivers.can.reducer import (
     BusChanged,
     CanReducer,
     DeviceJudged,
-    EmergencyReceived,
     ForMaster,
     Output,
     Repeat,
     Send,
     Serve,
 )
+from drivers.can.watch import EmergencyFlood, EmergencyReceived, SendersDoubted
 from gateway.cycle import FeedCycle
-from gateway.device_events import emergency_event, judged_events
+from gateway.device_events import emergency_event, judged_events, traffic_event
 from gateway.errors import GatewayFault
 from gateway.metrics import GatewayMetrics
 
@@ -137,6 +137,10 @@ class CanSide:
                     self._say.state_changed()
                 case EmergencyReceived():
                     kind, fields = emergency_event(output)
+                    self._say.event(kind, **fields)
+                    self._say.state_changed()
+                case EmergencyFlood() | SendersDoubted():
+                    kind, fields = traffic_event(output)
                     self._say.event(kind, **fields)
                     self._say.state_changed()
                 case Identify():

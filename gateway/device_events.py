@@ -2,7 +2,10 @@
 emergency and of a node's identification, as (kind, fields) pairs. Pure: the gateway
 publishes them (`gateway.publish`).
 
-    emergency             an EMCY raised (active) or reset (not active)
+    emergency             an EMCY raised (active) or reset (not active); `repeats`: the same
+                          EMCYs counted, not announced, before it
+    emergency-flood       a node's EMCYs became a flood (active), or it is over: `frames`
+    two-senders           an encoder's TPDO looks like two senders (active), or is clean
     device-identified     the identity read, the verdict, what was written and read back
     device-mismatch       not the node configured: both serials named; it is not used
     device-config-failed  no SDO answer, a write aborted or not read back as written, or
@@ -14,7 +17,8 @@ from __future__ import annotations
 from typing import Any
 
 from drivers.can.devices import VerdictKind, describe_abort, report_json
-from drivers.can.reducer import DeviceJudged, EmergencyReceived
+from drivers.can.reducer import DeviceJudged
+from drivers.can.watch import EmergencyFlood, EmergencyReceived, SendersDoubted
 
 Event = tuple[str, dict[str, Any]]
 
@@ -30,6 +34,33 @@ def emergency_event(output: EmergencyReceived) -> Event:
             "error_register": emcy.error_register,
             "manufacturer_data": emcy.manufacturer_data.hex(),
             "active": not emcy.is_reset,
+            "repeats": output.repeats,
+        },
+    )
+
+
+def traffic_event(output: EmergencyFlood | SendersDoubted) -> Event:
+    """What a node's own traffic says (`drivers.can.watch`): a flood, two senders."""
+    if isinstance(output, EmergencyFlood):
+        return (
+            "emergency-flood",
+            {
+                "sensor": output.sensor,
+                "node": output.node_id,
+                "active": output.active,
+                "frames": output.frames,
+                "seconds": round(output.seconds, 3),
+                "message": output.message,
+            },
+        )
+    return (
+        "two-senders",
+        {
+            "sensor": output.sensor,
+            "node": output.node_id,
+            "cob_id": output.cob_id,
+            "active": output.active,
+            "message": output.message,
         },
     )
 

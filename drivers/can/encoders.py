@@ -21,6 +21,12 @@ Devices (interfaces §9): an EMCY with a non-zero error code makes the sensor EM
 until an EMCY with code 0x0000 (or the node's boot-up: a rebooted node starts without
 the error). What device management found out about the node (`set_device`: a wrong
 device, a serial that could not be verified, the identity read) is set by the reducer.
+
+A node's own traffic (`watch.TrafficWatch`, which the reducer feeds): two senders on its
+TPDO make the sensor TWO_SENDERS, an EMCY flood with an error in it EMERGENCY, each
+until that traffic has been clean for `can.traffic_clear_ms`. Every refusal of a sensor
+is 0x81 but for an implausible value (0x85); its name in answers, events and metrics is
+`SensorHealth.refusal_name` (an emergency is `sensor_emergency`, not a stale sensor).
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ from typing import TYPE_CHECKING
 from compensation.sensors import corrected_value
 from config.base import SENSOR_NAMES
 from drivers.can.frames import Emergency, Heartbeat, NmtState, Outcome, TpdoPosition
+from drivers.can.watch import TrafficWatch
 
 if TYPE_CHECKING:
     from config.base import SensorName
@@ -54,6 +61,8 @@ class SensorHealth(Enum):
     WRONG_DEVICE = "wrong_device"
     NOT_IDENTIFIED = "not_identified"
     EMERGENCY = "emergency"
+    # Another node sends on its TPDO's COB-ID, or faster than can.pdo_cycle_ms (watch).
+    TWO_SENDERS = "two_senders"
 
     @property
     def refusal_outcome(self) -> Outcome | None:
@@ -198,6 +207,8 @@ class EncoderTracker:
         self._nodes: dict[int, _NodeState] = {node: _NodeState() for node in self._by_node}
         self._cycle_s = can.pdo_cycle_ms / 1000.0
         self._agree_after = math.ceil(can.stale_after_cycles)
+        # The reducer feeds it; it reads this table, so a zeroing is seen there too.
+        self.watch = TrafficWatch(can, self._sensors)
 
     def set_calibration(self, name: SensorName, sensor: SensorConfig) -> None:
         """Use a new coefficient or zero point for a sensor (after zeroing); same node."""
@@ -277,6 +288,7 @@ class EncoderTracker:
             if event.state is NmtState.BOOT_UP:
                 # A rebooted node has no active error until it says so again.
                 state.emergency = None
+                self.watch.rebooted(event.node_id)
                 # A reboot: start it now, whatever was sent before.
                 state.last_start_s = now_s
                 return (NmtStart(event.node_id, "boot-up"),)
@@ -405,6 +417,12 @@ class EncoderTracker:
                     f"no heartbeat for {silence_s * 1000:.0f} ms "
                     f"(timeout {self._heartbeat_timeout_s * 1000:.0f} ms)",
                 )
+        flood = self.watch.flood_doubt(cfg.node_id, now_s)
+        if flood is not None:
+            return SensorHealth.EMERGENCY, flood
+        senders = self.watch.senders_doubt(cfg.node_id, now_s)
+        if senders is not None:
+            return SensorHealth.TWO_SENDERS, senders
         if state.emergency is not None:
             emcy = state.emergency
             return (

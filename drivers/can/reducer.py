@@ -15,8 +15,9 @@ is judged exactly as the rig would have judged it, by construction.
 
 Outputs are data (`Output`): `Send` a frame (NMT starts), `Serve` a new feed or unload,
 `Abort`, `Repeat` the answers of a retransmission, `BusChanged`, `EmergencyReceived`
-(an EMCY of an encoder). Nothing here does I/O or reads a clock; time is always the
-caller's.
+(an encoder's EMCY that changes what was announced; repeats are counted),
+`EmergencyFlood` and `SendersDoubted` (what a node's own traffic says, `watch`). Nothing
+here does I/O or reads a clock; time is always the caller's.
 
 With device management (interfaces §9, `device_management=True`: the live gateway with
 a CANopen master) a node that boots, or that the gateway starts up with, or that is
@@ -68,6 +69,7 @@ from drivers.can.frames import (
     encode_nmt_start,
 )
 from drivers.can.plc import PlcRequestTracker, RequestKind, answer, answer_frame
+from drivers.can.watch import EmergencyFlood, EmergencyReceived, SendersDoubted
 
 
 @dataclass(frozen=True, slots=True)
@@ -105,14 +107,6 @@ class BusChanged:
 
 
 @dataclass(frozen=True, slots=True)
-class EmergencyReceived:
-    """An EMCY of an encoder node: a non-zero code raises, 0x0000 clears."""
-
-    sensor: SensorName
-    emergency: Emergency
-
-
-@dataclass(frozen=True, slots=True)
 class ForMaster:
     """A frame the CANopen master must see (an SDO response to its request)."""
 
@@ -135,6 +129,8 @@ Output = (
     | Repeat
     | BusChanged
     | EmergencyReceived
+    | EmergencyFlood
+    | SendersDoubted
     | Identify
     | ForMaster
     | DeviceJudged
@@ -169,6 +165,7 @@ class CanReducer:
     ) -> None:
         self.layout = CanLayout.from_config(can, sensors)
         self.tracker = EncoderTracker(can, sensors)
+        self.watch = self.tracker.watch
         self.devices: DeviceBook | None = None
         if device_management:
             expected = {
@@ -265,7 +262,9 @@ class CanReducer:
         if now_s < self._next_poll_s:
             return []
         self._next_poll_s = now_s + self._poll_period_s
-        return self._starts(self.tracker.poll(now_s), now_s)
+        out = self._starts(self.tracker.poll(now_s), now_s)
+        out += self.watch.poll(now_s)
+        return out
 
     def step(self, frame: Frame, now_s: float) -> list[Output]:
         """One frame received at `now_s`: what it changes, what to do about it."""
@@ -274,6 +273,10 @@ class CanReducer:
         event = classify(frame, self.layout)
         self.frames[_KIND[type(event)]] += 1
         if isinstance(event, TpdoPosition | Heartbeat):
+            if type(event) is TpdoPosition:
+                doubted = self.watch.pdo(event, now_s)
+                if doubted is not None:
+                    out.append(doubted)
             starts = self.tracker.observe(event, now_s)
             if starts:
                 out += self._starts(starts, now_s)
@@ -287,10 +290,9 @@ class CanReducer:
             if self.devices is not None:
                 out.append(ForMaster(frame))
         elif isinstance(event, Emergency):
+            # A repeat costs a few comparisons and says nothing (watch).
             self.tracker.observe(event, now_s)
-            sensor = self.tracker.sensor_of(event.node_id)
-            if sensor is not None:
-                out.append(EmergencyReceived(sensor, event))
+            out += self.watch.emergency(event, now_s)
         elif isinstance(event, PlcRequest):
             out.append(self._request(event, now_s))
         elif isinstance(event, BusErrorInfo):
