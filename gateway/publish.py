@@ -9,6 +9,10 @@ Assistant's discovery configs (`gateway.discovery`) go out once, retained; the l
 them after every reconnect. Nothing here blocks or raises for the broker's sake: the MQTT
 link only queues (drivers.mqtt.link). docs/mqtt.md shows every payload.
 
+While the broker is away, events wait in the link's bounded buffer; when it is full, the
+oldest event of the lowest priority goes first (`EVENT_PRIORITY`, the one table of which
+kind is which): a flood of device or link chatter never pushes out a feed or safety event.
+
 The state's ``teaching`` summary (up to 2000 taught positions, `gateway.taught`) is the
 same object until the teaching file changes: its JSON is made once per object, not on
 every state publish, which also comes at the start of each feed.
@@ -24,11 +28,45 @@ from typing import Any
 
 from drivers.can.encoders import SensorSnapshot
 from drivers.mqtt import MqttLink
+from drivers.mqtt.outbox import Priority
 from drivers.systemd import Notifier
 from gateway.payloads import tidy, value_key
 from gateway.state import GatewayState
 
 log = logging.getLogger("rodfeed.gateway")
+
+# Each event kind's priority in the buffer while the broker is away (docs/mqtt.md):
+#   HIGH    the feed: a request and each of its answers, an abort, a stuck handshake
+#   NORMAL  safety and the rig's record: faults, emergencies raised and cleared, floods,
+#           two senders, a wrong device, commissioning (taught, zeroed, model), warnings;
+#           a kind not in the table
+#   LOW     chatter, whose present is in the retained `state` anyway: state and robot
+#           changes, the bus state, retransmissions, identification reports
+EVENT_PRIORITY: dict[str, Priority] = {
+    "requested": Priority.HIGH,
+    "sent": Priority.HIGH,
+    "accepted": Priority.HIGH,
+    "placed": Priority.HIGH,
+    "refused": Priority.HIGH,
+    "abort": Priority.HIGH,
+    "handshake-abandoned": Priority.HIGH,
+    "fault": Priority.NORMAL,
+    "emergency": Priority.NORMAL,
+    "emergency-flood": Priority.NORMAL,
+    "two-senders": Priority.NORMAL,
+    "device-mismatch": Priority.NORMAL,
+    "taught": Priority.NORMAL,
+    "zeroed": Priority.NORMAL,
+    "model": Priority.NORMAL,
+    "calibration-warning": Priority.NORMAL,
+    "model-warning": Priority.NORMAL,
+    "state": Priority.LOW,
+    "robot": Priority.LOW,
+    "can-bus": Priority.LOW,
+    "retransmission": Priority.LOW,
+    "device-identified": Priority.LOW,
+    "device-config-failed": Priority.LOW,
+}
 
 
 def status_line(state: GatewayState, why: tuple[str, ...], link: str | None = None) -> str:
@@ -63,7 +101,7 @@ class Publisher:
         text = json.dumps(tidy(json.loads(json.dumps(payload, default=str))))
         log.info("%s", text)
         if self._mqtt is not None:
-            self._mqtt.publish_event(text)
+            self._mqtt.publish_event(text, EVENT_PRIORITY.get(kind, Priority.NORMAL))
 
     def state(
         self,

@@ -73,6 +73,7 @@ from drivers.mqtt.outbox import (
     MqttLinkStats,
     Outbox,
     Payload,
+    Priority,
     check_discovery_topic,
     check_suffix,
 )
@@ -220,9 +221,11 @@ class MqttLink(AsyncLifecycle):
             return
         self._outbox.put_other(Message("other", suffix, data, qos, False))
 
-    def publish_event(self, payload: Payload) -> None:
-        """An event on ``<base>/events`` at QoS 1; buffered while the broker is away."""
-        self._outbox.put_event(Message("event", "events", _encode(payload), 1, False))
+    def publish_event(self, payload: Payload, priority: Priority = Priority.NORMAL) -> None:
+        """An event on ``<base>/events`` at QoS 1; buffered while the broker is away, where
+        a full buffer drops the oldest event of the lowest `priority` first."""
+        message = Message("event", "events", _encode(payload), 1, False, priority=priority)
+        self._outbox.put_event(message)
 
     async def answer(
         self,

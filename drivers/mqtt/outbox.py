@@ -5,8 +5,10 @@ It holds
 * one slot per retained topic: the latest payload wins, older unsent ones are superseded;
   a topic is a suffix of the link's base topic, or (``absolute``) a whole topic of its own
   (Home Assistant's discovery configs, under the discovery prefix);
-* events, bounded by ``event_buffer``: kept while the broker is away, the oldest dropped
-  (and counted in `events_dropped`) when full, delivered at QoS 1 in order;
+* events, bounded by ``event_buffer``: kept while the broker is away, delivered at QoS 1
+  in order; when full, the oldest event of the lowest `Priority` held is dropped (and
+  counted in `events_dropped`), so chatter never pushes out an event that matters (the
+  gateway's table of which is which: `gateway.publish.EVENT_PRIORITY`);
 * other messages (telemetry, command results), bounded by ``queue_size``: telemetry is
   dropped while offline (counted in `dropped`), results are kept for the next connection.
 """
@@ -19,9 +21,19 @@ import json
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
+from enum import IntEnum
 from typing import Any, Literal
 
 Payload = str | bytes | Mapping[str, Any]
+
+
+class Priority(IntEnum):
+    """How hard an event is kept while the broker is away: a full buffer drops the
+    oldest event of the lowest priority it holds (the new one, when that is it)."""
+
+    LOW = 0
+    NORMAL = 1
+    HIGH = 2
 
 
 @dataclass(frozen=True)
@@ -33,6 +45,8 @@ class Message:
     retain: bool
     absolute: bool = False
     """`suffix` is a whole topic, not one under the link's base topic."""
+    priority: Priority = Priority.NORMAL
+    """An event's: what a full buffer drops first."""
 
 
 def check_suffix(suffix: str) -> None:
@@ -69,7 +83,12 @@ class Outbox:
     def __init__(self, queue_size: int, event_buffer: int) -> None:
         self.retained: dict[RetainedKey, bytes] = {}
         self._dirty: dict[RetainedKey, None] = {}  # an ordered set of retained slots to send
-        self._events: deque[Message] = deque()
+        # One queue per priority, each in order; the number is the event's place in the
+        # order of all (a put-back one goes before everything).
+        self._events: dict[Priority, deque[tuple[int, Message]]] = {p: deque() for p in Priority}
+        self._held = 0
+        self._last_order = 0
+        self._first_order = 0
         self._other: deque[Message] = deque()
         self._queue_size = queue_size
         self._event_buffer = event_buffer
@@ -78,7 +97,12 @@ class Outbox:
         self.dropped = 0
 
     def __len__(self) -> int:
-        return len(self._dirty) + len(self._events) + len(self._other)
+        return len(self._dirty) + self._held + len(self._other)
+
+    def events(self) -> list[Message]:
+        """The events held, in the order they go out."""
+        held = [entry for queue in self._events.values() for entry in queue]
+        return [message for _, message in sorted(held, key=lambda entry: entry[0])]
 
     def put_retained(self, suffix: str, payload: bytes, *, absolute: bool = False) -> None:
         key = (suffix, absolute)
@@ -93,11 +117,28 @@ class Outbox:
             self._ready.set()
 
     def put_event(self, message: Message) -> None:
-        if len(self._events) >= self._event_buffer:
-            self._events.popleft()
-            self.events_dropped += 1
-        self._events.append(message)
+        self._last_order += 1
+        self._events[message.priority].append((self._last_order, message))
+        self._held += 1
+        self._bound_events()
         self._ready.set()
+
+    def _bound_events(self) -> None:
+        while self._held > self._event_buffer:
+            lowest = next(queue for queue in self._events.values() if queue)
+            lowest.popleft()
+            self._held -= 1
+            self.events_dropped += 1
+
+    def _take_event(self) -> Message | None:
+        first: deque[tuple[int, Message]] | None = None
+        for queue in self._events.values():
+            if queue and (first is None or queue[0][0] < first[0][0]):
+                first = queue
+        if first is None:
+            return None
+        self._held -= 1
+        return first.popleft()[1]
 
     def put_other(self, message: Message) -> None:
         if len(self._other) >= self._queue_size:
@@ -118,8 +159,8 @@ class Outbox:
             del self._dirty[key]
             suffix, absolute = key
             return Message("retained", suffix, self.retained[key], 1, True, absolute)
-        if self._events:
-            return self._events.popleft()
+        if self._held:
+            return self._take_event()
         if self._other:
             return self._other.popleft()
         self._ready.clear()
@@ -136,10 +177,11 @@ class Outbox:
             # Sends the latest payload, which may be newer.
             self._dirty[(message.suffix, message.absolute)] = None
         elif message.kind == "event":
-            if len(self._events) >= self._event_buffer:
-                self.events_dropped += 1  # it is the oldest: the one to drop
-                return
-            self._events.appendleft(message)
+            # The oldest of all: dropped first if the buffer is full and it is the lowest.
+            self._first_order -= 1
+            self._events[message.priority].appendleft((self._first_order, message))
+            self._held += 1
+            self._bound_events()
         elif message.qos > 0:
             self._other.appendleft(message)
         else:
