@@ -19,6 +19,7 @@ from typing import Any
 
 from config import RodfeedConfig
 from config.links import CanConfig
+from drivers.can import reducer as can_reducer
 from drivers.can.frames import Frame, NmtState, encode_emcy, encode_heartbeat, encode_tpdo
 from drivers.can.reducer import CanReducer, EmergencyReceived
 from tests.gateway_harness import System, run, running_system, wait_for
@@ -107,9 +108,7 @@ def _count_state_publishes(system: System) -> list[int]:
 
 def test_an_emcy_flood_is_two_events_and_feeds_go_on(tmp_path: Path, model: Path) -> None:
     async def body() -> None:
-        async with running_system(
-            tmp_path, model=model, can_extra="traffic_clear_ms = 500"
-        ) as system:
+        async with running_system(tmp_path, model=model) as system:
             states = _count_state_publishes(system)
             layout = system.gateway.reducer.layout
             flood = asyncio.create_task(
@@ -120,7 +119,8 @@ def test_an_emcy_flood_is_two_events_and_feeds_go_on(tmp_path: Path, model: Path
             assert await system.feed() == [0x00, 0x01, 0x02]
             sent = await flood
             assert sent > 2000
-            await wait_for(lambda: len(system.events_of("emergency-flood")) == 2, 5.0, "its end")
+            # Over once within bounds for traffic_clear_ms (5 s).
+            await wait_for(lambda: len(system.events_of("emergency-flood")) == 2, 10.0, "its end")
             start, end = system.events_of("emergency-flood")
             assert (start["sensor"], start["node"], start["active"]) == ("lift", LIFT, True)
             assert end["active"] is False
@@ -149,7 +149,7 @@ def test_a_flood_with_an_error_in_it_refuses_until_it_is_over(config: RodfeedCon
         if k > 20:
             reading = reducer.snapshot(t_s).angle
             assert reading.health.value == "emergency", (k, reading.detail)
-    floods = [o for o in out if type(o).__name__ == "EmergencyFlood"]
+    floods = [o for o in out if isinstance(o, can_reducer.EmergencyFlood)]
     assert [f.active for f in floods] == [True]
     assert len([o for o in out if isinstance(o, EmergencyReceived)]) <= 10
     refusal = reducer.snapshot(t_s).refusal()
@@ -166,7 +166,7 @@ def test_a_flood_with_an_error_in_it_refuses_until_it_is_over(config: RodfeedCon
             end += reducer.step(encode_tpdo(node, 100), now_s)
         health = reducer.snapshot(now_s).angle.health.value
         assert health == ("emergency" if now_s - t_s < 1.0 else "ok"), (now_s - t_s, health)
-    (over,) = [o for o in end if type(o).__name__ == "EmergencyFlood"]
+    (over,) = [o for o in end if isinstance(o, can_reducer.EmergencyFlood)]
     assert over.active is False
     assert over.frames >= 3000 - 20
     # Its last EMCY was a reset: what the flood hid is said, so a dashboard is not left

@@ -17,9 +17,10 @@ import datetime as dt
 import json
 from pathlib import Path
 
-from drivers.mqtt.outbox import Message, Outbox, Priority
+from drivers.mqtt import outbox as mqtt_outbox
+from drivers.mqtt.outbox import Message, Outbox
 from drivers.systemd import Notifier
-from gateway.publish import EVENT_PRIORITY, Publisher
+from gateway import publish
 from tests import deadline
 from tests.broker import BrokerFactory, Observer, broker_factory
 from tests.test_mqtt import BASE, make_link, wait_until
@@ -28,27 +29,27 @@ __all__ = ["broker_factory"]
 
 
 def test_the_outbox_drops_the_lowest_priority_first() -> None:
-    def event(n: int, priority: Priority) -> Message:
+    def event(n: int, priority: mqtt_outbox.Priority) -> Message:
         return Message("event", "events", str(n).encode(), 1, False, priority=priority)
 
     outbox = Outbox(queue_size=4, event_buffer=5)
-    outbox.put_event(event(1, Priority.HIGH))
-    outbox.put_event(event(2, Priority.NORMAL))
+    outbox.put_event(event(1, mqtt_outbox.Priority.HIGH))
+    outbox.put_event(event(2, mqtt_outbox.Priority.NORMAL))
     for n in range(3, 100):
-        outbox.put_event(event(n, Priority.LOW))
+        outbox.put_event(event(n, mqtt_outbox.Priority.LOW))
     held = [int(m.payload) for m in outbox.events()]
     assert held == [1, 2, 97, 98, 99]  # in order; chatter lost its oldest
     assert outbox.events_dropped == 94
-    outbox.put_event(event(100, Priority.HIGH))
-    outbox.put_event(event(101, Priority.NORMAL))
-    outbox.put_event(event(102, Priority.NORMAL))
+    outbox.put_event(event(100, mqtt_outbox.Priority.HIGH))
+    outbox.put_event(event(101, mqtt_outbox.Priority.NORMAL))
+    outbox.put_event(event(102, mqtt_outbox.Priority.NORMAL))
     assert [int(m.payload) for m in outbox.events()] == [1, 2, 100, 101, 102]
     # Full of what matters: a new chatter event is the one that goes.
-    outbox.put_event(event(103, Priority.LOW))
+    outbox.put_event(event(103, mqtt_outbox.Priority.LOW))
     assert [int(m.payload) for m in outbox.events()] == [1, 2, 100, 101, 102]
     # Every NORMAL one goes before a HIGH; a buffer full of HIGH loses its oldest.
     for n in range(104, 110):
-        outbox.put_event(event(n, Priority.HIGH))
+        outbox.put_event(event(n, mqtt_outbox.Priority.HIGH))
     assert [int(m.payload) for m in outbox.events()] == [105, 106, 107, 108, 109]
     # Out in order, and a failed publish goes back first.
     first = outbox.take()
@@ -64,11 +65,11 @@ def test_every_event_kind_of_the_gateway_has_a_priority() -> None:
     docs = (Path(__file__).resolve().parents[1] / "docs" / "mqtt.md").read_text()
     table = docs[docs.index("| kind | when") : docs.index("### `requested`")]
     kinds = {line.split("`")[1] for line in table.splitlines() if line.startswith("| `")}
-    assert kinds <= set(EVENT_PRIORITY), kinds - set(EVENT_PRIORITY)
+    assert kinds <= set(publish.EVENT_PRIORITY), kinds - set(publish.EVENT_PRIORITY)
     feed = {"requested", "sent", "accepted", "placed", "refused", "abort"}
     safety = {"fault", "emergency", "emergency-flood", "two-senders"}
-    assert all(EVENT_PRIORITY[k] is Priority.HIGH for k in feed)
-    assert all(EVENT_PRIORITY[k] > Priority.LOW for k in safety)
+    assert all(publish.EVENT_PRIORITY[k] is mqtt_outbox.Priority.HIGH for k in feed)
+    assert all(publish.EVENT_PRIORITY[k] > mqtt_outbox.Priority.LOW for k in safety)
 
 
 def test_chatter_never_evicts_feed_or_safety_events(broker_factory: BrokerFactory) -> None:
@@ -81,7 +82,7 @@ def test_chatter_never_evicts_feed_or_safety_events(broker_factory: BrokerFactor
         Observer(b, client_id="dashboard", clean_session=False).connect(events, qos=1).close()
         async with make_link(b, event_buffer=20) as link:
             await wait_until(lambda: link.connected, what="connected")
-            publisher = Publisher(link, Notifier({}), lambda: dt.datetime.now(dt.UTC))
+            publisher = publish.Publisher(link, Notifier({}), lambda: dt.datetime.now(dt.UTC))
             b.stop()
             await wait_until(lambda: not link.connected, what="disconnected")
             publisher.event("requested", command="feed", sequence=1, rod=1, source="plc")

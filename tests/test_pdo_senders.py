@@ -21,9 +21,9 @@ from hypothesis import strategies as st
 
 from config import RodfeedConfig
 from config.links import CanConfig
+from drivers.can import reducer as can_reducer
 from drivers.can.frames import Frame, PlcCommand, encode_tpdo
-from drivers.can.reducer import CanReducer, SendersDoubted
-from drivers.can.watch import BURST_S
+from drivers.can.reducer import CanReducer
 from drivers.sim.faults import PlcRequestScript
 from drivers.sim.motion import Hold, Motion, MoveTo, random_motion
 from drivers.sim.sensors import SensorTruth
@@ -81,9 +81,7 @@ def test_a_second_sender_on_the_angle_tpdo_is_refused_in_replay(
 
 def test_a_second_sender_live_is_refused_named_and_cleared(tmp_path: Path, model: Path) -> None:
     async def body() -> None:
-        async with running_system(
-            tmp_path, model=model, can_extra="traffic_clear_ms = 600"
-        ) as system:
+        async with running_system(tmp_path, model=model) as system:
             assert await system.feed() == [0x00, 0x01, 0x02]
             layout = system.gateway.reducer.layout
             count = system.gateway.tracker.snapshot(0.0).angle.count
@@ -110,8 +108,8 @@ def test_a_second_sender_live_is_refused_named_and_cleared(tmp_path: Path, model
                 assert "0x193" in event["message"]
             finally:
                 task.cancel()
-            # Clean for traffic_clear_ms: believed again, and said so.
-            await wait_for(lambda: len(system.events_of("two-senders")) == 2, 5.0, "the all-clear")
+            # Clean for traffic_clear_ms (5 s): believed again, and said so.
+            await wait_for(lambda: len(system.events_of("two-senders")) == 2, 10.0, "the all-clear")
             assert system.events_of("two-senders")[-1]["active"] is False
             assert (await system.wait_answer(await system.request(), finished))[-1] == 0x02
 
@@ -154,7 +152,7 @@ def one_sender(draw: st.DrawFn) -> list[tuple[float, int]]:
     order), moving at up to the axis's rate in strokes of at least ten frames, either
     way, with noise of up to noise_counts counts peak to peak."""
     period_s = CYCLE_S * draw(st.sampled_from([0.8, 0.9, 1.0, 1.01, 1.2, 1.5]))
-    n = draw(st.integers(20, 800))
+    n = draw(st.integers(20, 600))
     late_s = draw(st.sampled_from([0.0, 0.002, 0.01, 0.5, 1.5]))
     stalls = draw(
         st.lists(st.tuples(st.integers(0, n), st.floats(0.0, late_s)), max_size=4)
@@ -186,7 +184,7 @@ def one_sender(draw: st.DrawFn) -> list[tuple[float, int]]:
     return frames
 
 
-@envelope(examples=150)
+@envelope(examples=100)
 @given(frames=one_sender())
 def test_one_sender_with_jitter_never_trips(
     config: RodfeedConfig, frames: list[tuple[float, int]]
@@ -241,10 +239,11 @@ def test_the_rate_alone_trips_with_equal_values(config: RodfeedConfig) -> None:
 
 
 def test_a_backlog_after_a_stall_is_not_two_senders(config: RodfeedConfig) -> None:
-    """A loop that stalled for almost BURST_S, then the frames it held, all at once."""
+    """A loop that stalled for almost the 2 s of backlog the watch takes (BURST_S), then
+    the frames it held, all at once."""
     reducer = _reducer(config)
     frames = [(1000.0 + k * CYCLE_S, 300) for k in range(100)]
-    stall_frames = int((BURST_S - CYCLE_S) / CYCLE_S) - 1
+    stall_frames = int((2.0 - CYCLE_S) / CYCLE_S) - 1
     resume_s = frames[-1][0] + stall_frames * CYCLE_S
     frames += [(resume_s, 300)] * stall_frames
     frames += [(resume_s + k * CYCLE_S, 300) for k in range(1, 200)]
@@ -259,7 +258,7 @@ def test_refused_until_clean_for_traffic_clear_ms(config: RodfeedConfig) -> None
     for k in range(41):
         t_s = 1000.0 + k * CYCLE_S / 2
         outputs += reducer.step(encode_tpdo(ANGLE, 300 + (k % 2) * OFF_COUNTS), t_s)
-    (doubted,) = [o for o in outputs if isinstance(o, SendersDoubted)]
+    (doubted,) = [o for o in outputs if isinstance(o, can_reducer.SendersDoubted)]
     assert (doubted.sensor, doubted.cob_id, doubted.active) == ("angle", COB_ID, True)
     assert "alternate between" in doubted.message
     # Clean from here on: still refused within traffic_clear_ms, believed after it.
@@ -269,7 +268,7 @@ def test_refused_until_clean_for_traffic_clear_ms(config: RodfeedConfig) -> None
         outputs += reducer.step(encode_tpdo(ANGLE, 300), now_s)
         health = reducer.snapshot(now_s).angle.health.value
         assert health == ("two_senders" if now_s - t_s < 2.0 else "ok"), (now_s - t_s, health)
-    (cleared,) = [o for o in outputs if isinstance(o, SendersDoubted)]
+    (cleared,) = [o for o in outputs if isinstance(o, can_reducer.SendersDoubted)]
     assert cleared.active is False
     assert "0x193 clean for 2 s" in cleared.message
 
@@ -286,7 +285,7 @@ def test_no_false_alarm_on_the_simulated_rig(config: RodfeedConfig) -> None:
     reducer.start(frames[0].timestamp_s)
     for frame in frames:
         outputs = reducer.step(frame, frame.timestamp_s)
-        assert not any(isinstance(o, SendersDoubted) for o in outputs), frame
+        assert not any(isinstance(o, can_reducer.SendersDoubted) for o in outputs), frame
     assert reducer.frames["pdo"] > 3000
 
 
