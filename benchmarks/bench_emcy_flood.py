@@ -1,13 +1,14 @@
 """Feed latency and the events kept while an encoder floods the bus with EMCYs.
 
-    .venv/bin/python benchmarks/bench_emcy_flood.py [--rates 2000,5000] [--feeds N]
+    .venv/bin/python benchmarks/bench_emcy_flood.py [--rates 0,2000,5000] [--feeds N]
+        [--gap-ms G]
 
 The gateway on a `virtual` bus with the simulated rig and the fake robot on loopback
 (as benchmarks/bench_gateway.py), its MQTT link pointed at a port where no broker
 listens (the broker is away: every event waits in the link's buffer). The lift's node
 sends EMCY "error reset" frames at each rate, the worst flood that still lets feeds be
-served (an EMCY with an error code refuses them, by design). During it, N feeds one
-after another; for each:
+served (an EMCY with an error code refuses them, by design); rate 0 is the same run
+without a flood. During it, N feeds one after another, G ms apart; for each:
 
 * end to end: from the request frame put on the bus to the mailbox write (what the PLC
   waits for, and where a CAN task that lags behind shows);
@@ -81,7 +82,7 @@ async def lag_watch(stop: asyncio.Event, lags_ms: list[float]) -> None:
         lags_ms.append((loop.time() - before - 0.01) * 1e3)
 
 
-async def measure(tmp: Path, model: Path, per_s: float, feeds: int) -> dict[str, Any]:
+async def measure(tmp: Path, model: Path, per_s: float, feeds: int, gap_s: float) -> dict[str, Any]:
     link = MqttLink(
         MqttConfig(enabled=True, host="127.0.0.1", port=free_port()),
         "bench",
@@ -90,6 +91,9 @@ async def measure(tmp: Path, model: Path, per_s: float, feeds: int) -> dict[str,
     )
     async with running_system(tmp, model=model, mqtt=link) as system:
         gateway = system.gateway
+        # The mailbox polled as in benchmarks/bench_gateway.py, so the figures compare.
+        robot = gateway.config.robot.model_copy(update={"poll_period_ms": 1.0})
+        gateway.config = gateway.config.model_copy(update={"robot": robot})
         stop, sent = asyncio.Event(), [0]
         started = time.monotonic()
         flooding = asyncio.create_task(flood(system, per_s, stop, sent))
@@ -101,6 +105,7 @@ async def measure(tmp: Path, model: Path, per_s: float, feeds: int) -> dict[str,
         unanswered = 0
         outcomes: Counter[str] = Counter()
         for i in range(feeds):
+            await asyncio.sleep(gap_s)
             seq = (i + 1) % 256
             system.forget(seq)
             sent_s = time.monotonic()
@@ -148,8 +153,9 @@ def p99(values: list[float]) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--rates", default="2000,5000")
+    parser.add_argument("--rates", default="0,2000,5000")
     parser.add_argument("--feeds", type=int, default=40)
+    parser.add_argument("--gap-ms", type=float, default=100.0)
     args = parser.parse_args()
     config, chain, grid = shipped_rig()
     with tempfile.TemporaryDirectory() as tmp_name:
@@ -162,7 +168,7 @@ def main() -> None:
             run_dir = tmp / f"rate-{rate:.0f}"
             run_dir.mkdir()
             with contextlib.suppress(KeyboardInterrupt):
-                got = asyncio.run(measure(run_dir, model, rate, args.feeds))
+                got = asyncio.run(measure(run_dir, model, rate, args.feeds, args.gap_ms / 1e3))
             e2e, own, lag = got["end_to_end_ms"], got["own_ms"], got["lag_ms"]
             print(
                 f"EMCY flood {rate:.0f}/s (achieved {got['achieved']:.0f}/s, "

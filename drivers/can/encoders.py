@@ -171,6 +171,8 @@ class _NodeState:
     heartbeat_s: float | None = None
     pdo_since_heartbeat: bool = False
     last_start_s: float | None = None
+    boot_s: float | None = None  # the last boot-up answered with a start
+    boot_pending: bool = False  # boot-ups came since, too soon to answer: `poll` does
     emergency: Emergency | None = None
     # Set by device management: why the node is not used (WRONG_DEVICE, NOT_IDENTIFIED).
     device_health: SensorHealth | None = None
@@ -289,8 +291,15 @@ class EncoderTracker:
                 # A rebooted node has no active error until it says so again.
                 state.emergency = None
                 self.watch.rebooted(event.node_id)
-                # A reboot: start it now, whatever was sent before.
-                state.last_start_s = now_s
+                # A reboot: start it now, whatever was sent before; but at most once per
+                # nmt_retry_s, or a flood of boot-ups is answered frame for frame. The
+                # last one is never lost: `poll` answers it once that time is up.
+                since_s = None if state.boot_s is None else now_s - state.boot_s
+                if since_s is not None and 0 <= since_s < self._nmt_retry_s:
+                    state.boot_pending = True
+                    return ()
+                state.boot_s = state.last_start_s = now_s
+                state.boot_pending = False
                 return (NmtStart(event.node_id, "boot-up"),)
             if event.state is NmtState.PRE_OPERATIONAL and self._may_start(state, now_s):
                 state.last_start_s = now_s
@@ -334,6 +343,12 @@ class EncoderTracker:
         self._started(now_s)
         actions = []
         for node_id, state in self._nodes.items():
+            if state.boot_pending and state.boot_s is not None:
+                if now_s - state.boot_s >= self._nmt_retry_s:
+                    state.boot_pending = False
+                    state.boot_s = state.last_start_s = now_s
+                    actions.append(NmtStart(node_id, "boot-up"))
+                continue
             silent = state.pdo_s is None or now_s - state.pdo_s > self._stale_after_s
             stopped = state.heartbeat_state is NmtState.STOPPED and not state.pdo_since_heartbeat
             if silent and not stopped and self._may_start(state, now_s):
