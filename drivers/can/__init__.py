@@ -4,6 +4,8 @@ Layers, pure first:
 
 * `frames`   — domain frame types, `classify` and the encoders of every frame; no bus.
 * `encoders` — `EncoderTracker`: the three draw-wire encoders' state; clock passed in.
+* `watch`    — `TrafficWatch`: what a node's own traffic says (two senders on its TPDO,
+               EMCY repeats and floods); clock passed in.
 * `plc`      — `PlcRequestTracker`: new request or retransmission; clock passed in.
 * `devices`  — CANopen device management, the pure part: what the master reads and
                writes, what a report means (`assess`), each node's cycle (`DeviceBook`).
