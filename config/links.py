@@ -45,6 +45,9 @@ class CanConfig(Frozen):
     # Device management (interfaces §9) waits this long for each SDO answer of a node; a
     # whole transfer takes at most 3 answers (drivers.can.sdo.MAX_EXCHANGES).
     sdo_timeout_ms: Millis = 500.0
+    # A sensor refused for its node's traffic (two senders on its TPDO, an EMCY flood with
+    # an error in it) is believed again once that traffic has been clean this long.
+    traffic_clear_ms: Millis = 5000.0
 
 
 class RobotConfig(Frozen):

@@ -32,15 +32,15 @@ from drivers.can.reducer import (
     CanReducer,
     DeviceErrorsRead,
     DeviceJudged,
-    EmergencyReceived,
     ForMaster,
     Output,
     Repeat,
     Send,
     Serve,
 )
+from drivers.can.watch import EmergencyFlood, EmergencyReceived, SendersDoubted
 from gateway.cycle import FeedCycle
-from gateway.device_events import emergency_event, errors_event, judged_events
+from gateway.device_events import emergency_event, errors_event, judged_events, traffic_event
 from gateway.errors import GatewayFault
 from gateway.metrics import GatewayMetrics
 
@@ -170,6 +170,10 @@ class CanSide:
                     self._say.state_changed()
                 case EmergencyReceived():
                     kind, fields = emergency_event(output)
+                    self._say.event(kind, **fields)
+                    self._say.state_changed()
+                case EmergencyFlood() | SendersDoubted():
+                    kind, fields = traffic_event(output)
                     self._say.event(kind, **fields)
                     self._say.state_changed()
                 case Identify() | CheckErrors():

@@ -497,7 +497,9 @@ def test_publishing_while_the_broker_is_away_never_raises() -> None:
                 with pytest.raises(ValueError, match="suffix"):
                     link.publish_retained(suffix, "{}")
             with pytest.raises(ValueError, match="JSON"):
-                link.publish_event({"x": float("nan")})
+                link.publish_event({"x": object()})
+            # Not a number goes out as null (compensation.finite_json), never raises.
+            link.publish_event({"x": float("nan")})
 
     run(main())
 

@@ -21,6 +21,12 @@ Devices (interfaces §9): an EMCY with a non-zero error code makes the sensor EM
 until an EMCY with code 0x0000 (or the node's boot-up: a rebooted node starts without
 the error). What device management found out about the node (`set_device`: a wrong
 device, a serial that could not be verified, the identity read) is set by the reducer.
+
+A node's own traffic (`watch.TrafficWatch`, which the reducer feeds): two senders on its
+TPDO make the sensor TWO_SENDERS, an EMCY flood with an error in it EMERGENCY, each
+until that traffic has been clean for `can.traffic_clear_ms`. Every refusal of a sensor
+is 0x81 but for an implausible value (0x85); its name in answers, events and metrics is
+`SensorHealth.refusal_name` (an emergency is `sensor_emergency`, not a stale sensor).
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ from typing import TYPE_CHECKING
 from compensation.sensors import corrected_value
 from config.base import SENSOR_NAMES
 from drivers.can.frames import Emergency, Heartbeat, NmtState, Outcome, TpdoPosition
+from drivers.can.watch import TrafficWatch
 
 if TYPE_CHECKING:
     from config.base import SensorName
@@ -54,6 +61,8 @@ class SensorHealth(Enum):
     WRONG_DEVICE = "wrong_device"
     NOT_IDENTIFIED = "not_identified"
     EMERGENCY = "emergency"
+    # Another node sends on its TPDO's COB-ID, or faster than can.pdo_cycle_ms (watch).
+    TWO_SENDERS = "two_senders"
 
     @property
     def refusal_outcome(self) -> Outcome | None:
@@ -62,6 +71,16 @@ class SensorHealth(Enum):
         if self is SensorHealth.IMPLAUSIBLE:
             return Outcome.IMPLAUSIBLE
         return Outcome.SENSOR_STALE
+
+    @property
+    def refusal_name(self) -> str | None:
+        """The refusal's name in the answer's event, `state` and the metrics' `outcome`
+        label: its outcome's, but an EMCY is no stale sensor. The PLC byte stays 0x81
+        (interfaces §4), so the name cannot be the enum's: this is the one place."""
+        if self is SensorHealth.EMERGENCY:
+            return "sensor_emergency"
+        outcome = self.refusal_outcome
+        return None if outcome is None else outcome.name.lower()
 
 
 @dataclass(frozen=True, slots=True)
@@ -92,11 +111,13 @@ class SensorReading:
 
 @dataclass(frozen=True, slots=True)
 class Refusal:
-    """Why a request cannot be served now; `outcome` is the PLC answer's byte 2."""
+    """Why a request cannot be served now; `outcome` is the PLC answer's byte 2, `name`
+    its name (`SensorHealth.refusal_name`)."""
 
     outcome: Outcome
     sensor: SensorName
     message: str
+    name: str = ""
 
 
 @dataclass(frozen=True, slots=True)
@@ -125,10 +146,11 @@ class SensorSnapshot:
             return None
         failing.sort(key=lambda r: r.health is SensorHealth.IMPLAUSIBLE)
         first = failing[0]
-        outcome = first.health.refusal_outcome
+        outcome, name = first.health.refusal_outcome, first.health.refusal_name
         assert outcome is not None
+        assert name is not None
         message = "; ".join(f"{r.name} sensor (node {r.node_id:#04x}): {r.detail}" for r in failing)
-        return Refusal(outcome, first.name, message)
+        return Refusal(outcome, first.name, message, name)
 
 
 # Counts of quantisation a PDO may move beyond the axis's rate without being a jump.
@@ -149,6 +171,8 @@ class _NodeState:
     heartbeat_s: float | None = None
     pdo_since_heartbeat: bool = False
     last_start_s: float | None = None
+    boot_s: float | None = None  # the last boot-up answered with a start
+    boot_pending: bool = False  # boot-ups came since, too soon to answer: `poll` does
     emergency: Emergency | None = None
     # Set by device management: why the node is not used (WRONG_DEVICE, NOT_IDENTIFIED).
     device_health: SensorHealth | None = None
@@ -188,6 +212,8 @@ class EncoderTracker:
         self._nodes: dict[int, _NodeState] = {node: _NodeState() for node in self._by_node}
         self._cycle_s = can.pdo_cycle_ms / 1000.0
         self._agree_after = math.ceil(can.stale_after_cycles)
+        # The reducer feeds it; it reads this table, so a zeroing is seen there too.
+        self.watch = TrafficWatch(can, self._sensors)
 
     def set_calibration(self, name: SensorName, sensor: SensorConfig) -> None:
         """Use a new coefficient or zero point for a sensor (after zeroing); same node."""
@@ -276,8 +302,16 @@ class EncoderTracker:
             if event.state is NmtState.BOOT_UP:
                 # A rebooted node has no active error until it says so again.
                 state.emergency = None
-                # A reboot: start it now, whatever was sent before.
-                state.last_start_s = now_s
+                self.watch.rebooted(event.node_id)
+                # A reboot: start it now, whatever was sent before; but at most once per
+                # nmt_retry_s, or a flood of boot-ups is answered frame for frame. The
+                # last one is never lost: `poll` answers it once that time is up.
+                since_s = None if state.boot_s is None else now_s - state.boot_s
+                if since_s is not None and 0 <= since_s < self._nmt_retry_s:
+                    state.boot_pending = True
+                    return ()
+                state.boot_s = state.last_start_s = now_s
+                state.boot_pending = False
                 return (NmtStart(event.node_id, "boot-up"),)
             if event.state is NmtState.PRE_OPERATIONAL and self._may_start(state, now_s):
                 state.last_start_s = now_s
@@ -321,6 +355,12 @@ class EncoderTracker:
         self._started(now_s)
         actions = []
         for node_id, state in self._nodes.items():
+            if state.boot_pending and state.boot_s is not None:
+                if now_s - state.boot_s >= self._nmt_retry_s:
+                    state.boot_pending = False
+                    state.boot_s = state.last_start_s = now_s
+                    actions.append(NmtStart(node_id, "boot-up"))
+                continue
             silent = state.pdo_s is None or now_s - state.pdo_s > self._stale_after_s
             stopped = state.heartbeat_state is NmtState.STOPPED and not state.pdo_since_heartbeat
             if silent and not stopped and self._may_start(state, now_s):
@@ -406,6 +446,12 @@ class EncoderTracker:
                     f"no heartbeat for {silence_s * 1000:.0f} ms "
                     f"(timeout {self._heartbeat_timeout_s * 1000:.0f} ms)",
                 )
+        flood = self.watch.flood_doubt(cfg.node_id, now_s)
+        if flood is not None:
+            return SensorHealth.EMERGENCY, flood
+        senders = self.watch.senders_doubt(cfg.node_id, now_s)
+        if senders is not None:
+            return SensorHealth.TWO_SENDERS, senders
         if state.emergency is not None:
             emcy = state.emergency
             return (

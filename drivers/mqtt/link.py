@@ -76,6 +76,7 @@ from drivers.mqtt.outbox import (
     MqttLinkStats,
     Outbox,
     Payload,
+    Priority,
     check_discovery_topic,
     check_suffix,
 )
@@ -250,11 +251,12 @@ class MqttLink(AsyncLifecycle):
         if self._fits(suffix, data):
             self._outbox.put_other(Message("other", suffix, data, qos, False))
 
-    def publish_event(self, payload: Payload) -> None:
-        """An event on ``<base>/events`` at QoS 1; buffered while the broker is away."""
+    def publish_event(self, payload: Payload, priority: Priority = Priority.NORMAL) -> None:
+        """An event on ``<base>/events`` at QoS 1; buffered while the broker is away, where
+        a full buffer drops the oldest event of the lowest `priority` first."""
         data = _encode(payload)
         if self._fits("events", data):
-            self._outbox.put_event(Message("event", "events", data, 1, False))
+            self._outbox.put_event(Message("event", "events", data, 1, False, priority=priority))
 
     async def answer(
         self,
