@@ -349,12 +349,23 @@ def test_large_payloads_are_parsed_off_the_event_loop(monkeypatch: pytest.Monkey
 
 
 def test_reason_words_cover_every_refusal_of_the_plc_answer() -> None:
+    from drivers.can.encoders import SensorHealth  # noqa: PLC0415
     from drivers.can.frames import Outcome  # noqa: PLC0415
 
     for outcome in Outcome:
         if outcome.is_failure:
             assert outcome.name.lower() in words.REASONS
             assert words.reason_name(int(outcome)) == outcome.name.lower()
+    # The names a refusal has beyond its outcome's (an EMCY is 0x81 too).
+    for health in SensorHealth:
+        if health.refusal_name is not None:
+            assert health.refusal_name in words.REASONS
+
+
+def test_the_gateways_own_words_are_shown_for_device_and_traffic_events() -> None:
+    for kind in sorted(words.MESSAGE_EVENTS):
+        line = words.describe_event({"event": kind, "message": "node 0x11 says so", "node": 17})
+        assert line == f"{kind.replace('-', ' ')}: node 0x11 says so"
 
 
 # -- the password hash ---------------------------------------------------------------------

@@ -15,6 +15,8 @@ from typing import Any, TypeGuard
 # The refusals of the PLC answer (drivers.can.frames.Outcome), by their JSON names.
 REASONS: dict[str, str] = {
     "sensor_stale": "a sensor is stale or not healthy",
+    # Also 0x81 on the wire: an encoder reports an active EMCY (its health is `emergency`).
+    "sensor_emergency": "a sensor reports an emergency",
     "out_of_range": "the rig is outside the working range",
     "robot_not_ready": "the robot is not ready",
     "no_compensation": "no usable compensation for this position",
@@ -43,6 +45,18 @@ STEPS: dict[str, str] = {
 }
 FEED_EVENTS = frozenset({"requested", "sent", "accepted", "placed", "refused"})
 TAUGHT_EVENTS = frozenset({"taught", "teaching"})
+# Events whose `message` says it all, in the gateway's words.
+MESSAGE_EVENTS = frozenset(
+    {
+        "device-absent",
+        "device-config-failed",
+        "device-error",
+        "device-mismatch",
+        "emergency-flood",
+        "teach-refused",
+        "two-senders",
+    }
+)
 _SHOWN_FIELDS = 4
 
 
@@ -153,7 +167,7 @@ def describe_event(fields: Mapping[str, Any]) -> str:
         return f"robot not ready: {not_ready}" if not_ready else "robot ready"
     if kind == "zeroed":
         return f"{fields.get('sensor', '?')} zeroed"
-    if kind.endswith("warning") and "message" in fields:
+    if (kind in MESSAGE_EVENTS or kind.endswith("warning")) and "message" in fields:
         return f"{kind.replace('-', ' ')}: {fields['message']}"
     rest = _fields_text(fields)
     return kind.replace("-", " ") + (f": {rest}" if rest else "")
