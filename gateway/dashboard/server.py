@@ -38,7 +38,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import datetime as dt
-import json
 import logging
 import re
 import socket
@@ -49,6 +48,7 @@ from typing import Any
 
 from aiohttp import web
 
+from compensation.finite_json import dumps
 from config.links import DashboardConfig
 from drivers.http import ConnectionGuard, client_key
 from drivers.repeats import Repeats
@@ -317,7 +317,7 @@ class DashboardServer:
                 await asyncio.sleep(COALESCE_S)
                 stream.wake.clear()
                 chunks = [
-                    f"event: {section}\ndata: {json.dumps(data, allow_nan=False)}\n\n"
+                    f"event: {section}\ndata: {dumps(data)}\n\n"
                     for section, data in self._sections(stream)
                 ]
                 await self._send(request, response, "".join(chunks).encode())
