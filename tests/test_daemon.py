@@ -271,14 +271,17 @@ def test_curl_of_metrics_during_the_demo(tmp_path: Path) -> None:
 
 
 def test_a_flood_of_idle_metrics_connections_under_a_low_file_limit(tmp_path: Path) -> None:
-    """`rodfeed run` with 64 file descriptors (systemd's default is 1024; the flood is
+    """`rodfeed run` with 128 file descriptors (systemd's default is 1024; the flood is
     scaled to it), 200 idle connections to /metrics: a scrape is still answered, the
     watchdog pings keep coming, the process holds no more than its limit of connections,
-    and the journal stays small."""
+    never runs out of descriptors, and the journal stays small. 128: the process's own
+    (about 30) and the listener's worst moment (`drivers.http`: OVERFLOW + 1 times
+    max_connections, 48) fit with room to spare on a loaded machine; 200 connections
+    held would not."""
     port = free_port()
     config = _config(tmp_path)
     config.write_text(config.read_text() + f"[metrics]\nenabled = true\nport = {port}\n")
-    limit = 64
+    limit = 128
     env = {k: v for k, v in os.environ.items() if not k.startswith(("RODFEED_", "JOURNAL_"))}
     env |= {"NOTIFY_SOCKET": str(tmp_path / "notify"), "WATCHDOG_USEC": "1500000"}
     err_path = tmp_path / "stderr"

@@ -273,7 +273,7 @@ class Captured:
     def __init__(self) -> None:
         self.texts: list[str] = []
 
-    def publish_event(self, text: str) -> None:
+    def publish_event(self, text: str, priority: object = None) -> None:
         self.texts.append(text)
 
     def publish_retained(self, topic: str, text: str) -> None:
