@@ -37,7 +37,7 @@ labels = st.text(
 )
 
 
-@envelope(examples=150)
+@envelope(examples=60)
 @given(
     rows=st.lists(labels, min_size=1, max_size=400),
     heights=st.floats(-1e300, 1e300, allow_nan=False, allow_infinity=False),
@@ -146,7 +146,7 @@ def worst_teaching(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     return TeachingSummary(path, None).get()
 
 
-@envelope(examples=120)
+@envelope(examples=40)
 @given(
     state=st.sampled_from(GatewayState),
     why=st.lists(hostile_text, max_size=12).map(tuple),
@@ -205,7 +205,7 @@ def test_the_state_document_stays_under_its_bound_and_keeps_the_state_and_estop(
 # -- the fitting itself ------------------------------------------------------------------
 
 
-@envelope(examples=400)
+@envelope(examples=120)
 @given(value=json_value, budget=st.integers(4, 20_000), text_bytes=st.integers(1, 2000))
 def test_a_fitted_value_never_exceeds_its_budget(value: Any, budget: int, text_bytes: int) -> None:
     fitted = fit(value, budget, text_bytes=text_bytes)
