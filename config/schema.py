@@ -19,7 +19,7 @@ import math
 import re
 from typing import Annotated, Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import ConfigDict, Field, field_validator, model_validator
 
 from config.base import (
     COUNT_MAX,
@@ -242,6 +242,10 @@ IDENTIFICATION_MM_PER_DEG = 10.0
 
 
 class CompensationConfig(Frozen):
+    # `model_key_file` is an operator's key (interfaces §15), not pydantic's: pydantic
+    # before 2.10 warns on stderr of every command about a field named model_*.
+    model_config = ConfigDict(frozen=True, extra="forbid", protected_namespaces=())
+
     model: str = "/var/lib/rodfeed/model.json"
     default_method: MethodName = "paper"
     # The paper's boundary-line fit (interfaces §13); `rodfeed fit --line-fit` overrides it.

@@ -119,6 +119,23 @@ def pytest_runtest_call(item: pytest.Item) -> Generator[None, None, None]:
     return result
 
 
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    # Under pytest-xdist each worker counts its own: hand the counts to the controller.
+    output = getattr(session.config, "workeroutput", None)
+    if output is not None:
+        output["envelope_examples"] = dict(_examples)
+        output["envelope_rounds"] = dict(_rounds)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node: Any, error: object) -> None:
+    """pytest-xdist's controller: add up what a worker counted."""
+    output = getattr(node, "workeroutput", {})
+    for counts, theirs in ((_examples, "envelope_examples"), (_rounds, "envelope_rounds")):
+        for name, n in output.get(theirs, {}).items():
+            counts[name] = counts.get(name, 0) + n
+
+
 def pytest_terminal_summary(terminalreporter: Any) -> None:
     if not _examples:
         return
