@@ -25,8 +25,10 @@ from aiohttp.test_utils import TestClient, TestServer
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
+from compensation.kinematics import Chain
 from config.links import DashboardConfig
 from drivers.can.frames import PlcCommand
+from drivers.efort.telegram import Pose
 from drivers.mqtt import MqttLink
 from drivers.sim.faults import WaterDrift
 from drivers.sim.motion import Hold, Motion, MoveTo
@@ -355,6 +357,20 @@ async def _at(system: System, pose: tuple[float, float, float], timeout_s: float
     await wait_for(there, timeout_s, f"rig at {pose}")
 
 
+async def _robot_at_the_rod(system: System, pose: tuple[float, float, float]) -> None:
+    """The robot jogged to the rod where the rig stands (a teach takes only a pose near
+    the theoretical one: `[teaching] max_deviation_mm`), and its telegram saying so."""
+    target = Pose(*Chain.from_config(system.gateway.config.rig).poses(*pose).tolist())
+    system.robot.pose = target
+    status = system.gateway.links.status
+
+    def seen() -> bool:
+        latest = status.latest
+        return latest is not None and abs(latest.pose.x_mm - target.x_mm) < 0.01
+
+    await wait_for(seen, 5.0, "the robot's telegram at the rod")
+
+
 @pytest.mark.skipif(not SCREENSHOTS, reason="set DASHBOARD_SCREENSHOTS=DIR to take them")
 def test_screenshots(tmp_path: Path, model: Path, broker: Broker) -> None:
     """docs/dashboard-desktop.png and docs/dashboard-tablet.png, from a live run: the rig
@@ -383,6 +399,7 @@ def test_screenshots(tmp_path: Path, model: Path, broker: Broker) -> None:
                 topic = f"{BASE}/commissioning"
                 for k, pose in enumerate(PLAN[:TAUGHT]):
                     await _at(system, pose)
+                    await _robot_at_the_rod(system, pose)
                     await system.gateway.teach(label=f"plan-{k + 1}")
                     guide_pose = PLAN[k + 1]
                     observer.publish(topic, guide(k + 1, len(PLAN), guide_pose), retain=True)

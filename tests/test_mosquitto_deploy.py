@@ -556,8 +556,10 @@ def test_the_bridge_queues_events_while_the_mine_network_is_away(
                     received: list[Command] = []
                     reader = asyncio.create_task(collect(link, received))
                     await network.restore()
+                    # QoS 1 is at least once: an event in flight when the network went
+                    # may come twice. Each comes, and in order of its first arrival.
                     await at_mine.wait_for(
-                        lambda _: event_numbers(at_mine) == list(range(60)),
+                        lambda _: list(dict.fromkeys(event_numbers(at_mine))) == list(range(60)),
                         30.0,
                         "the queued events, in order",
                     )
