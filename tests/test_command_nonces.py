@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import datetime as dt
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -171,6 +172,19 @@ def test_the_file_stays_small_whatever_is_signed(tmp_path: Path) -> None:
     # Live: the last 2 × skew / 0.1 s; the file at most twice that, or the compaction floor.
     line = len(f"{NOW.timestamp():.3f} {nonce_key('x')}\n")
     assert largest <= line * (max(COMPACT_AFTER_LINES, 2 * 601) + 1)
+
+
+def test_a_store_holds_no_file_descriptor(tmp_path: Path) -> None:
+    """Found by the envelope suites' long run: each store held its file open until it was
+    closed, so stores that were dropped (one per example) ran the process out of
+    descriptors."""
+    before = len(os.listdir("/proc/self/fd"))
+    for n in range(50):
+        store = NonceFile.load(tmp_path / f"{n}-{NONCE_FILE}", NOW.timestamp())
+        gate = _gate(RIG, store)
+        assert isinstance(gate.parse("reload", _signed("reload", RIG, f"n{n}"), now=NOW), Command)
+        del gate, store
+    assert len(os.listdir("/proc/self/fd")) <= before
 
 
 def test_a_payload_signed_for_another_rig_is_not_even_sent() -> None:

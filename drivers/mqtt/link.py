@@ -359,8 +359,6 @@ class MqttLink(AsyncLifecycle):
     async def close(self) -> None:
         """Publish retained `offline`, disconnect cleanly and end `run()`."""
         self._closing.set()
-        if isinstance(self._gate.nonces, NonceFile):
-            self._gate.nonces.close()  # every line is on disk already
         task = self._run_task
         if task is None or task.done():
             return

@@ -29,7 +29,6 @@ opened without following a symbolic link.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
 import re
@@ -58,7 +57,6 @@ class NonceFile(NonceCache):
         self.refuse_before_s = refuse_before_s
         self.problem: str | None = None
         """Why the history was lost at load, or None."""
-        self._fd: int | None = None
         self._lines = 0
 
     @classmethod
@@ -89,12 +87,17 @@ class NonceFile(NonceCache):
 
     def remember(self, key: str, expires_s: float) -> None:
         line = f"{expires_s:.3f} {key}\n".encode("ascii")
+        # Opened for each line, not held: a store that is dropped (a test's, a gateway's
+        # that is built again) leaves no descriptor behind; the fsync costs far more.
+        flags = os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW
         try:
-            fd = self._open()
-            os.write(fd, line)
-            os.fsync(fd)
+            fd = os.open(self.path, flags, 0o600)
+            try:
+                os.write(fd, line)
+                os.fsync(fd)
+            finally:
+                os.close(fd)
         except OSError as exc:
-            self._close()
             raise NonceStoreError(
                 f"cannot record its nonce in {self.path}: {exc.strerror or exc}"
             ) from exc
@@ -113,27 +116,11 @@ class NonceFile(NonceCache):
             self.forget_expired(now_s)
         live = self.live()
         text = "".join(f"{expires_s:.3f} {key}\n" for key, expires_s in live)
-        self._close()
         try:
             write_atomic(self.path, text)
         except FileStoreError as exc:
             raise NonceStoreError(f"cannot rewrite {self.path}: {exc.strerror or exc}") from exc
         self._lines = len(live)
-
-    def close(self) -> None:
-        self._close()
-
-    def _open(self) -> int:
-        if self._fd is None:
-            flags = os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW
-            self._fd = os.open(self.path, flags, 0o600)
-        return self._fd
-
-    def _close(self) -> None:
-        fd, self._fd = self._fd, None
-        if fd is not None:
-            with contextlib.suppress(OSError):
-                os.close(fd)
 
 
 def _read(path: Path) -> tuple[list[tuple[str, float]], str | None]:
