@@ -38,6 +38,9 @@ from gateway.state import GatewayState
 
 log = logging.getLogger("rodfeed.gateway")
 
+STATUS_CHARS = 2048
+"""The longest STATUS= rodfeed sends systemd."""
+
 # Each event kind's priority in the buffer while the broker is away (docs/mqtt.md):
 #   HIGH    the feed: a request and each of its answers, an abort, a stuck handshake
 #   NORMAL  safety and the rig's record: faults, emergencies raised and cleared, floods,
@@ -79,7 +82,9 @@ def status_line(state: GatewayState, why: tuple[str, ...], link: str | None = No
     """systemd's STATUS=: the state and, when not ready, why; then what is wrong with the
     MQTT link, if anything (`link`), which does not change the state."""
     line = f"rodfeed {state.value}" + (f": {'; '.join(why)}" if why else "")
-    return line if link is None else f"{line} ({link})"
+    line = line if link is None else f"{line} ({link})"
+    # One datagram to systemd, and a line `systemctl status` shows: never a novel.
+    return line if len(line) <= STATUS_CHARS else line[: STATUS_CHARS - 1] + "…"
 
 
 class Publisher:

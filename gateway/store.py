@@ -46,6 +46,7 @@ from config.base import SensorName
 from config.schema import SensorsConfig
 from drivers.can.devices import DeviceIdentity
 from drivers.files import FileStoreError, append_durable, read_text, write_atomic
+from gateway.bounded import fit
 from gateway.errors import CommandError
 
 CALIBRATION_FILE = "calibration.json"
@@ -56,6 +57,9 @@ TEACH_EXTRA_COLUMNS = ("label", "taught_at")
 MAX_CALIBRATION_BYTES = 64 << 10
 # One line of state, reasons and a time.
 MAX_HEALTH_BYTES = 64 << 10
+# The reasons a health file carries, at most (its JSON): however long a reason (a model
+# problem quoting a path and a validation error), `rodfeed health` can read the file.
+HEALTH_WHY_BYTES = 16 << 10
 _T = TypeVar("_T")
 
 Count = Annotated[int, Field(ge=-(2**31), le=2**31 - 1, strict=True)]
@@ -200,6 +204,7 @@ class StateStore:
     def write_health(self, state: str, why: str | None = None) -> None:
         """For `rodfeed health`: the state and that the loop is alive (not fsynced: it is
         rewritten every period, and flash wears)."""
+        why = None if why is None else fit(why, HEALTH_WHY_BYTES, text_bytes=HEALTH_WHY_BYTES)
         health = {"state": state, "why": why, "pid": os.getpid(), "time": time.time()}
         write_atomic(self.health_path, dumps(health), durable=False)
 

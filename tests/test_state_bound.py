@@ -17,6 +17,9 @@ from typing import Any
 from compensation.teaching import TEACHING_COLUMNS
 from drivers.mqtt import MqttLink
 from gateway.payloads import tidy
+from gateway.publish import STATUS_CHARS, status_line
+from gateway.state import GatewayState
+from gateway.store import MAX_HEALTH_BYTES, StateStore, read_health
 from tests.broker import Broker, Observer, broker, broker_factory
 from tests.gateway_harness import run, running_system
 
@@ -78,3 +81,26 @@ def test_a_teaching_file_of_100000_long_labels_keeps_the_state_a_dashboard_takes
     numbers = [int(label[-5:]) for label in teaching["labels"]]
     assert numbers == list(range(100_000 - len(numbers), 100_000))
     assert state["state"] in ("ready", "degraded")
+
+
+# -- the health file and STATUS=: the state's reasons, joined, bounded too -----------------
+
+
+def test_a_reason_of_any_length_keeps_the_health_file_readable(tmp_path: Path) -> None:
+    store = StateStore(tmp_path)
+    store.prepare()
+    reason = "model /var/lib/rodfeed/model.json: " + "é" * 400_000
+    store.write_health("degraded", reason)
+    assert store.health_path.stat().st_size <= MAX_HEALTH_BYTES
+    health = read_health(store.health_path)
+    assert health["state"] == "degraded"
+    assert health["why"].startswith("model /var/lib/rodfeed/model.json: é")
+    assert health["why"].endswith("…")
+
+
+def test_a_reason_of_any_length_keeps_the_status_line_short() -> None:
+    line = status_line(GatewayState.DEGRADED, ("x" * 100_000, "y"), "MQTT: down")
+    assert len(line) == STATUS_CHARS
+    assert line.startswith("rodfeed degraded: xxx")
+    assert line.endswith("…")
+    assert status_line(GatewayState.READY, ()) == "rodfeed ready"
