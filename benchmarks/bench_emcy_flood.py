@@ -43,7 +43,7 @@ from compensation.teaching import format_teaching_csv
 from config.links import MqttConfig
 from drivers.can.frames import PlcCommand, encode_emcy
 from drivers.mqtt import MqttLink
-from gateway import offline
+from gateway.shared import fitting
 from tests.broker import free_port
 from tests.conftest import make_teaching, rigid_error, shipped_rig
 from tests.gateway_harness import System, finished, running_system
@@ -163,7 +163,7 @@ def main() -> None:
         teach = tmp / "teach.csv"
         teach.write_text(format_teaching_csv(make_teaching(chain, grid, rigid_error())))
         model = tmp / "model.json"
-        offline.fit(config, teach, model, "paper")
+        fitting.fit(config, teach, model, "paper")
         for rate in (float(r) for r in args.rates.split(",")):
             run_dir = tmp / f"rate-{rate:.0f}"
             run_dir.mkdir()

@@ -38,7 +38,7 @@ from drivers.efort.fake_robot import FakeRobot
 from drivers.sim.motion import Hold, Motion
 from drivers.sim.sensors import SensorTruth
 from drivers.sim.traffic import SimulatedRig
-from gateway import offline
+from gateway.shared import fitting
 from tests.broker import free_port
 from tests.conftest import make_teaching, rigid_error, shipped_rig
 from tests.gateway_harness import FEED_AT, finished, running_system, write_config
@@ -133,7 +133,7 @@ def main() -> None:
         teach = tmp / "teach.csv"
         teach.write_text(format_teaching_csv(make_teaching(chain, grid, rigid_error())))
         model = tmp / "model.json"
-        offline.fit(config, teach, model, "paper")
+        fitting.fit(config, teach, model, "paper")
         for sub in ("a", "b", "c"):
             (tmp / sub).mkdir()
         lat, buckets = asyncio.run(latency(tmp / "a", model, args.cycles))

@@ -43,7 +43,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from compensation.teaching import format_teaching_csv
 from drivers.can.frames import PlcCommand
-from gateway import offline
+from gateway.shared import fitting
 from tests.broker import free_port
 from tests.conftest import make_teaching, rigid_error, shipped_rig
 from tests.gateway_harness import finished, running_system
@@ -284,7 +284,7 @@ def main() -> None:
         teach = tmp / "teach.csv"
         teach.write_text(format_teaching_csv(make_teaching(chain, grid, rigid_error())))
         model = tmp / "model.json"
-        offline.fit(config, teach, model, "paper")
+        fitting.fit(config, teach, model, "paper")
         runs = {
             "no crowd": (0, False),
             f"{args.connections} idle, opened once": (args.connections, False),

@@ -34,8 +34,8 @@ from compensation.planning import plan_poses
 from compensation.teaching import TeachingSet, format_teaching_csv
 from drivers.can.frames import PlcCommand
 from drivers.sim.truth import GroundTruth
-from gateway import offline
-from gateway.store import StateStore
+from gateway.service.store import StateStore
+from gateway.shared import fitting
 from tests.conftest import shipped_rig, taught_sensors, within_working_range
 from tests.gateway_harness import finished, running_system
 
@@ -73,7 +73,7 @@ async def measure(tmp: Path, text: str, method: str, cycles: int) -> None:
     teach, model = tmp / "seed.csv", tmp / "model.json"
     teach.write_text(text)
     config, _, _ = shipped_rig()
-    offline.fit(config, teach, model, "kinematic")  # a model to start with, quickly
+    fitting.fit(config, teach, model, "kinematic")  # a model to start with, quickly
     extra = f'default_method = "{method}"'
     async with running_system(tmp, model=model, compensation_extra=extra) as system:
         StateStore(system.config.paths.state_dir).teaching_path.write_text(text)

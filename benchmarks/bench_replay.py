@@ -31,7 +31,7 @@ from drivers.can.frames import (
     encode_plc_request,
     encode_tpdo,
 )
-from gateway.replay import read_log, replay
+from gateway.offline.replay import read_log, replay
 from tests.conftest import make_teaching, rigid_error, shipped_rig
 
 MAX_FRAME_RATE_1MBIT = 7_400

@@ -25,7 +25,7 @@ from compensation.teaching import parse_teaching_csv
 from drivers.efort.telegram import Pose
 from drivers.sim.motion import Hold, Motion, MoveTo, SensorValues
 from drivers.sim.truth import GroundTruth
-from gateway import guide
+from gateway.commissioning import guide
 from tests.broker import Broker, Observer
 from tests.gateway_harness import System, running_system, wait_for
 from tests.test_cli import RODFEED

@@ -25,7 +25,7 @@ from compensation.rotations import matrix_from_zyz_deg, zyz_deg_from_matrix
 from compensation.teaching import TeachingSet, format_query_csv, format_teaching_csv
 from config import RodfeedConfig, load_config
 from drivers.sim.truth import TEACHING_JITTER
-from gateway.commissioning import PAPER_TEACH_L_MM
+from gateway.commissioning.plan import PAPER_TEACH_L_MM
 
 # The paper's own layout (Table 4): four boundary lines of one sector, L1…L4 as (H mm,
 # θ °) nodes, each taught at the four translations.
@@ -169,7 +169,7 @@ def model(
     """A paper model file for the end-to-end tests: every line taught, a rigid rig error.
 
     (tests/test_paper.py has its own `model`, the PaperModel object.)"""
-    from gateway.offline import fit  # noqa: PLC0415 - only the tests that ask for it
+    from gateway.shared.fitting import fit  # noqa: PLC0415 - only the tests that ask for it
 
     root = tmp_path_factory.mktemp("paper-model")
     teach = root / "teach.csv"

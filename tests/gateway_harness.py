@@ -24,7 +24,7 @@ from drivers.sim.faults import Fault, RigCommand
 from drivers.sim.motion import Hold, Motion
 from drivers.sim.sensors import SensorTruth
 from drivers.sim.traffic import RigOptions, SimulatedRig
-from gateway.service import Gateway, GatewayState, Links
+from gateway.service.root import Gateway, GatewayState, Links
 from tests import deadline
 
 _channels = itertools.count()

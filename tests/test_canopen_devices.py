@@ -43,8 +43,8 @@ from drivers.sim.faults import (
     SwapNode,
     rig_command_from_json,
 )
-from gateway.knowledge import ZeroPoints
-from gateway.store import CalibrationRecords, StateStore, ZeroRecord
+from gateway.service.knowledge import ZeroPoints
+from gateway.service.store import CalibrationRecords, StateStore, ZeroRecord
 from tests.canopen_tap import ANGLE, LIFT, NODES, SERIALS, TRANSLATION
 
 # ------------------------------------------------------------------------- the EDS

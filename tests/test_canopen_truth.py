@@ -29,7 +29,7 @@ from drivers.can.frames import NmtState, encode_emcy, encode_heartbeat, encode_t
 from drivers.can.reducer import CanReducer, DeviceErrorsRead, DeviceJudged, Output, Send
 from drivers.sim.canopen_nodes import EncoderSlave
 from drivers.sim.faults import ClearEmergency
-from gateway.device_events import errors_event, judged_events
+from gateway.service.device_events import errors_event, judged_events
 from tests import deadline
 from tests.canopen_tap import ANGLE, LIFT, NODES, TRANSLATION, BusTap
 from tests.gateway_harness import running_system, wait_for

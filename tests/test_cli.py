@@ -570,7 +570,7 @@ def _raising(exc: BaseException) -> object:
 
 
 def test_an_interrupt_exits_130(monkeypatch: pytest.MonkeyPatch) -> None:
-    from gateway import cli  # noqa: PLC0415
+    from gateway.cli import main as cli  # noqa: PLC0415
 
     monkeypatch.setattr(cli, "_cmd_methods", _raising(KeyboardInterrupt()))
     assert cli.main(["methods"]) == 130
@@ -579,7 +579,7 @@ def test_an_interrupt_exits_130(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_a_closed_pipe_exits_0(monkeypatch: pytest.MonkeyPatch) -> None:
     import io  # noqa: PLC0415
 
-    from gateway import cli  # noqa: PLC0415
+    from gateway.cli import main as cli  # noqa: PLC0415
 
     stderr = io.StringIO()
     monkeypatch.setattr(sys, "stderr", stderr)
@@ -591,7 +591,7 @@ def test_a_closed_pipe_exits_0(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_a_bug_is_an_internal_error_in_one_line(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from gateway import cli  # noqa: PLC0415
+    from gateway.cli import main as cli  # noqa: PLC0415
 
     monkeypatch.delenv("RODFEED_DEBUG", raising=False)
     monkeypatch.setattr(cli, "_cmd_methods", _raising(ZeroDivisionError("a bug\nof ours")))

@@ -1,7 +1,7 @@
 """Interfaces §2 and §14: no input can break the command line.
 
 Invariant suites (tests/envelope.py) that throw generated arguments and file contents
-at `gateway.cli.main`, in-process for speed, and assert on every example:
+at `gateway.cli.main.main`, in-process for speed, and assert on every example:
 
 * the exit status is 0 or 2 (1 only where the command reports a runtime state:
   `health` of a gateway that is not healthy);
@@ -47,7 +47,7 @@ from compensation.teaching import (
     format_teaching_csv,
     parse_query_csv,
 )
-from gateway import cli
+from gateway.cli import main as cli
 from tests.conftest import make_teaching, random_sensors, rigid_error
 from tests.envelope import envelope
 from tests.test_cli import INTERIOR
@@ -163,19 +163,19 @@ def _isolated(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
         return fire
 
     import drivers.efort.fake_robot  # noqa: PLC0415
-    import gateway.demo  # noqa: PLC0415
-    import gateway.live_demo  # noqa: PLC0415
-    import gateway.logs  # noqa: PLC0415
+    import gateway.demo.live  # noqa: PLC0415
+    import gateway.demo.worked  # noqa: PLC0415
+    import gateway.telemetry.logs  # noqa: PLC0415
 
     with pytest.MonkeyPatch.context() as mp:
         mp.chdir(tmp_path_factory.mktemp("cwd"))
         for name in [k for k in os.environ if k.startswith("RODFEED_")]:
             mp.delenv(name)
-        mp.setattr(gateway.live_demo, "run_live_demo", tripwire("the live demo"))
-        mp.setattr(gateway.demo, "run_demo", tripwire("the worked example"))
+        mp.setattr(gateway.demo.live, "run_live_demo", tripwire("the live demo"))
+        mp.setattr(gateway.demo.worked, "run_demo", tripwire("the worked example"))
         mp.setattr(drivers.efort.fake_robot, "serve_fake_robot", tripwire("the fake robot"))
         # The daemon's first step once its arguments and configuration are taken.
-        mp.setattr(gateway.logs, "setup_logging", tripwire("the gateway daemon"))
+        mp.setattr(gateway.telemetry.logs, "setup_logging", tripwire("the gateway daemon"))
         yield
 
 

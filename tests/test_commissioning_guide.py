@@ -27,9 +27,9 @@ from compensation.teaching import (
 )
 from compensation.validity import support_distance
 from config import RodfeedConfig
-from gateway import guide
-from gateway.commission_tui import render
-from gateway.taught import MAX_SUMMARY_POSES, TeachingSummary
+from gateway.commissioning import guide
+from gateway.commissioning.tui import render
+from gateway.service.taught import MAX_SUMMARY_POSES, TeachingSummary
 from tests.broker import Broker, BrokerFactory, broker_factory, free_port
 from tests.commissioning_rig import OPERATOR, commissioning_rig, guide_process, teaching_labels
 from tests.gateway_harness import run, running_system, wait_for

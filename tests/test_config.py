@@ -14,7 +14,7 @@ import pytest
 from pydantic import ValidationError
 
 from config import ConfigError, load_config
-from gateway.cli import main
+from gateway.cli.main import main
 
 
 def test_shipped_default_is_the_zdy4500lk() -> None:

@@ -50,7 +50,7 @@ from config.base import (
     SDO_RESPONSE_BASE,
 )
 from config.loader import ENV_NOT_KEYS, default_text
-from gateway import cli
+from gateway.cli import main as cli
 from tests.envelope import envelope
 
 DEFAULT: dict[str, Any] = tomllib.loads(default_text())

@@ -504,7 +504,7 @@ HASH = auth.hash_password(PASSWORD, **FAST)
 
 
 def guide(k: int, n: int, at: tuple[float, float, float], **more: Any) -> bytes:
-    """A progress message as `rodfeed commission` retains it (gateway/commission.py)."""
+    """A progress message as `rodfeed commission` retains it (gateway/commissioning/session.py)."""
     pose = dict(zip(("height_mm", "translation_mm", "angle_deg"), at, strict=True))
     body = {
         "plan_id": "3fa2c1d0",

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 import pytest
 
 from compensation.teaching import parse_teaching_csv
-from gateway import guide
+from gateway.commissioning import guide
 from gateway.dashboard.model import MAX_TAUGHT, Dashboard
 from tests.broker import BrokerFactory, broker_factory
 from tests.commissioning_rig import OPERATOR, commissioning_rig, guide_process, teaching_labels

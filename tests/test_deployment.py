@@ -20,7 +20,7 @@ import pytest
 
 from config import load_config
 from config.links import MetricsConfig
-from gateway import cli
+from gateway.cli import main as cli
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -59,7 +59,7 @@ def test_the_wheel_carries_every_package_and_the_shipped_config(tmp_path: Path) 
     ):
         assert f"{package}/__init__.py" in names, package
     entry = next(n for n in names if n.endswith("entry_points.txt"))
-    assert "rodfeed = gateway.cli:main" in zipfile.ZipFile(wheel).read(entry).decode()
+    assert "rodfeed = gateway.cli.main:main" in zipfile.ZipFile(wheel).read(entry).decode()
 
 
 def test_systemd_unit_is_notify_with_watchdog_and_restart() -> None:

@@ -40,8 +40,8 @@ from pydantic import ValidationError
 from config.links import MqttConfig
 from drivers.mqtt import MqttLink
 from gateway import __version__
-from gateway.discovery import discovery_configs, entity_id, topic_object_id
-from gateway.payloads import tidy
+from gateway.telemetry.discovery import discovery_configs, entity_id, topic_object_id
+from gateway.telemetry.payloads import tidy
 from tests import deadline
 from tests.broker import Broker, BrokerFactory, Observer, broker, broker_factory
 from tests.gateway_harness import running_system

@@ -32,7 +32,7 @@ from drivers.can.frames import (
     encode_tpdo,
 )
 from drivers.can.reducer import BusChanged, CanReducer, Serve
-from gateway.feed import FeedPlanner
+from gateway.service.feed import FeedPlanner
 from tests.envelope import envelope
 
 LAYOUT = CanLayout()

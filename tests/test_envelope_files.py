@@ -30,9 +30,10 @@ from compensation.teaching import (
 )
 from config import RodfeedConfig
 from drivers.files import FileStoreError
-from gateway import offline
 from gateway.errors import CommandError
-from gateway.store import StateStore
+from gateway.offline import prediction
+from gateway.service.store import StateStore
+from gateway.shared import fitting, models
 from tests.envelope import envelope
 
 # -- teaching -----------------------------------------------------------------------------
@@ -204,7 +205,7 @@ def model_documents(
     teaching = make_teaching(chain, grid, rigid_error(), translations_mm=(-110.0, 440.0))
     teach.write_text(format_teaching_csv(teaching))
     kinematic = root / "kinematic.json"
-    offline.fit(config, teach, kinematic, "kinematic")
+    fitting.fit(config, teach, kinematic, "kinematic")
     return [json.loads(model.read_text()), json.loads(kinematic.read_text())]
 
 
@@ -251,13 +252,13 @@ def test_a_model_that_loads_keeps_the_limits(
     path = tmp_path_factory.mktemp("model") / "model.json"
     path.write_text(json.dumps(document, allow_nan=True))
     try:
-        predictor = offline.load_predictor(config, path)
+        predictor = models.load_predictor(config, path)
     except (CompensationError, FileStoreError):
         return
     answers = list(
-        offline.predict(config, predictor, np.array(q, dtype=float), config.compensation.paper)
+        prediction.predict(config, predictor, np.array(q, dtype=float), config.compensation.paper)
     )
-    limits = offline.target_limits(config)
+    limits = models.target_limits(config)
     for answer in answers:
         if answer.reason:
             continue
@@ -297,4 +298,4 @@ def test_a_fitted_model_with_broken_numbers_is_refused_on_load(
     target = tmp_path / "model.json"
     target.write_text(json.dumps(document))
     with pytest.raises(CompensationError):
-        offline.load_predictor(config, target)
+        models.load_predictor(config, target)

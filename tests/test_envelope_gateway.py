@@ -35,7 +35,8 @@ from drivers.can.frames import (
     encode_tpdo,
 )
 from drivers.efort.fake_robot import Faults
-from gateway import offline, replay
+from gateway.offline import replay
+from gateway.shared import models
 from tests.envelope import envelope
 from tests.gateway_harness import finished, run, running_system
 
@@ -94,19 +95,19 @@ def frame_scripts(draw: st.DrawFn) -> list[Frame]:
 
 
 @pytest.fixture(scope="module")
-def paper_predictor(config: RodfeedConfig, model: Path) -> offline.Predictor:
-    return offline.load_predictor(config, model)
+def paper_predictor(config: RodfeedConfig, model: Path) -> models.Predictor:
+    return models.load_predictor(config, model)
 
 
 @envelope(examples=300)
 @given(frames=frame_scripts(), compensated=st.booleans())
 def test_no_frame_sequence_gets_a_target_past_the_limits(
     config: RodfeedConfig,
-    paper_predictor: offline.Predictor,
+    paper_predictor: models.Predictor,
     frames: list[Frame],
     compensated: bool,
 ) -> None:
-    limits = offline.target_limits(config)
+    limits = models.target_limits(config)
     stats = replay.ReplayStats()
     predictor = paper_predictor if compensated else None
     for line in replay.replay(config, iter(frames), predictor, stats):
@@ -181,7 +182,7 @@ def test_the_running_service_keeps_the_envelope(
                 await system.wait_answer(sequence, finished, timeout_s=15.0)
             await asyncio.sleep(0.1)
             assert gateway.state.value != "fault"
-            limits = offline.target_limits(system.config)
+            limits = models.target_limits(system.config)
             decided = {}
             for record in gateway.history:
                 if record.write_started_s is None:

@@ -263,8 +263,8 @@ pair_values = st.one_of(
 def test_what_rodfeed_command_sends_the_gateway_accepts(
     name: str, pairs: list[str], signed: bool
 ) -> None:
-    from gateway.offline import BadInputError  # noqa: PLC0415
-    from gateway.operator import build_payload  # noqa: PLC0415
+    from gateway.cli.command import build_payload  # noqa: PLC0415
+    from gateway.shared.inputs import BadInputError  # noqa: PLC0415
 
     key = KEY if signed else None
     refused: BadInputError | None = None

@@ -2,8 +2,8 @@
 
 Whatever the teaching file holds (rows, labels of any length and any characters,
 numbers at the ends of the float range), whatever text, numbers and nesting the links
-and the files put into the other parts, the `state` as `gateway.publish` writes it is at
-most `gateway.state.MAX_STATE_BYTES`, and what a page must never get wrong (the state,
+and the files put into the other parts, the `state` as `gateway.telemetry.publish` writes it is at
+most `gateway.service.state.MAX_STATE_BYTES`, and what a page must never get wrong (the state,
 the e-stop, each sensor's health) is whole. End to end: tests/test_state_bound.py.
 """
 
@@ -23,9 +23,15 @@ from drivers.can.devices import DeviceIdentity
 from drivers.can.encoders import SensorHealth, SensorReading, SensorSnapshot
 from drivers.can.frames import NmtState
 from drivers.efort.telegram import RobotMode, RobotStatus
-from gateway.bounded import ELLIPSIS, Fitted, fit, json_size
-from gateway.state import MAX_STATE_BYTES, GatewayState, RobotView, StateView, state_document
-from gateway.taught import LABELS_BYTES, TEACHING_BYTES, TeachingSummary
+from gateway.service.bounded import ELLIPSIS, Fitted, fit, json_size
+from gateway.service.state import (
+    MAX_STATE_BYTES,
+    GatewayState,
+    RobotView,
+    StateView,
+    state_document,
+)
+from gateway.service.taught import LABELS_BYTES, TEACHING_BYTES, TeachingSummary
 from tests.envelope import envelope
 from tests.test_state_bound import WORST_LABEL, published, teaching_file
 

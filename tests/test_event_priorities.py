@@ -20,7 +20,7 @@ from pathlib import Path
 from drivers.mqtt import outbox as mqtt_outbox
 from drivers.mqtt.outbox import Message, Outbox
 from drivers.systemd import Notifier
-from gateway import publish
+from gateway.telemetry import publish
 from tests import deadline
 from tests.broker import BrokerFactory, Observer, broker_factory
 from tests.test_mqtt import BASE, make_link, wait_until

@@ -23,7 +23,7 @@ from compensation.errors import ModelFileError, TeachingDataError
 from compensation.teaching import TEACHING_COLUMNS, parse_query_csv, parse_teaching_csv
 from drivers.files import FileStoreError, append_durable, read_text, write_atomic
 from gateway.errors import CommandError
-from gateway.store import StateStore
+from gateway.service.store import StateStore
 from tests.gateway_harness import run, running_system, wait_for
 from tests.test_cli import rodfeed
 
@@ -195,14 +195,14 @@ def sparse(path: Path, size: int, head: bytes = b"") -> Path:
 def test_the_limits_are_the_stated_ones() -> None:
     import compensation.model_file  # noqa: PLC0415 - names of this change
     import compensation.signing  # noqa: PLC0415
-    import gateway.store  # noqa: PLC0415
+    import gateway.service.store  # noqa: PLC0415
 
     stated = (
         teaching_module.MAX_TEACHING_BYTES,
         teaching_module.MAX_QUERY_BYTES,
         compensation.model_file.MAX_MODEL_BYTES,
-        gateway.store.MAX_CALIBRATION_BYTES,
-        gateway.store.MAX_HEALTH_BYTES,
+        gateway.service.store.MAX_CALIBRATION_BYTES,
+        gateway.service.store.MAX_HEALTH_BYTES,
         compensation.signing.MAX_KEY_BYTES,
     )
     assert stated == (
@@ -341,7 +341,7 @@ def test_read_text_stops_at_its_limit_on_a_pipe(tmp_path: Path) -> None:
 def test_the_teaching_file_is_never_parsed_on_the_event_loop(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from gateway import taught  # noqa: PLC0415
+    from gateway.service import taught  # noqa: PLC0415
 
     on_loop: list[bool] = []
     parsed = taught._parsed
@@ -376,12 +376,12 @@ def test_fit_never_writes_a_model_larger_than_a_reader_takes(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, config: Any
 ) -> None:
     import compensation.model_file  # noqa: PLC0415 - of this change
-    from gateway import offline  # noqa: PLC0415
+    from gateway.shared import fitting  # noqa: PLC0415
 
     monkeypatch.setattr(compensation.model_file, "MAX_MODEL_BYTES", 4096)
     teach = tmp_path / "teach.csv"
     teach.write_text(PAPER)
     out = tmp_path / "model.json"
     with pytest.raises(ModelFileError, match="more than the 4096 a model file may be"):
-        offline.fit(config, teach, out, "kinematic")
+        fitting.fit(config, teach, out, "kinematic")
     assert not out.exists()

@@ -26,15 +26,17 @@ from compensation.registry import MethodSetup
 from compensation.teaching import TeachingSet, format_query_csv, parse_teaching_csv
 from config import RodfeedConfig
 from drivers.sim.truth import GroundTruth
-from gateway import cli, offline
-from gateway.publish import Publisher
-from gateway.state import GatewayState
+from gateway.cli import main as cli
+from gateway.offline import prediction
+from gateway.service.state import GatewayState
+from gateway.shared import fitting, models
+from gateway.telemetry.publish import Publisher
 from tests.conftest import WORKING_HIGH, WORKING_LOW, paper_sector_sensors
 from tests.envelope import envelope
 
 # The paper's 16 taught poses (Table 4), as ../shared/data has them.
 PAPER_DATA = Path(__file__).parent / "fixtures" / "paper-table4-taught.csv"
-METHODS = tuple(offline.METHODS)
+METHODS = tuple(fitting.METHODS)
 # Inside the paper's sector (H 100…200, θ 10…20) and far from it, all in the range: the
 # first two beyond the support distance, the last within it (3 steps), where only the
 # std bound refuses a fitted method.
@@ -203,7 +205,7 @@ def test_the_std_bound_refuses_every_fitted_method(
 @pytest.fixture(scope="module")
 def paper_predictors(
     config: RodfeedConfig, paper_teaching: TeachingSet
-) -> dict[str, offline.Predictor]:
+) -> dict[str, models.Predictor]:
     out = {}
     for bound in (None, 10.0):
         setup = paper_setup(config, bound)
@@ -224,13 +226,13 @@ in_sector = st.tuples(st.floats(75.0, 225.0), st.floats(-135.0, 465.0), st.float
 @given(data=st.data(), queries=st.lists(anywhere | in_sector, min_size=1, max_size=4))
 def test_a_predict_line_is_finite_json_without_mapping(
     config: RodfeedConfig,
-    paper_predictors: dict[str, offline.Predictor],
+    paper_predictors: dict[str, models.Predictor],
     data: st.DataObject,
     queries: list[tuple[float, float, float]],
 ) -> None:
     key = data.draw(st.sampled_from(sorted(paper_predictors)))
     predictor = paper_predictors[key]
-    for answer in offline.predict(
+    for answer in prediction.predict(
         config, predictor, np.array(queries, dtype=float), config.compensation.paper
     ):
         # The producers give finite numbers (or null) themselves: nothing left to map.

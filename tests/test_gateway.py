@@ -241,7 +241,7 @@ def test_a_replaced_sensor_is_refused_until_zeroed(tmp_path: Path, model: Path) 
 
 
 def test_teach_then_refit_without_enough_points_is_an_error(tmp_path: Path) -> None:
-    from gateway.service import GatewayCommandError  # noqa: PLC0415
+    from gateway.service.root import GatewayCommandError  # noqa: PLC0415
 
     async def body() -> None:
         async with running_system(tmp_path, model=None) as system:

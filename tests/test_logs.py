@@ -20,7 +20,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from config.loader import load_layers
-from gateway.logs import setup_logging, startup_lines, writes_to_journal
+from gateway.telemetry.logs import setup_logging, startup_lines, writes_to_journal
 
 STAMP = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} ")
 

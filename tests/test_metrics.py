@@ -27,8 +27,8 @@ from config.links import MetricsConfig
 from drivers.can.encoders import EncoderTracker, SensorSnapshot
 from drivers.can.frames import TpdoPosition
 from drivers.http import HttpEndpoint, HttpError
-from gateway.metrics import LATENCY_BUCKETS_S, GatewayMetrics, MqttView
-from gateway.state import GatewayState
+from gateway.service.state import GatewayState
+from gateway.telemetry.metrics import LATENCY_BUCKETS_S, GatewayMetrics, MqttView
 from tests.deadline import eventually, run
 
 

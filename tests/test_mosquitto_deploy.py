@@ -28,7 +28,7 @@ import pytest
 
 from drivers.mqtt import Command, MqttLink
 from gateway import __version__
-from gateway.discovery import discovery_configs
+from gateway.telemetry.discovery import discovery_configs
 from tests import deadline
 from tests.broker import Broker, BrokerTls, Observer, free_port, require_mosquitto
 from tests.certs import CertificateAuthority, Leaf
@@ -597,7 +597,7 @@ def test_every_shipped_file_bounds_the_packet_size() -> None:
     assert shipped_setting("max_packet_size", conf) == MAX_PACKET_BYTES
     assert shipped_setting("bridge_max_packet_size", bridge) == MAX_PACKET_BYTES
     from drivers.mqtt.link import MAX_PUBLISH_BYTES  # noqa: PLC0415
-    from gateway.state import MAX_STATE_BYTES  # noqa: PLC0415
+    from gateway.service.state import MAX_STATE_BYTES  # noqa: PLC0415
 
     # The largest message rodfeed sends, with room: the state, and any publish at all.
     assert MAX_STATE_BYTES == LARGEST_STATE_BYTES

@@ -26,8 +26,9 @@ from drivers.efort.fake_robot import FakeRobot
 from drivers.efort.mailbox import MailboxClient
 from drivers.efort.status_client import StatusClient
 from drivers.lifecycle import AsyncLifecycle
-from gateway import offline, replay
-from gateway.service import Gateway, Links
+from gateway.offline import replay
+from gateway.service.root import Gateway, Links
+from gateway.shared import models
 from tests import deadline
 
 FIXTURES = Path(__file__).parent / "fixtures" / "can"
@@ -118,7 +119,7 @@ def test_replay_and_the_live_gateway_answer_alike(tmp_path: Path, model: Path, n
             return port.sent, list(robot.received), config
 
     sent, received, config = deadline.run(body(), 120.0)
-    predictor = offline.load_predictor(config, model)
+    predictor = models.load_predictor(config, model)
     lines = list(replay.replay(config, iter(frames), predictor))
 
     # Frame by frame: the NMT starts the reducer asks for, and nothing else but answers.

@@ -28,7 +28,8 @@ from drivers.sim.faults import PlcRequestScript
 from drivers.sim.motion import Hold, Motion, MoveTo, random_motion
 from drivers.sim.sensors import SensorTruth
 from drivers.sim.traffic import SimulatedRig
-from gateway import offline, replay
+from gateway.offline import replay
+from gateway.shared import models
 from tests.envelope import envelope
 from tests.gateway_harness import FEED_AT, finished, run, running_system, wait_for
 
@@ -64,7 +65,7 @@ def _with_second_sender(frames: list[Frame], start_s: float, offset_counts: int)
 def test_a_second_sender_on_the_angle_tpdo_is_refused_in_replay(
     config: RodfeedConfig, model: Path
 ) -> None:
-    predictor = offline.load_predictor(config, model)
+    predictor = models.load_predictor(config, model)
     clean = _rig_frames(config, 6.0, [1.0, 4.0])
     lines = list(replay.replay(config, iter(clean), predictor))
     assert [line["outcome"] for line in lines] == ["target", "target"]

@@ -15,8 +15,8 @@ import pytest
 from compensation import registry
 from compensation.teaching import parse_teaching_csv
 from config import RodfeedConfig
-from gateway import offline
-from gateway.progress import bar
+from gateway.cli.progress import bar
+from gateway.shared import fitting
 from tests.test_cli import RODFEED
 
 PLANNED = 40  # above AUTO_MIN_POSES: auto cross-validates
@@ -48,7 +48,7 @@ def test_a_fit_reports_as_many_steps_as_it_announced(
     path = teaching_files["grid" if method == "paper" else "planned"]
     teaching = parse_teaching_csv(path.read_text(), str(path), config.sensors)
     said: list[str] = []
-    offline.fit_model(config, teaching, method, str(path), said.append)
+    fitting.fit_model(config, teaching, method, str(path), said.append)
     assert len(said) == registry.fit_steps(method, len(teaching)), said
     assert all(said)
     assert len(set(said)) == len(said)  # each step says what it is

@@ -12,8 +12,8 @@ from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
 from compensation.teaching import format_teaching_csv
 from config import RodfeedConfig
-from gateway import offline
-from gateway.refit import fit_apart
+from gateway.service.refit import fit_apart
+from gateway.shared import fitting
 from tests.conftest import make_teaching, rigid_error
 
 
@@ -28,7 +28,7 @@ def test_the_child_fits_and_writes_the_model(
     assert json.loads(model.read_text())["method"] == "paper"
     # The model the child wrote is the one this process fits.
     here = tmp_path / "here.json"
-    offline.fit(config, teach, here, "paper")
+    fitting.fit(config, teach, here, "paper")
     assert json.loads(here.read_text())["parameters"] == json.loads(model.read_text())["parameters"]
 
 

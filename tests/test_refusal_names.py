@@ -13,9 +13,9 @@ from drivers.can.encoders import SensorHealth
 from drivers.can.frames import Outcome, encode_emcy, encode_tpdo
 from drivers.can.reducer import CanReducer
 from drivers.sim.faults import ClearEmergency, RaiseEmergency
-from gateway import offline
-from gateway.discovery import LAST_FEED_OPTIONS
-from gateway.feed import FeedPlanner
+from gateway.service.feed import FeedPlanner
+from gateway.shared import models
+from gateway.telemetry.discovery import LAST_FEED_OPTIONS
 from tests.gateway_harness import run, running_system, wait_for
 
 
@@ -62,7 +62,7 @@ def test_only_the_emergency_has_a_name_of_its_own(config: RodfeedConfig, model: 
         else:
             assert health.refusal_name == (None if outcome is None else outcome.name.lower())
     # The decision carries it; a stale sensor is still sensor_stale.
-    planner = FeedPlanner.from_config(config, offline.load_predictor(config, model))
+    planner = FeedPlanner.from_config(config, models.load_predictor(config, model))
     reducer = CanReducer(config.can, config.sensors)
     reducer.start(0.0)
     stale = planner.decide(reducer.snapshot(0.0))

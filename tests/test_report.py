@@ -8,7 +8,13 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from gateway.report import MAX_BINS, MIN_PER_BIN, TOLERANCE_MM, binned, colour_scale_mm
+from gateway.commissioning.report import (
+    MAX_BINS,
+    MIN_PER_BIN,
+    TOLERANCE_MM,
+    binned,
+    colour_scale_mm,
+)
 
 errors = arrays(
     np.float64,

@@ -45,8 +45,9 @@ from drivers.can import CanOpenError, udp_multicast
 from drivers.can.bus import PythonCanPort
 from drivers.can.frames import CanLayout, Frame, PlcAnswer, classify
 from drivers.efort.fake_robot import FakeRobot
-from gateway import commissioning, offline
-from gateway.sim_rig import SimRigOptions, build_rig, plc_schedule
+from gateway.commissioning import plan as commissioning
+from gateway.demo.sim_rig import SimRigOptions, build_rig, plc_schedule
+from gateway.shared import fitting
 from tests.broker import Broker, Observer, broker, broker_factory
 from tests.can_buses import VCAN0
 from tests.canopen_tap import (
@@ -63,7 +64,7 @@ from tests.test_cli import RODFEED
 
 __all__ = ["broker", "broker_factory"]  # fixtures, re-exported for pytest
 
-SEED = 4  # its first stop after the start is about 3 s in (gateway/sim_rig.py)
+SEED = 4  # its first stop after the start is about 3 s in (gateway/demo/sim_rig.py)
 PLACED = [0x00, 0x01, 0x02]
 REFUSED = [0x81]
 POSITION_TOLERANCE_MM = 2.0  # as `rodfeed demo` judges a placement
@@ -103,7 +104,7 @@ def rehearsal_model(tmp_path_factory: pytest.TempPathFactory, config: RodfeedCon
     teach = root / "teach.csv"
     teach.write_text(format_teaching_csv(teaching))
     model = root / "model.json"
-    offline.fit(config, teach, model, "paper")
+    fitting.fit(config, teach, model, "paper")
     return model
 
 

@@ -3,9 +3,10 @@
 A dashboard drops a message over 256 KiB (`gateway.dashboard.fields.MAX_PAYLOAD_BYTES`):
 a state that grew past it once the teaching file was large (every label was in it) left
 every page showing the last state it took, `ready` and e-stop clear included. The
-document is now fitted part by part (`gateway.state.BUDGETS`, `gateway.bounded`). Here
-the whole gateway, on a real broker, with a teaching file of 100 000 rows of the worst
-labels; generated documents, summaries and values: tests/test_envelope_state.py.
+document is now fitted part by part (`gateway.service.state.BUDGETS`,
+`gateway.service.bounded`). Here the whole gateway, on a real broker, with a teaching
+file of 100 000 rows of the worst labels; generated documents, summaries and values:
+tests/test_envelope_state.py.
 """
 
 from __future__ import annotations
@@ -16,10 +17,10 @@ from typing import Any
 
 from compensation.teaching import TEACHING_COLUMNS
 from drivers.mqtt import MqttLink
-from gateway.payloads import tidy
-from gateway.publish import STATUS_CHARS, status_line
-from gateway.state import GatewayState
-from gateway.store import MAX_HEALTH_BYTES, StateStore, read_health
+from gateway.service.state import GatewayState
+from gateway.service.store import MAX_HEALTH_BYTES, StateStore, read_health
+from gateway.telemetry.payloads import tidy
+from gateway.telemetry.publish import STATUS_CHARS, status_line
 from tests.broker import Broker, Observer, broker, broker_factory
 from tests.gateway_harness import run, running_system
 
@@ -33,7 +34,7 @@ WORST_LABEL = "\U0001f600" * 40 + "é\u2028\x7f" * 8
 
 
 def published(document: dict[str, Any]) -> bytes:
-    """The `state` as `gateway.publish` writes it."""
+    """The `state` as `gateway.telemetry.publish` writes it."""
     return json.dumps(tidy(json.loads(json.dumps(document, default=str)))).encode()
 
 

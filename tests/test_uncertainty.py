@@ -23,7 +23,7 @@ from compensation.methods import (
 )
 from compensation.teaching import TeachingSet, format_teaching_csv
 from config import RodfeedConfig
-from gateway import offline
+from gateway.shared import fitting
 from tests.conftest import WORKING_HIGH, WORKING_LOW
 from tests.gateway_harness import run, running_system
 from tests.test_cli import at, lines, rodfeed
@@ -149,7 +149,7 @@ def test_a_refused_region_is_0x84_over_can(
 ) -> None:
     teach, model = tmp_path / "teach.csv", tmp_path / "model.json"
     teach.write_text(format_teaching_csv(corner_teaching(chain)))
-    offline.fit(config, teach, model, "kinematic+gp")
+    fitting.fit(config, teach, model, "kinematic+gp")
     # Only the std rule refuses: the support distance is set out of the way.
     extra = "max_support_distance = 1000.0"
 

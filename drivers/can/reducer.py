@@ -3,7 +3,7 @@
 Frame and time in; sensor state, PLC requests and actions out. It owns the
 classification of frames (`frames.classify`), the encoder tracker, the PLC request
 tracker and the bus state, and it is the only thing that turns frames into meaning:
-the live gateway (`gateway.service`) drives it with its clock and sends what it says;
+the live gateway (`gateway.service.root`) drives it with its clock and sends what it says;
 `rodfeed replay` drives it with a log's timestamps and judges what it says. So a log
 is judged exactly as the rig would have judged it, by construction.
 

@@ -8,7 +8,7 @@ It holds
 * events, bounded by ``event_buffer``: kept while the broker is away, delivered at QoS 1
   in order; when full, the oldest event of the lowest `Priority` held is dropped (and
   counted in `events_dropped`), so chatter never pushes out an event that matters (the
-  gateway's table of which is which: `gateway.publish.EVENT_PRIORITY`);
+  gateway's table of which is which: `gateway.telemetry.publish.EVENT_PRIORITY`);
 * other messages (telemetry, command results), bounded by ``queue_size``: telemetry is
   dropped while offline (counted in `dropped`), results are kept for the next connection.
 """

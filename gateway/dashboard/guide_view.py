@@ -1,7 +1,7 @@
 """The commissioning guide's progress, as the page shows it (pure).
 
 `commissioning_view` reads the retained ``rodfeed/<rig>/commissioning`` payload of
-`rodfeed commission` (gateway/commission.py: plan_id, n, k, next, distance,
+`rodfeed commission` (gateway/commissioning/session.py: plan_id, n, k, next, distance,
 within_tolerance, phase, message, verdict, …; also the names N and next_pose).
 """
 
@@ -15,7 +15,7 @@ from gateway.dashboard.fields import finite, first, integer, mapping, text
 
 
 def commissioning_view(body: Mapping[str, Any] | None) -> dict[str, Any] | None:
-    """The guide's progress for the page (`gateway.commission`'s retained payload:
+    """The guide's progress for the page (`gateway.commissioning.session`'s retained payload:
     plan_id, n, k, next, distance, within_tolerance, phase, message, verdict, …, and
     the older names N, next_pose); None when there is no guide."""
     if body is None:
