@@ -41,8 +41,6 @@ FAST_TESTS: dict[str, tuple[str, ...]] = {
     "msgpack": ("tests/test_sim_rig_process.py",),
     "canopen": ("tests/test_canopen_devices.py", "tests/test_canopen_live.py"),
     "pydantic": ("tests/test_config.py",),
-    # rodfeed imports pydantic-settings nowhere; the configuration tests are the nearest.
-    "pydantic-settings": ("tests/test_config.py",),
     "tomlkit": ("tests/test_config_show.py",),
     "prometheus-client": ("tests/test_metrics.py",),
     "aiohttp": ("tests/test_metrics.py",),

@@ -30,8 +30,6 @@ from config.loader import load_layers
 from drivers.files import FileStoreError
 from gateway.cli import parser as cli_parser
 from gateway.cli.parser import FAULT_FLAGS, Command, Parser, UsageError
-from gateway.offline import calibration, geometry, prediction, replay, signing
-from gateway.shared import fitting, keys, models
 
 EXIT_OK = 0
 EXIT_RUNTIME = 1
@@ -63,11 +61,15 @@ def _emit(obj: dict[str, Any]) -> None:
 
 
 def _cmd_pose(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    from gateway.offline import geometry  # noqa: PLC0415
+
     _emit(geometry.pose(config, args.height, args.translation, args.angle))
     return EXIT_OK
 
 
 def _cmd_calibrate(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    from gateway.offline import calibration  # noqa: PLC0415
+
     _emit(
         calibration.calibrate(
             config,
@@ -83,6 +85,7 @@ def _cmd_calibrate(config: RodfeedConfig, args: argparse.Namespace) -> int:
 
 def _cmd_fit(config: RodfeedConfig, args: argparse.Namespace) -> int:
     from gateway.cli.progress import bar  # noqa: PLC0415 - rich, only for a terminal
+    from gateway.shared import fitting, keys  # noqa: PLC0415
 
     method = args.method or config.compensation.default_method
     if args.line_fit is not None:
@@ -107,11 +110,17 @@ def _cmd_fit(config: RodfeedConfig, args: argparse.Namespace) -> int:
 
 
 def _cmd_sign_model(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    from gateway.offline import signing  # noqa: PLC0415
+    from gateway.shared import keys  # noqa: PLC0415
+
     _emit(signing.sign_model(args.model, keys.read_signing_key(args.key)))
     return EXIT_OK
 
 
 def _cmd_predict(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    from gateway.offline import prediction  # noqa: PLC0415
+    from gateway.shared import models  # noqa: PLC0415
+
     single = args.input is None
     if single and None in (args.height, args.translation, args.angle):
         raise UsageError("rodfeed predict: give --height, --translation and --angle, or --input")
@@ -193,6 +202,8 @@ def _cmd_evaluate(config: RodfeedConfig, args: argparse.Namespace) -> int:
 
 
 def _cmd_methods(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    from gateway.shared import fitting  # noqa: PLC0415
+
     for name, summary in fitting.METHODS.items():
         _emit(
             {
@@ -258,6 +269,8 @@ def _cmd_dashboard(config: RodfeedConfig, args: argparse.Namespace) -> int:
 
 
 def _cmd_replay(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    from gateway.offline import replay  # noqa: PLC0415
+
     predictor = replay.load_predictor(config, args.model)
     stats = replay.ReplayStats()
     for line in replay.replay(config, replay.read_log(args.log), predictor, stats):
@@ -428,7 +441,11 @@ def _cmd_demo(config: RodfeedConfig, args: argparse.Namespace) -> int:
 
 
 def build_parser() -> Parser:
-    """The parser over this module's commands, looked up when it is built."""
+    """The parser over this module's commands, looked up when it is built.
+
+    Each command imports its room when it runs, not this module: `rodfeed run` loads
+    neither the offline tools, nor replay, nor commissioning, nor the demos (the daemon's
+    memory and start-up; tests/… checks the daemon's modules)."""
     commands: dict[str, Command] = {
         "pose": _cmd_pose,
         "calibrate": _cmd_calibrate,

@@ -11,7 +11,7 @@ import argparse
 import math
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any, NoReturn, TypeAlias
 
 from compensation.sensors import COUNT_MAX, COUNT_MIN
 from config import RodfeedConfig
@@ -142,25 +142,21 @@ FAULT_FLAGS = {
 }
 
 
-def build_parser(commands: Mapping[str, Command]) -> Parser:
-    common = Parser(add_help=False)
-    common.add_argument(
-        "--config",
-        type=Path,
-        metavar="PATH",
-        help="TOML configuration (default: the shipped ZDY4500LK setup)",
-    )
-    parser = Parser(prog="rodfeed", description="Drill-rod feed positioning for drilling rigs.")
-    parser.add_argument("--version", action="version", version=f"rodfeed {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
-    sub.required = True
+# argparse names no public type for what add_subparsers returns.
+Subparsers: TypeAlias = "argparse._SubParsersAction[Parser]"
+# A command's grammar: its subparser added to `sub`, `run` its function.
+Grammar: TypeAlias = Callable[[Subparsers, "Parser", Command], None]
 
+
+def _pose(sub: Subparsers, common: Parser, run: Command) -> None:
     p = sub.add_parser("pose", parents=[common], help="theoretical feed pose for sensor values")
     p.add_argument("--height", type=_float, required=True, metavar="H", help="lift, mm")
     p.add_argument("--translation", type=_float, required=True, metavar="L", help="feed, mm")
     p.add_argument("--angle", type=_float, required=True, metavar="T", help="platform, degrees")
-    p.set_defaults(run=commands["pose"])
+    p.set_defaults(run=run)
 
+
+def _calibrate(sub: Subparsers, common: Parser, run: Command) -> None:
     p = sub.add_parser("calibrate", parents=[common], help="two-point sensor coefficient")
     p.add_argument("--counts", type=_count, nargs=2, required=True, metavar=("N1", "N2"))
     p.add_argument(
@@ -182,8 +178,10 @@ def build_parser(commands: Mapping[str, Command]) -> Parser:
         metavar="N",
         help="a count to read with the factory and corrected k (repeatable)",
     )
-    p.set_defaults(run=commands["calibrate"])
+    p.set_defaults(run=run)
 
+
+def _fit(sub: Subparsers, common: Parser, run: Command) -> None:
     p = sub.add_parser("fit", parents=[common], help="build a compensation model")
     p.add_argument("teaching", type=Path, metavar="TEACH.csv")
     p.add_argument("--out", type=Path, required=True, metavar="MODEL.json")
@@ -206,8 +204,10 @@ def build_parser(commands: Mapping[str, Command]) -> Parser:
         help="fit rows farther from their theoretical pose than [teaching] "
         "max_deviation_mm/_deg (refused otherwise, each named)",
     )
-    p.set_defaults(run=commands["fit"])
+    p.set_defaults(run=run)
 
+
+def _sign_model(sub: Subparsers, common: Parser, run: Command) -> None:
     p = sub.add_parser(
         "sign-model",
         parents=[common],
@@ -221,8 +221,10 @@ def build_parser(commands: Mapping[str, Command]) -> Parser:
         metavar="KEY.pem",
         help="the commissioning authority's private key (Ed25519 PEM, mode 600)",
     )
-    p.set_defaults(run=commands["sign-model"])
+    p.set_defaults(run=run)
 
+
+def _predict(sub: Subparsers, common: Parser, run: Command) -> None:
     p = sub.add_parser("predict", parents=[common], help="compensated feed poses")
     p.add_argument("model", type=Path, metavar="MODEL.json")
     p.add_argument("--height", type=_float, metavar="H")
@@ -230,8 +232,10 @@ def build_parser(commands: Mapping[str, Command]) -> Parser:
     p.add_argument("--angle", type=_float, metavar="T")
     p.add_argument("--input", type=Path, metavar="QUERIES.csv")
     p.add_argument("--eta", metavar="E1,E2", help="distance and direction weights, sum 1")
-    p.set_defaults(run=commands["predict"])
+    p.set_defaults(run=run)
 
+
+def _replay(sub: Subparsers, common: Parser, run: Command) -> None:
     p = sub.add_parser("replay", parents=[common], help="a recorded CAN log through the live path")
     p.add_argument("log", type=Path, metavar="LOG", help="candump -L .log, .asc, .blf, …")
     p.add_argument(
@@ -245,8 +249,10 @@ def build_parser(commands: Mapping[str, Command]) -> Parser:
         action="store_true",
         help='end with a {"summary": …} line: frames, malformed frames skipped, requests',
     )
-    p.set_defaults(run=commands["replay"])
+    p.set_defaults(run=run)
 
+
+def _run(sub: Subparsers, common: Parser, run: Command) -> None:
     p = sub.add_parser("run", parents=[common], help="the gateway daemon")
     p.add_argument(
         "--log-level",
@@ -255,16 +261,20 @@ def build_parser(commands: Mapping[str, Command]) -> Parser:
         type=str.lower,
         help="the least severe lines logged (default info)",
     )
-    p.set_defaults(run=commands["run"])
+    p.set_defaults(run=run)
 
+
+def _config(sub: Subparsers, common: Parser, run: Command) -> None:
     p = sub.add_parser("config", help="the configuration")
     config_sub = p.add_subparsers(dest="config_command", metavar="ACTION", parser_class=Parser)
     config_sub.required = True
     p = config_sub.add_parser(
         "show", parents=[common], help="the effective configuration, each value's origin"
     )
-    p.set_defaults(run=commands["config show"])
+    p.set_defaults(run=run)
 
+
+def _health(sub: Subparsers, common: Parser, run: Command) -> None:
     p = sub.add_parser("health", parents=[common], help="is the running gateway healthy?")
     p.add_argument(
         "--max-age",
@@ -273,8 +283,10 @@ def build_parser(commands: Mapping[str, Command]) -> Parser:
         metavar="S",
         help="seconds since its last heartbeat (default 10)",
     )
-    p.set_defaults(run=commands["health"])
+    p.set_defaults(run=run)
 
+
+def _fake_robot(sub: Subparsers, common: Parser, run: Command) -> None:
     p = sub.add_parser("fake-robot", parents=[common], help="the fake EFORT controller")
     p.add_argument("--host", metavar="H", help="address to listen on (default: robot.host)")
     p.add_argument("--status-port", type=_port, metavar="P", help="status telegram port")
@@ -291,8 +303,10 @@ def build_parser(commands: Mapping[str, Command]) -> Parser:
     p.add_argument("--ack-delay-ms", type=_non_negative, default=0.0, metavar="MS")
     p.add_argument("--speed-mm-s", type=_positive, default=500.0, metavar="V")
     p.add_argument("--speed-deg-s", type=_positive, default=90.0, metavar="W")
-    p.set_defaults(run=commands["fake-robot"])
+    p.set_defaults(run=run)
 
+
+def _sim_rig(sub: Subparsers, common: Parser, run: Command) -> None:
     p = sub.add_parser(
         "sim-rig", parents=[common], help="the simulated rig on a CAN bus, for `rodfeed run`"
     )
@@ -315,8 +329,10 @@ def build_parser(commands: Mapping[str, Command]) -> Parser:
         metavar="S",
         help="the PLC asks for a feed at a stop every S seconds (default: never)",
     )
-    p.set_defaults(run=commands["sim-rig"])
+    p.set_defaults(run=run)
 
+
+def _demo(sub: Subparsers, common: Parser, run: Command) -> None:
     p = sub.add_parser("demo", parents=[common], help="the method on a simulated rig")
     p.add_argument("--seed", type=_seed, default=1, metavar="N", help="simulated rig (default 1)")
     p.add_argument(
@@ -336,8 +352,10 @@ def build_parser(commands: Mapping[str, Command]) -> Parser:
         action="store_true",
         help="only the worked numbers of the method, no live system",
     )
-    p.set_defaults(run=commands["demo"])
+    p.set_defaults(run=run)
 
+
+def _evaluate(sub: Subparsers, common: Parser, run: Command) -> None:
     p = sub.add_parser("evaluate", parents=[common], help="errors of methods on held-out poses")
     p.add_argument("teaching", type=Path, metavar="TEACH.csv")
     p.add_argument("heldout", type=Path, metavar="HELDOUT.csv")
@@ -348,8 +366,10 @@ def build_parser(commands: Mapping[str, Command]) -> Parser:
         help=f"repeatable (default: all): {', '.join(METHOD_NAMES)}",
     )
     p.add_argument("--report", type=Path, metavar="DIR", help="write report.md and plots here")
-    p.set_defaults(run=commands["evaluate"])
+    p.set_defaults(run=run)
 
+
+def _plan(sub: Subparsers, common: Parser, run: Command) -> None:
     p = sub.add_parser("plan", parents=[common], help="sensor positions worth teaching")
     p.add_argument(
         "--budget",
@@ -366,8 +386,10 @@ def build_parser(commands: Mapping[str, Command]) -> Parser:
     )
     p.add_argument("--seed", type=_seed, default=0, metavar="N")
     p.add_argument("--out", type=Path, metavar="PLAN.csv", help="(default: stdout)")
-    p.set_defaults(run=commands["plan"])
+    p.set_defaults(run=run)
 
+
+def _simulate(sub: Subparsers, common: Parser, run: Command) -> None:
     p = sub.add_parser(
         "simulate", parents=[common], help="the simulated rig teaches a plan (or gives true poses)"
     )
@@ -378,11 +400,15 @@ def build_parser(commands: Mapping[str, Command]) -> Parser:
     p.add_argument(
         "--exact", action="store_true", help="no teaching noise: the true poses (a held-out set)"
     )
-    p.set_defaults(run=commands["simulate"])
+    p.set_defaults(run=run)
 
+
+def _methods(sub: Subparsers, common: Parser, run: Command) -> None:
     p = sub.add_parser("methods", parents=[common], help="list the compensation methods")
-    p.set_defaults(run=commands["methods"])
+    p.set_defaults(run=run)
 
+
+def _command(sub: Subparsers, common: Parser, run: Command) -> None:
     p = sub.add_parser(
         "command", parents=[common], help="send one MQTT command to the gateway, print its result"
     )
@@ -396,8 +422,10 @@ def build_parser(commands: Mapping[str, Command]) -> Parser:
         metavar="S",
         help="seconds to wait for the result (default 60)",
     )
-    p.set_defaults(run=commands["command"])
+    p.set_defaults(run=run)
 
+
+def _dashboard(sub: Subparsers, common: Parser, run: Command) -> None:
     p = sub.add_parser(
         "dashboard", parents=[common], help="the operators' web page, a client of the broker"
     )
@@ -410,8 +438,10 @@ def build_parser(commands: Mapping[str, Command]) -> Parser:
         action="store_true",
         help="read the operator's password (terminal or stdin), print its hash and exit",
     )
-    p.set_defaults(run=commands["dashboard"])
+    p.set_defaults(run=run)
 
+
+def _commission(sub: Subparsers, common: Parser, run: Command) -> None:
     p = sub.add_parser(
         "commission", parents=[common], help="the commissioning guide through a plan (§13)"
     )
@@ -433,5 +463,45 @@ def build_parser(commands: Mapping[str, Command]) -> Parser:
         help="keep one pose in N back to check the fit, those best covered (0: none; default 5)",
     )
     p.add_argument("--key-file", type=Path, metavar="K", help="sign with this command key")
-    p.set_defaults(run=commands["commission"])
+    p.set_defaults(run=run)
+
+
+# Each command's grammar, in the order `rodfeed --help` lists them.
+GRAMMARS: dict[str, Grammar] = {
+    "pose": _pose,
+    "calibrate": _calibrate,
+    "fit": _fit,
+    "sign-model": _sign_model,
+    "predict": _predict,
+    "replay": _replay,
+    "run": _run,
+    "config show": _config,
+    "health": _health,
+    "fake-robot": _fake_robot,
+    "sim-rig": _sim_rig,
+    "demo": _demo,
+    "evaluate": _evaluate,
+    "plan": _plan,
+    "simulate": _simulate,
+    "methods": _methods,
+    "command": _command,
+    "dashboard": _dashboard,
+    "commission": _commission,
+}
+
+
+def build_parser(commands: Mapping[str, Command]) -> Parser:
+    common = Parser(add_help=False)
+    common.add_argument(
+        "--config",
+        type=Path,
+        metavar="PATH",
+        help="TOML configuration (default: the shipped ZDY4500LK setup)",
+    )
+    parser = Parser(prog="rodfeed", description="Drill-rod feed positioning for drilling rigs.")
+    parser.add_argument("--version", action="version", version=f"rodfeed {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
+    sub.required = True
+    for name, grammar in GRAMMARS.items():
+        grammar(sub, common, commands[name])
     return parser

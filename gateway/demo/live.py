@@ -49,7 +49,7 @@ from drivers.sim.truth import (
     operator_stops,
     teach_positions,
 )
-from gateway.cli.terminal import make_console, make_table
+from gateway.demo.terminal import make_console, make_table
 from gateway.commissioning.plan import plan
 from gateway.service.feed import Decision
 from gateway.service.root import FeedRecord, Gateway, Links

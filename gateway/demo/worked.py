@@ -17,7 +17,7 @@ from compensation.sensors import corrected_value, two_point_calibration
 from compensation.teaching import TeachingSet
 from config.schema import RodfeedConfig
 from drivers.sim.truth import GroundTruth, operator_stops
-from gateway.cli.terminal import heading, make_console, make_table
+from gateway.demo.terminal import heading, make_console, make_table
 from gateway.commissioning.plan import plan
 from gateway.offline import geometry
 from gateway.shared import fitting, models, poses
