@@ -152,6 +152,8 @@ def _check_reachable(queries: QuerySet, config: RodfeedConfig, source: str) -> N
 # --- evaluate -------------------------------------------------------------------------
 
 
+# Longer than a screen: read, fit every method, judge each on the held-out poses: one pass
+# whose steps share the parsed files.
 def evaluate(
     config: RodfeedConfig,
     teach_path: Path,

@@ -124,6 +124,7 @@ def binned(distance: np.ndarray, error: np.ndarray) -> tuple[np.ndarray, np.ndar
     return centre, median, p95
 
 
+# Longer than a screen: one figure, drawn step by step (maps per band, colour scale, taught poses).
 def _error_maps(config: RodfeedConfig, data: ReportData, directory: Path) -> list[tuple[str, str]]:
     import matplotlib.pyplot as plt  # noqa: PLC0415
 
@@ -248,6 +249,7 @@ def _against_distance(config: RodfeedConfig, data: ReportData, directory: Path) 
     _save(fig, directory / "error-vs-distance.png")
 
 
+# Longer than a screen: one figure and its page lines, drawn step by step.
 def refusal_section(data: ReportData, directory: Path) -> list[str]:
     """The refused against the answered, per fitted method that refused anything: a plot
     (refusals.png: error against support distance, and against the predictive std where

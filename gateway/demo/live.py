@@ -49,8 +49,8 @@ from drivers.sim.truth import (
     operator_stops,
     teach_positions,
 )
-from gateway.demo.terminal import make_console, make_table
 from gateway.commissioning.plan import plan
+from gateway.demo.terminal import make_console, make_table
 from gateway.service.feed import Decision
 from gateway.service.root import FeedRecord, Gateway, Links
 from gateway.shared import fitting, models
@@ -154,6 +154,8 @@ def _view(gateway: Gateway, result: DemoResult, elapsed_s: float, duration_s: fl
     return Group(sensors, feeds)
 
 
+# Longer than a screen: the live demo's whole script, read top to bottom: each part started, watched
+# and stopped in the order a person watching it sees.
 async def _run(
     config: RodfeedConfig,
     duration_s: float,

@@ -189,6 +189,8 @@ async def _plc(
         sent(request, rig_time())
 
 
+# Longer than a screen: one live loop and the tasks beside it, sharing the rig's state; cut apart,
+# each piece would need that state handed round.
 async def serve_sim_rig(
     config: RodfeedConfig,
     options: SimRigOptions,

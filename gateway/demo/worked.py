@@ -17,8 +17,8 @@ from compensation.sensors import corrected_value, two_point_calibration
 from compensation.teaching import TeachingSet
 from config.schema import RodfeedConfig
 from drivers.sim.truth import GroundTruth, operator_stops
-from gateway.demo.terminal import heading, make_console, make_table
 from gateway.commissioning.plan import plan
+from gateway.demo.terminal import heading, make_console, make_table
 from gateway.offline import geometry
 from gateway.shared import fitting, models, poses
 
@@ -30,6 +30,7 @@ PAPER_CALIBRATIONS = (
 PAPER_POSES = ((100.02, -110.7, 20.04), (199.82, 439.9, 19.84))
 
 
+# Longer than a screen: the worked example's printed story, section after section.
 def run_demo(config: RodfeedConfig, seed: int, interactive: bool, held_out: int = 2000) -> int:
     plain = not interactive
     console = make_console(interactive, width=100)

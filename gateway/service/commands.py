@@ -78,6 +78,8 @@ class Commands:
 
     # -- teach -------------------------------------------------------------------------
 
+    # Longer than a screen: the teach command's checks in the order they refuse (idempotence,
+    # readiness, sensors, robot pose, distance), then one durable append.
     async def teach(self, label: str = "", refit: bool = False) -> dict[str, Any]:
         """Record the corrected sensors and the robot's reported pose as a taught pose.
 

@@ -306,6 +306,9 @@ class FeedCycle:
             await task
         raise _AbortedError
 
+    # Longer than a screen: the safety checks of one feed in the order they must happen (decide,
+    # interlocks, limits, abort latch, then each handshake step); cut apart, that order
+    # would be spread over functions that each look harmless alone.
     async def _cycle(self, record: FeedRecord) -> None:
         self._check_abort(record)
         decision = self._decide()

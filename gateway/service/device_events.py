@@ -91,6 +91,8 @@ def _used(usable: bool, message: str) -> str:
     return "used as it is" if usable else "not used: " + message
 
 
+# Longer than a screen: one branch per verdict of an identification, in the order their events
+# are published; a table would hide that order.
 def judged_events(output: DeviceJudged, expected_serial: int | None) -> list[Event]:
     """The events of one finished identification, in the order they are published."""
     report, verdict, sensor = output.report, output.verdict, output.sensor

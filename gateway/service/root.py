@@ -88,6 +88,8 @@ __all__ = [
 
 
 class Gateway:
+    # Longer than a screen: the composition root builds every part here and nowhere else, so
+    # that what depends on what reads in one place.
     def __init__(
         self,
         config: RodfeedConfig,

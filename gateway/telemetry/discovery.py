@@ -54,6 +54,7 @@ def entity_id(component: str, rig_id: str, name: str) -> str:
     return f"{component}.{slug}"
 
 
+# Longer than a screen: one entry per Home Assistant entity, listed as the operator sees them.
 def discovery_configs(config: RodfeedConfig, sw_version: str) -> dict[str, Config]:
     """Topic → config of every entity; empty when ``[mqtt] discovery_prefix`` is empty."""
     prefix = config.mqtt.discovery_prefix
