@@ -807,7 +807,15 @@ def test_the_page_over_https_logs_in_with_a_secure_cookie_and_aborts_without(
         expect.set_options(timeout=10_000)
         with Observer(broker).connect() as observer:
             observer.publish(f"{BASE}/status", "online", retain=True)
-            observer.publish(f"{BASE}/state", json.dumps(STATE_READY), retain=True)
+
+            async def live_state() -> None:
+                # As a gateway does, every period: a state said once goes "unknown" on the
+                # page a few periods later, and a loaded machine's browser can be slower.
+                while True:
+                    observer.publish(f"{BASE}/state", json.dumps(STATE_READY), retain=True)
+                    await asyncio.sleep(0.2)
+
+            publisher = asyncio.create_task(live_state())
             async with dashboard_process(config) as url, browser(chromium) as launched:
                 assert url.startswith("https://")
                 # The test's own CA is not the browser's: its errors are ignored, and the
@@ -830,6 +838,7 @@ def test_the_page_over_https_logs_in_with_a_secure_cookie_and_aborts_without(
                 assert cookie["httpOnly"] is True
                 assert cookie["sameSite"] == "Strict"
                 await context.close()
+            publisher.cancel()
 
     run(body(), 90.0)
 

@@ -7,6 +7,7 @@ with the matching private key. Keys are made as docs/cli.md says, with openssl."
 
 from __future__ import annotations
 
+import asyncio
 import json
 import shutil
 import subprocess
@@ -287,7 +288,9 @@ def test_the_gateway_refuses_a_shifted_model_at_reload_and_serves_on(
         assert await system.feed(PlcCommand.FEED, rod=2) == [0x84]
         assert len(system.robot.received) == 1
         # Signed again by the authority: taken at the next reload.
-        rodfeed("sign-model", signed, "--key", keys["private"])
+        # In a thread: a command line of seconds must not stall the loop the simulated
+        # rig shares, which would then send its missed PDOs in one burst (two senders).
+        await asyncio.to_thread(rodfeed, "sign-model", signed, "--key", keys["private"])
         assert (await system.gateway.reload())["model_problem"] is None
         assert (await system.feed(PlcCommand.FEED, rod=3))[-1] == 0x02
 

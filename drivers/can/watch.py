@@ -6,9 +6,10 @@ real frames, makes its reading alternate between two positions; each is believab
 the jump check of `encoders` does not see it. Either of two signs is enough:
 
 * *too fast*: more PDOs than one per `can.pdo_cycle_ms`, over any window, beyond
-  `RATE_SLACK` (a node's own clock, jitter) and a backlog of `BURST_S` (a stalled event
-  loop, or a bus that recovered, hands over at once what it held: that is no second
-  sender). A token bucket: each PDO adds one; it drains `RATE_SLACK` per cycle; a PDO
+  `RATE_SLACK` (a node's own clock, jitter) and a backlog of `BURST_S` (a bus that
+  recovered hands over at once what it held: that is no second sender), counted on the
+  time each frame was received (its driver's timestamp), so that an event loop that
+  stalled, however long, hands over its backlog with the times it came at. A token bucket: each PDO adds one; it drains `RATE_SLACK` per cycle; a PDO
   that finds it fuller than `BURST_S` of cycles is one too many. One sender at its
   configured rate never fills it while no frame is later than `BURST_S` less a cycle
   (at `RATE_SLACK` times that rate, `1 / RATE_SLACK` of it);
@@ -149,7 +150,12 @@ class TrafficWatch:
         state = self._pdos.get(event.node_id)
         if state is None:
             return None
-        too_fast = self._fill(state, now_s)
+        # The rate runs on the driver's receive time when the frame has one: a stalled
+        # event loop hands over its backlog at once, yet each frame keeps when it came (a
+        # SocketCAN kernel timestamp; python-can's virtual and UDP buses stamp it too), so
+        # a stall of any length is no second sender. Without one (0.0), the caller's time.
+        arrived_s = event.timestamp_s if event.timestamp_s > 0.0 else now_s
+        too_fast = self._fill(state, arrived_s)
         reversals = self._reverse(state, event.count, self.sensors[self._names[event.node_id]])
         # A PDO is bad when it is one too many, or reverses the step before once too often
         # (a clean PDO after an alternation is clean, whatever the window still holds).
