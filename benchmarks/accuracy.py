@@ -1,5 +1,5 @@
 """Accuracy on the simulated rig: the paper's method with the full grid against the
-methods of issue 5 with planned teaching sets of 12, 24 and 48 poses and the full grid.
+fitted methods with planned teaching sets of 12, 24 and 48 poses and the full grid.
 
     .venv/bin/python benchmarks/accuracy.py [--markdown FILE] [--seed S] [--held-out N]
 
@@ -192,7 +192,7 @@ def main() -> None:
             "",
             noise,
             "",
-            "Aims (issue 5):",
+            "Aims of the fitted methods:",
             *aims,
         ]
     )

@@ -1,4 +1,4 @@
-"""Where the fitted models refuse, and what they would have got wrong there (issue 12):
+"""Where the fitted models refuse, and what they would have got wrong there:
 the figure of docs/accuracy.md.
 
     .venv/bin/python benchmarks/accuracy_refusals.py [--out DIR] [--seed S]

@@ -1,4 +1,4 @@
-"""Accuracy in the paper's own layout: one sector, 16 noisy taught poses (issue 12).
+"""Accuracy in the paper's own layout: one sector, 16 noisy taught poses.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/accuracy_sector.py [--draws N]
         [--seed S] [--queries Q] [--markdown FILE] [--paper-csv FILE]

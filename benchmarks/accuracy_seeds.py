@@ -1,4 +1,4 @@
-"""Robust, not lucky (issue 12): `auto` on planned poses against the paper's full grid,
+"""Robust, not lucky: `auto` on planned poses against the paper's full grid,
 over many ground-truth seeds of each structure.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/accuracy_seeds.py [--seeds 10]

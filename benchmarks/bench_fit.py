@@ -1,4 +1,4 @@
-"""Wall time of `rodfeed fit --method auto`, as an operator runs it (issue 12, item 5).
+"""Wall time of `rodfeed fit --method auto`, as an operator runs it.
 
     .venv/bin/python benchmarks/bench_fit.py [--repeat R] [--threads N ...] [--no-load]
 
@@ -7,7 +7,7 @@ Teaching sets from the simulated rig (drivers/sim/truth.py, geometric, seed 1): 
 220, 440). Each fit is the installed `rodfeed` in a process of its own, so the figures
 include its start-up (about half a second) and the thread pinning of `gateway/__init__`
 is what applies; `--threads N` sets OMP_NUM_THREADS and OPENBLAS_NUM_THREADS to N
-explicitly (2: unpinned on this machine, the figures before issue 12). With load (the
+explicitly (2: unpinned on this machine, the figures before the fits were sped up). With load (the
 default, also without), another process keeps one core busy (`while True: pass`),
 started and stopped here. Prints the median of R runs; asserts nothing.
 Aims: 48 poses at most 5 s, the full grid at most 20 s, under load.

@@ -11,7 +11,7 @@
    CPU time over S seconds with the gateway running, minus the same without it
    (the simulated rig and the fake robot share the process).
 
-Prints figures; asserts nothing. Aim (issue 4): p99 under 5 ms (a quarter of a
+Prints figures; asserts nothing. Aim: p99 under 5 ms (a quarter of a
 20 ms cycle); idle CPU a few percent of one core.
 """
 

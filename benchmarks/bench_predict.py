@@ -2,11 +2,12 @@
 
     .venv/bin/python benchmarks/bench_predict.py [--batch N] [--repeat R]
 
-Prints figures; asserts nothing. The aim (issue 2): a single query well under
-1 % of a 20 ms sensor cycle (200 µs), a batch under 10× the bare chain; issue 12: a
-single compensated query at most 200 µs median for every method. A single query takes
-the scalar path (compensation.scalar); "vectorised" is the same query with that path
-switched off here (the figure before issue 12).
+Prints figures; asserts nothing. The aim: a single query well under 1 % of a 20 ms
+sensor cycle (200 µs), a batch under 10× the bare chain; and, since the models carry
+their own uncertainty, a single compensated query at most 200 µs median for every
+method. A single query takes the scalar path (compensation.scalar); "vectorised" is the
+same query with that path switched off here (the figure before the models' own
+uncertainty).
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
 """The CAN port (a Protocol) and its python-can adapter.
 
-`PythonCanPort` does not use `can.Notifier` (python-can issues 1865 and 1912): with a
-loop it swallows reader exceptions and leaves the awaiting side hanging, and its
-`AsyncBufferedReader` is unbounded and never ends. Instead the port reads the bus itself:
+`PythonCanPort` does not use `can.Notifier` (python-can's
+https://github.com/hardbyte/python-can/issues/1865 and /1912): with a loop it swallows
+reader exceptions and leaves the awaiting side hanging, and its `AsyncBufferedReader` is
+unbounded and never ends. Instead the port reads the bus itself:
 
 * a bus with a file descriptor (SocketCAN) is read inside the event loop with
   `loop.add_reader`, a bounded batch per wake-up so a flood cannot starve the loop;

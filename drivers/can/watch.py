@@ -9,10 +9,11 @@ the jump check of `encoders` does not see it. Either of two signs is enough:
   `RATE_SLACK` (a node's own clock, jitter) and a backlog of `BURST_S` (a bus that
   recovered hands over at once what it held: that is no second sender), counted on the
   time each frame was received (its driver's timestamp), so that an event loop that
-  stalled, however long, hands over its backlog with the times it came at. A token bucket: each PDO adds one; it drains `RATE_SLACK` per cycle; a PDO
-  that finds it fuller than `BURST_S` of cycles is one too many. One sender at its
-  configured rate never fills it while no frame is later than `BURST_S` less a cycle
-  (at `RATE_SLACK` times that rate, `1 / RATE_SLACK` of it);
+  stalled, however long, hands over its backlog with the times it came at. A token
+  bucket: each PDO adds one; it drains `RATE_SLACK` per cycle; a PDO that finds it
+  fuller than `BURST_S` of cycles is one too many. One sender at its configured rate
+  never fills it while no frame is later than `BURST_S` less a cycle (at `RATE_SLACK`
+  times that rate, `1 / RATE_SLACK` of it);
 * *alternating*: `ALTERNATION_TRIP` or more of the last `ALTERNATION_WINDOW` PDOs that
   reverse the step before them, both steps larger than `[sensors.<name>] noise_counts`.
   One sender cannot: with noise of at most that many counts (peak to peak) a reading

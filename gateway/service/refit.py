@@ -1,4 +1,4 @@
-"""A refit of the running gateway's model, in a process of its own (issue 12).
+"""A refit of the running gateway's model, in a process of its own.
 
 A fit is numpy and scipy driven from Python: in a thread of the daemon it holds the
 GIL for tens of milliseconds at a time, and the CAN handling waits for it (feed
