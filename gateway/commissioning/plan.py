@@ -20,7 +20,7 @@ import numpy as np
 from compensation import registry
 from compensation.errors import Reason
 from compensation.evaluation import point_errors, pose_errors
-from compensation.grid import SectorGrid
+from compensation.grid import SectorGrid, out_of_range
 from compensation.kinematics import Chain
 from compensation.methods import FitCache, FittedPrediction, FittedPredictor, Step
 from compensation.planning import plan_poses
@@ -79,8 +79,6 @@ def plan(
         rng = np.random.default_rng(seed)
         boxes = (working.height_mm, working.translation_mm, working.angle_deg)
         drawn = np.empty((0, 3))
-        from compensation.grid import out_of_range  # noqa: PLC0415
-
         while len(drawn) < random:
             batch = np.column_stack(
                 [

@@ -35,6 +35,7 @@ from rich.table import Table
 from compensation.registry import Predictor
 from compensation.teaching import TeachingSet, format_teaching_csv
 from config.schema import RodfeedConfig
+from drivers.can.bus import PythonCanPort
 from drivers.can.frames import PlcCommand
 from drivers.efort.fake_robot import FakeRobot
 from drivers.efort.telegram import Pose
@@ -245,8 +246,6 @@ async def _run(
         rig = SimulatedRig.from_config(
             live, motion, sensors=sensor_truth, plc_requests=script, seed=seed
         )
-        from drivers.can.bus import PythonCanPort  # noqa: PLC0415
-
         stop = asyncio.Event()
         rig_port = PythonCanPort(live.can)
         async with rig_port:
