@@ -1,5 +1,5 @@
 """One query without numpy's fixed cost per call: the scalar twins of the chain, the
-identified chain, the Z-Y-Z conversions and the GP (issue 12, item 5).
+identified chain, the Z-Y-Z conversions and the GP.
 
 A feed asks for one pose; the vectorised path spends about 150 numpy calls of a few
 µs each on it (about 340 µs). These are the same formulas in plain `math` on floats
@@ -16,19 +16,16 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg.blas import dtrsv
 
+from compensation.identification import SENSOR_FOR_VARIABLE, KinematicModel
+from compensation.kinematics import VARIABLES, Chain
+from compensation.residual import ComponentGP, ResidualModel
 from compensation.rotations import GIMBAL_EPS, WRAP_SNAP_DEG
-
-if TYPE_CHECKING:  # both build on this module
-    from compensation.identification import KinematicModel
-    from compensation.kinematics import Chain
-    from compensation.residual import ComponentGP, ResidualModel
-    from config.schema import WorkingRangeConfig
+from config.schema import WorkingRangeConfig
 
 Vec = tuple[float, float, float]
 Mat = tuple[Vec, Vec, Vec]
@@ -204,9 +201,6 @@ class ScalarChain:
     @classmethod
     def from_kinematic(cls, model: KinematicModel) -> ScalarChain:
         """The identified chain of `identification.forward`, its constants taken once."""
-        from compensation.identification import SENSOR_FOR_VARIABLE  # noqa: PLC0415 - cycle
-        from compensation.kinematics import VARIABLES  # noqa: PLC0415
-
         layout, values = model.layout, model.values
         rig = layout.rig
 
