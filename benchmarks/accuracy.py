@@ -28,7 +28,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from compensation import paper
+from compensation import paper, paper_scalar
 from compensation.evaluation import pose_errors
 from compensation.grid import SectorGrid
 from compensation.methods import RigScales, fit_method
@@ -99,7 +99,7 @@ def main() -> None:
         grid_s = within_working_range(taught_sensors(grid, rng))
         grid_set = TeachingSet(grid_s, truth.teach(grid_s, rng))
 
-        model = paper.Predictor.build(paper.fit(grid_set, chain, grid), chain, working)
+        model = paper_scalar.PaperPredictor.build(paper.fit(grid_set, chain, grid), chain, working)
         weights = config.compensation.paper
         ref = pose_errors(model.predict(held, weights).corrected, held_truth)
         ref_lines = pose_errors(model.predict(on_lines, weights).corrected, on_lines_truth)

@@ -33,7 +33,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from compensation import paper
+from compensation import paper, paper_scalar
 from compensation.evaluation import point_errors
 from compensation.methods import RigScales, fit_method
 from compensation.teaching import TeachingSet, parse_teaching_csv
@@ -102,7 +102,7 @@ def one_sector(args: argparse.Namespace) -> list[str]:
             q = queries(args.queries, rng)
             q_truth = truth.pose(q)
             fit_paper = paper.fit(teaching, chain, grid)
-            model = paper.Predictor.build(fit_paper, chain, config.working_range)
+            model = paper_scalar.PaperPredictor.build(fit_paper, chain, config.working_range)
             answer = model.predict(q, weights).corrected
             rows.setdefault("paper", []).append(errors(answer, q_truth))
             picked.setdefault("paper", set()).add("paper")

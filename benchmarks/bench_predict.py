@@ -56,11 +56,11 @@ def main() -> None:
     weights, working = config.compensation.paper, config.working_range
     q = random_sensors(args.batch, np.random.default_rng(0))
     one = q[:1]
-    paper.predict(model, chain, working, weights, one)  # warm caches
+    paper_scalar.predict(model, chain, working, weights, one)  # warm caches
 
-    predictor = paper.Predictor.build(model, chain, working)
+    predictor = paper_scalar.PaperPredictor.build(model, chain, working)
     single = timed(lambda: predictor.predict(one, weights), 2000)
-    cold = timed(lambda: paper.predict(model, chain, working, weights, one), 200)
+    cold = timed(lambda: paper_scalar.predict(model, chain, working, weights, one), 200)
     batch = timed(lambda: predictor.predict(q, weights), args.repeat)
     bare = timed(lambda: chain.poses(q[:, 0], q[:, 1], q[:, 2]), args.repeat)
 

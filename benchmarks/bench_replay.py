@@ -21,7 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from compensation import paper
+from compensation import paper, paper_scalar
 from config import load_config
 from drivers.can.frames import (
     NmtState,
@@ -92,7 +92,7 @@ def main() -> None:
     predictor = None
     if args.model:
         model = paper.fit(make_teaching(chain, grid, rigid_error()), chain, grid)
-        predictor = paper.Predictor.build(model, chain, config.working_range)
+        predictor = paper_scalar.PaperPredictor.build(model, chain, config.working_range)
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.log"

@@ -17,14 +17,18 @@ line's fit applied to its own theoretical pose. Any other query takes its
 sector, evaluates the four lines at its translation (vertices P1…P4) and
 blends their errors with the weights of Eq. 26–34, computed on the unrolled
 cylinder slice of radius |L|. The singular cases are defined in `weights`.
+
+`PaperBatchPredictor` predicts vectorised over a batch of queries. The predictor a
+model compiles into is `compensation.paper_scalar.PaperPredictor`, which answers a
+single query on floats and comes here for the rest; it builds on this module, never
+the reverse.
 """
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Self
 
 import numpy as np
 from numpy.typing import NDArray
@@ -37,9 +41,6 @@ from compensation.rotations import angle_diff_deg, fold_zyz_deg, nearest_equival
 from compensation.teaching import TeachingSet
 from config.base import LineFitName
 from config.schema import PaperWeights, WorkingRangeConfig
-
-if TYPE_CHECKING:  # it builds on this module
-    from compensation.paper_scalar import Tables
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
@@ -217,8 +218,9 @@ def weights(
 
 
 @dataclass(frozen=True)
-class Prediction:
-    """A batch of N answers. Refused queries have reason > 0 and NaN poses."""
+class PaperPrediction:
+    """A batch of N answers of the paper's method. Refused queries have reason > 0 and
+    NaN poses."""
 
     theoretical: FloatArray  # (N, 6) canonical
     corrected: FloatArray  # (N, 6) canonical
@@ -272,8 +274,8 @@ class Prediction:
 
 
 @dataclass(frozen=True)
-class Predictor:
-    """A model compiled against its chain, for fast repeated prediction.
+class PaperBatchPredictor:
+    """A model compiled against its chain, for fast repeated prediction of batches.
 
     A vertex lies on a grid node at the query's translation. Orientation does not
     depend on a prismatic joint and position is affine in one, so each line's
@@ -292,7 +294,7 @@ class Predictor:
     delta_xyz_per_mm: FloatArray  # (K, J, 3) b
 
     @classmethod
-    def build(cls, model: PaperModel, chain: Chain, working: WorkingRangeConfig) -> Predictor:
+    def build(cls, model: PaperModel, chain: Chain, working: WorkingRangeConfig) -> Self:
         nk, nj = model.grid.shape
         rot_p = np.broadcast_to(np.eye(3), (nk, nj, 3, 3)).copy()
         tr_p = np.zeros((nk, nj, 3))
@@ -325,26 +327,12 @@ class Predictor:
         abc = np.einsum("nab,nb->na", self.rot_a[k, j], chart[:, 3:]) + self.tr_a[k, j]
         return np.concatenate([xyz, abc], axis=-1)
 
-    @functools.cached_property
-    def scalar_tables(self) -> Tables:
-        """The tables of the one-query path (`compensation.paper_scalar`), made once."""
-        from compensation.paper_scalar import Tables  # noqa: PLC0415 - it imports this module
-
-        return Tables.of(self)
-
-    def predict(self, sensors: FloatArray, params: PaperWeights) -> Prediction:
+    def predict(self, sensors: FloatArray, params: PaperWeights) -> PaperPrediction:
         """Compensated poses for queries (N, 3) of corrected h, l, θ."""
         q = np.atleast_2d(np.asarray(sensors, dtype=np.float64))
         if q.ndim != 2 or q.shape[1] != 3:
             raise InputError(f"queries must be (N, 3) height, translation, angle; got {q.shape}")
         n = len(q)
-        if n == 1:  # a feed: on floats, without numpy's fixed cost per call (issue 12)
-            from compensation.paper_scalar import predict_one  # noqa: PLC0415 - as above
-
-            h, tr, t = q[0].tolist()
-            one = predict_one(self, self.scalar_tables, (h, tr, t), params)
-            if one is not None:
-                return one
         grid, taught = self.model.grid, self.taught
         hn, an = grid.height_nodes_mm, grid.angle_nodes_deg
         bad, messages = out_of_range(q, self.working)
@@ -425,7 +413,7 @@ class Predictor:
         theoretical = np.where(ok[:, None], theo_canon, np.nan)
         on_line_nodes = np.full((n, 2), np.nan)
         on_line_nodes[on_line] = np.column_stack([hn[kn[on_line]], an[jn[on_line]]])
-        return Prediction(
+        return PaperPrediction(
             theoretical,
             corrected,
             reason,
@@ -436,17 +424,6 @@ class Predictor:
             w_all,
             vertex_error,
         )
-
-
-def predict(
-    model: PaperModel,
-    chain: Chain,
-    working: WorkingRangeConfig,
-    params: PaperWeights,
-    sensors: FloatArray,
-) -> Prediction:
-    """Compensated poses for queries (N, 3); compiles the model first (see `Predictor`)."""
-    return Predictor.build(model, chain, working).predict(sensors, params)
 
 
 def _to_query_chart(delta: FloatArray, canonical: FloatArray, chart: FloatArray) -> FloatArray:

@@ -1,21 +1,28 @@
-"""The paper's prediction for one query on floats (`compensation.scalar`, issue 12).
+"""The paper's prediction for one query on floats (`compensation.scalar`), and
+`PaperPredictor`, the predictor a paper model compiles into.
 
-`paper.Predictor.predict` comes here for a single query and gets the same
-`Prediction` as its vectorised path (to round-off), or None for what this path does
-not repeat: a refused query (out of range, an untaught sector), a sector taken from a
+A feed asks for one pose, on which the vectorised path would spend most of its time
+in numpy's fixed cost per call. `PaperPredictor.predict` comes here for a single query
+and gets the same `PaperPrediction` as the vectorised path of
+`paper.PaperBatchPredictor` (to round-off), or None for what this path does not
+repeat: a refused query (out of range, an untaught sector), a sector taken from a
 neighbour across an edge, and the singular weights of `paper.weights` (on a vertex,
-at the centre, on the segment to a vertex). The vectorised path defines those.
+at the centre, on the segment to a vertex). The vectorised path defines those. This
+module builds on `compensation.paper`, never the reverse.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from bisect import bisect_left, bisect_right
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from compensation import paper
+from compensation.kinematics import Chain
 from compensation.scalar import (
     ScalarChain,
     fold,
@@ -25,7 +32,7 @@ from compensation.scalar import (
     nearest_branch,
     wrap,
 )
-from config.schema import PaperWeights
+from config.schema import PaperWeights, WorkingRangeConfig
 
 _DK, _DJ = (0, 0, 1, 1), (1, 0, 0, 1)  # paper._VERTEX_DK, _VERTEX_DJ: P1…P4
 
@@ -44,7 +51,7 @@ class Tables:
     on_line_angle_deg: float
 
     @classmethod
-    def of(cls, predictor: paper.Predictor) -> Tables:
+    def of(cls, predictor: paper.PaperBatchPredictor) -> Tables:
         grid = predictor.model.grid
         return cls(
             ScalarChain.from_chain(predictor.chain),
@@ -79,11 +86,11 @@ def _normalised_power(values: list[float], omega: float) -> list[float]:
 
 
 def predict_one(
-    predictor: paper.Predictor,
+    predictor: paper.PaperBatchPredictor,
     tables: Tables,
     query: tuple[float, float, float],
     params: PaperWeights,
-) -> paper.Prediction | None:
+) -> paper.PaperPrediction | None:
     h, l_mm, t = query
     if not in_working_range(query, predictor.working):
         return None
@@ -166,9 +173,9 @@ def _prediction(
     nodes: list[list[float]] | None,
     weights: tuple[list[float], list[float], list[float], list[float]],
     deltas: list[list[float]] | None,
-) -> paper.Prediction:
+) -> paper.PaperPrediction:
     corrected = corrected_chart[:3] + list(fold(corrected_chart[3:]))
-    return paper.Prediction(
+    return paper.PaperPrediction(
         np.array([canon]),
         np.array([corrected]),
         np.zeros(1, dtype=np.int64),
@@ -179,3 +186,35 @@ def _prediction(
         paper.Weights(*(np.array([w]) for w in weights)),
         np.array([deltas]) if deltas is not None else np.full((1, 4, 6), math.nan),
     )
+
+
+class PaperPredictor(paper.PaperBatchPredictor):
+    """The compiled model of the paper's method: one query on floats where
+    `predict_one` answers it, else (a batch, a refusal, a rare case) the vectorised
+    path."""
+
+    @functools.cached_property
+    def scalar_tables(self) -> Tables:
+        """The tables of the one-query path, made once."""
+        return Tables.of(self)
+
+    def predict(self, sensors: NDArray[np.float64], params: PaperWeights) -> paper.PaperPrediction:
+        """Compensated poses for queries (N, 3) of corrected h, l, θ."""
+        q = np.atleast_2d(np.asarray(sensors, dtype=np.float64))
+        if q.shape == (1, 3):  # a feed: on floats
+            h, tr, t = q[0].tolist()
+            one = predict_one(self, self.scalar_tables, (h, tr, t), params)
+            if one is not None:
+                return one
+        return super().predict(q, params)
+
+
+def predict(
+    model: paper.PaperModel,
+    chain: Chain,
+    working: WorkingRangeConfig,
+    params: PaperWeights,
+    sensors: NDArray[np.float64],
+) -> paper.PaperPrediction:
+    """Compensated poses for queries (N, 3); compiles the model first (see `PaperPredictor`)."""
+    return PaperPredictor.build(model, chain, working).predict(sensors, params)

@@ -52,6 +52,7 @@ from compensation.model_file import (
     paper_model_from_file,
     paper_parameters,
 )
+from compensation.paper_scalar import PaperPredictor
 from compensation.teaching import TeachingSet
 from config.base import METHOD_NAMES, MethodName
 from config.schema import (
@@ -187,7 +188,7 @@ class PaperFit:
         return paper_parameters(self.model).model_dump(mode="json")
 
     def compile(self, setup: MethodSetup) -> Predictor:
-        return paper.Predictor.build(self.model, setup.chain, setup.working)
+        return PaperPredictor.build(self.model, setup.chain, setup.working)
 
     def taught_queries(self) -> FloatArray:
         """Each line's node at the ends and the middle of its taught translations."""

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from compensation import paper
+from compensation import paper, paper_scalar
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
 from compensation.model_file import (
@@ -130,7 +130,7 @@ def test_regularized_is_the_default_and_differs(
     # The two fits differ inside the sector by a fraction of a millimetre (issue 12).
     query = np.array([WORKED_EXAMPLE])
     a, b = (
-        paper.predict(m, chain, config.working_range, config.compensation.paper, query)
+        paper_scalar.predict(m, chain, config.working_range, config.compensation.paper, query)
         for m in (as_printed, regular)
     )
     assert 0.1 < np.linalg.norm(a.corrected[0, :3] - b.corrected[0, :3]) < 2.0
@@ -147,7 +147,7 @@ def test_on_line_queries_get_the_printed_correction(
         for l_mm in (-110.0, 0.0, 220.0, 440.0):
             a = printed_pose(h, l_mm, t)
             expected = np.concatenate([rp @ a[:3] + tp, ra @ a[3:] + ta])
-            result = paper.predict(
+            result = paper_scalar.predict(
                 as_printed, chain, config.working_range, config.compensation.paper,
                 np.array([[h, l_mm, t]]),
             )  # fmt: skip
@@ -162,7 +162,7 @@ def test_worked_example_is_the_printed_blend(
     config: RodfeedConfig,
 ) -> None:
     h, l_mm, t = WORKED_EXAMPLE
-    result = paper.predict(
+    result = paper_scalar.predict(
         as_printed, chain, config.working_range, config.compensation.paper, np.array([[h, l_mm, t]])
     )
     # The paper's distances to P1…P4 on the unrolled slice (method §6).

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from compensation import paper
+from compensation import paper, paper_scalar
 from compensation.errors import InputError, Reason
 from compensation.evaluation import evaluate, point_errors, pose_errors
 from compensation.grid import SectorGrid
@@ -121,7 +121,9 @@ def test_auto_never_worse_than_paper_on_the_full_grid(
     teaching = TeachingSet(sensors, truth.teach(sensors, np.random.default_rng(2)))
     held = _held_out(1500, 21)
     true_poses = truth.pose(held)
-    predictor = paper.Predictor.build(paper.fit(teaching, chain, grid), chain, config.working_range)
+    predictor = paper_scalar.PaperPredictor.build(
+        paper.fit(teaching, chain, grid), chain, config.working_range
+    )
     auto = fit_method(
         "auto", teaching, chain, config.rig, scales=_scales(config), restarts=1, gp_max_points=60
     )

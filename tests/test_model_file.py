@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from compensation import paper
+from compensation import paper, paper_scalar
 from compensation.errors import ModelFileError
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
@@ -42,8 +42,8 @@ def test_round_trip_predicts_the_same(text_and_model, chain: Chain, config: Rodf
     text, model = text_and_model
     again = paper_model_from_file(parse_model_text(text), config.rig, config.sectors)
     q = random_sensors(100, np.random.default_rng(4))
-    a = paper.predict(model, chain, config.working_range, PaperWeights(), q)
-    b = paper.predict(again, chain, config.working_range, PaperWeights(), q)
+    a = paper_scalar.predict(model, chain, config.working_range, PaperWeights(), q)
+    b = paper_scalar.predict(again, chain, config.working_range, PaperWeights(), q)
     np.testing.assert_array_equal(a.corrected, b.corrected)
 
 

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from compensation import paper
+from compensation import paper, paper_scalar
 from compensation.errors import Reason
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
@@ -42,8 +42,8 @@ def run(
     config: RodfeedConfig,
     queries: list[list[float]],
     params: PaperWeights = DEFAULT,
-) -> paper.Prediction:
-    return paper.predict(model, chain, config.working_range, params, np.array(queries))
+) -> paper.PaperPrediction:
+    return paper_scalar.predict(model, chain, config.working_range, params, np.array(queries))
 
 
 def fit_untaught_at(
@@ -119,7 +119,7 @@ def test_constant_error_is_reproduced_everywhere(
 
     model = paper.fit(make_teaching(chain, grid, constant, jitter=(0.0, 0.0)), chain, grid)
     q = random_sensors(300, np.random.default_rng(5))
-    result = paper.predict(model, chain, config.working_range, DEFAULT, q)
+    result = paper_scalar.predict(model, chain, config.working_range, DEFAULT, q)
     assert result.answered.all()
     np.testing.assert_allclose(
         result.corrected[:, :3] - result.theoretical[:, :3], np.tile(shift[:3], (300, 1)), atol=1e-8
@@ -197,11 +197,11 @@ def test_batch_equals_single(model: paper.PaperModel, chain: Chain, config: Rodf
     )
     q[:20, 0] = np.repeat(np.arange(0, 401, 100), 4)  # some on lines
     q[:20, 2] = 10.0
-    batch = paper.predict(model, chain, config.working_range, DEFAULT, q)
+    batch = paper_scalar.predict(model, chain, config.working_range, DEFAULT, q)
     assert (batch.reason == Reason.OUT_OF_RANGE).any()
     assert batch.answered.any()
     for i, row in enumerate(q):
-        single = paper.predict(model, chain, config.working_range, DEFAULT, row[None])
+        single = paper_scalar.predict(model, chain, config.working_range, DEFAULT, row[None])
         assert single.reason[0] == batch.reason[i]
         # A single query takes the scalar path (compensation.paper_scalar): the same
         # formulas in another order of rounding, equal to 1e-9 (tests/test_scalar.py).
@@ -240,7 +240,7 @@ def test_corrections_are_continuous_across_theta_zero(
     model: paper.PaperModel, chain: Chain, config: RodfeedConfig, truth
 ) -> None:  # type: ignore[no-untyped-def]
     q = np.column_stack([np.full(61, 150.0), np.full(61, 200.0), np.linspace(-3, 3, 61)])
-    result = paper.predict(model, chain, config.working_range, DEFAULT, q)
+    result = paper_scalar.predict(model, chain, config.working_range, DEFAULT, q)
     expected = truth(q, chain.poses(*q.T))
     np.testing.assert_array_less(
         np.linalg.norm(result.corrected[:, :3] - expected[:, :3], axis=1), 0.4
@@ -262,7 +262,7 @@ def test_orientation_is_accurate_away_from_the_singularity(
             rng.choice([-1, 1], 200) * rng.uniform(15, 85, 200),
         ]
     )
-    result = paper.predict(model, chain, config.working_range, DEFAULT, q)
+    result = paper_scalar.predict(model, chain, config.working_range, DEFAULT, q)
     expected = truth(q, chain.poses(*q.T))
     for got, want in zip(result.corrected, expected, strict=True):
         position, angle = pose_error(got, want)
@@ -404,7 +404,7 @@ def test_out_of_range_and_exclusions_are_refused(
         }
     )
     q = np.array([[401.0, 0, 0], [0, -441.0, 0], [0, 0, 90.5], [np.nan, 0, 0], [20, 0, -85]])
-    result = paper.predict(model, chain, working, DEFAULT, q)
+    result = paper_scalar.predict(model, chain, working, DEFAULT, q)
     assert result.reason.tolist() == [Reason.OUT_OF_RANGE] * 5
     assert "hoses" in (result.message[4] or "")
     assert np.isnan(result.corrected).all()

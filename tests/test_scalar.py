@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from compensation import paper
+from compensation import paper, paper_scalar
 from compensation.fitted_scalar import predict_one as fitted_one
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
@@ -59,15 +59,17 @@ def assert_same(one: object, batch: object, i: int, fields: tuple[str, ...]) -> 
 
 
 @pytest.fixture(scope="module")
-def paper_predictor(chain: Chain, grid: SectorGrid, config: RodfeedConfig) -> paper.Predictor:
+def paper_predictor(
+    chain: Chain, grid: SectorGrid, config: RodfeedConfig
+) -> paper_scalar.PaperPredictor:
     model = paper.fit(make_teaching(chain, grid, rigid_error()), chain, grid)
-    return paper.Predictor.build(model, chain, config.working_range)
+    return paper_scalar.PaperPredictor.build(model, chain, config.working_range)
 
 
 @settings(max_examples=300, deadline=None)
 @given(queries, st.floats(0.0, 1.0))
 def test_paper_one_query_equals_the_batch(
-    paper_predictor: paper.Predictor, q: list[tuple[float, float, float]], eta1: float
+    paper_predictor: paper_scalar.PaperPredictor, q: list[tuple[float, float, float]], eta1: float
 ) -> None:
     params = PaperWeights(eta1=eta1, eta2=1.0 - eta1)
     batch = paper_predictor.predict(np.array(q), params)
@@ -80,7 +82,7 @@ def test_paper_one_query_equals_the_batch(
 
 
 def test_paper_one_query_takes_the_scalar_path(
-    paper_predictor: paper.Predictor, config: RodfeedConfig
+    paper_predictor: paper_scalar.PaperPredictor, config: RodfeedConfig
 ) -> None:
     # Not a vacuous comparison: the common cases (interior, on a line, θ = 0) are done
     # on floats; only the rare ones fall back.
