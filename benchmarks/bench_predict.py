@@ -22,7 +22,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from compensation import fitted_scalar, paper, paper_scalar
-from compensation.methods import FittedPredictor, RigScales, fit_method
+from compensation.fitted_scalar import KinematicGPPredictor
+from compensation.methods import RigScales, fit_method
 from compensation.planning import plan_poses
 from compensation.teaching import TeachingSet
 from drivers.sim.truth import GroundTruth
@@ -106,7 +107,7 @@ def fitted_figures(config, chain, grid, one) -> None:  # type: ignore[no-untyped
         teaching = TeachingSet(sensors, truth.teach(sensors, rng))
         for method in ("kinematic", "kinematic+gp"):
             fitted = fit_method(method, teaching, chain, config.rig, scales=scales, restarts=1)
-            predictor = FittedPredictor(
+            predictor = KinematicGPPredictor(
                 fitted, chain, config.working_range, 1e3, c.max_std_mm, c.max_std_deg
             )
             predictor.predict(one)  # compiles the scalar tables

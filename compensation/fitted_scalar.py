@@ -1,13 +1,17 @@
-"""A fitted method's prediction for one query on floats (`compensation.scalar`, issue 12).
+"""One query of `kinematic` or `kinematic+gp` on floats (`compensation.scalar`), and
+`KinematicGPPredictor`, the predictor their models compile into.
 
-`methods.FittedPredictor.predict` comes here for a single query of `kinematic` or
-`kinematic+gp` and gets the same `FittedPrediction` as its vectorised path (to
-round-off), or None where the query is refused (out of range, beyond the support or
-the std bounds): the vectorised path says why.
+A feed asks for one pose, on which the vectorised path would spend most of its time
+in numpy's fixed cost per call. `KinematicGPPredictor.predict` comes here for a single
+query and gets the same `FittedPrediction` as the vectorised path of
+`methods.KinematicGPBatchPredictor` (to round-off), or None where the query is refused
+(out of range, beyond the support or the std bounds): the vectorised path says why.
+This module builds on `compensation.methods`, never the reverse.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -38,7 +42,7 @@ class Compiled:
     identification_std: StdLattice | None
 
     @classmethod
-    def of(cls, predictor: methods.FittedPredictor) -> Compiled:
+    def of(cls, predictor: methods.KinematicGPBatchPredictor) -> Compiled:
         fitted = predictor.fitted
         residual = fitted.residual
         return cls(
@@ -52,7 +56,9 @@ class Compiled:
 
 
 def predict_one(
-    predictor: methods.FittedPredictor, compiled: Compiled, query: tuple[float, float, float]
+    predictor: methods.KinematicGPBatchPredictor,
+    compiled: Compiled,
+    query: tuple[float, float, float],
 ) -> methods.FittedPrediction | None:
     if not in_working_range(query, predictor.working):
         return None
@@ -94,3 +100,25 @@ def predict_one(
         predictor.max_std_mm,
         predictor.max_std_deg,
     )
+
+
+class KinematicGPPredictor(methods.KinematicGPBatchPredictor):
+    """The compiled model of `kinematic` or `kinematic+gp`: one query on floats where
+    `predict_one` answers it, else (a batch, a refusal) the vectorised path."""
+
+    @functools.cached_property
+    def scalar_tables(self) -> Compiled:
+        """What the one-query path needs, made once."""
+        return Compiled.of(self)
+
+    def predict(
+        self, sensors: NDArray[np.float64], params: object = None
+    ) -> methods.FittedPrediction:
+        """Answers for queries (N, 3); `params` is unused (the paper's weights)."""
+        q = np.atleast_2d(np.asarray(sensors, dtype=np.float64))
+        if q.shape == (1, 3):  # a feed: on floats
+            h, tr, t = q[0].tolist()
+            one = predict_one(self, self.scalar_tables, (h, tr, t))
+            if one is not None:
+                return one
+        return super().predict(q, params)

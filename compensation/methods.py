@@ -57,7 +57,6 @@ from config.base import METHOD_NAMES
 from config.schema import CompensationConfig, RigConfig, SensorsConfig, WorkingRangeConfig
 
 if TYPE_CHECKING:  # compensation.sector builds on this module
-    from compensation.fitted_scalar import Compiled
     from compensation.sector import LocalModel
 
 FloatArray = NDArray[np.float64]
@@ -386,8 +385,10 @@ class FittedPrediction:
 
 
 @dataclass(frozen=True)
-class FittedPredictor:
-    """A fitted method with the checks every answer needs: working range, then support.
+class KinematicGPBatchPredictor:
+    """A model of this module with the checks every answer needs: working range, then
+    support and std, vectorised over a batch of queries (one query on floats:
+    `compensation.fitted_scalar.KinematicGPPredictor`, what a model compiles into).
 
     `max_support_distance` (in steps of the model's support scale) is where the model
     stops answering: beyond it, a query is refused with 0x84 instead of extrapolated."""
@@ -425,26 +426,12 @@ class FittedPredictor:
         total = combined_std(result.uncertainty_mm, lattice.std_mm(sensors))
         return dataclasses.replace(result, uncertainty_mm=total)
 
-    @functools.cached_property
-    def scalar_tables(self) -> Compiled:
-        """What the one-query path needs (`compensation.fitted_scalar`), made once."""
-        from compensation.fitted_scalar import Compiled  # noqa: PLC0415 - it imports this module
-
-        return Compiled.of(self)
-
     def predict(self, sensors: FloatArray, params: object = None) -> FittedPrediction:
         """Answers for queries (N, 3); `params` is unused (the paper's weights)."""
         del params
         q = np.atleast_2d(np.asarray(sensors, dtype=np.float64))
         if q.ndim != 2 or q.shape[1] != 3:
             raise InputError(f"queries must be (N, 3) height, translation, angle; got {q.shape}")
-        if len(q) == 1 and isinstance(self.fitted, FittedMethod):  # a feed: on floats
-            from compensation.fitted_scalar import predict_one  # noqa: PLC0415 - as above
-
-            h, tr, t = q[0].tolist()
-            one = predict_one(self, self.scalar_tables, (h, tr, t))
-            if one is not None:
-                return one
         bad, messages = out_of_range(q, self.working)
         safe = np.where(bad[:, None], 0.0, q) if bad.any() else q
         theoretical = self.chain.poses(safe[:, 0], safe[:, 1], safe[:, 2])

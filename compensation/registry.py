@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 from compensation import paper, sector
 from compensation.crossval import AUTO_FOLDS
 from compensation.errors import InputError, ModelFileError, UnfittableError
+from compensation.fitted_scalar import KinematicGPPredictor
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
 from compensation.methods import (
@@ -37,7 +38,6 @@ from compensation.methods import (
     FITTED_NAMES,
     FitCache,
     FittedMethod,
-    FittedPredictor,
     RigScales,
     Step,
     fit_method,
@@ -242,7 +242,7 @@ class KinematicFit:
 
     def compile(self, setup: MethodSetup) -> Predictor:
         c = setup.compensation
-        return FittedPredictor(
+        return KinematicGPPredictor(
             self.fitted,
             setup.chain,
             setup.working,

@@ -20,9 +20,10 @@ import numpy as np
 from compensation import registry
 from compensation.errors import Reason
 from compensation.evaluation import point_errors, pose_errors
+from compensation.fitted_scalar import KinematicGPPredictor
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
-from compensation.methods import FitCache, FittedPrediction, FittedPredictor, Step
+from compensation.methods import FitCache, FittedPrediction, Step
 from compensation.planning import plan_poses
 from compensation.teaching import (
     MAX_QUERY_BYTES,
@@ -211,14 +212,14 @@ def evaluate(
         refused = {int(r): int(np.sum(result.reason == r)) for r in np.unique(result.reason) if r}
         if refused:
             extra["refused_by_reason"] = refused
-        if isinstance(predictor, FittedPredictor) and isinstance(result, FittedPrediction):
+        if isinstance(predictor, KinematicGPPredictor) and isinstance(result, FittedPrediction):
             refusals[label] = _refusals(predictor, heldout, result)
         lines.append(_line(name, result.corrected, heldout.poses, extra))
     return lines, ReportData(heldout, teaching, predicted, refusals)
 
 
 def _refusals(
-    predictor: FittedPredictor, heldout: TeachingSet, result: FittedPrediction
+    predictor: KinematicGPPredictor, heldout: TeachingSet, result: FittedPrediction
 ) -> Refusals:
     """What a fitted method would have answered where its validity refused (0x84): the
     evidence that it refuses where it would have been wrong. Never for a feed. Only the

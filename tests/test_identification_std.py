@@ -13,9 +13,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from compensation.errors import InputError, Reason
+from compensation.fitted_scalar import KinematicGPPredictor
 from compensation.identification import KinematicModel, identify
 from compensation.kinematics import Chain
-from compensation.methods import FittedMethod, FittedPredictor, RigScales, fit_method
+from compensation.methods import FittedMethod, RigScales, fit_method
 from compensation.teaching import TeachingSet
 from compensation.uncertainty import StdLattice, position_std_mm
 from config import RodfeedConfig
@@ -109,9 +110,11 @@ def test_a_bad_variance_share_is_refused(
             StdLattice.build(sector_model, config.working_range, scale, variance_share=share)
 
 
-def sector_predictor(config: RodfeedConfig, chain: Chain, fitted: FittedMethod) -> FittedPredictor:
+def sector_predictor(
+    config: RodfeedConfig, chain: Chain, fitted: FittedMethod
+) -> KinematicGPPredictor:
     c = config.compensation
-    return FittedPredictor(
+    return KinematicGPPredictor(
         fitted, chain, config.working_range, c.max_support_distance, c.max_std_mm, c.max_std_deg
     )
 

@@ -9,10 +9,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from compensation import paper, paper_scalar
+from compensation.fitted_scalar import KinematicGPPredictor
 from compensation.fitted_scalar import predict_one as fitted_one
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
-from compensation.methods import FittedMethod, FittedPredictor, RigScales, fit_method
+from compensation.methods import FittedMethod, RigScales, fit_method
 from compensation.paper_scalar import predict_one as paper_one
 from compensation.planning import plan_poses
 from compensation.scalar import ScalarChain
@@ -92,14 +93,14 @@ def test_paper_one_query_takes_the_scalar_path(
     assert paper_one(paper_predictor, tables, (405.0, 0.0, 0.0), weights) is None  # refused
 
 
-def fitted_for(method: str, config: RodfeedConfig, chain: Chain) -> FittedPredictor:
+def fitted_for(method: str, config: RodfeedConfig, chain: Chain) -> KinematicGPPredictor:
     truth = GroundTruth.from_seed(config.rig, 1, structure="compliant")
     sensors = plan_poses(48, chain, config.working_range, seed=1)
     teaching = TeachingSet(sensors, truth.teach(sensors, np.random.default_rng(0)))
     scales = RigScales.from_config(config.compensation)
     fitted = fit_method(method, teaching, chain, config.rig, scales=scales)
     c = config.compensation
-    return FittedPredictor(
+    return KinematicGPPredictor(
         fitted, chain, config.working_range, c.max_support_distance, c.max_std_mm, c.max_std_deg
     )
 
@@ -107,14 +108,14 @@ def fitted_for(method: str, config: RodfeedConfig, chain: Chain) -> FittedPredic
 @pytest.fixture(scope="module", params=["kinematic", "kinematic+gp", "auto"])
 def fitted_predictor(
     request: pytest.FixtureRequest, config: RodfeedConfig, chain: Chain
-) -> FittedPredictor:
+) -> KinematicGPPredictor:
     return fitted_for(request.param, config, chain)
 
 
 @settings(max_examples=150, deadline=None)
 @given(queries)
 def test_fitted_one_query_equals_the_batch(
-    fitted_predictor: FittedPredictor, q: list[tuple[float, float, float]]
+    fitted_predictor: KinematicGPPredictor, q: list[tuple[float, float, float]]
 ) -> None:
     batch = fitted_predictor.predict(np.array(q))
     for i, row in enumerate(q):
@@ -125,7 +126,7 @@ def test_fitted_one_query_equals_the_batch(
             assert_same(one, batch, i, FITTED_FIELDS)
 
 
-def test_fitted_one_query_takes_the_scalar_path(fitted_predictor: FittedPredictor) -> None:
+def test_fitted_one_query_takes_the_scalar_path(fitted_predictor: KinematicGPPredictor) -> None:
     tables = fitted_predictor.scalar_tables
     assert fitted_one(fitted_predictor, tables, (150.0, 120.0, 25.0)) is not None
     assert fitted_one(fitted_predictor, tables, (150.0, 120.0, 95.0)) is None  # refused
@@ -141,7 +142,7 @@ def test_a_residual_without_its_orientation_group(config: RodfeedConfig, chain: 
     stripped = FittedMethod(
         fitted.method, fitted.kinematic, residual, fitted.support, fitted.support_scale
     )
-    predictor = FittedPredictor(stripped, chain, config.working_range, 5.0, 1.0, 0.5)
+    predictor = KinematicGPPredictor(stripped, chain, config.working_range, 5.0, 1.0, 0.5)
     q = np.array([[150.0, 120.0, 25.0], [50.0, -300.0, 0.0]])
     batch = predictor.predict(q)
     for i in range(2):

@@ -12,10 +12,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from compensation.errors import Reason
+from compensation.fitted_scalar import KinematicGPPredictor
 from compensation.kinematics import Chain
 from compensation.methods import (
     FittedMethod,
-    FittedPredictor,
     MethodPrediction,
     RigScales,
     fit_method,
@@ -60,11 +60,13 @@ def fitted(config: RodfeedConfig, chain: Chain) -> FittedMethod:
     )
 
 
-def predictor(fitted: FittedMethod, chain: Chain, config: RodfeedConfig) -> FittedPredictor:
+def predictor(fitted: FittedMethod, chain: Chain, config: RodfeedConfig) -> KinematicGPPredictor:
     """The shipped std bounds, and a support distance too large to refuse anything: only
     the std rule acts."""
     c = config.compensation
-    return FittedPredictor(fitted, chain, config.working_range, 1e3, c.max_std_mm, c.max_std_deg)
+    return KinematicGPPredictor(
+        fitted, chain, config.working_range, 1e3, c.max_std_mm, c.max_std_deg
+    )
 
 
 def test_refused_where_the_support_is_thin_not_at_taught_poses(
