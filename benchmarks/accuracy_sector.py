@@ -35,7 +35,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from compensation import paper, paper_scalar
 from compensation.evaluation import point_errors
-from compensation.methods import RigScales, fit_method
+from compensation.methods import RigScales
+from compensation.registry import fit_method
 from compensation.teaching import TeachingSet, parse_teaching_csv
 from drivers.sim.truth import GroundTruth
 from tests.conftest import paper_sector_sensors, shipped_rig

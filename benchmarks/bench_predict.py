@@ -23,8 +23,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from compensation import fitted_scalar, paper, paper_scalar
 from compensation.fitted_scalar import KinematicGPPredictor
-from compensation.methods import RigScales, fit_method
+from compensation.methods import RigScales
 from compensation.planning import plan_poses
+from compensation.registry import fit_method
 from compensation.teaching import TeachingSet
 from drivers.sim.truth import GroundTruth
 from tests.conftest import (

@@ -1,5 +1,5 @@
-"""`auto`'s evidence: K-fold cross-validation of the identification with and without
-the residual GP (`compensation.methods`). Pure: numpy in, numpy out."""
+"""`auto`'s evidence (`compensation.auto`): K-fold cross-validation of the
+identification with and without the residual GP. Pure: numpy in, numpy out."""
 
 from __future__ import annotations
 

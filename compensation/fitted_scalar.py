@@ -32,7 +32,7 @@ from compensation.uncertainty import StdLattice
 
 @dataclass(frozen=True)
 class Compiled:
-    """What one query of a FittedMethod needs, made once per predictor."""
+    """What one query of a KinematicGPModel needs, made once per predictor."""
 
     nominal: ScalarChain
     kinematic: ScalarChain

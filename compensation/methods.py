@@ -1,17 +1,14 @@
-"""The compensation methods beside the paper's (issue 5); `compensation.registry` lists
-them all, by name.
+"""The methods of the identified kinematics: `kinematic` and `kinematic+gp`; what
+every fitted method shares (`RigScales`, `FitCache`, the checked identification
+`fit_identification`, `FittedPrediction`). `compensation.registry` lists every method.
 
 * `kinematic`: kinematic identification only (`compensation.identification`);
 * `kinematic+gp`: identification, plus a Gaussian process on what it leaves
-  (`compensation.residual`), with its own uncertainty;
-* `kinematic+local`: identification plus a low-order model over one region
-  (`compensation.sector`), for few poses on a sector's lines;
-* `auto`: on poses spanning a small region (`compensation.sector.region_candidate`),
-  `kinematic+local` if its leave-one-line-out error is at least `AUTO_MIN_GAIN` below
-  the identification's on the same folds; else `kinematic` with fewer than
-  `AUTO_MIN_POSES` taught poses, or when the GP does not improve the K-fold
-  cross-validated error by at least `AUTO_MIN_GAIN`; otherwise `kinematic+gp`. The
-  fitted model records which it picked and why.
+  (`compensation.residual`), with its own uncertainty.
+
+The others build on this module: `kinematic+local` (`compensation.sector`), `auto`
+(`compensation.auto`), and the one-query path on floats (`compensation.fitted_scalar`,
+whose `KinematicGPPredictor` is what the models of this module compile into).
 
 Orientation is corrected on the rotation group only: R = exp(δ) · R_kin with δ a
 world-frame rotation vector; Euler angles appear only at output (canonical Z-Y-Z,
@@ -33,18 +30,17 @@ import dataclasses
 import functools
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Literal, get_args
+from typing import Literal, get_args
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from compensation.crossval import AUTO_FOLDS, CV_MAX_POINTS, cross_validate, kinematic_residuals
+from compensation.crossval import kinematic_residuals
 from compensation.errors import InputError, Reason
 from compensation.grid import out_of_range
 from compensation.identification import KinematicModel, identify
 from compensation.kinematics import Chain
-from compensation.paper import METHOD as PAPER
 from compensation.residual import HYPER_MAX_POINTS, ResidualModel
 from compensation.rotations import zyz_deg_from_matrix
 from compensation.teaching import TeachingSet
@@ -53,24 +49,24 @@ from compensation.validity import Bounds, combined_std, why_invalid
 from compensation.validity import MethodPrediction as MethodPrediction  # noqa: PLC0414
 from compensation.validity import support_distance as support_distance  # noqa: PLC0414
 from compensation.validity import validity_reasons as validity_reasons  # noqa: PLC0414
-from config.base import METHOD_NAMES
 from config.schema import CompensationConfig, RigConfig, SensorsConfig, WorkingRangeConfig
-
-if TYPE_CHECKING:  # compensation.sector builds on this module
-    from compensation.sector import LocalModel
 
 FloatArray = NDArray[np.float64]
 # Told what a long fit does next (a progress bar's step); compensation draws nothing.
 Step = Callable[[str], None]
 
 # What a fitted model of this module is (and what its model file says): `auto` is a
-# request, answered with one of these.
+# request, answered with one of these (or with `kinematic+local`).
 FittedName = Literal["kinematic", "kinematic+gp"]
 FITTED_NAMES: tuple[FittedName, ...] = get_args(FittedName)
-# `auto` uses the GP from this many taught poses on ...
-AUTO_MIN_POSES = 30
-# ... if it lowers the cross-validated error by at least this fraction.
-AUTO_MIN_GAIN = 0.05
+# How many times each fit calls its `step` (a progress bar's length).
+KINEMATIC_STEPS = 1
+KINEMATIC_GP_STEPS = 3
+
+
+def no_step(what: str) -> None:
+    """The `step` of a fit nobody watches."""
+    del what
 
 
 @dataclass(frozen=True)
@@ -91,8 +87,8 @@ class RigScales:
 
 
 @dataclass(frozen=True)
-class FittedMethod:
-    """A fitted model of one concrete method, ready to predict."""
+class KinematicGPModel:
+    """A fitted model of `kinematic` (no residual) or `kinematic+gp`, ready to predict."""
 
     method: FittedName
     kinematic: KinematicModel
@@ -134,7 +130,7 @@ class FittedMethod:
     @classmethod
     def from_parameters(
         cls, data: Mapping[str, object], rig: RigConfig, support_scale: FloatArray
-    ) -> FittedMethod:
+    ) -> KinematicGPModel:
         """The model of `to_parameters`; validity is judged in steps of today's
         `support_scale`, as the threshold it goes with is today's configuration."""
         method = next((m for m in FITTED_NAMES if m == data.get("method")), None)
@@ -161,22 +157,6 @@ class FittedMethod:
         )
 
 
-def _no_step(what: str) -> None:
-    del what
-
-
-def fit_steps(name: str, poses: int) -> int:
-    """How many times `fit_method` calls its `step` for `name` on `poses` taught poses
-    (a progress bar's length)."""
-    if name == "kinematic" or (name == "auto" and poses < AUTO_MIN_POSES):
-        return 1
-    if name == "kinematic+local":
-        return 2
-    if name == "kinematic+gp":
-        return 3
-    return 3 + AUTO_FOLDS
-
-
 @dataclass
 class FitCache:
     """What fits of several methods to one teaching set share (`rodfeed evaluate` fits
@@ -193,34 +173,25 @@ class FitCache:
             raise InputError("a fit cache belongs to the teaching set it was made for")
 
 
-def fit_method(  # noqa: PLR0917 - the common protocol of every method
-    name: str,
+# Every fitted method's fit takes the same arguments (`compensation.protocols.ModelFit`):
+# the teaching set, the nominal chain of `rig`, the plausible sensor values and the
+# working range (either may be None), the rig's units of sensor space, the GP's knobs,
+# what to tell a progress bar, and the cache shared between fits to one set.
+
+
+def fit_identification(
     teaching: TeachingSet,
     chain: Chain,
     rig: RigConfig,
-    sensors_cfg: SensorsConfig | None = None,
-    working: WorkingRangeConfig | None = None,
+    sensors_cfg: SensorsConfig | None,
     *,
     scales: RigScales,
-    restarts: int = 3,
-    seed: int = 0,
-    gp_max_points: int = HYPER_MAX_POINTS,
-    step: Step = _no_step,
-    cache: FitCache | None = None,
-) -> FittedMethod | LocalModel:
-    """Fit one method (`kinematic`, `kinematic+gp`, `kinematic+local` or `auto`) to a
-    teaching set (`kinematic+local`: `compensation.sector`).
-
-    `chain` must be the nominal chain of `rig` (it only checks that); `sensors_cfg`
-    bounds the plausible sensor values of the teaching set; `working` is accepted for
-    the common protocol (the support, not the range, limits these models); `scales`
-    are the rig's units of sensor space (`RigScales.from_config`).
-    `restarts` and `gp_max_points` trade the GP's hyperparameter fit against time.
-    `step` is called with what comes next, `fit_steps(name, len(teaching))` times."""
-    if name == PAPER:
-        raise InputError("the paper's method is fitted by compensation.paper.fit")
-    if name not in METHOD_NAMES:
-        raise InputError(f"unknown method {name!r}; known: {', '.join(METHOD_NAMES)}")
+    step: Step,
+    cache: FitCache | None,
+) -> KinematicModel:
+    """The identification every fitted method starts from, after the checks of its
+    input: `chain` must be the nominal chain of `rig` (it only checks that), and
+    `sensors_cfg` bounds the plausible sensor values of the teaching set. One step."""
     if not np.allclose(chain.feed_point_mm, rig.feed_point_mm):
         raise InputError("the chain does not belong to this rig configuration")
     if sensors_cfg is not None:
@@ -231,114 +202,111 @@ def fit_method(  # noqa: PLR0917 - the common protocol of every method
                     f"teaching sensor column {k} has values outside the plausible range "
                     f"[{sensor.min_value:g}, {sensor.max_value:g}]"
                 )
-    del working
-    support = np.asarray(teaching.sensors, dtype=np.float64).copy()
-    support_scale = np.asarray(scales.support, dtype=np.float64)
     step("identification of the kinematic parameters")
     if cache is not None:
         cache.check(teaching)
     if cache is not None and cache.kinematic is not None:
-        kin = cache.kinematic
-    else:
-        kin = identify(teaching, rig, mm_per_deg=scales.mm_per_deg)
-        if cache is not None:
-            cache.kinematic = kin
-    if name == "kinematic":
-        return FittedMethod("kinematic", kin, None, support, support_scale)
-    local_note: dict[str, object] = {}
-    # Few poses in one region: the low-order local model (`auto` takes it if its
-    # leave-one-line-out error says it helps; one identification per line, seconds).
-    from compensation import sector  # noqa: PLC0415 - sector builds on this module
+        return cache.kinematic
+    kin = identify(teaching, rig, mm_per_deg=scales.mm_per_deg)
+    if cache is not None:
+        cache.kinematic = kin
+    return kin
 
-    if name == sector.METHOD:
-        step("local model, leave-one-line-out")
-        return sector.fit_local(teaching, rig, kinematic=kin, scales=scales)
-    if name == "auto" and sector.region_candidate(support, support_scale):
-        local = sector.fit_local(teaching, rig, kinematic=kin, scales=scales)
-        verdict_local, local_note = sector.auto_verdict(local, AUTO_MIN_GAIN)
-        if verdict_local:
-            return dataclasses.replace(local, choice={**local_note, **local.choice})
-    n = len(teaching)
-    if name == "auto" and n < AUTO_MIN_POSES:
-        return FittedMethod(
-            "kinematic",
-            kin,
-            None,
-            support,
-            support_scale,
-            {
-                "requested": "auto",
-                "picked": "kinematic",
-                "reason": f"{n} taught poses, fewer than {AUTO_MIN_POSES}: too few to "
-                "learn a residual beyond the kinematic parameters",
-                **local_note,
-            },
-        )
-    rp, rr = kinematic_residuals(kin, teaching)
+
+def fit_residual(
+    teaching: TeachingSet,
+    kin: KinematicModel,
+    *,
+    scales: RigScales,
+    restarts: int,
+    seed: int,
+    gp_max_points: int,
+    step: Step,
+    cache: FitCache | None,
+) -> ResidualModel:
+    """The GP of what the identification `kin` leaves. Two steps (also from the cache)."""
     key = (restarts, seed, gp_max_points)
     residual = None if cache is None else cache.residuals.get(key)
-    if residual is None:
-        residual = ResidualModel.fit(
-            teaching.sensors,
-            rp,
-            rr,
-            input_scale=scales.gp_input,
-            restarts=restarts,
-            seed=seed,
-            max_points=gp_max_points,
-            step=step,
-        )
-        if cache is not None:
-            cache.residuals[key] = residual
-    else:
+    if residual is not None:
         step("Gaussian process of the position residuals")  # as many steps as a fit
         step("Gaussian process of the orientation residuals")
-    if name == "kinematic+gp":
-        return FittedMethod("kinematic+gp", kin, residual, support, support_scale)
-    cv = cross_validate(
-        teaching,
-        rig,
-        full=kin,
-        mm_per_deg=scales.mm_per_deg,
-        gp_input=scales.gp_input,
+        return residual
+    rp, rr = kinematic_residuals(kin, teaching)
+    residual = ResidualModel.fit(
+        teaching.sensors,
+        rp,
+        rr,
+        input_scale=scales.gp_input,
+        restarts=restarts,
         seed=seed,
-        max_points=min(gp_max_points, CV_MAX_POINTS),
+        max_points=gp_max_points,
         step=step,
     )
-    use_position = cv["position_gp_mm"] < (1.0 - AUTO_MIN_GAIN) * cv["position_kinematic_mm"]
-    use_rotation = (
-        cv["orientation_gp_deg"] < (1.0 - AUTO_MIN_GAIN) * cv["orientation_kinematic_deg"]
+    if cache is not None:
+        cache.residuals[key] = residual
+    return residual
+
+
+def support_of(teaching: TeachingSet, scales: RigScales) -> tuple[FloatArray, FloatArray]:
+    """A fitted model's support (the taught sensor positions) and its scale."""
+    support = np.asarray(teaching.sensors, dtype=np.float64).copy()
+    return support, np.asarray(scales.support, dtype=np.float64)
+
+
+def fit_kinematic(
+    teaching: TeachingSet,
+    chain: Chain,
+    rig: RigConfig,
+    sensors_cfg: SensorsConfig | None = None,
+    working: WorkingRangeConfig | None = None,
+    *,
+    scales: RigScales,
+    restarts: int = 3,
+    seed: int = 0,
+    gp_max_points: int = HYPER_MAX_POINTS,
+    step: Step = no_step,
+    cache: FitCache | None = None,
+) -> KinematicGPModel:
+    """`kinematic`: the identification alone. `working` and the GP's knobs are taken for
+    the common arguments: the support, not the range, limits these models."""
+    del working, restarts, seed, gp_max_points
+    kin = fit_identification(
+        teaching, chain, rig, sensors_cfg, scales=scales, step=step, cache=cache
     )
-    picked: FittedName = "kinematic+gp" if use_position or use_rotation else "kinematic"
-    verdict = {True: "used", False: f"not used (less than {AUTO_MIN_GAIN:.0%} better)"}
-    choice: dict[str, object] = {
-        **local_note,
-        "requested": "auto",
-        "picked": picked,
-        "position_gp": use_position,
-        "orientation_gp": use_rotation,
-        "cross_validation": cv,
-        "reason": (
-            f"{AUTO_FOLDS}-fold cross-validated position RMS {cv['position_gp_mm']:.3f} mm "
-            f"with the GP against {cv['position_kinematic_mm']:.3f} mm without: "
-            f"{verdict[use_position]}; orientation RMS {cv['orientation_gp_deg']:.4f}° "
-            f"against {cv['orientation_kinematic_deg']:.4f}°: {verdict[use_rotation]}"
-        ),
-    }
-    if picked == "kinematic":
-        return FittedMethod("kinematic", kin, None, support, support_scale, choice)
-    if not use_position:
-        # Only the orientation GP helps: the position group is kept with zero weights
-        # (no position correction), its predictive std still describes the support.
-        residual = ResidualModel(
-            residual.sensors,
-            residual.input_scale,
-            residual.position.refit_weights(residual.inputs(teaching.sensors), np.zeros_like(rp)),
-            residual.rotation,
-        )
-    elif not use_rotation:
-        residual = ResidualModel(residual.sensors, residual.input_scale, residual.position, None)
-    return FittedMethod("kinematic+gp", kin, residual, support, support_scale, choice)
+    return KinematicGPModel("kinematic", kin, None, *support_of(teaching, scales))
+
+
+def fit_kinematic_gp(
+    teaching: TeachingSet,
+    chain: Chain,
+    rig: RigConfig,
+    sensors_cfg: SensorsConfig | None = None,
+    working: WorkingRangeConfig | None = None,
+    *,
+    scales: RigScales,
+    restarts: int = 3,
+    seed: int = 0,
+    gp_max_points: int = HYPER_MAX_POINTS,
+    step: Step = no_step,
+    cache: FitCache | None = None,
+) -> KinematicGPModel:
+    """`kinematic+gp`: the identification, then the GP of what it leaves; `restarts`
+    and `gp_max_points` trade the GP's hyperparameter fit against time."""
+    del working
+    kin = fit_identification(
+        teaching, chain, rig, sensors_cfg, scales=scales, step=step, cache=cache
+    )
+    residual = fit_residual(
+        teaching,
+        kin,
+        scales=scales,
+        restarts=restarts,
+        seed=seed,
+        gp_max_points=gp_max_points,
+        step=step,
+        cache=cache,
+    )
+    return KinematicGPModel("kinematic+gp", kin, residual, *support_of(teaching, scales))
 
 
 @dataclass(frozen=True)
@@ -393,7 +361,7 @@ class KinematicGPBatchPredictor:
     `max_support_distance` (in steps of the model's support scale) is where the model
     stops answering: beyond it, a query is refused with 0x84 instead of extrapolated."""
 
-    fitted: FittedMethod
+    fitted: KinematicGPModel
     chain: Chain
     working: WorkingRangeConfig
     max_support_distance: float

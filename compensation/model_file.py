@@ -48,7 +48,7 @@ from compensation.errors import ModelFileError
 from compensation.finite_json import NonFiniteError, dumps
 from compensation.grid import SectorGrid
 from compensation.kabsch import RigidFit
-from compensation.methods import FITTED_NAMES, FittedMethod, FittedName
+from compensation.methods import FITTED_NAMES, FittedName, KinematicGPModel
 from compensation.paper import METHOD as PAPER
 from compensation.paper import LineFit, PaperModel
 from compensation.sector import METHOD as LOCAL
@@ -442,7 +442,7 @@ def _check_rig(document: ModelDocument, rig: RigConfig, source: str) -> None:
 
 
 def fitted_model_to_text(
-    fitted: FittedMethod,
+    fitted: KinematicGPModel,
     rig: RigConfig,
     provenance: Provenance,
     created_at: str,
@@ -463,12 +463,12 @@ def fitted_from_file(
     rig: RigConfig,
     support_scale: np.ndarray,
     source: str = "model",
-) -> FittedMethod:
-    """The FittedMethod of a validated document, checked against this rig; its validity
-    is judged in steps of `support_scale` (see `FittedMethod.from_parameters`)."""
+) -> KinematicGPModel:
+    """The KinematicGPModel of a validated document, checked against this rig; its validity
+    is judged in steps of `support_scale` (see `KinematicGPModel.from_parameters`)."""
     _check_rig(document, rig, source)
     try:
-        fitted = FittedMethod.from_parameters(document.parameters, rig, support_scale)
+        fitted = KinematicGPModel.from_parameters(document.parameters, rig, support_scale)
     except (ValueError, KeyError, TypeError, IndexError) as exc:
         raise ModelFileError(f"{source}: parameters: {exc}") from exc
     if fitted.method != document.method:

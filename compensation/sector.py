@@ -1,4 +1,4 @@
-"""`kinematic+local`: few taught poses in one region (issue 12).
+"""`kinematic+local`: few taught poses in one region.
 
 With 16 poses on the four lines of one sector, a Gaussian process has little to learn
 from, and the identification, poorly conditioned there, leaves a smooth, low-order
@@ -16,7 +16,7 @@ orientation) are chosen by cross-validation over whole lines: each fold leaves o
 the poses of one boundary line (poses sharing H and θ), refits the identification on
 the rest (warm-started) and predicts the line it did not see. λ = ∞ is the
 identification alone: the same folds say whether the local model helps at all, and
-`auto` compares it so (`fit_local`'s `cross_validation`).
+`auto` compares it so (`compensation.auto.local_verdict`).
 
 Validity: the model answers inside its region only, the box its taught poses span
 widened by `REGION_MARGIN` steps of the support scale (a low-order model extrapolates
@@ -53,7 +53,15 @@ from compensation.identification import (
 )
 from compensation.kinematics import Chain
 from compensation.linearisation import central_differences
-from compensation.methods import FittedPrediction, RigScales
+from compensation.methods import (
+    FitCache,
+    FittedPrediction,
+    RigScales,
+    Step,
+    fit_identification,
+    no_step,
+)
+from compensation.residual import HYPER_MAX_POINTS
 from compensation.rotations import zyz_deg_from_matrix
 from compensation.teaching import TeachingSet
 from compensation.uncertainty import StdLattice
@@ -64,11 +72,13 @@ from compensation.validity import (
     validity_reasons,
     why_invalid,
 )
-from config.schema import RigConfig, WorkingRangeConfig
+from config.schema import RigConfig, SensorsConfig, WorkingRangeConfig
 
 FloatArray = NDArray[np.float64]
 
 METHOD: Literal["kinematic+local"] = "kinematic+local"
+# How many times its fit calls its `step`: the identification, the local model.
+LOCAL_STEPS = 2
 # Terms of each order, over local coordinates h, l, t ∈ [−1, 1].
 ORDERS: dict[str, tuple[str, ...]] = {
     "constant": ("1",),
@@ -237,7 +247,7 @@ class LocalModel:
         cls, data: Mapping[str, object], rig: RigConfig, support_scale: FloatArray
     ) -> LocalModel:
         """The model of `to_parameters`; its support distance in today's `support_scale`
-        (as `FittedMethod.from_parameters`), its region as it was fitted."""
+        (as `KinematicGPModel.from_parameters`), its region as it was fitted."""
         if data.get("method") != METHOD:
             raise InputError(f"not a {METHOD} model: method {data.get('method')!r}")
         kin = data.get("kinematic")
@@ -411,6 +421,31 @@ def _describe(group: LocalGroup, unit: str) -> str:
     )
 
 
+def fit_kinematic_local(
+    teaching: TeachingSet,
+    chain: Chain,
+    rig: RigConfig,
+    sensors_cfg: SensorsConfig | None = None,
+    working: WorkingRangeConfig | None = None,
+    *,
+    scales: RigScales,
+    restarts: int = 3,
+    seed: int = 0,
+    gp_max_points: int = HYPER_MAX_POINTS,
+    step: Step = no_step,
+    cache: FitCache | None = None,
+) -> LocalModel:
+    """`kinematic+local`: the identification (`methods.fit_identification`), then the
+    local model of what it leaves (`fit_local`). It fits no GP: the GP's knobs, and
+    `working`, are taken for the common arguments."""
+    del working, restarts, seed, gp_max_points
+    kin = fit_identification(
+        teaching, chain, rig, sensors_cfg, scales=scales, step=step, cache=cache
+    )
+    step("local model, leave-one-line-out")
+    return fit_local(teaching, rig, kinematic=kin, scales=scales)
+
+
 def region_candidate(
     sensors: FloatArray, scale: FloatArray, max_steps: float = REGION_MAX_STEPS
 ) -> bool:
@@ -419,38 +454,6 @@ def region_candidate(
     s = np.atleast_2d(np.asarray(sensors, dtype=np.float64))
     extent = (s.max(axis=0) - s.min(axis=0)) / scale
     return bool(extent[0] <= max_steps and extent[2] <= max_steps)
-
-
-def auto_verdict(model: LocalModel, min_gain: float) -> tuple[bool, dict[str, object]]:
-    """Whether `auto` takes the local model (its leave-one-line-out RMS at least
-    `min_gain` below the identification's on the same folds, in position or in
-    orientation), and the account of it for the model's `choice`."""
-    p, r = model.position, model.orientation
-    use_p = p.cv_rms < (1.0 - min_gain) * p.cv_rms_kinematic
-    use_r = r.cv_rms < (1.0 - min_gain) * r.cv_rms_kinematic
-    taken = use_p or use_r
-    note: dict[str, object] = {
-        "requested": "auto",
-        "picked": METHOD if taken else None,
-        "local_cross_validation": {
-            "position_local_mm": p.cv_rms,
-            "position_kinematic_mm": p.cv_rms_kinematic,
-            "orientation_local_deg": r.cv_rms,
-            "orientation_kinematic_deg": r.cv_rms_kinematic,
-        },
-        "local_reason": (
-            f"taught poses span one region; leave-one-line-out ({model.choice.get('folds')} "
-            f"folds) position RMS {p.cv_rms:.3f} mm with the local model against "
-            f"{p.cv_rms_kinematic:.3f} mm without, orientation {r.cv_rms:.4f}° against "
-            f"{r.cv_rms_kinematic:.4f}°: "
-            + ("used" if taken else f"not used (less than {min_gain:.0%} better)")
-        ),
-    }
-    if taken:
-        note["reason"] = note["local_reason"]
-    else:
-        del note["picked"], note["requested"]
-    return taken, note
 
 
 @dataclass(frozen=True)

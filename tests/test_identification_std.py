@@ -16,7 +16,8 @@ from compensation.errors import InputError, Reason
 from compensation.fitted_scalar import KinematicGPPredictor
 from compensation.identification import KinematicModel, identify
 from compensation.kinematics import Chain
-from compensation.methods import FittedMethod, RigScales, fit_method
+from compensation.methods import KinematicGPModel, RigScales
+from compensation.registry import fit_method
 from compensation.teaching import TeachingSet
 from compensation.uncertainty import StdLattice, position_std_mm
 from config import RodfeedConfig
@@ -111,7 +112,7 @@ def test_a_bad_variance_share_is_refused(
 
 
 def sector_predictor(
-    config: RodfeedConfig, chain: Chain, fitted: FittedMethod
+    config: RodfeedConfig, chain: Chain, fitted: KinematicGPModel
 ) -> KinematicGPPredictor:
     c = config.compensation
     return KinematicGPPredictor(
@@ -120,7 +121,7 @@ def sector_predictor(
 
 
 @pytest.fixture(scope="module")
-def sector_fitted(config: RodfeedConfig, chain: Chain) -> FittedMethod:
+def sector_fitted(config: RodfeedConfig, chain: Chain) -> KinematicGPModel:
     fitted = fit_method(
         "kinematic",
         noisy_sector(config, 0.7),
@@ -128,12 +129,12 @@ def sector_fitted(config: RodfeedConfig, chain: Chain) -> FittedMethod:
         config.rig,
         scales=RigScales.from_config(config.compensation),
     )
-    assert isinstance(fitted, FittedMethod)
+    assert isinstance(fitted, KinematicGPModel)
     return fitted
 
 
 def test_refused_where_the_support_is_thin(
-    config: RodfeedConfig, chain: Chain, sector_fitted: FittedMethod
+    config: RodfeedConfig, chain: Chain, sector_fitted: KinematicGPModel
 ) -> None:
     predictor = sector_predictor(config, chain, sector_fitted)
     # Three support steps from the sector: the support distance allows it, the std not.
@@ -153,11 +154,11 @@ def test_refused_where_the_support_is_thin(
 
 
 def test_the_covariance_survives_the_model_file(
-    config: RodfeedConfig, chain: Chain, sector_fitted: FittedMethod
+    config: RodfeedConfig, chain: Chain, sector_fitted: KinematicGPModel
 ) -> None:
     scale = np.array(config.compensation.support_scale.as_tuple())
     document = json.loads(json.dumps(sector_fitted.to_parameters()))
-    again = FittedMethod.from_parameters(document, config.rig, scale)
+    again = KinematicGPModel.from_parameters(document, config.rig, scale)
     assert again.kinematic.covariance is not None
     assert sector_fitted.kinematic.covariance is not None
     np.testing.assert_array_equal(again.kinematic.covariance, sector_fitted.kinematic.covariance)
@@ -171,14 +172,14 @@ def test_the_covariance_survives_the_model_file(
 
 
 def test_a_model_without_a_covariance_is_refused_for_want_of_a_std(
-    config: RodfeedConfig, chain: Chain, sector_fitted: FittedMethod
+    config: RodfeedConfig, chain: Chain, sector_fitted: KinematicGPModel
 ) -> None:
     # Parameters of before the identification had a covariance: no std, so nothing bounds
     # the error: refused everywhere (the model file reader refuses such a file on load).
     scale = np.array(config.compensation.support_scale.as_tuple())
     document = json.loads(json.dumps(sector_fitted.to_parameters()))
     del document["kinematic"]["covariance"]
-    old = FittedMethod.from_parameters(document, config.rig, scale)
+    old = KinematicGPModel.from_parameters(document, config.rig, scale)
     predictor = sector_predictor(config, chain, old)
     assert predictor.identification_std is None
     for queries in (np.array([INSIDE]), np.array([INSIDE, (150.0, 165.0, 35.0)])):
@@ -206,10 +207,10 @@ def damaged(covariance: list[list[float]], how: str) -> object:
 
 @pytest.mark.parametrize("how", ["asymmetric", "negative", "shape", "nan", "huge", "text"])
 def test_a_damaged_covariance_is_refused_on_load(
-    config: RodfeedConfig, sector_fitted: FittedMethod, how: str
+    config: RodfeedConfig, sector_fitted: KinematicGPModel, how: str
 ) -> None:
     scale = np.array(config.compensation.support_scale.as_tuple())
     document = json.loads(json.dumps(sector_fitted.to_parameters()))
     document["kinematic"]["covariance"] = damaged(document["kinematic"]["covariance"], how)
     with pytest.raises(InputError, match="covariance"):
-        FittedMethod.from_parameters(document, config.rig, scale)
+        KinematicGPModel.from_parameters(document, config.rig, scale)

@@ -9,22 +9,20 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from compensation import paper, paper_scalar
+from compensation.auto import AUTO_MIN_POSES
 from compensation.errors import InputError, Reason
 from compensation.evaluation import evaluate, point_errors, pose_errors
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
 from compensation.methods import (
-    AUTO_MIN_POSES,
     FitCache,
-    FittedMethod,
+    KinematicGPModel,
     RigScales,
-    fit_method,
-    fit_steps,
     support_distance,
     validity_reasons,
 )
 from compensation.planning import plan_poses
-from compensation.registry import describe_methods
+from compensation.registry import describe_methods, fit_method, fit_steps
 from compensation.rotations import matrix_from_zyz_deg, rotation_angle_deg, zyz_deg_from_matrix
 from compensation.teaching import TeachingSet
 from config import RodfeedConfig
@@ -180,7 +178,7 @@ def test_round_trip_predictions_equal(config: RodfeedConfig, chain: Chain, metho
     fitted = fit_method(
         method, teaching, chain, config.rig, scales=_scales(config), restarts=1, gp_max_points=100
     )
-    again = FittedMethod.from_parameters(
+    again = KinematicGPModel.from_parameters(
         json.loads(json.dumps(fitted.to_parameters())), config.rig, _scales(config).support
     )
     queries = _held_out(300, 6)

@@ -13,9 +13,10 @@ from compensation.fitted_scalar import KinematicGPPredictor
 from compensation.fitted_scalar import predict_one as fitted_one
 from compensation.grid import SectorGrid
 from compensation.kinematics import Chain
-from compensation.methods import FittedMethod, RigScales, fit_method
+from compensation.methods import KinematicGPModel, RigScales
 from compensation.paper_scalar import predict_one as paper_one
 from compensation.planning import plan_poses
+from compensation.registry import fit_method
 from compensation.scalar import ScalarChain
 from compensation.teaching import TeachingSet
 from config import RodfeedConfig
@@ -139,7 +140,7 @@ def test_a_residual_without_its_orientation_group(config: RodfeedConfig, chain: 
     residual = type(fitted.residual)(
         fitted.residual.sensors, fitted.residual.input_scale, fitted.residual.position, None
     )
-    stripped = FittedMethod(
+    stripped = KinematicGPModel(
         fitted.method, fitted.kinematic, residual, fitted.support, fitted.support_scale
     )
     predictor = KinematicGPPredictor(stripped, chain, config.working_range, 5.0, 1.0, 0.5)

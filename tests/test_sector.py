@@ -14,9 +14,10 @@ from hypothesis import strategies as st
 from compensation import registry, sector
 from compensation.errors import ModelFileError, Reason
 from compensation.kinematics import Chain
-from compensation.methods import RigScales, fit_method
+from compensation.methods import RigScales
 from compensation.model_file import Provenance, model_to_text, parse_model_text
 from compensation.planning import plan_poses
+from compensation.registry import fit_method
 from compensation.teaching import TeachingSet, parse_teaching_csv
 from config import RodfeedConfig
 from drivers.sim.truth import GroundTruth

@@ -15,12 +15,12 @@ from compensation.errors import Reason
 from compensation.fitted_scalar import KinematicGPPredictor
 from compensation.kinematics import Chain
 from compensation.methods import (
-    FittedMethod,
+    KinematicGPModel,
     MethodPrediction,
     RigScales,
-    fit_method,
     validity_reasons,
 )
+from compensation.registry import fit_method
 from compensation.teaching import TeachingSet, format_teaching_csv
 from config import RodfeedConfig
 from gateway import offline
@@ -50,7 +50,7 @@ def corner_teaching(chain: Chain) -> TeachingSet:
 
 
 @pytest.fixture(scope="module")
-def fitted(config: RodfeedConfig, chain: Chain) -> FittedMethod:
+def fitted(config: RodfeedConfig, chain: Chain) -> KinematicGPModel:
     return fit_method(
         "kinematic+gp",
         corner_teaching(chain),
@@ -60,7 +60,9 @@ def fitted(config: RodfeedConfig, chain: Chain) -> FittedMethod:
     )
 
 
-def predictor(fitted: FittedMethod, chain: Chain, config: RodfeedConfig) -> KinematicGPPredictor:
+def predictor(
+    fitted: KinematicGPModel, chain: Chain, config: RodfeedConfig
+) -> KinematicGPPredictor:
     """The shipped std bounds, and a support distance too large to refuse anything: only
     the std rule acts."""
     c = config.compensation
@@ -70,7 +72,7 @@ def predictor(fitted: FittedMethod, chain: Chain, config: RodfeedConfig) -> Kine
 
 
 def test_refused_where_the_support_is_thin_not_at_taught_poses(
-    fitted: FittedMethod, chain: Chain, config: RodfeedConfig
+    fitted: KinematicGPModel, chain: Chain, config: RodfeedConfig
 ) -> None:
     taught = fitted.support
     result = predictor(fitted, chain, config).predict(np.vstack([taught, [FAR]]))
@@ -87,7 +89,7 @@ def test_refused_where_the_support_is_thin_not_at_taught_poses(
 
 
 def test_the_orientation_bound_refuses_on_its_own(
-    fitted: FittedMethod, chain: Chain, config: RodfeedConfig
+    fitted: KinematicGPModel, chain: Chain, config: RodfeedConfig
 ) -> None:
     result = fitted.predict(np.array([FAR, TAUGHT]))
     assert result.uncertainty_deg is not None
@@ -107,7 +109,7 @@ def test_an_unmodelled_std_refuses_nothing() -> None:
 
 
 def test_the_detail_reports_one_std(
-    fitted: FittedMethod, chain: Chain, config: RodfeedConfig
+    fitted: KinematicGPModel, chain: Chain, config: RodfeedConfig
 ) -> None:
     result = predictor(fitted, chain, config).predict(np.array([TAUGHT]))
     detail = result.detail(0, lambda v: round(v, 9))
@@ -125,7 +127,7 @@ working = st.tuples(*(st.floats(lo, hi) for lo, hi in zip(WORKING_LOW, WORKING_H
 @settings(max_examples=200, deadline=None)
 @given(st.lists(working, min_size=1, max_size=8))
 def test_std_is_finite_and_not_negative_over_the_working_range(
-    fitted: FittedMethod, queries: list[tuple[float, float, float]]
+    fitted: KinematicGPModel, queries: list[tuple[float, float, float]]
 ) -> None:
     result = fitted.predict(np.array(queries))
     for std in (result.uncertainty_mm, result.uncertainty_deg):
