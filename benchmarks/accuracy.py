@@ -28,11 +28,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from compensation import paper
+from compensation import paper, paper_scalar
 from compensation.evaluation import pose_errors
 from compensation.grid import SectorGrid
-from compensation.methods import RigScales, fit_method
+from compensation.methods import RigScales
 from compensation.planning import plan_poses
+from compensation.registry import fit_method
 from compensation.teaching import TeachingSet
 from drivers.sim.truth import GroundTruth
 from tests.conftest import shipped_rig, taught_sensors, within_working_range
@@ -99,7 +100,7 @@ def main() -> None:
         grid_s = within_working_range(taught_sensors(grid, rng))
         grid_set = TeachingSet(grid_s, truth.teach(grid_s, rng))
 
-        model = paper.Predictor.build(paper.fit(grid_set, chain, grid), chain, working)
+        model = paper_scalar.PaperPredictor.build(paper.fit(grid_set, chain, grid), chain, working)
         weights = config.compensation.paper
         ref = pose_errors(model.predict(held, weights).corrected, held_truth)
         ref_lines = pose_errors(model.predict(on_lines, weights).corrected, on_lines_truth)

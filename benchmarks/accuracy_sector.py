@@ -33,9 +33,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from compensation import paper
+from compensation import paper, paper_scalar
 from compensation.evaluation import point_errors
-from compensation.methods import RigScales, fit_method
+from compensation.methods import RigScales
+from compensation.registry import fit_method
 from compensation.teaching import TeachingSet, parse_teaching_csv
 from drivers.sim.truth import GroundTruth
 from tests.conftest import paper_sector_sensors, shipped_rig
@@ -102,7 +103,7 @@ def one_sector(args: argparse.Namespace) -> list[str]:
             q = queries(args.queries, rng)
             q_truth = truth.pose(q)
             fit_paper = paper.fit(teaching, chain, grid)
-            model = paper.Predictor.build(fit_paper, chain, config.working_range)
+            model = paper_scalar.PaperPredictor.build(fit_paper, chain, config.working_range)
             answer = model.predict(q, weights).corrected
             rows.setdefault("paper", []).append(errors(answer, q_truth))
             picked.setdefault("paper", set()).add("paper")

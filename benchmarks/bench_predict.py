@@ -23,8 +23,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from compensation import fitted_scalar, paper, paper_scalar
-from compensation.methods import FittedPredictor, RigScales, fit_method
+from compensation.fitted_scalar import KinematicGPPredictor
+from compensation.methods import RigScales
 from compensation.planning import plan_poses
+from compensation.registry import fit_method
 from compensation.teaching import TeachingSet
 from drivers.sim.truth import GroundTruth
 from tests.conftest import (
@@ -57,11 +59,11 @@ def main() -> None:
     weights, working = config.compensation.paper, config.working_range
     q = random_sensors(args.batch, np.random.default_rng(0))
     one = q[:1]
-    paper.predict(model, chain, working, weights, one)  # warm caches
+    paper_scalar.predict(model, chain, working, weights, one)  # warm caches
 
-    predictor = paper.Predictor.build(model, chain, working)
+    predictor = paper_scalar.PaperPredictor.build(model, chain, working)
     single = timed(lambda: predictor.predict(one, weights), 2000)
-    cold = timed(lambda: paper.predict(model, chain, working, weights, one), 200)
+    cold = timed(lambda: paper_scalar.predict(model, chain, working, weights, one), 200)
     batch = timed(lambda: predictor.predict(q, weights), args.repeat)
     bare = timed(lambda: chain.poses(q[:, 0], q[:, 1], q[:, 2]), args.repeat)
 
@@ -107,7 +109,7 @@ def fitted_figures(config, chain, grid, one) -> None:  # type: ignore[no-untyped
         teaching = TeachingSet(sensors, truth.teach(sensors, rng))
         for method in ("kinematic", "kinematic+gp"):
             fitted = fit_method(method, teaching, chain, config.rig, scales=scales, restarts=1)
-            predictor = FittedPredictor(
+            predictor = KinematicGPPredictor(
                 fitted, chain, config.working_range, 1e3, c.max_std_mm, c.max_std_deg
             )
             predictor.predict(one)  # compiles the scalar tables
