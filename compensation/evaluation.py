@@ -1,4 +1,4 @@
-"""Accuracy metrics of predicted poses against true ones, JSON-ready (issue 5).
+"""Accuracy metrics of predicted poses against true ones, JSON-ready.
 
 Position error: the norm of the difference, mm (RMS, 95th percentile, max), and per
 axis x, y, z (RMS and max |.|). Orientation error: the angle of the rotation between

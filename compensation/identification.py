@@ -1,4 +1,4 @@
-"""Kinematic identification: the rig's real parameters from taught poses (issue 5).
+"""Kinematic identification: the rig's real parameters from taught poses.
 
 The forward model is the configured link table (method §3) with corrections:
 
@@ -308,7 +308,7 @@ class KinematicModel:
     report: Mapping[str, object] = field(default_factory=dict)
     # The fit's parameter covariance (K, K) over report["free_parameters"], in natural
     # units: what the taught poses left uncertain (`position_std_mm`). None: not known
-    # (a model written before issue 12).
+    # (a model written before models carried their covariance).
     covariance: FloatArray | None = None
 
     def frames(self, sensors: FloatArray) -> tuple[FloatArray, FloatArray]:

@@ -81,7 +81,7 @@ def _nll_and_grad(theta: FloatArray, sq: FloatArray, y: FloatArray) -> tuple[flo
     θ = (log ℓ₁, log ℓ₂, log ℓ₃, log σ, log noise); `sq` = `squared_differences(u)`;
     dK/dlog ℓₖ of the Matérn 5/2 is σ² (5/3)(1 + √5 r) e^(−√5 r) dₖ²/ℓₖ² (no division
     by r, so r = 0 is harmless). Written for few passes over the N × N arrays: on the
-    full grid this is most of a fit's time (issue 12).
+    full grid this is most of a fit's time.
     """
     signal, noise = float(np.exp(theta[3])), float(np.exp(theta[4]))
     n = len(y)
@@ -174,7 +174,7 @@ class ComponentGP:
 
         # Many poses: the starts race on a subset, and only the best is taken on to all
         # of them; the cost per evaluation grows as N³ (the full grid's fit went from
-        # minutes to seconds, issue 12). Up to EXPLORE_MAX_POINTS nothing changes.
+        # minutes to seconds). Up to EXPLORE_MAX_POINTS nothing changes.
         explore_u, explore_y = fit_u, fit_y
         subset = len(starts) > 1 and len(fit_u) > EXPLORE_MAX_POINTS
         if subset:

@@ -1,4 +1,4 @@
-"""What the taught poses leave uncertain in an identified rig (issue 12), and the Jacobian
+"""What the taught poses leave uncertain in an identified rig, and the Jacobian
 the plan conditions.
 
 An identification knows the covariance of its parameters (`KinematicModel.covariance`,
@@ -98,7 +98,7 @@ class StdLattice:
         *,
         variance_share: float = 1.0,
     ) -> StdLattice | None:
-        """None where `kin` has no covariance (a model written before issue 12).
+        """None where `kin` has no covariance (a model written before models carried their covariance).
 
         `variance_share` scales the covariance: with a residual GP on top, the share of
         the residual it leaves as noise (`ResidualModel.unexplained_position_share`).
