@@ -98,7 +98,7 @@ class StdLattice:
         *,
         variance_share: float = 1.0,
     ) -> StdLattice | None:
-        """None where `kin` has no covariance (a model written before models carried their covariance).
+        """None where `kin` has no covariance (a model written before models carried one).
 
         `variance_share` scales the covariance: with a residual GP on top, the share of
         the residual it leaves as noise (`ResidualModel.unexplained_position_share`).
