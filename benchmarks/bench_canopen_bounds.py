@@ -30,8 +30,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from config import RodfeedConfig, load_config
+from drivers.can.canopen_frames import NmtState, encode_heartbeat
 from drivers.can.devices import DeviceIdentity, DeviceReport, Identify
-from drivers.can.frames import NmtState, encode_heartbeat
 from drivers.can.reducer import CanReducer, Send
 
 LIFT, TRANSLATION, ANGLE = 0x11, 0x12, 0x13

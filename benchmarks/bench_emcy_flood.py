@@ -41,7 +41,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from compensation.teaching import format_teaching_csv
 from config.links import MqttConfig
-from drivers.can.frames import PlcCommand, encode_emcy
+from drivers.can.canopen_frames import encode_emcy
+from drivers.can.plc_frames import PlcCommand
 from drivers.mqtt import MqttLink
 from gateway.shared import fitting
 from tests.broker import free_port

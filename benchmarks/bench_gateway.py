@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from compensation.teaching import format_teaching_csv
 from config import load_config
 from drivers.can.bus import PythonCanPort
-from drivers.can.frames import PlcCommand
+from drivers.can.plc_frames import PlcCommand
 from drivers.efort.fake_robot import FakeRobot
 from drivers.sim.motion import Hold, Motion
 from drivers.sim.sensors import SensorTruth
@@ -112,7 +112,7 @@ async def cpu_over(tmp: Path, model: Path, seconds: float, with_gateway: bool) -
             task = asyncio.create_task(rig.run(port))
             await asyncio.sleep(0.5)
             # Nobody starts the nodes here: start them as the gateway would.
-            from drivers.can.frames import encode_nmt_start  # noqa: PLC0415
+            from drivers.can.canopen_frames import encode_nmt_start  # noqa: PLC0415
 
             await port.send(encode_nmt_start(0))
             start = time.process_time()

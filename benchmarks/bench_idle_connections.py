@@ -42,7 +42,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from compensation.teaching import format_teaching_csv
-from drivers.can.frames import PlcCommand
+from drivers.can.plc_frames import PlcCommand
 from gateway.shared import fitting
 from tests.broker import free_port
 from tests.conftest import make_teaching, rigid_error, shipped_rig

@@ -32,7 +32,7 @@ import numpy as np
 
 from compensation.planning import plan_poses
 from compensation.teaching import TeachingSet, format_teaching_csv
-from drivers.can.frames import PlcCommand
+from drivers.can.plc_frames import PlcCommand
 from drivers.sim.truth import GroundTruth
 from gateway.service.store import StateStore
 from gateway.shared import fitting

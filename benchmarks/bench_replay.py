@@ -23,14 +23,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from compensation import paper
 from config import load_config
-from drivers.can.frames import (
-    NmtState,
-    PlcCommand,
-    encode_heartbeat,
-    encode_nmt_start,
-    encode_plc_request,
-    encode_tpdo,
-)
+from drivers.can.canopen_frames import NmtState, encode_heartbeat, encode_nmt_start, encode_tpdo
+from drivers.can.plc_frames import PlcCommand, encode_plc_request
 from gateway.offline.replay import read_log, replay
 from tests.conftest import make_teaching, rigid_error, shipped_rig
 

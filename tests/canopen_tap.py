@@ -10,12 +10,9 @@ from collections.abc import Iterator
 
 from config.links import CanConfig
 from drivers.can.bus import PythonCanPort
-from drivers.can.frames import (
-    CanLayout,
-    Frame,
-    NmtCommand,
-    classify,
-)
+from drivers.can.canopen_frames import NmtCommand
+from drivers.can.events import classify
+from drivers.can.frames import CanLayout, Frame
 from drivers.can.sdo import SdoKind, SdoMessage, decode_sdo
 
 # The shipped layout's encoder nodes (interfaces §4) and the serials the tests give them.

@@ -17,7 +17,8 @@ from compensation.kinematics import Chain
 from config import RodfeedConfig, load_config
 from config.links import CanConfig
 from drivers.can.bus import PythonCanPort
-from drivers.can.frames import CanLayout, PlcAnswer, PlcCommand, encode_plc_request
+from drivers.can.frames import CanLayout
+from drivers.can.plc_frames import PlcAnswer, PlcCommand, encode_plc_request
 from drivers.efort.fake_robot import FakeRobot, Faults
 from drivers.efort.telegram import Pose
 from drivers.sim.faults import Fault, RigCommand

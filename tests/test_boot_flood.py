@@ -8,8 +8,8 @@ from __future__ import annotations
 import pytest
 
 from config import RodfeedConfig
+from drivers.can.canopen_frames import NmtState, encode_heartbeat
 from drivers.can.devices import Identify
-from drivers.can.frames import NmtState, encode_heartbeat
 from drivers.can.reducer import CanReducer, Send
 
 ANGLE = 0x13

@@ -25,23 +25,18 @@ from drivers.can import (
     CanTxFullError,
 )
 from drivers.can.bus import BusLike, PythonCanPort
-from drivers.can.frames import (
+from drivers.can.canopen_frames import NmtState, TpdoPosition, encode_heartbeat, encode_tpdo
+from drivers.can.error_frames import (
     CAN_ERR_BUSOFF,
     CAN_ERR_CRTL,
     CAN_ERR_CRTL_RX_PASSIVE,
     CAN_ERR_RESTARTED,
     BusErrorInfo,
     BusState,
-    CanLayout,
-    Frame,
-    Malformed,
-    NmtState,
-    TpdoPosition,
-    classify,
     encode_error_frame,
-    encode_heartbeat,
-    encode_tpdo,
 )
+from drivers.can.events import classify
+from drivers.can.frames import CanLayout, Frame, Malformed
 from tests import deadline
 from tests.can_buses import INTERFACES, channel_for
 

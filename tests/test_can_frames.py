@@ -8,7 +8,16 @@ from hypothesis import strategies as st
 
 from config.links import CanConfig
 from config.schema import SensorConfig, SensorsConfig
-from drivers.can.frames import (
+from drivers.can.canopen_frames import (
+    Heartbeat,
+    NmtCommand,
+    NmtState,
+    TpdoPosition,
+    encode_heartbeat,
+    encode_nmt_start,
+    encode_tpdo,
+)
+from drivers.can.error_frames import (
     CAN_ERR_BUSOFF,
     CAN_ERR_CNT,
     CAN_ERR_CRTL,
@@ -18,25 +27,17 @@ from drivers.can.frames import (
     CAN_ERR_RESTARTED,
     BusErrorInfo,
     BusState,
-    CanLayout,
-    Frame,
-    Heartbeat,
-    Malformed,
-    NmtCommand,
-    NmtState,
+    encode_error_frame,
+)
+from drivers.can.events import Unrelated, classify
+from drivers.can.frames import CanLayout, Frame, Malformed
+from drivers.can.plc_frames import (
     Outcome,
     PlcAnswer,
     PlcCommand,
     PlcRequest,
-    TpdoPosition,
-    Unrelated,
-    classify,
-    encode_error_frame,
-    encode_heartbeat,
-    encode_nmt_start,
     encode_plc_answer,
     encode_plc_request,
-    encode_tpdo,
 )
 
 LAYOUT = CanLayout()

@@ -13,6 +13,15 @@ import canopen
 import pytest
 
 from config import RodfeedConfig
+from drivers.can.canopen_frames import (
+    Emergency,
+    NmtState,
+    SdoRequest,
+    SdoResponse,
+    encode_emcy,
+    encode_heartbeat,
+    encode_tpdo,
+)
 from drivers.can.devices import (
     DeviceIdentity,
     DeviceReport,
@@ -22,20 +31,9 @@ from drivers.can.devices import (
     eds_path,
 )
 from drivers.can.encoders import SensorHealth
-from drivers.can.frames import (
-    CanLayout,
-    Emergency,
-    Frame,
-    Malformed,
-    NmtState,
-    Outcome,
-    SdoRequest,
-    SdoResponse,
-    classify,
-    encode_emcy,
-    encode_heartbeat,
-    encode_tpdo,
-)
+from drivers.can.events import classify
+from drivers.can.frames import CanLayout, Frame, Malformed
+from drivers.can.plc_frames import Outcome
 from drivers.can.reducer import CanReducer, DeviceJudged, EmergencyReceived, ForMaster, Send
 from drivers.can.sdo import SdoKind, decode_sdo
 from drivers.sim.faults import (

@@ -14,6 +14,7 @@ from pathlib import Path
 import canopen
 
 from config import RodfeedConfig
+from drivers.can.canopen_frames import NmtState, encode_emcy, encode_heartbeat, encode_tpdo
 from drivers.can.devices import (
     CheckErrors,
     DeviceErrors,
@@ -25,7 +26,6 @@ from drivers.can.devices import (
     VerdictKind,
 )
 from drivers.can.encoders import SensorHealth
-from drivers.can.frames import NmtState, encode_emcy, encode_heartbeat, encode_tpdo
 from drivers.can.reducer import CanReducer, DeviceErrorsRead, DeviceJudged, Output, Send
 from drivers.sim.canopen_nodes import EncoderSlave
 from drivers.sim.faults import ClearEmergency

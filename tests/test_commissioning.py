@@ -11,7 +11,7 @@ import pytest
 
 from compensation.teaching import parse_query_csv, parse_teaching_csv
 from config import RodfeedConfig
-from drivers.can.frames import PlcCommand
+from drivers.can.plc_frames import PlcCommand
 from tests.conftest import paper_sector_csv
 from tests.gateway_harness import run, running_system
 from tests.test_cli import lines, rodfeed

@@ -24,7 +24,7 @@ from prometheus_client import CONTENT_TYPE_LATEST
 from prometheus_client.parser import text_string_to_metric_families
 
 from config.links import MetricsConfig
-from drivers.can.frames import PlcCommand
+from drivers.can.plc_frames import PlcCommand
 from gateway import __version__
 from tests.broker import free_port
 from tests.deadline import run

@@ -350,7 +350,7 @@ def test_large_payloads_are_parsed_off_the_event_loop(monkeypatch: pytest.Monkey
 
 def test_reason_words_cover_every_refusal_of_the_plc_answer() -> None:
     from drivers.can.encoders import SensorHealth  # noqa: PLC0415
-    from drivers.can.frames import Outcome  # noqa: PLC0415
+    from drivers.can.plc_frames import Outcome  # noqa: PLC0415
 
     for outcome in Outcome:
         if outcome.is_failure:

@@ -27,7 +27,7 @@ from hypothesis import strategies as st
 
 from compensation.kinematics import Chain
 from config.links import DashboardConfig
-from drivers.can.frames import PlcCommand
+from drivers.can.plc_frames import PlcCommand
 from drivers.efort.telegram import Pose
 from drivers.mqtt import MqttLink
 from drivers.sim.faults import WaterDrift

@@ -20,7 +20,8 @@ from typing import Any
 from config import RodfeedConfig
 from config.links import CanConfig
 from drivers.can import reducer as can_reducer
-from drivers.can.frames import Frame, NmtState, encode_emcy, encode_heartbeat, encode_tpdo
+from drivers.can.canopen_frames import NmtState, encode_emcy, encode_heartbeat, encode_tpdo
+from drivers.can.frames import Frame
 from drivers.can.reducer import CanReducer, EmergencyReceived
 from tests.gateway_harness import System, run, running_system, wait_for
 

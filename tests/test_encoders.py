@@ -6,17 +6,17 @@ import pytest
 
 from config.links import CanConfig
 from config.schema import SensorConfig, SensorsConfig
-from drivers.can.encoders import EncoderTracker, NmtStart, SensorHealth
-from drivers.can.frames import (
-    CanLayout,
+from drivers.can.canopen_frames import (
     Heartbeat,
     NmtState,
-    Outcome,
     TpdoPosition,
-    classify,
     encode_heartbeat,
     encode_tpdo,
 )
+from drivers.can.encoders import EncoderTracker, NmtStart, SensorHealth
+from drivers.can.events import classify
+from drivers.can.frames import CanLayout
+from drivers.can.plc_frames import Outcome
 
 LIFT, TRANSLATION, ANGLE = 0x11, 0x12, 0x13
 

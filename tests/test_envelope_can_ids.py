@@ -21,16 +21,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from config import RodfeedConfig
-from drivers.can.frames import (
-    CanLayout,
-    Frame,
-    NmtState,
-    PlcCommand,
-    encode_emcy,
-    encode_heartbeat,
-    encode_plc_request,
-    encode_tpdo,
-)
+from drivers.can.canopen_frames import NmtState, encode_emcy, encode_heartbeat, encode_tpdo
+from drivers.can.frames import CanLayout, Frame
+from drivers.can.plc_frames import PlcCommand, encode_plc_request
 from drivers.can.reducer import BusChanged, CanReducer, Serve
 from gateway.service.feed import FeedPlanner
 from tests.envelope import envelope

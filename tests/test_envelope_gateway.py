@@ -24,16 +24,10 @@ from hypothesis import strategies as st
 
 from compensation.limits import violations
 from config import RodfeedConfig
-from drivers.can.frames import (
-    CanLayout,
-    Frame,
-    NmtState,
-    PlcCommand,
-    encode_error_frame,
-    encode_heartbeat,
-    encode_plc_request,
-    encode_tpdo,
-)
+from drivers.can.canopen_frames import NmtState, encode_heartbeat, encode_tpdo
+from drivers.can.error_frames import encode_error_frame
+from drivers.can.frames import CanLayout, Frame
+from drivers.can.plc_frames import PlcCommand, encode_plc_request
 from drivers.efort.fake_robot import Faults
 from gateway.offline import replay
 from gateway.shared import models

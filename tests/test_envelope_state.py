@@ -19,9 +19,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from compensation.teaching import TeachingSet, format_teaching_csv
+from drivers.can.canopen_frames import NmtState
 from drivers.can.devices import DeviceIdentity
 from drivers.can.encoders import SensorHealth, SensorReading, SensorSnapshot
-from drivers.can.frames import NmtState
 from drivers.efort.telegram import RobotMode, RobotStatus
 from gateway.service.bounded import ELLIPSIS, Fitted, fit, json_size
 from gateway.service.state import (

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from compensation.rotations import matrix_from_zyz_deg, rotation_angle_deg
-from drivers.can.frames import PlcCommand
+from drivers.can.plc_frames import PlcCommand
 from drivers.efort.fake_robot import Faults
 from drivers.sim.faults import ImplausibleValue, StalePdo
 from tests.gateway_harness import finished, run, running_system, wait_for

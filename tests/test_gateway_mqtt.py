@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from compensation.teaching import parse_teaching_csv
-from drivers.can.frames import PlcCommand
+from drivers.can.plc_frames import PlcCommand
 from drivers.mqtt import MqttLink
 from tests.broker import Broker, BrokerFactory, Observer, broker, broker_factory
 from tests.gateway_harness import finished, run, running_system

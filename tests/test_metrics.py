@@ -24,8 +24,8 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from config import RodfeedConfig
 from config.links import MetricsConfig
+from drivers.can.canopen_frames import TpdoPosition
 from drivers.can.encoders import EncoderTracker, SensorSnapshot
-from drivers.can.frames import TpdoPosition
 from drivers.http import HttpEndpoint, HttpError
 from gateway.service.state import GatewayState
 from gateway.telemetry.metrics import LATENCY_BUCKETS_S, GatewayMetrics, MqttView

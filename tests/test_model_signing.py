@@ -18,7 +18,7 @@ import pytest
 
 from compensation.errors import ModelFileError
 from compensation.model_file import content_checksum, parse_model_text
-from drivers.can.frames import PlcCommand
+from drivers.can.plc_frames import PlcCommand
 from gateway.errors import CommandError
 from tests.gateway_harness import run, running_system
 from tests.test_cli import lines, rodfeed

@@ -21,7 +21,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from drivers.can.frames import PlcCommand
+from drivers.can.plc_frames import PlcCommand
 from drivers.efort.fake_robot import Faults
 from drivers.mqtt import MqttLink
 from drivers.sim.faults import AbortWrites, ClearEmergency, RaiseEmergency, SwapNode

@@ -20,7 +20,9 @@ import pytest
 
 from config import RodfeedConfig, load_config
 from drivers.can.bus import PortHealth
-from drivers.can.frames import Frame, PlcAnswer, classify
+from drivers.can.events import classify
+from drivers.can.frames import Frame
+from drivers.can.plc_frames import PlcAnswer
 from drivers.can.reducer import CanReducer, Send
 from drivers.efort.fake_robot import FakeRobot
 from drivers.efort.mailbox import MailboxClient

@@ -22,7 +22,9 @@ from hypothesis import strategies as st
 from config import RodfeedConfig
 from config.links import CanConfig
 from drivers.can import reducer as can_reducer
-from drivers.can.frames import Frame, PlcCommand, encode_tpdo
+from drivers.can.canopen_frames import encode_tpdo
+from drivers.can.frames import Frame
+from drivers.can.plc_frames import PlcCommand
 from drivers.can.reducer import CanReducer
 from drivers.sim.faults import PlcRequestScript
 from drivers.sim.motion import Hold, Motion, MoveTo, random_motion

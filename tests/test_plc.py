@@ -5,17 +5,10 @@ from __future__ import annotations
 import pytest
 
 from config.links import CanConfig
-from drivers.can.frames import (
-    CanLayout,
-    Frame,
-    Outcome,
-    PlcAnswer,
-    PlcCommand,
-    PlcRequest,
-    classify,
-    encode_plc_request,
-)
+from drivers.can.events import classify
+from drivers.can.frames import CanLayout, Frame
 from drivers.can.plc import PlcRequestTracker, RequestKind, answer, answer_frame
+from drivers.can.plc_frames import Outcome, PlcAnswer, PlcCommand, PlcRequest, encode_plc_request
 
 WINDOW_S = 10.0
 

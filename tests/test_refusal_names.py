@@ -9,8 +9,9 @@ from pathlib import Path
 from prometheus_client.parser import text_string_to_metric_families
 
 from config import RodfeedConfig
+from drivers.can.canopen_frames import encode_emcy, encode_tpdo
 from drivers.can.encoders import SensorHealth
-from drivers.can.frames import Outcome, encode_emcy, encode_tpdo
+from drivers.can.plc_frames import Outcome
 from drivers.can.reducer import CanReducer
 from drivers.sim.faults import ClearEmergency, RaiseEmergency
 from gateway.service.feed import FeedPlanner

@@ -20,7 +20,9 @@ import pytest
 
 from compensation.model_file import content_checksum
 from compensation.teaching import TEACHING_COLUMNS, parse_teaching_csv
-from drivers.can.frames import CanLayout, PlcCommand, encode_tpdo
+from drivers.can.canopen_frames import encode_tpdo
+from drivers.can.frames import CanLayout
+from drivers.can.plc_frames import PlcCommand
 from drivers.efort.fake_robot import Faults
 from drivers.efort.telegram import Pose
 from drivers.mqtt import MqttLink

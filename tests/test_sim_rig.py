@@ -19,21 +19,17 @@ import pytest
 from config import RodfeedConfig
 from config.links import CanConfig
 from drivers.can.bus import PythonCanPort
-from drivers.can.encoders import EncoderTracker
-from drivers.can.frames import (
-    CanLayout,
-    Frame,
+from drivers.can.canopen_frames import (
     Heartbeat,
-    Malformed,
     NmtCommand,
     NmtState,
-    Outcome,
-    PlcCommand,
-    PlcRequest,
     TpdoPosition,
-    classify,
     encode_nmt_start,
 )
+from drivers.can.encoders import EncoderTracker
+from drivers.can.events import classify
+from drivers.can.frames import CanLayout, Frame, Malformed
+from drivers.can.plc_frames import Outcome, PlcCommand, PlcRequest
 from drivers.sim.candump import frames_to_messages, read_candump_log, write_candump_log
 from drivers.sim.faults import (
     ImplausibleValue,

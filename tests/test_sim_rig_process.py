@@ -43,7 +43,9 @@ from config import RodfeedConfig
 from config.links import CanConfig
 from drivers.can import CanOpenError, udp_multicast
 from drivers.can.bus import PythonCanPort
-from drivers.can.frames import CanLayout, Frame, PlcAnswer, classify
+from drivers.can.events import classify
+from drivers.can.frames import CanLayout, Frame
+from drivers.can.plc_frames import PlcAnswer
 from drivers.efort.fake_robot import FakeRobot
 from gateway.commissioning import plan as commissioning
 from gateway.demo.sim_rig import SimRigOptions, build_rig, plc_schedule

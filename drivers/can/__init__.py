@@ -2,7 +2,13 @@
 
 Layers, pure first:
 
-* `frames`   — domain frame types, `classify` and the encoders of every frame; no bus.
+* `frames`   — what every protocol's framing shares: `Frame`, `CanLayout` (the ids),
+               `Malformed`; no bus.
+* `canopen_frames`, `plc_frames`, `error_frames` — the framing of each protocol on the
+               bus (the encoder nodes' CANopen, the PLC's requests and answers,
+               SocketCAN's error frames): its events, decoders and encoders; no bus.
+* `events`   — `classify`: a received frame to its protocol's event (`Event`); no bus.
+* `sdo`      — SDO frames and transfers (CiA 301), each transfer bounded; no bus.
 * `encoders` — `EncoderTracker`: the three draw-wire encoders' state; clock passed in.
 * `watch`    — `TrafficWatch`: what a node's own traffic says (two senders on its TPDO,
                EMCY repeats and floods); clock passed in.
@@ -40,9 +46,9 @@ Error tree (everything this package raises derives from `CanError`)::
 
 Not raised, reported as data:
 
-* a malformed frame is `frames.Malformed(reason)` from `classify`;
-* bus-off, error-passive, warnings, restarts are `frames.BusErrorInfo` from
-  `classify`, and the bus state derived from them is `PortHealth.state`.
+* a malformed frame is `frames.Malformed(reason)` from `events.classify`;
+* bus-off, error-passive, warnings, restarts are `error_frames.BusErrorInfo` from
+  `events.classify`, and the bus state derived from them is `PortHealth.state`.
 
 * what identifying a node found (an abort, no answer, a wrong serial) is a
   `devices.DeviceReport`, judged by the reducer; `SdoError` never leaves `master`.

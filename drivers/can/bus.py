@@ -39,7 +39,8 @@ from drivers.can import (
     CanTxFullError,
     udp_multicast,
 )
-from drivers.can.frames import BusErrorInfo, BusState, Frame
+from drivers.can.error_frames import BusErrorInfo, BusState
+from drivers.can.frames import Frame
 from drivers.lifecycle import AsyncLifecycle
 
 if TYPE_CHECKING:

@@ -38,7 +38,8 @@ from typing import TYPE_CHECKING
 
 from compensation.sensors import corrected_value
 from config.base import SENSOR_NAMES
-from drivers.can.frames import Emergency, Heartbeat, NmtState, Outcome, TpdoPosition
+from drivers.can.canopen_frames import Emergency, Heartbeat, NmtState, TpdoPosition
+from drivers.can.plc_frames import Outcome
 from drivers.can.watch import TrafficWatch
 
 if TYPE_CHECKING:
@@ -46,7 +47,7 @@ if TYPE_CHECKING:
     from config.links import CanConfig
     from config.schema import SensorConfig, SensorsConfig
     from drivers.can.devices import DeviceIdentity
-    from drivers.can.frames import Event
+    from drivers.can.events import Event
 
 
 class SensorHealth(Enum):
@@ -85,7 +86,7 @@ class SensorHealth(Enum):
 
 @dataclass(frozen=True, slots=True)
 class NmtStart:
-    """Action: send an NMT start to this node (`frames.encode_nmt_start`)."""
+    """Action: send an NMT start to this node (`canopen_frames.encode_nmt_start`)."""
 
     node_id: int
     reason: str

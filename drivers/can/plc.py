@@ -22,7 +22,8 @@ from dataclasses import dataclass, field
 from enum import Enum
 from typing import TYPE_CHECKING
 
-from drivers.can.frames import Frame, Outcome, PlcAnswer, PlcCommand, PlcRequest, encode_answer
+from drivers.can.frames import Frame
+from drivers.can.plc_frames import Outcome, PlcAnswer, PlcCommand, PlcRequest, encode_answer
 
 if TYPE_CHECKING:
     from config.links import CanConfig

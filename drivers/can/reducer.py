@@ -1,7 +1,7 @@
 """`CanReducer`: the CAN side of the gateway as one pure state machine.
 
 Frame and time in; sensor state, PLC requests and actions out. It owns the
-classification of frames (`frames.classify`), the encoder tracker, the PLC request
+classification of frames (`events.classify`), the encoder tracker, the PLC request
 tracker and the bus state, and it is the only thing that turns frames into meaning:
 the live gateway (`gateway.service.root`) drives it with its clock and sends what it says;
 `rodfeed replay` drives it with a log's timestamps and judges what it says. So a log
@@ -42,6 +42,16 @@ from dataclasses import dataclass
 from config.base import SENSOR_NAMES, SensorName
 from config.links import CanConfig
 from config.schema import SensorsConfig
+from drivers.can.canopen_frames import (
+    Emergency,
+    Heartbeat,
+    NmtCommand,
+    NmtState,
+    SdoRequest,
+    SdoResponse,
+    TpdoPosition,
+    encode_nmt_start,
+)
 from drivers.can.devices import (
     CheckErrors,
     DeviceBook,
@@ -53,28 +63,11 @@ from drivers.can.devices import (
     VerdictKind,
 )
 from drivers.can.encoders import EncoderTracker, NmtStart, SensorHealth, SensorSnapshot
-from drivers.can.frames import (
-    BusErrorInfo,
-    BusState,
-    CanLayout,
-    Emergency,
-    Frame,
-    Heartbeat,
-    Malformed,
-    NmtCommand,
-    NmtState,
-    Outcome,
-    PlcAnswer,
-    PlcCommand,
-    PlcRequest,
-    SdoRequest,
-    SdoResponse,
-    TpdoPosition,
-    Unrelated,
-    classify,
-    encode_nmt_start,
-)
+from drivers.can.error_frames import BusErrorInfo, BusState
+from drivers.can.events import Unrelated, classify
+from drivers.can.frames import CanLayout, Frame, Malformed
 from drivers.can.plc import PlcRequestTracker, RequestKind, answer, answer_frame
+from drivers.can.plc_frames import Outcome, PlcAnswer, PlcCommand, PlcRequest
 from drivers.can.watch import EmergencyFlood, EmergencyReceived, SendersDoubted
 
 

@@ -9,8 +9,8 @@
 
 The master (drivers/can/master.py) sends the requests and waits for the answers with
 the `canopen` library's SDO client; the simulated nodes' servers are canopen's
-(drivers/sim/canopen_nodes.py); `classify` in drivers/can/frames.py only tells SDO frames
-from the rest.
+(drivers/sim/canopen_nodes.py); `classify` (drivers/can/events.py) only tells SDO frames
+from the rest and `canopen_frames` checks their length.
 """
 
 from __future__ import annotations

@@ -30,7 +30,7 @@ has stayed within those bounds for `can.traffic_clear_ms`, with the count (and a
 `emergency` event if the flood hid a change). A flood with an error code among its
 EMCYs keeps the sensor `emergency` until it is over, whatever its last EMCY said; a
 flood of resets refuses nothing. Each repeated EMCY costs the CAN task a few
-comparisons; an EMCY from a node that is not configured never gets here (`frames`
+comparisons; an EMCY from a node that is not configured never gets here (`events`
 classifies it as unrelated: a counter).
 """
 
@@ -40,7 +40,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
-from drivers.can.frames import Emergency, TpdoPosition
+from drivers.can.canopen_frames import Emergency, TpdoPosition
 
 if TYPE_CHECKING:
     from config.base import SensorName

@@ -11,7 +11,8 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
 from config.base import SENSOR_NAMES
-from drivers.can.frames import NMT_ALL_NODES, PlcCommand
+from drivers.can.canopen_frames import NMT_ALL_NODES
+from drivers.can.plc_frames import PlcCommand
 
 if TYPE_CHECKING:
     from config.base import SensorName

@@ -36,23 +36,20 @@ from typing import TYPE_CHECKING, Literal, TypedDict, Unpack
 import numpy as np
 
 from config.base import SENSOR_NAMES
-from drivers.can.canopen_link import CanopenLink
-from drivers.can.frames import (
+from drivers.can.canopen_frames import (
     NMT_ALL_NODES,
     NMT_START_REMOTE_NODE,
-    CanLayout,
-    Event,
-    Frame,
     NmtCommand,
     NmtState,
-    PlcCommand,
     SdoRequest,
-    classify,
     encode_heartbeat,
     encode_nmt_start,
-    encode_plc_request,
     encode_tpdo,
 )
+from drivers.can.canopen_link import CanopenLink
+from drivers.can.events import Event, classify
+from drivers.can.frames import CanLayout, Frame
+from drivers.can.plc_frames import PlcCommand, encode_plc_request
 from drivers.sim.canopen_nodes import EncoderSlave
 from drivers.sim.faults import (
     AbortWrites,

@@ -12,7 +12,7 @@ import math
 from collections.abc import Mapping
 from typing import Any, TypeGuard
 
-# The refusals of the PLC answer (drivers.can.frames.Outcome), by their JSON names.
+# The refusals of the PLC answer (drivers.can.plc_frames.Outcome), by their JSON names.
 REASONS: dict[str, str] = {
     "sensor_stale": "a sensor is stale or not healthy",
     # Also 0x81 on the wire: an encoder reports an active EMCY (its health is `emergency`).

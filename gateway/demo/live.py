@@ -35,7 +35,7 @@ from rich.table import Table
 from compensation.registry import Predictor
 from compensation.teaching import TeachingSet, format_teaching_csv
 from config.schema import RodfeedConfig
-from drivers.can.frames import PlcCommand
+from drivers.can.plc_frames import PlcCommand
 from drivers.efort.fake_robot import FakeRobot
 from drivers.efort.telegram import Pose
 from drivers.sim.faults import PlcRequestScript

@@ -52,7 +52,8 @@ from config import RodfeedConfig
 from config.base import SENSOR_NAMES
 from drivers.can import CanError
 from drivers.can.bus import CanPort, PythonCanPort
-from drivers.can.frames import CanLayout, PlcCommand, PlcRequest, encode_plc_request
+from drivers.can.frames import CanLayout
+from drivers.can.plc_frames import PlcCommand, PlcRequest, encode_plc_request
 from drivers.sim.faults import RigCommand, rig_command_from_json
 from drivers.sim.motion import Motion, random_motion
 from drivers.sim.traffic import SimulatedRig

@@ -34,7 +34,8 @@ from can.io.blf import BLFParseError
 
 from config.schema import RodfeedConfig
 from drivers.can.bus import frame_from_message
-from drivers.can.frames import Frame, PlcCommand, PlcRequest
+from drivers.can.frames import Frame
+from drivers.can.plc_frames import PlcCommand, PlcRequest
 from drivers.can.reducer import CanReducer, Repeat, Serve
 from gateway.service.feed import Decision, FeedPlanner
 from gateway.shared.inputs import BadInputError

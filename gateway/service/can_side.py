@@ -24,8 +24,9 @@ from config.schema import RodfeedConfig
 from drivers.can import CanError
 from drivers.can.bus import CanPort
 from drivers.can.devices import CheckErrors, DeviceReport, Identify, ObjectFailure
-from drivers.can.frames import Frame, Outcome, PlcRequest
+from drivers.can.frames import Frame
 from drivers.can.master import CanopenMaster
+from drivers.can.plc_frames import Outcome, PlcRequest
 from drivers.can.reducer import (
     Abort,
     BusChanged,

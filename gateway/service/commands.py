@@ -21,7 +21,7 @@ from compensation.errors import CompensationError
 from config.base import SENSOR_VALUE_KEYS, SensorName
 from config.schema import RodfeedConfig
 from drivers.can.encoders import EncoderTracker, SensorHealth
-from drivers.can.frames import PlcCommand
+from drivers.can.plc_frames import PlcCommand
 from drivers.efort.status_client import StatusClient
 from drivers.files import FileStoreError
 from drivers.mqtt.commands import Command, MotionFields, TeachFields, ZeroFields

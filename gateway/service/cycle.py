@@ -34,7 +34,7 @@ from typing import Any, Protocol, TypeVar
 import numpy as np
 
 from compensation.limits import TargetLimits, violation
-from drivers.can.frames import Outcome, PlcCommand
+from drivers.can.plc_frames import Outcome, PlcCommand
 from drivers.efort import (
     ArrivalTimeout,
     HandshakeTimeout,

@@ -40,7 +40,8 @@ from typing import Any
 from config.base import SensorName
 from config.schema import RodfeedConfig
 from drivers.can.encoders import SensorSnapshot
-from drivers.can.frames import BusState, Outcome, PlcRequest
+from drivers.can.error_frames import BusState
+from drivers.can.plc_frames import Outcome, PlcRequest
 from drivers.can.reducer import CanReducer
 from drivers.http import HttpEndpoint, HttpError, HttpLimits
 from drivers.mqtt.commands import MAX_CLOCK_SKEW_S

@@ -25,7 +25,7 @@ from typing import Any
 
 from config.schema import RodfeedConfig
 from drivers.can.encoders import SensorHealth
-from drivers.can.frames import Outcome
+from drivers.can.plc_frames import Outcome
 from gateway.service.state import GatewayState
 from gateway.telemetry.payloads import SENSOR_UNITS, value_key
 
