@@ -25,7 +25,7 @@ from compensation import paper
 from config import load_config
 from drivers.can.canopen_frames import NmtState, encode_heartbeat, encode_nmt_start, encode_tpdo
 from drivers.can.plc_frames import PlcCommand, encode_plc_request
-from gateway.offline.replay import read_log, replay
+from gateway.offline.replay import log_frames, replay
 from tests.conftest import make_teaching, rigid_error, shipped_rig
 
 MAX_FRAME_RATE_1MBIT = 7_400
@@ -97,7 +97,7 @@ def main() -> None:
         bare_s = time.perf_counter() - start
 
         start = time.perf_counter()
-        lines = list(replay(config, read_log(path), predictor))
+        lines = list(replay(config, log_frames(path), predictor))
         replay_s = time.perf_counter() - start
 
     assert bare == total

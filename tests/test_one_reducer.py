@@ -101,7 +101,7 @@ def _live(config: RodfeedConfig, frames: list[Frame], robot: FakeRobot) -> tuple
 
 @pytest.mark.parametrize("name", LOGS)
 def test_replay_and_the_live_gateway_answer_alike(tmp_path: Path, model: Path, name: str) -> None:
-    frames = list(replay.read_log(FIXTURES / f"{name}.log"))
+    frames = list(replay.log_frames(FIXTURES / f"{name}.log"))
 
     async def body() -> tuple[list[tuple[int, Frame]], list[Any], RodfeedConfig]:
         async with FakeRobot(speed_mm_s=50_000.0, speed_deg_s=5_000.0) as robot:

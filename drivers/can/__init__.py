@@ -21,6 +21,7 @@ Layers, pure first:
                bus and no Notifier of its own (the port owns the bus and its reader).
 * `master`   — `CanopenMaster`: SDO identification and configuration (interfaces §9), in
                worker threads, off the event loop.
+* `logs`     — `read_log`: a CAN log file (python-can's readers) in, `Frame`s out.
 * `vcan`     — helpers for tests that need a real SocketCAN `vcan0`.
 
 Error tree (everything this package raises derives from `CanError`)::
@@ -33,6 +34,8 @@ Error tree (everything this package raises derives from `CanError`)::
     │   │   └── CanBusOffError send failed while error frames said bus-off
     │   └── CanReaderError     the reader died; raised to whoever awaits a frame
     ├── CanClosedError         the port is closed (recv after close, send before open)
+    ├── CanLogError            a CAN log file cannot be read whole (`logs.read_log`):
+    │                          not a log, damaged, or a message that is no CAN frame
     └── CanopenError           the CANopen layer (interfaces §9)
         ├── CanopenEdsError    the encoder's EDS cannot be read
         └── SdoError           one SDO transfer failed
@@ -53,9 +56,10 @@ Not raised, reported as data:
 * what identifying a node found (an abort, no answer, a wrong serial) is a
   `devices.DeviceReport`, judged by the reducer; `SdoError` never leaves `master`.
 
-python-can exceptions are translated at the edge of `bus`, canopen's in one place
-(`canopen_link.canopen_errors`, around every call into the library), with ``raise ...
-from``; no `can.Message` leaves this package: the port speaks `frames.Frame`.
+python-can exceptions are translated at the edges of `bus` and `logs`, canopen's in one
+place (`canopen_link.canopen_errors`, around every call into the library), with ``raise
+... from``; no `can.Message` leaves this package: the port and the log reader speak
+`frames.Frame`.
 """
 
 from __future__ import annotations
@@ -91,6 +95,10 @@ class CanReaderError(CanBusError):
 
 class CanClosedError(CanError):
     """The port is not open."""
+
+
+class CanLogError(CanError):
+    """A CAN log file cannot be read whole; the message names the file (and the frame)."""
 
 
 class CanopenError(CanError):
@@ -145,6 +153,7 @@ __all__ = [
     "CanBusOffError",
     "CanClosedError",
     "CanError",
+    "CanLogError",
     "CanOpenError",
     "CanReaderError",
     "CanSendError",

@@ -260,7 +260,7 @@ def _cmd_dashboard(config: RodfeedConfig, args: argparse.Namespace) -> int:
 def _cmd_replay(config: RodfeedConfig, args: argparse.Namespace) -> int:
     predictor = replay.load_predictor(config, args.model)
     stats = replay.ReplayStats()
-    for line in replay.replay(config, replay.read_log(args.log), predictor, stats):
+    for line in replay.replay(config, replay.log_frames(args.log), predictor, stats):
         _emit(line)
     # Always counted on stderr (skipped frames are a finding, not a detail); on stdout
     # as the last line only when asked, so that every other line stays one request.
