@@ -43,6 +43,7 @@ from drivers.can.bus import PythonCanPort
 from drivers.can.devices import Identify
 from drivers.can.master import CanopenMaster
 from drivers.can.vcan import vcan_available
+from drivers.sim.live import run_live
 from drivers.sim.motion import Hold, Motion
 from drivers.sim.traffic import SimulatedRig
 
@@ -67,7 +68,7 @@ async def _nodes(config: RodfeedConfig, path: Path) -> AsyncIterator[None]:
     if config.can.interface == "virtual":
         rig = SimulatedRig.from_config(config, Motion((150.0, 120.0, 25.0), [Hold(3600.0)]))
         async with PythonCanPort(config.can) as port:
-            task = asyncio.create_task(rig.run(port))
+            task = asyncio.create_task(run_live(rig, port))
             await asyncio.sleep(BOOT_WAIT_S)
             try:
                 yield

@@ -35,6 +35,7 @@ from config import load_config
 from drivers.can.bus import PythonCanPort
 from drivers.can.plc_frames import PlcCommand
 from drivers.efort.fake_robot import FakeRobot
+from drivers.sim.live import run_live
 from drivers.sim.motion import Hold, Motion
 from drivers.sim.sensors import SensorTruth
 from drivers.sim.traffic import SimulatedRig
@@ -109,7 +110,7 @@ async def cpu_over(tmp: Path, model: Path, seconds: float, with_gateway: bool) -
         )
         port = PythonCanPort(config.can)
         async with port:
-            task = asyncio.create_task(rig.run(port))
+            task = asyncio.create_task(run_live(rig, port))
             await asyncio.sleep(0.5)
             # Nobody starts the nodes here: start them as the gateway would.
             from drivers.can.canopen_frames import encode_nmt_start  # noqa: PLC0415

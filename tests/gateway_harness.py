@@ -22,6 +22,7 @@ from drivers.can.plc_frames import PlcAnswer, PlcCommand, encode_plc_request
 from drivers.efort.fake_robot import FakeRobot, Faults
 from drivers.efort.telegram import Pose
 from drivers.sim.faults import Fault, RigCommand
+from drivers.sim.live import run_live
 from drivers.sim.motion import Hold, Motion
 from drivers.sim.sensors import SensorTruth
 from drivers.sim.traffic import RigOptions, SimulatedRig
@@ -232,7 +233,7 @@ async def running_system(
         stop = asyncio.Event()
         async with rig_port:
             rig_task = asyncio.create_task(
-                rig.run(rig_port, on_event=on_event, commands=system.rig_commands), name="rig"
+                run_live(rig, rig_port, on_event=on_event, commands=system.rig_commands), name="rig"
             )
             if rig_lead_s > 0:
                 await asyncio.sleep(rig_lead_s)

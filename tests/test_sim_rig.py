@@ -40,6 +40,7 @@ from drivers.sim.faults import (
     StalePdo,
     WaterDrift,
 )
+from drivers.sim.live import run_live
 from drivers.sim.motion import Hold, Motion, MoveTo, random_motion
 from drivers.sim.sensors import SensorTruth
 from drivers.sim.traffic import DEFAULT_EPOCH_S, SimulatedRig
@@ -359,7 +360,9 @@ def test_live_rig_answers_an_nmt_start(config: RodfeedConfig, layout: CanLayout)
         received: list[tuple[float, object]] = []
         async with PythonCanPort(can_config) as rig_port, PythonCanPort(can_config) as gateway:
             started = time.monotonic()
-            task = asyncio.create_task(rig.run(rig_port, duration_s=1.2, on_event=answers.append))
+            task = asyncio.create_task(
+                run_live(rig, rig_port, duration_s=1.2, on_event=answers.append)
+            )
             await _receive_until(gateway, layout, started, 0.3, received)
             start_sent_s = time.monotonic() - started
             await gateway.send(encode_nmt_start(0, layout))
@@ -385,7 +388,7 @@ def test_live_rig_stops_on_cancel(config: RodfeedConfig) -> None:
 
     async def scenario() -> bool:
         async with PythonCanPort(can_config) as port:
-            task = asyncio.create_task(_rig(config).run(port))
+            task = asyncio.create_task(run_live(_rig(config), port))
             await asyncio.sleep(0.1)
             task.cancel()
             with pytest.raises(asyncio.CancelledError):
@@ -482,7 +485,7 @@ def test_live_preop_drop_ignores_starts_until_restart_time(
         received: list[tuple[float, object]] = []
         async with PythonCanPort(can_config) as rig_port, PythonCanPort(can_config) as gateway:
             started = time.monotonic()
-            task = asyncio.create_task(rig.run(rig_port, duration_s=1.0))
+            task = asyncio.create_task(run_live(rig, rig_port, duration_s=1.0))
             for at_s, node in ((0.1, 0), (0.45, ANGLE), (0.7, ANGLE), (1.05, -1)):
                 await _receive_until(gateway, layout, started, at_s, received)
                 if node >= 0:

@@ -2,7 +2,7 @@
 EDS (the one the gateway's master reads), answering SDO from its object dictionary.
 
 `EncoderSlave` is one node's object dictionary and its SDO server; the rig
-(`drivers.sim.traffic.SimulatedRig.run`) attaches it to its CAN port through
+played live (`drivers.sim.live.run_live`) attaches it to its CAN port through
 `drivers.can.canopen_link.CanopenLink` (no second Notifier), hands it the SDO requests
 and keeps sending heartbeats and TPDO1s itself, at the periods the node's 0x1017 and
 0x1800 sub 5 say now, so that a master's write changes what the rig sends. The faults a

@@ -1,7 +1,8 @@
 """What the simulated rig is scripted to do besides moving: the PLC's requests, the
 gateway's NMT starts (offline), and the faults of its encoders and its bus.
 
-Plain descriptions, pure data; `SimulatedRig` (drivers/sim/traffic.py) acts them out.
+Plain descriptions, pure data; `SimulatedRig` (drivers/sim/traffic.py) acts them out,
+and the live rig (drivers/sim/live.py) the live commands.
 """
 
 from __future__ import annotations
@@ -110,9 +111,9 @@ Fault = StalePdo | PreOperationalDrop | ImplausibleValue | WaterDrift | Malforme
 
 # ---------------------------------------------------------------- live commands
 #
-# Told to the live rig while it runs (`SimulatedRig.run(commands=...)`, `rodfeed sim-rig`
-# reads them as JSON lines): what a device can do to a CANopen master (interfaces §9).
-# The offline traffic (`generate`) has no SDO and takes none of these.
+# Told to the live rig while it runs (`drivers.sim.live.run_live(commands=...)`;
+# `rodfeed sim-rig` reads them as JSON lines): what a device can do to a CANopen master
+# (interfaces §9). The offline traffic (`generate`) has no SDO and takes none of these.
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,33 +1,29 @@
-"""The simulated rig's CAN traffic: boot-up, heartbeats, TPDO1s, the PLC's requests and
-the faults, from three CANopen encoder nodes that follow a `Motion`.
+"""The simulated rig's CAN traffic, pure: boot-up, heartbeats, TPDO1s, the PLC's requests
+and the faults, from three CANopen encoder nodes that follow a `Motion`. No bus, no
+clock, no I/O.
 
-`SimulatedRig` either generates the traffic offline as a list of `Frame`s (`generate`)
-or plays it live over a `CanPort` (`run`), where the nodes answer real NMT starts. Both
-modes draw on one node state machine (`_Node`, `_step`), so a log generated offline is
-what the live rig would have sent given the same NMT starts. Everything but `run` is
-pure.
+`SimulatedRig.generate` gives the traffic as a list of `Frame`s, as a candump would log
+it; `drivers.sim.live.run_live` plays the same rig in real time over a `CanPort`, where
+the nodes answer real NMT starts. Both drive one node state machine: `NodeState` (each
+node's NMT state, `apply_nmt`), the rig's events (`RigEvent`) and `SimulatedRig.step`,
+which applies one event to the nodes and gives the frames it puts on the bus
+(`Emission`, stamped by `render`). So a log generated offline is what the live rig
+would have sent given the same NMT starts.
 
-Live, the encoder nodes are also CANopen slaves (`drivers.sim.canopen_nodes`): they
-answer SDO from the encoder's EDS, and their heartbeat and TPDO1 follow what their
-0x1017 and 0x1800 sub 5 say now (`_LiveSchedule`), so a master that configures them
-sees the effect; while running they can be told (`commands`) to become another device,
-to raise and clear an EMCY, to abort writes, to answer SDO late. A node with an error
-(`boot_errors`, or an EMCY raised) refuses NMT start until it clears, as CANopenNode
-does. Offline there is no SDO: the schedule's periods are the rig's fields
-(`_schedule`), and the logs it writes are what they were.
+Offline there is no SDO: the heartbeat and TPDO1 periods are the rig's fields
+(`_schedule`), and the logs it writes are what they were. Live, the nodes are also
+CANopen slaves whose object dictionary sets those periods (see `drivers.sim.live`).
 
 Times: `t_s` is seconds since the rig powered up; frames carry `epoch_s + t_s`, computed
-on whole microseconds so that a candump log (six decimals) round-trips exactly.
+on whole microseconds (`to_us`) so that a candump log (six decimals) round-trips
+exactly.
 """
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 import heapq
 import itertools
 import math
-import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from enum import Enum
@@ -39,32 +35,21 @@ from config.base import SENSOR_NAMES
 from drivers.can.canopen_frames import (
     NMT_ALL_NODES,
     NMT_START_REMOTE_NODE,
-    NmtCommand,
     NmtState,
-    SdoRequest,
     encode_heartbeat,
     encode_nmt_start,
     encode_tpdo,
 )
-from drivers.can.canopen_link import CanopenLink
-from drivers.can.events import Event, classify
 from drivers.can.frames import CanLayout, Frame
 from drivers.can.plc_frames import PlcCommand, encode_plc_request
-from drivers.sim.canopen_nodes import EncoderSlave
 from drivers.sim.faults import (
-    AbortWrites,
-    ClearEmergency,
-    DelaySdo,
     Fault,
     ImplausibleValue,
     MalformedFrame,
     NmtStartScript,
     PlcRequestScript,
     PreOperationalDrop,
-    RaiseEmergency,
-    RigCommand,
     StalePdo,
-    SwapNode,
     WaterDrift,
 )
 from drivers.sim.motion import Motion, SensorValues
@@ -73,13 +58,12 @@ from drivers.sim.sensors import SensorTruth
 if TYPE_CHECKING:
     from config.base import SensorName
     from config.schema import RodfeedConfig
-    from drivers.can.bus import CanPort
 
 DEFAULT_EPOCH_S = 1_700_000_000.0
 # The serial number a simulated node reports when none is given (interfaces §9): one
 # per node id, so that the three differ.
 DEFAULT_SERIAL_BASE = 40_600_000
-_US_PER_S = 1_000_000
+US_PER_S = 1_000_000
 # NMT command specifiers besides start (CiA 301): a rig that is told to stop or to go
 # pre-operational must do so, or a gateway test of those paths would pass vacuously.
 _NMT_STOP = 0x02
@@ -88,11 +72,14 @@ _NMT_RESET_NODE = 0x81
 _NMT_RESET_COMMUNICATION = 0x82
 
 
-def _us(t_s: float) -> int:
-    return round(t_s * _US_PER_S)
+def to_us(t_s: float) -> int:
+    """Seconds as the whole microseconds every time of the rig is kept in."""
+    return round(t_s * US_PER_S)
 
 
-class _NodeMode(Enum):
+class NodeMode(Enum):
+    """Where a node is in its CANopen life (CiA 301's NMT states, and not booted yet)."""
+
     OFF = "off"  # not booted yet
     PRE_OPERATIONAL = "pre_operational"
     OPERATIONAL = "operational"
@@ -100,17 +87,19 @@ class _NodeMode(Enum):
 
 
 _HEARTBEAT_OF_MODE = {
-    _NodeMode.PRE_OPERATIONAL: NmtState.PRE_OPERATIONAL,
-    _NodeMode.OPERATIONAL: NmtState.OPERATIONAL,
-    _NodeMode.STOPPED: NmtState.STOPPED,
+    NodeMode.PRE_OPERATIONAL: NmtState.PRE_OPERATIONAL,
+    NodeMode.OPERATIONAL: NmtState.OPERATIONAL,
+    NodeMode.STOPPED: NmtState.STOPPED,
 }
 
 
 @dataclass(slots=True)
-class _Node:
+class NodeState:
+    """One encoder node's NMT state: what it does with NMT commands (`on_nmt`)."""
+
     name: SensorName
     node_id: int
-    mode: _NodeMode = _NodeMode.OFF
+    mode: NodeMode = NodeMode.OFF
     # NMT starts before this are ignored (a PreOperationalDrop that is not over yet).
     deaf_until_s: float = -math.inf
     reboot_pending: bool = False
@@ -118,22 +107,24 @@ class _Node:
     refuses_start: Callable[[], bool] = lambda: False
 
     def on_nmt(self, command: int, t_s: float) -> None:
-        if self.mode is _NodeMode.OFF:
+        if self.mode is NodeMode.OFF:
             return
         if command == NMT_START_REMOTE_NODE:
             if t_s >= self.deaf_until_s and not self.refuses_start():
-                self.mode = _NodeMode.OPERATIONAL
+                self.mode = NodeMode.OPERATIONAL
         elif command == _NMT_STOP:
-            self.mode = _NodeMode.STOPPED
+            self.mode = NodeMode.STOPPED
         elif command == _NMT_ENTER_PRE_OPERATIONAL:
-            self.mode = _NodeMode.PRE_OPERATIONAL
+            self.mode = NodeMode.PRE_OPERATIONAL
         elif command in (_NMT_RESET_NODE, _NMT_RESET_COMMUNICATION):
             # A reset ends in a boot-up message and pre-operational.
-            self.mode = _NodeMode.PRE_OPERATIONAL
+            self.mode = NodeMode.PRE_OPERATIONAL
             self.reboot_pending = True
 
 
-class _Kind(Enum):
+class EventKind(Enum):
+    """What a `RigEvent` is."""
+
     # The value orders events at the same microsecond: state changes first.
     NMT = 0
     BOOT = 1
@@ -145,15 +136,18 @@ class _Kind(Enum):
 
 
 @dataclass(frozen=True, slots=True)
-class _Event:
+class RigEvent:
+    """Something that happens on the rig at `t_us`: a node's boot, heartbeat or PDO tick
+    (`node_index`), or a scripted NMT start, PLC request or fault (`payload`)."""
+
     t_us: int
-    kind: _Kind
+    kind: EventKind
     node_index: int = -1
     payload: object = None
 
 
 @dataclass(frozen=True, slots=True)
-class _Emission:
+class Emission:
     """A frame to send; a PDO's count is taken when its send time is known."""
 
     t_us: int
@@ -175,7 +169,7 @@ class SensorSample:
 def _frame_time_us(frame: Frame, bitrate: int) -> int:
     # Classical 11-bit frame: 47 bits of overhead + 8 per data byte, ~20 % stuffing.
     data_bytes = 0 if frame.is_remote else len(frame.data)
-    return math.ceil((47 + 8 * data_bytes) * 1.2 * _US_PER_S / bitrate)
+    return math.ceil((47 + 8 * data_bytes) * 1.2 * US_PER_S / bitrate)
 
 
 class RigOptions(TypedDict, total=False):
@@ -212,11 +206,13 @@ class SimulatedRig:
     boot_s: float = 0.0
     bitrate: int = 500_000
     seed: int = 0
-    # Live only: the serial each encoder node reports in 0x1018 sub 4 (default
-    # DEFAULT_SERIAL_BASE + node id; `from_config` takes the configured ones).
+    # Live only (`drivers.sim.live`): the serial each encoder node reports in 0x1018
+    # sub 4 (default DEFAULT_SERIAL_BASE + node id; `from_config` takes the configured
+    # ones).
     serial_numbers: Mapping[SensorName, int] = field(default_factory=dict)
-    # Live only: (error code, error register) a node has from power-up: its boot EMCY
-    # says it, 0x1001/0x1003 hold it, and it refuses NMT start until it clears.
+    # Live only (`drivers.sim.live`): (error code, error register) a node has from
+    # power-up: its boot EMCY says it, 0x1001/0x1003 hold it, and it refuses NMT start
+    # until it clears.
     boot_errors: Mapping[SensorName, tuple[int, int]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -258,7 +254,7 @@ class SimulatedRig:
         )
         return replace(rig, **options)
 
-    # ----------------------------------------------------------------- pure parts
+    # ------------------- the events and the step (the live runner drives them too)
 
     def _index(self, name: SensorName) -> int:
         return SENSOR_NAMES.index(name)
@@ -283,51 +279,53 @@ class SimulatedRig:
             for f in self.faults
         )
 
-    def _pdo_ticks(self, node_index: int) -> Iterator[_Event]:
+    def pdo_ticks(self, node_index: int) -> Iterator[RigEvent]:
+        """The node's PDO ticks at the rig's `pdo_cycle_s`, each jittered; infinite."""
         # Spread the nodes over the cycle, as unsynchronised devices are.
-        cycle_us = _us(self.pdo_cycle_s)
-        phase_us = _us(self.boot_s) + (node_index + 1) * cycle_us // (len(SENSOR_NAMES) + 1)
+        cycle_us = to_us(self.pdo_cycle_s)
+        phase_us = to_us(self.boot_s) + (node_index + 1) * cycle_us // (len(SENSOR_NAMES) + 1)
         rng = np.random.default_rng([self.seed, 0x50D0, node_index])
-        jitter_us = _us(self.pdo_jitter_s)
+        jitter_us = to_us(self.pdo_jitter_s)
         for k in itertools.count():
             delay_us = int(rng.integers(0, jitter_us + 1)) if jitter_us else 0
-            yield _Event(phase_us + k * cycle_us + delay_us, _Kind.PDO, node_index)
+            yield RigEvent(phase_us + k * cycle_us + delay_us, EventKind.PDO, node_index)
 
-    def _boot_us(self, node_index: int) -> int:
+    def boot_us(self, node_index: int) -> int:
+        """When the node boots (its boot-up message)."""
         # Devices on one power rail still boot a few hundred microseconds apart.
-        return _us(self.boot_s) + 500 + 700 * node_index
+        return to_us(self.boot_s) + 500 + 700 * node_index
 
-    def _heartbeats(self, node_index: int) -> Iterator[_Event]:
-        boot_us = self._boot_us(node_index)
-        yield _Event(boot_us, _Kind.BOOT, node_index)
+    def _heartbeats(self, node_index: int) -> Iterator[RigEvent]:
+        boot_us = self.boot_us(node_index)
+        yield RigEvent(boot_us, EventKind.BOOT, node_index)
         if self.heartbeat_period_s <= 0:
             return
-        period_us = _us(self.heartbeat_period_s)
+        period_us = to_us(self.heartbeat_period_s)
         for k in itertools.count(1):
-            yield _Event(boot_us + k * period_us, _Kind.HEARTBEAT, node_index)
+            yield RigEvent(boot_us + k * period_us, EventKind.HEARTBEAT, node_index)
 
-    def _scripted(self, nmt_starts: Sequence[NmtStartScript]) -> list[_Event]:
+    def scripted_events(self, nmt_starts: Sequence[NmtStartScript]) -> list[RigEvent]:
         """The scripted events (NMT starts offline, PLC requests, faults), in time order."""
-        scripted: list[_Event] = [
-            _Event(_us(s.t_s), _Kind.NMT, payload=s.node_id) for s in nmt_starts
+        scripted: list[RigEvent] = [
+            RigEvent(to_us(s.t_s), EventKind.NMT, payload=s.node_id) for s in nmt_starts
         ]
-        scripted += [_Event(_us(r.t_s), _Kind.PLC, payload=r) for r in self.plc_requests]
+        scripted += [RigEvent(to_us(r.t_s), EventKind.PLC, payload=r) for r in self.plc_requests]
         for fault in self.faults:
             if isinstance(fault, PreOperationalDrop):
                 index = self._index(fault.sensor)
-                scripted.append(_Event(_us(fault.at_s), _Kind.DROP, index, fault))
+                scripted.append(RigEvent(to_us(fault.at_s), EventKind.DROP, index, fault))
             elif isinstance(fault, MalformedFrame):
                 index = self._index(fault.sensor)
-                scripted.append(_Event(_us(fault.at_s), _Kind.MALFORMED, index, fault))
+                scripted.append(RigEvent(to_us(fault.at_s), EventKind.MALFORMED, index, fault))
         scripted.sort(key=lambda e: (e.t_us, e.kind.value))
         return scripted
 
-    def _schedule(self, nmt_starts: Sequence[NmtStartScript]) -> Iterator[_Event]:
+    def _schedule(self, nmt_starts: Sequence[NmtStartScript]) -> Iterator[RigEvent]:
         """Every event, in time order; infinite (the periodic sources never end)."""
-        sources: list[Iterator[_Event]] = [iter(self._scripted(nmt_starts))]
+        sources: list[Iterator[RigEvent]] = [iter(self.scripted_events(nmt_starts))]
         for index in range(len(SENSOR_NAMES)):
             sources.append(self._heartbeats(index))
-            sources.append(self._pdo_ticks(index))
+            sources.append(self.pdo_ticks(index))
         return heapq.merge(*sources, key=lambda e: (e.t_us, e.kind.value, e.node_index))
 
     def _offline_restarts(self) -> list[NmtStartScript]:
@@ -337,56 +335,57 @@ class SimulatedRig:
             if isinstance(f, PreOperationalDrop) and f.restart_s is not None
         ]
 
-    def _new_nodes(self) -> list[_Node]:
-        return [_Node(e.name, e.node_id) for e in self.sensors.encoders]
+    def new_nodes(self) -> list[NodeState]:
+        """The nodes at power-up: not booted yet."""
+        return [NodeState(e.name, e.node_id) for e in self.sensors.encoders]
 
-    def _step(self, event: _Event, nodes: list[_Node]) -> list[_Emission]:
+    def step(self, event: RigEvent, nodes: list[NodeState]) -> list[Emission]:
         """Apply one event to the nodes; the frames it puts on the bus."""
-        t_s = event.t_us / _US_PER_S
+        t_s = event.t_us / US_PER_S
         layout = self.layout
-        if event.kind is _Kind.NMT:
+        if event.kind is EventKind.NMT:
             assert isinstance(event.payload, int)
             frame = encode_nmt_start(event.payload, layout)
-            _apply_nmt(nodes, NMT_START_REMOTE_NODE, event.payload, t_s)
-            return [_Emission(event.t_us, frame)]
-        if event.kind is _Kind.PLC:
+            apply_nmt(nodes, NMT_START_REMOTE_NODE, event.payload, t_s)
+            return [Emission(event.t_us, frame)]
+        if event.kind is EventKind.PLC:
             request = event.payload
             assert isinstance(request, PlcRequestScript)
             frame = encode_plc_request(request.command, request.sequence, request.rod_index, layout)
-            return [_Emission(event.t_us, frame)]
-        if event.kind is _Kind.MALFORMED:
+            return [Emission(event.t_us, frame)]
+        if event.kind is EventKind.MALFORMED:
             assert isinstance(event.payload, MalformedFrame)
-            return [_Emission(event.t_us, self._malformed(event.payload, t_s))]
+            return [Emission(event.t_us, self._malformed(event.payload, t_s))]
         node = nodes[event.node_index]
-        out: list[_Emission] = []
+        out: list[Emission] = []
         if node.reboot_pending:
             node.reboot_pending = False
             out.append(
-                _Emission(event.t_us, encode_heartbeat(node.node_id, NmtState.BOOT_UP, layout))
+                Emission(event.t_us, encode_heartbeat(node.node_id, NmtState.BOOT_UP, layout))
             )
-        if event.kind is _Kind.BOOT:
-            node.mode = _NodeMode.PRE_OPERATIONAL
+        if event.kind is EventKind.BOOT:
+            node.mode = NodeMode.PRE_OPERATIONAL
             frame = encode_heartbeat(node.node_id, NmtState.BOOT_UP, layout)
-            out.append(_Emission(event.t_us, frame))
-        elif event.kind is _Kind.DROP:
+            out.append(Emission(event.t_us, frame))
+        elif event.kind is EventKind.DROP:
             assert isinstance(event.payload, PreOperationalDrop)
-            if node.mode is not _NodeMode.OFF:
-                node.mode = _NodeMode.PRE_OPERATIONAL
+            if node.mode is not NodeMode.OFF:
+                node.mode = NodeMode.PRE_OPERATIONAL
                 restart_s = event.payload.restart_s
                 node.deaf_until_s = restart_s if restart_s is not None else -math.inf
                 frame = encode_heartbeat(node.node_id, NmtState.PRE_OPERATIONAL, layout)
-                out.append(_Emission(event.t_us, frame))
-        elif event.kind is _Kind.HEARTBEAT:
+                out.append(Emission(event.t_us, frame))
+        elif event.kind is EventKind.HEARTBEAT:
             state = _HEARTBEAT_OF_MODE.get(node.mode)
             if state is not None:
-                out.append(_Emission(event.t_us, encode_heartbeat(node.node_id, state, layout)))
+                out.append(Emission(event.t_us, encode_heartbeat(node.node_id, state, layout)))
         elif (
-            event.kind is _Kind.PDO
-            and node.mode is _NodeMode.OPERATIONAL
+            event.kind is EventKind.PDO
+            and node.mode is NodeMode.OPERATIONAL
             and not self._is_stale(event.node_index, t_s)
         ):
             placeholder = Frame(layout.tpdo1_id(node.node_id))
-            out.append(_Emission(event.t_us, placeholder, event.node_index))
+            out.append(Emission(event.t_us, placeholder, event.node_index))
         return out
 
     def _malformed(self, fault: MalformedFrame, t_s: float) -> Frame:
@@ -402,12 +401,13 @@ class SimulatedRig:
             return Frame(layout.plc_request_id, bytes((PlcCommand.FEED, fault.sequence)))
         return Frame(layout.tpdo1_id(encoder.node_id), b"", is_remote=True)
 
-    def _render(self, emission: _Emission, t_us: int, epoch_us: int) -> Frame:
-        timestamp_s = (epoch_us + t_us) / _US_PER_S
+    def render(self, emission: Emission, t_us: int, epoch_us: int) -> Frame:
+        """The frame of `emission` as sent at `t_us` (a PDO's count sampled then)."""
+        timestamp_s = (epoch_us + t_us) / US_PER_S
         if emission.pdo_node_index < 0:
             return replace(emission.frame, timestamp_s=timestamp_s)
         encoder = self.sensors.encoders[emission.pdo_node_index]
-        count = self.sample_at(t_us / _US_PER_S).counts[emission.pdo_node_index]
+        count = self.sample_at(t_us / US_PER_S).counts[emission.pdo_node_index]
         frame = encode_tpdo(encoder.node_id, count, self.layout, timestamp_s)
         if self.pdo_length_bytes == 8:
             frame = replace(frame, data=frame.data + bytes(4))
@@ -427,16 +427,16 @@ class SimulatedRig:
         Frames that want the bus at the same time go one after the other, lowest id first,
         each taking its transmission time; a PDO's count is sampled at its timestamp.
         """
-        nodes = self._new_nodes()
-        end_us = _us(duration_s)
-        wanted: list[_Emission] = []
+        nodes = self.new_nodes()
+        end_us = to_us(duration_s)
+        wanted: list[Emission] = []
         starts = [*nmt_starts, *self._offline_restarts()]
         for event in self._schedule(starts):
             if event.t_us >= end_us:
                 break
-            wanted.extend(self._step(event, nodes))
+            wanted.extend(self.step(event, nodes))
         wanted.sort(key=lambda e: (e.t_us, e.frame.arbitration_id))
-        epoch_us = _us(epoch_s)
+        epoch_us = to_us(epoch_s)
         frames: list[Frame] = []
         bus_free_us = -1
         for emission in wanted:
@@ -445,253 +445,18 @@ class SimulatedRig:
             # takes its own time on the wire.
             t_us = max(emission.t_us, bus_free_us) + duration_us
             bus_free_us = t_us
-            frames.append(self._render(emission, t_us, epoch_us))
+            frames.append(self.render(emission, t_us, epoch_us))
         return frames
 
-    # --------------------------------------------------------------------- live mode
-
     def serial_number(self, name: SensorName) -> int:
+        """The serial the node of `name` reports in 0x1018 sub 4 (live only)."""
         return self.serial_numbers.get(
             name, DEFAULT_SERIAL_BASE + self.sensors.by_name(name).node_id
         )
 
-    def _slaves(
-        self, t_now: Callable[[], float], on_timing: Callable[[int], None]
-    ) -> list[EncoderSlave]:
-        """The encoder nodes as CANopen slaves, their timing at the rig's fields."""
 
-        def position_of(index: int) -> Callable[[], int]:
-            return lambda: self.sample_at(t_now()).counts[index]
-
-        def timing_of(index: int) -> Callable[[], None]:
-            return lambda: on_timing(index)
-
-        slaves = [
-            EncoderSlave(
-                encoder.node_id,
-                self.serial_number(encoder.name),
-                heartbeat_ms=round(self.heartbeat_period_s * 1000),
-                pdo_cycle_ms=round(self.pdo_cycle_s * 1000),
-                position=position_of(index),
-                on_timing=timing_of(index),
-            )
-            for index, encoder in enumerate(self.sensors.encoders)
-        ]
-        for name, (error_code, error_register) in self.boot_errors.items():
-            slaves[self._index(name)].power_up_with_error(error_code, error_register)
-        return slaves
-
-    async def run(
-        self,
-        port: CanPort,
-        clock: Callable[[], float] = time.monotonic,
-        *,
-        duration_s: float | None = None,
-        epoch_s: float | None = None,
-        on_event: Callable[[Event], None] | None = None,
-        commands: asyncio.Queue[RigCommand] | None = None,
-        on_sent: Callable[[Frame, float], None] | None = None,
-        start_s: float | None = None,
-    ) -> None:
-        """Play the rig over `port` until `duration_s` (None: until cancelled).
-
-        One task reads `port.frames()`: NMT commands go to the nodes (so nodes stay
-        pre-operational and silent until the gateway starts them; node 0 starts all),
-        SDO requests to the nodes' SDO servers; `on_event` sees every classified frame
-        received (e.g. the PLC answers). `commands` are device faults told while running
-        (`drivers.sim.faults.RigCommand`). Sent frames carry `epoch_s + t_s` (default:
-        wall time at start); `on_sent` sees each scheduled frame sent, with its `t_s`.
-        `start_s`: the rig's time zero on `clock` (default: now), for a caller that
-        keeps time with it.
-        """
-        nodes = self._new_nodes()
-        start_s = clock() if start_s is None else start_s
-        epoch_us = _us(time.time() if epoch_s is None else epoch_s)
-        wake = asyncio.Event()
-        retimed: set[int] = set()
-
-        def t_now() -> float:
-            return clock() - start_s
-
-        def on_timing(index: int) -> None:
-            # Called inside the SDO server's answer: the schedule is redone on wake-up.
-            retimed.add(index)
-            wake.set()
-
-        slaves = self._slaves(t_now, on_timing)
-        for node, slave in zip(nodes, slaves, strict=True):
-            node.refuses_start = slave.refuses_start
-        by_node = {slave.node_id: slave for slave in slaves}
-        schedule = _LiveSchedule(self, slaves)
-        loop = asyncio.get_running_loop()
-
-        async with CanopenLink(port) as link:
-            for slave in slaves:
-                link.network.add_node(slave.node)
-
-            def to_slave(frame: Frame, slave: EncoderSlave) -> None:
-                node = nodes[slaves.index(slave)]
-                # CiA 301: no SDO before boot-up, none while stopped.
-                if node.mode not in (_NodeMode.OFF, _NodeMode.STOPPED):
-                    link.deliver(frame)
-
-            async def receive() -> None:
-                async for frame in port.frames():
-                    event = classify(frame, self.layout)
-                    if isinstance(event, NmtCommand):
-                        _apply_nmt(nodes, event.command, event.node_id, t_now())
-                    elif isinstance(event, SdoRequest) and event.node_id in by_node:
-                        slave = by_node[event.node_id]
-                        if slave.sdo_delay_s > 0:
-                            loop.call_later(slave.sdo_delay_s, to_slave, frame, slave)
-                        else:
-                            to_slave(frame, slave)
-                    if on_event is not None:
-                        on_event(event)
-
-            async def told() -> None:
-                assert commands is not None
-                while True:
-                    self._apply_command(await commands.get(), slaves, nodes, schedule, t_now())
-                    wake.set()
-
-            async with asyncio.TaskGroup() as group:
-                receiver = group.create_task(receive())
-                teller = group.create_task(told()) if commands is not None else None
-                try:
-                    while True:
-                        for index in sorted(retimed):
-                            schedule.retime(index, _us(t_now()))
-                        retimed.clear()
-                        event = schedule.peek()
-                        if duration_s is not None and event.t_us >= _us(duration_s):
-                            break
-                        delay_s = start_s + event.t_us / _US_PER_S - clock()
-                        if delay_s > 0:
-                            wake.clear()
-                            with contextlib.suppress(TimeoutError):
-                                async with asyncio.timeout(delay_s):
-                                    await wake.wait()
-                            continue  # woken or due: look again (a retimed node may be first)
-                        schedule.pop()
-                        for emission in self._step(event, nodes):
-                            frame = self._render(emission, emission.t_us, epoch_us)
-                            await port.send(frame)
-                            if on_sent is not None:
-                                on_sent(frame, emission.t_us / _US_PER_S)
-                        if event.kind is _Kind.BOOT:
-                            slaves[event.node_index].boot_emergency()
-                finally:
-                    receiver.cancel()
-                    if teller is not None:
-                        teller.cancel()
-
-    def _apply_command(
-        self,
-        command: RigCommand,
-        slaves: Sequence[EncoderSlave],
-        nodes: Sequence[_Node],
-        schedule: _LiveSchedule,
-        t_s: float,
-    ) -> None:
-        index = self._index(command.sensor)
-        slave, node = slaves[index], nodes[index]
-        if isinstance(command, SwapNode):
-            # Another device on the same node id: it powers up, boots, is pre-operational.
-            slave.reset(command.serial_number)
-            if node.mode is not _NodeMode.OFF:
-                node.mode = _NodeMode.PRE_OPERATIONAL
-                node.reboot_pending = True
-            node.deaf_until_s = -math.inf
-            schedule.retime(index, _us(t_s))
-        elif isinstance(command, RaiseEmergency):
-            slave.emergency(command.error_code, command.error_register)
-        elif isinstance(command, ClearEmergency):
-            slave.clear_emergency()
-        elif isinstance(command, AbortWrites):
-            slave.abort_code, slave.abort_index = command.abort_code, command.index
-        elif isinstance(command, DelaySdo):
-            slave.sdo_delay_s = command.delay_s
-
-
-class _LiveSchedule:
-    """The live rig's events in time order: the scripted ones and the boots as offline,
-    the heartbeats and PDO ticks of each node at the periods its object dictionary says
-    when each is scheduled. `retime`: a period changed (or the node was replaced), so
-    its periodic events start anew, as CiA 301 has the heartbeat producer do after a
-    write of 0x1017."""
-
-    def __init__(self, rig: SimulatedRig, slaves: Sequence[EncoderSlave]) -> None:
-        self._rig = rig
-        self._slaves = slaves
-        # (time, kind, node, order, generation, event); generation -1: not periodic.
-        self._heap: list[tuple[int, int, int, int, int, _Event]] = []
-        self._order = itertools.count()
-        # Per node: the generation of its periodic events; older ones are dropped.
-        self._generation = [0] * len(slaves)
-        self._booted = [False] * len(slaves)
-        jitter_us = _us(rig.pdo_jitter_s)
-        self._jitter_us = jitter_us
-        self._rngs = [
-            np.random.default_rng([rig.seed, 0x50D1, index]) for index in range(len(slaves))
-        ]
-        for event in rig._scripted(()):
-            self._push(event, -1)
-        for index in range(len(slaves)):
-            self._push(_Event(rig._boot_us(index), _Kind.BOOT, index), -1)
-            self._push(next(rig._pdo_ticks(index)), 0)
-
-    def _push(self, event: _Event, generation: int) -> None:
-        entry = (event.t_us, event.kind.value, event.node_index, next(self._order), generation)
-        heapq.heappush(self._heap, (*entry, event))
-
-    def _current(self) -> tuple[int, _Event]:
-        while True:
-            *_, generation, event = self._heap[0]
-            if generation < 0 or generation == self._generation[event.node_index]:
-                return generation, event
-            heapq.heappop(self._heap)
-
-    def peek(self) -> _Event:
-        return self._current()[1]
-
-    def pop(self) -> _Event:
-        _, event = self._current()
-        heapq.heappop(self._heap)
-        index = event.node_index
-        if event.kind is _Kind.BOOT:
-            self._booted[index] = True
-            self._next_heartbeat(index, event.t_us)
-        elif event.kind is _Kind.HEARTBEAT:
-            self._next_heartbeat(index, event.t_us)
-        elif event.kind is _Kind.PDO:
-            self._next_pdo(index, event.t_us)
-        return event
-
-    def _next_heartbeat(self, index: int, after_us: int) -> None:
-        period_ms = self._slaves[index].heartbeat_ms
-        if period_ms > 0:  # 0: no heartbeat but the boot-up (CiA 301)
-            event = _Event(after_us + period_ms * 1000, _Kind.HEARTBEAT, index)
-            self._push(event, self._generation[index])
-
-    def _next_pdo(self, index: int, after_us: int) -> None:
-        period_ms = self._slaves[index].pdo_cycle_ms
-        if period_ms > 0:  # 0: the event timer is off, no cyclic TPDO1
-            jitter = (
-                int(self._rngs[index].integers(0, self._jitter_us + 1)) if self._jitter_us else 0
-            )
-            event = _Event(after_us + period_ms * 1000 + jitter, _Kind.PDO, index)
-            self._push(event, self._generation[index])
-
-    def retime(self, index: int, now_us: int) -> None:
-        """Drop the node's pending heartbeat and PDO tick; schedule them from now."""
-        self._generation[index] += 1
-        if self._booted[index]:
-            self._next_heartbeat(index, now_us)
-        self._next_pdo(index, now_us)
-
-
-def _apply_nmt(nodes: Sequence[_Node], command: int, node_id: int, t_s: float) -> None:
+def apply_nmt(nodes: Sequence[NodeState], command: int, node_id: int, t_s: float) -> None:
+    """An NMT command to the nodes it addresses (node 0: every node)."""
     for node in nodes:
         if node_id in (NMT_ALL_NODES, node.node_id):
             node.on_nmt(command, t_s)

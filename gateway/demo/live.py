@@ -39,6 +39,7 @@ from drivers.can.plc_frames import PlcCommand
 from drivers.efort.fake_robot import FakeRobot
 from drivers.efort.telegram import Pose
 from drivers.sim.faults import PlcRequestScript
+from drivers.sim.live import run_live
 from drivers.sim.motion import Motion, SensorValues, random_motion
 from drivers.sim.sensors import SensorTruth
 from drivers.sim.traffic import SimulatedRig
@@ -251,7 +252,9 @@ async def _run(
             gateway_task = asyncio.create_task(gateway.run(stop), name="gateway")
             await asyncio.sleep(0.2)
             rig_started[0] = time.monotonic()
-            rig_task = asyncio.create_task(rig.run(rig_port, duration_s=duration_s), name="rig")
+            rig_task = asyncio.create_task(
+                run_live(rig, rig_port, duration_s=duration_s), name="rig"
+            )
             collector = _Collector(
                 gateway, truth, motion, rig_started[0], result, console, interactive, paper
             )

@@ -55,6 +55,7 @@ from drivers.can.bus import CanPort, PythonCanPort
 from drivers.can.frames import CanLayout
 from drivers.can.plc_frames import PlcCommand, PlcRequest, encode_plc_request
 from drivers.sim.faults import RigCommand, rig_command_from_json
+from drivers.sim.live import run_live
 from drivers.sim.motion import Motion, random_motion
 from drivers.sim.traffic import SimulatedRig
 from drivers.sim.truth import GroundTruth
@@ -253,7 +254,8 @@ async def serve_sim_rig(
         try:
             async with asyncio.TaskGroup() as group:
                 rig_task = group.create_task(
-                    rig.run(
+                    run_live(
+                        rig,
                         port,
                         loop.time,
                         duration_s=options.duration_s,
