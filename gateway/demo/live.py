@@ -155,18 +155,17 @@ def _view(gateway: Gateway, result: DemoResult, elapsed_s: float, duration_s: fl
     return Group(sensors, feeds)
 
 
-async def _run(
+def _taught_models(
     config: RodfeedConfig,
-    duration_s: float,
+    truth: GroundTruth,
+    sensor_truth: SensorTruth,
+    model_path: Path,
     seed: int,
     *,
     console: Console,
-    interactive: bool,
-    state_dir: Path,
-) -> DemoResult:
-    truth = GroundTruth.from_seed(config.rig, seed)
-    sensor_truth = SensorTruth.from_config(config.sensors, seed)
-    model_path = state_dir / "model.json"
+) -> tuple[Predictor, str]:
+    """The paper's grid taught and fitted (in memory), and the planned poses taught and
+    fitted with `SERVED_METHOD` into `model_path`: the paper's predictor, the method served."""
     rng = np.random.default_rng(seed)
     grid = _teach(config, truth, sensor_truth, plan(config, None, seed, grid=True), rng)
     paper_fit = fitting.fit_model(config, grid, "paper", "the simulated grid teaching")
@@ -189,7 +188,13 @@ async def _run(
         f"fitted with the paper's method; {len(planned)} planned poses taught, fitted "
         f"with {SERVED_METHOD} ({served}), which the gateway serves"
     )
+    return paper, served
 
+
+def _rehearsal(
+    config: RodfeedConfig, duration_s: float, seed: int
+) -> tuple[Motion, list[PlcRequestScript]]:
+    """The rig's random motion, and a feed or unload request into each long enough stop."""
     motion = random_motion(
         config.working_range,
         duration_s,
@@ -210,6 +215,46 @@ async def _run(
         for i, hold in enumerate(motion.holds)
         if hold.end_s - hold.start_s > 0.6 and hold.start_s + 0.3 < duration_s
     ]
+    return motion, script
+
+
+def _live_config(
+    config: RodfeedConfig, robot: FakeRobot, model_path: Path, state_dir: Path
+) -> RodfeedConfig:
+    """The configuration the demo's gateway runs with: a virtual bus of its own, the fake
+    robot, the model just fitted, the demo's state directory."""
+    return config.model_copy(
+        update={
+            "can": config.can.model_copy(
+                update={"interface": "virtual", "channel": f"rodfeed-demo-{next(_channels)}"}
+            ),
+            "robot": config.robot.model_copy(
+                update={
+                    "host": "127.0.0.1",
+                    "status_port": robot.status_port,
+                    "modbus_port": robot.modbus_port,
+                }
+            ),
+            "compensation": config.compensation.model_copy(update={"model": str(model_path)}),
+            "paths": config.paths.model_copy(update={"state_dir": str(state_dir)}),
+        }
+    )
+
+
+async def _run(
+    config: RodfeedConfig,
+    duration_s: float,
+    seed: int,
+    *,
+    console: Console,
+    interactive: bool,
+    state_dir: Path,
+) -> DemoResult:
+    truth = GroundTruth.from_seed(config.rig, seed)
+    sensor_truth = SensorTruth.from_config(config.sensors, seed)
+    model_path = state_dir / "model.json"
+    paper, served = _taught_models(config, truth, sensor_truth, model_path, seed, console=console)
+    motion, script = _rehearsal(config, duration_s, seed)
     rig_started = [0.0]
     result = DemoResult(served_method=served)
 
@@ -224,22 +269,7 @@ async def _run(
         )
 
     async with FakeRobot(judge=judge, speed_mm_s=3000.0, speed_deg_s=600.0) as robot:
-        live = config.model_copy(
-            update={
-                "can": config.can.model_copy(
-                    update={"interface": "virtual", "channel": f"rodfeed-demo-{next(_channels)}"}
-                ),
-                "robot": config.robot.model_copy(
-                    update={
-                        "host": "127.0.0.1",
-                        "status_port": robot.status_port,
-                        "modbus_port": robot.modbus_port,
-                    }
-                ),
-                "compensation": config.compensation.model_copy(update={"model": str(model_path)}),
-                "paths": config.paths.model_copy(update={"state_dir": str(state_dir)}),
-            }
-        )
+        live = _live_config(config, robot, model_path, state_dir)
         gateway = Gateway(live, Links.from_config(live))
         rig = SimulatedRig.from_config(
             live, motion, sensors=sensor_truth, plc_requests=script, seed=seed
@@ -258,34 +288,41 @@ async def _run(
             collector = _Collector(
                 gateway, truth, motion, rig_started[0], result, console, interactive, paper
             )
-            with (
-                Live(
-                    _view(gateway, result, 0.0, duration_s),
-                    console=console,
-                    refresh_per_second=4,
-                    transient=False,
-                )
-                if interactive
-                else contextlib.nullcontext() as view
-            ):
-                while not rig_task.done():
-                    await asyncio.sleep(0.25)
-                    collector.collect()
-                    if view is not None:
-                        view.update(
-                            _view(gateway, result, time.monotonic() - rig_started[0], duration_s)
-                        )
-                # Let the last cycle finish.
-                deadline = time.monotonic() + 5.0
-                while gateway.state.value == "feeding" and time.monotonic() < deadline:
-                    await asyncio.sleep(0.1)
-                collector.collect()
+            await _watch(collector, rig_task, duration_s)
             stop.set()
             async with asyncio.timeout(10.0):
                 await gateway_task
             with contextlib.suppress(BaseException):
                 await rig_task
     return result
+
+
+async def _watch(collector: _Collector, rig_task: asyncio.Task[None], duration_s: float) -> None:
+    """While the rig plays: the finished cycles collected, the view redrawn (interactive);
+    then the last cycle let finish and collected."""
+    gateway, result = collector.gateway, collector.result
+    with (
+        Live(
+            _view(gateway, result, 0.0, duration_s),
+            console=collector.console,
+            refresh_per_second=4,
+            transient=False,
+        )
+        if collector.interactive
+        else contextlib.nullcontext() as view
+    ):
+        while not rig_task.done():
+            await asyncio.sleep(0.25)
+            collector.collect()
+            if view is not None:
+                view.update(
+                    _view(gateway, result, time.monotonic() - collector.rig_start_s, duration_s)
+                )
+        # Let the last cycle finish.
+        deadline = time.monotonic() + 5.0
+        while gateway.state.value == "feeding" and time.monotonic() < deadline:
+            await asyncio.sleep(0.1)
+        collector.collect()
 
 
 @dataclass

@@ -50,6 +50,7 @@ import numpy as np
 
 from config import RodfeedConfig
 from config.base import SENSOR_NAMES
+from config.links import CanConfig
 from drivers.can import CanError
 from drivers.can.bus import CanPort, PythonCanPort
 from drivers.can.frames import CanLayout
@@ -191,6 +192,37 @@ async def _plc(
         sent(request, rig_time())
 
 
+def _bus_config(config: RodfeedConfig, options: SimRigOptions) -> CanConfig:
+    """The configured bus, with the interface and channel the options name instead."""
+    return config.can.model_copy(
+        update={
+            k: v
+            for k, v in (("interface", options.interface), ("channel", options.channel))
+            if v is not None
+        }
+    )
+
+
+def _running_line(
+    config: RodfeedConfig, can: CanConfig, options: SimRigOptions, rig: SimulatedRig
+) -> dict[str, Any]:
+    """The first line: which bus, which seed, the nodes and their serials."""
+    return {
+        "sim_rig": "running",
+        "interface": can.interface,
+        "channel": can.channel,
+        "seed": options.seed,
+        "nodes": {
+            name: {
+                "node": getattr(config.sensors, name).node_id,
+                "serial_number": rig.serial_number(name),
+            }
+            for name in SENSOR_NAMES
+        },
+        "plc_every_s": options.plc_every_s,
+    }
+
+
 async def serve_sim_rig(
     config: RodfeedConfig,
     options: SimRigOptions,
@@ -204,13 +236,7 @@ async def serve_sim_rig(
     """Run the rig until `stop` or its duration; raises CanError if the bus fails.
     `faults` and `feeds` are what standard input tells (given: also, for a caller in
     the same process)."""
-    can = config.can.model_copy(
-        update={
-            k: v
-            for k, v in (("interface", options.interface), ("channel", options.channel))
-            if v is not None
-        }
-    )
+    can = _bus_config(config, options)
     rig = build_rig(config, options)
     truth = GroundTruth.from_seed(config.rig, options.seed)
     layout = CanLayout.from_config(can, config.sensors)
@@ -220,22 +246,7 @@ async def serve_sim_rig(
     loop = asyncio.get_running_loop()
 
     async with PythonCanPort(can) as port:
-        emit(
-            {
-                "sim_rig": "running",
-                "interface": can.interface,
-                "channel": can.channel,
-                "seed": options.seed,
-                "nodes": {
-                    name: {
-                        "node": getattr(config.sensors, name).node_id,
-                        "serial_number": rig.serial_number(name),
-                    }
-                    for name in SENSOR_NAMES
-                },
-                "plc_every_s": options.plc_every_s,
-            }
-        )
+        emit(_running_line(config, can, options, rig))
         if read_stdin:
             threading.Thread(
                 target=_read_stdin,
