@@ -11,8 +11,8 @@
    CPU time over S seconds with the gateway running, minus the same without it
    (the simulated rig and the fake robot share the process).
 
-Prints figures; asserts nothing. Aim (issue 4): p99 under 5 ms (a quarter of a
-20 ms cycle); idle CPU a few percent of one core.
+Prints figures; asserts nothing. Aim: p99 under 5 ms (a quarter of a 20 ms cycle);
+idle CPU a few percent of one core.
 """
 
 from __future__ import annotations

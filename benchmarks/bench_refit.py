@@ -1,4 +1,5 @@
-"""Feed latency while the running gateway refits its model (issue 12, item 5).
+"""Feed latency while the running gateway refits its model: a refit must not hold up
+the feeds.
 
     .venv/bin/python benchmarks/bench_refit.py [--cycles N] [--poses P] [--method M]
 

@@ -3,8 +3,8 @@ same log through a bare python-can read loop, in one run.
 
     .venv/bin/python benchmarks/bench_replay.py [--frames N] [--model]
 
-Prints frames/s of both and their ratio; asserts nothing. Aim (issue 3): at least
-3x the worst-case frame rate of a 1 Mbit/s bus (about 7 400 frames/s, so 22 200)
+Prints frames/s of both and their ratio; asserts nothing. Aim: at least 3x the
+worst-case frame rate of a 1 Mbit/s bus (about 7 400 frames/s, so 22 200)
 and at least half the bare read rate.
 """
 
