@@ -11,8 +11,8 @@
    CPU time over S seconds with the gateway running, minus the same without it
    (the simulated rig and the fake robot share the process).
 
-Prints figures; asserts nothing. Aim: p99 under 5 ms (a quarter of a
-20 ms cycle); idle CPU a few percent of one core.
+Prints figures; asserts nothing. Aim: p99 under 5 ms (a quarter of a 20 ms cycle);
+idle CPU a few percent of one core.
 """
 
 from __future__ import annotations
@@ -33,8 +33,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from compensation.teaching import format_teaching_csv
 from config import load_config
 from drivers.can.bus import PythonCanPort
-from drivers.can.frames import PlcCommand
+from drivers.can.plc_frames import PlcCommand
 from drivers.efort.fake_robot import FakeRobot
+from drivers.sim.live import run_live
 from drivers.sim.motion import Hold, Motion
 from drivers.sim.sensors import SensorTruth
 from drivers.sim.traffic import SimulatedRig
@@ -109,10 +110,10 @@ async def cpu_over(tmp: Path, model: Path, seconds: float, with_gateway: bool) -
         )
         port = PythonCanPort(config.can)
         async with port:
-            task = asyncio.create_task(rig.run(port))
+            task = asyncio.create_task(run_live(rig, port))
             await asyncio.sleep(0.5)
             # Nobody starts the nodes here: start them as the gateway would.
-            from drivers.can.frames import encode_nmt_start  # noqa: PLC0415
+            from drivers.can.canopen_frames import encode_nmt_start  # noqa: PLC0415
 
             await port.send(encode_nmt_start(0))
             start = time.process_time()

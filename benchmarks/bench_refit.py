@@ -1,4 +1,5 @@
-"""Feed latency while the running gateway refits its model.
+"""Feed latency while the running gateway refits its model: a refit must not hold up
+the feeds.
 
     .venv/bin/python benchmarks/bench_refit.py [--cycles N] [--poses P] [--method M]
 
@@ -32,7 +33,7 @@ import numpy as np
 
 from compensation.planning import plan_poses
 from compensation.teaching import TeachingSet, format_teaching_csv
-from drivers.can.frames import PlcCommand
+from drivers.can.plc_frames import PlcCommand
 from drivers.sim.truth import GroundTruth
 from gateway.service.store import StateStore
 from gateway.shared import fitting

@@ -3,8 +3,8 @@ same log through a bare python-can read loop, in one run.
 
     .venv/bin/python benchmarks/bench_replay.py [--frames N] [--model]
 
-Prints frames/s of both and their ratio; asserts nothing. Aim: at least
-3x the worst-case frame rate of a 1 Mbit/s bus (about 7 400 frames/s, so 22 200)
+Prints frames/s of both and their ratio; asserts nothing. Aim: at least 3x the
+worst-case frame rate of a 1 Mbit/s bus (about 7 400 frames/s, so 22 200)
 and at least half the bare read rate.
 """
 
@@ -23,15 +23,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from compensation import paper, paper_scalar
 from config import load_config
-from drivers.can.frames import (
-    NmtState,
-    PlcCommand,
-    encode_heartbeat,
-    encode_nmt_start,
-    encode_plc_request,
-    encode_tpdo,
-)
-from gateway.offline.replay import read_log, replay
+from drivers.can.canopen_frames import NmtState, encode_heartbeat, encode_nmt_start, encode_tpdo
+from drivers.can.plc_frames import PlcCommand, encode_plc_request
+from gateway.offline.replay import log_frames, replay
 from tests.conftest import make_teaching, rigid_error, shipped_rig
 
 MAX_FRAME_RATE_1MBIT = 7_400
@@ -103,7 +97,7 @@ def main() -> None:
         bare_s = time.perf_counter() - start
 
         start = time.perf_counter()
-        lines = list(replay(config, read_log(path), predictor))
+        lines = list(replay(config, log_frames(path), predictor))
         replay_s = time.perf_counter() - start
 
     assert bare == total

@@ -17,10 +17,12 @@ from compensation.kinematics import Chain
 from config import RodfeedConfig, load_config
 from config.links import CanConfig
 from drivers.can.bus import PythonCanPort
-from drivers.can.frames import CanLayout, PlcAnswer, PlcCommand, encode_plc_request
+from drivers.can.frames import CanLayout
+from drivers.can.plc_frames import PlcAnswer, PlcCommand, encode_plc_request
 from drivers.efort.fake_robot import FakeRobot, Faults
 from drivers.efort.telegram import Pose
 from drivers.sim.faults import Fault, RigCommand
+from drivers.sim.live import run_live
 from drivers.sim.motion import Hold, Motion
 from drivers.sim.sensors import SensorTruth
 from drivers.sim.traffic import RigOptions, SimulatedRig
@@ -231,7 +233,7 @@ async def running_system(
         stop = asyncio.Event()
         async with rig_port:
             rig_task = asyncio.create_task(
-                rig.run(rig_port, on_event=on_event, commands=system.rig_commands), name="rig"
+                run_live(rig, rig_port, on_event=on_event, commands=system.rig_commands), name="rig"
             )
             if rig_lead_s > 0:
                 await asyncio.sleep(rig_lead_s)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from config.links import CanConfig
 from config.schema import RodfeedConfig
-from drivers.can.frames import encode_tpdo
+from drivers.can.canopen_frames import encode_tpdo
 from drivers.can.reducer import CanReducer
 
 CYCLE_S = 0.020  # the shipped can.pdo_cycle_ms
