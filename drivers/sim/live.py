@@ -95,6 +95,10 @@ async def run_live(
                     teller.cancel()
 
 
+# How late a node's own timed frame (PDO, heartbeat) may be sent; later, it is missed.
+MISSED_S = 0.1
+_TIMED = (EventKind.PDO, EventKind.HEARTBEAT)
+
 class _LiveRun:
     """One live run of a rig: its nodes, their CANopen slaves, their schedule, and the
     three things it does at once (receive, be told, play)."""
@@ -170,6 +174,12 @@ class _LiveRun:
             if duration_s is not None and event.t_us >= to_us(duration_s):
                 return
             delay_s = self._start_s + event.t_us / US_PER_S - self._clock()
+            if delay_s < -MISSED_S and event.kind in _TIMED:
+                # A real node's timers run whatever its host does: after a stall of this
+                # process, a node goes on from now instead of sending what it missed in
+                # one burst (which the gateway would rightly take for a second sender).
+                self._schedule.retime(event.node_index, to_us(self._t_now()))
+                continue
             if delay_s > 0:
                 self._wake.clear()
                 with contextlib.suppress(TimeoutError):
