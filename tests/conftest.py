@@ -97,9 +97,19 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     config.stash[_ENVELOPE_ITEMS] = sum(
         1 for item in items if item.get_closest_marker("envelope") is not None
     )
+    if config.getoption("--long"):
+        # A --long item runs round after round for its share of the time: the per-test
+        # timeout (pytest-timeout, the whole call) must cover its share and a last
+        # round (found by the long run: two suites ended as "Timeout (>120.0s)").
+        share_s = config.getoption("--long-seconds") / max(1, config.stash[_ENVELOPE_ITEMS])
+        for item in items:
+            if item.get_closest_marker("envelope") is not None:
+                item.add_marker(pytest.mark.timeout(share_s + LONG_ROUND_MARGIN_S))
 
 
 _ENVELOPE_ITEMS = pytest.StashKey[int]()
+# The longest one round of an envelope suite may take beyond its share in a --long run.
+LONG_ROUND_MARGIN_S = 600.0
 
 
 @pytest.hookimpl(wrapper=True)

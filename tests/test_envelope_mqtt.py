@@ -11,7 +11,7 @@ import datetime as dt
 import json
 from typing import Any
 
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from drivers.mqtt.commands import (
@@ -200,12 +200,16 @@ surrogates = st.characters(min_codepoint=0xD800, max_codepoint=0xDFFF)
     ),
     keyed=st.booleans(),
 )
+@example(name="teach", where="nonce", text="\ud800\udc00", keyed=False)
 def test_a_lone_surrogate_anywhere_is_refused_and_never_raises(
     name: str, where: str, text: str, keyed: bool
 ) -> None:
     """JSON may escape a lone surrogate ("\\ud800"), which no UTF-8 text can hold: the
     signature's canonical text could not be made of it."""
-    if not any(0xD800 <= ord(c) <= 0xDFFF for c in text):
+    # A high surrogate before a low one is no lone surrogate: JSON reads the pair of
+    # escapes as one character beyond the BMP (found by the long run: "\ud800\udc00",
+    # a valid teach). Lone is what stays a surrogate once JSON has read it.
+    if not any(0xD800 <= ord(c) <= 0xDFFF for c in json.loads(json.dumps(text))):
         text += "\ud800"
     payload: dict[str, Any] = {
         "id": text if where == "id" else 1,
