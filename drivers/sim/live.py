@@ -99,6 +99,7 @@ async def run_live(
 MISSED_S = 0.1
 _TIMED = (EventKind.PDO, EventKind.HEARTBEAT)
 
+
 class _LiveRun:
     """One live run of a rig: its nodes, their CANopen slaves, their schedule, and the
     three things it does at once (receive, be told, play)."""
