@@ -35,7 +35,7 @@ from compensation.methods import RigScales, fit_method
 from compensation.planning import plan_poses
 from compensation.teaching import TeachingSet
 from drivers.sim.truth import GroundTruth
-from tests.conftest import shipped_rig, taught_sensors, within_working_range
+from tests.support.rig import shipped_rig, taught_sensors, within_working_range
 
 BUDGETS = (12, 24, 48)
 STRUCTURES = ("geometric", "compliant")

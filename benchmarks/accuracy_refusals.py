@@ -27,7 +27,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tests.conftest import paper_sector_csv
+from tests.support.rig import paper_sector_csv
 
 RODFEED = [sys.executable, "-m", "gateway.cli"]
 

@@ -38,7 +38,7 @@ from compensation.evaluation import point_errors
 from compensation.methods import RigScales, fit_method
 from compensation.teaching import TeachingSet, parse_teaching_csv
 from drivers.sim.truth import GroundTruth
-from tests.conftest import paper_sector_sensors, shipped_rig
+from tests.support.rig import paper_sector_sensors, shipped_rig
 
 METHODS = ("kinematic", "kinematic+gp", "kinematic+local", "auto")
 STRUCTURES = ("geometric", "compliant")

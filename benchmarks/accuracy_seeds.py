@@ -34,7 +34,7 @@ from compensation.evaluation import point_errors
 from compensation.planning import plan_poses
 from compensation.teaching import TeachingSet
 from drivers.sim.truth import GroundTruth
-from tests.conftest import random_sensors, shipped_rig, taught_sensors, within_working_range
+from tests.support.rig import random_sensors, shipped_rig, taught_sensors, within_working_range
 
 BUDGETS = (12, 24, 48)
 STRUCTURES = ("geometric", "compliant")

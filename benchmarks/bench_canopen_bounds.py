@@ -5,7 +5,7 @@ identification takes when its answers hit the bounds, and how many NMT starts go
 
 1. Identification time (the report's `duration_s`, what `startup_ms` says) of the lift
    node with the gateway's `CanopenMaster` at the shipped `sdo_timeout_ms` (500 ms),
-   against a node scripted in this process (tests/sdo_responder.py, no bus): a right
+   against a node scripted in this process (tests/support/sdo_responder.py, no bus): a right
    encoder; every value 1 byte; an endless segmented upload (7 bytes a segment, never
    the last); the same answered 400 ms late each; no answer at all.
 2. NMT starts in S seconds (default 60) of the gateway's reducer, on its own poll period
@@ -38,9 +38,8 @@ LIFT, TRANSLATION, ANGLE = 0x11, 0x12, 0x13
 
 
 def identification_times(config: RodfeedConfig) -> None:
-    from tests.hostile_node import command, expedited, multiplexer  # noqa: PLC0415
-    from tests.sdo_responder import scripted_master  # noqa: PLC0415
-    from tests.test_sdo_master import _right  # noqa: PLC0415
+    from tests.support.hostile_node import command, expedited, multiplexer  # noqa: PLC0415
+    from tests.support.sdo_responder import encoder_answer, scripted_master  # noqa: PLC0415
 
     def endless(request: bytes) -> Sequence[bytes]:
         if command(request) == 0x40:
@@ -59,10 +58,10 @@ def identification_times(config: RodfeedConfig) -> None:
     def one_byte(request: bytes) -> Sequence[bytes]:
         if command(request) == 0x40:
             return [expedited(*multiplexer(request), b"\x01")]
-        return _right(request)
+        return encoder_answer(request)
 
     nodes: dict[str, Callable[[bytes], Sequence[bytes]]] = {
-        "a right encoder": _right,
+        "a right encoder": encoder_answer,
         "every value 1 byte": one_byte,
         "endless segmented upload": endless,
         "endless, each answer 400 ms late": late(endless),

@@ -20,7 +20,7 @@ without a flood. During it, N feeds one after another, G ms apart; for each:
 Then the events: how many feed events (requested, sent, accepted, placed, refused)
 the gateway published, how many are still held for the broker, how many of all events
 the buffer dropped. Prints figures; asserts nothing. Runs against any tree that has
-`tests/gateway_harness.py` (copy it into a baseline checkout for the before figure).
+`tests/support/gateway_harness.py` (copy it into a baseline checkout for the before figure).
 """
 
 from __future__ import annotations
@@ -44,9 +44,9 @@ from config.links import MqttConfig
 from drivers.can.frames import PlcCommand, encode_emcy
 from drivers.mqtt import MqttLink
 from gateway.shared import fitting
-from tests.broker import free_port
-from tests.conftest import make_teaching, rigid_error, shipped_rig
-from tests.gateway_harness import System, finished, running_system
+from tests.support.broker import free_port
+from tests.support.gateway_harness import System, finished, running_system
+from tests.support.rig import make_teaching, rigid_error, shipped_rig
 
 LIFT = 0x11
 FEED_KINDS = {"requested", "sent", "accepted", "placed", "refused"}

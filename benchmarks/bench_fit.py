@@ -32,7 +32,7 @@ import numpy as np
 from compensation.planning import plan_poses
 from compensation.teaching import TeachingSet, format_teaching_csv
 from drivers.sim.truth import GroundTruth
-from tests.conftest import shipped_rig, taught_sensors, within_working_range
+from tests.support.rig import shipped_rig, taught_sensors, within_working_range
 
 RODFEED = shutil.which("rodfeed", path=str(Path(sys.executable).parent)) or "rodfeed"
 

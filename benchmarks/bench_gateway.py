@@ -39,9 +39,9 @@ from drivers.sim.motion import Hold, Motion
 from drivers.sim.sensors import SensorTruth
 from drivers.sim.traffic import SimulatedRig
 from gateway.shared import fitting
-from tests.broker import free_port
-from tests.conftest import make_teaching, rigid_error, shipped_rig
-from tests.gateway_harness import FEED_AT, finished, running_system, write_config
+from tests.support.broker import free_port
+from tests.support.gateway_harness import FEED_AT, finished, running_system, write_config
+from tests.support.rig import make_teaching, rigid_error, shipped_rig
 
 Buckets = list[tuple[float, float]]  # (upper bound s, cumulative count)
 

@@ -44,9 +44,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from compensation.teaching import format_teaching_csv
 from drivers.can.frames import PlcCommand
 from gateway.shared import fitting
-from tests.broker import free_port
-from tests.conftest import make_teaching, rigid_error, shipped_rig
-from tests.gateway_harness import finished, running_system
+from tests.support.broker import free_port
+from tests.support.gateway_harness import finished, running_system
+from tests.support.rig import make_teaching, rigid_error, shipped_rig
 
 SYSTEMD_NOFILE = 1024
 

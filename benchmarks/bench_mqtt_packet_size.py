@@ -4,7 +4,7 @@ configuration and at one without `max_packet_size`.
     .venv/bin/python benchmarks/bench_mqtt_packet_size.py [--megabytes 120]
 
 For each broker configuration: Mosquitto runs deploy/mosquitto/rodfeed.conf and
-rodfeed.acl as the deploy tests install them (tests/test_mosquitto_deploy.py: test
+rodfeed.acl as the deploy tests install them (tests/system/test_mosquitto_deploy.py: test
 certificates, a password file, loopback ports), once as shipped and once with its
 `max_packet_size` line taken out (what a298ab3 shipped); a real `rodfeed run` logs in as
 the rig over TLS (virtual CAN, no robot); the `operator` user publishes one payload of
@@ -29,10 +29,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tests.broker import Observer
-from tests.certs import CertificateAuthority
-from tests.test_cli import RODFEED
-from tests.test_mosquitto_deploy import RIG, USERS, Site, install
+from tests.support.broker import Observer
+from tests.support.certs import CertificateAuthority
+from tests.support.cli import RODFEED
+from tests.support.mosquitto_site import RIG, USERS, Site, install
 
 BASE = f"rodfeed/{RIG}"
 

@@ -7,7 +7,7 @@ checked) and mutual TLS (a client certificate too), each with and without the
 broker's `set_tcp_nodelay true` (the shipped deploy/mosquitto/rodfeed.conf sets
 it): the median and the maximum of N connects with the gateway's own connect
 (`drivers.mqtt.transport.connect`, CONNECT to CONNACK, TLS handshake included).
-Certificates are EC P-256, made here (tests/certs.py). Prints figures; asserts
+Certificates are EC P-256, made here (tests/support/certs.py). Prints figures; asserts
 nothing.
 """
 
@@ -24,8 +24,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from drivers.mqtt import transport
-from tests.broker import Broker, BrokerTls, free_port
-from tests.certs import CertificateAuthority
+from tests.support.broker import Broker, BrokerTls, free_port
+from tests.support.certs import CertificateAuthority
 
 HOSTS = ("127.0.0.1", "localhost")
 

@@ -26,7 +26,7 @@ from compensation.methods import FittedPredictor, RigScales, fit_method
 from compensation.planning import plan_poses
 from compensation.teaching import TeachingSet
 from drivers.sim.truth import GroundTruth
-from tests.conftest import (
+from tests.support.rig import (
     make_teaching,
     random_sensors,
     rigid_error,

@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_refit.py [--cycles N] [--poses P] [--method M]
 
-The gateway of `tests/gateway_harness.py` (simulated rig on a virtual CAN bus, fake
+The gateway of `tests/support/gateway_harness.py` (simulated rig on a virtual CAN bus, fake
 EFORT robot on loopback, all in this one process) answers feed requests one after the
 other. First N cycles alone; then the same while `refit` (the MQTT command's code
 path: `Commands.refit`, which runs the fit on the persistence task, in a thread via
@@ -36,8 +36,8 @@ from drivers.can.frames import PlcCommand
 from drivers.sim.truth import GroundTruth
 from gateway.service.store import StateStore
 from gateway.shared import fitting
-from tests.conftest import shipped_rig, taught_sensors, within_working_range
-from tests.gateway_harness import finished, running_system
+from tests.support.gateway_harness import finished, running_system
+from tests.support.rig import shipped_rig, taught_sensors, within_working_range
 
 
 def teaching_text(poses: int) -> str:

@@ -32,7 +32,7 @@ from drivers.can.frames import (
     encode_tpdo,
 )
 from gateway.offline.replay import read_log, replay
-from tests.conftest import make_teaching, rigid_error, shipped_rig
+from tests.support.rig import make_teaching, rigid_error, shipped_rig
 
 MAX_FRAME_RATE_1MBIT = 7_400
 
