@@ -19,9 +19,13 @@ from compensation.teaching import format_teaching_csv
 from config import RodfeedConfig, load_config
 from tests.support.rig import make_teaching, rigid_error
 
-# Fixtures and hooks of their own modules: the brokers (`broker`, `broker_factory`), and
-# the envelope suites' --long and their count of examples.
-pytest_plugins = ["tests.support.broker", "tests.envelope.plugin"]
+# Fixtures and hooks of their own modules: the brokers (`broker`, `broker_factory`), the
+# browser (`chromium`), and the envelope suites' --long and their count of examples.
+pytest_plugins = [
+    "tests.support.broker",
+    "tests.support.dashboard_browser",
+    "tests.envelope.plugin",
+]
 
 
 @pytest.fixture(scope="session")

@@ -21,7 +21,7 @@ from compensation.model_file import content_checksum, parse_model_text
 from drivers.can.frames import PlcCommand
 from gateway.errors import CommandError
 from tests.support.cli import lines, rodfeed
-from tests.support.gateway_harness import run, running_system
+from tests.support.gateway_harness import running_system
 
 needs_openssl = pytest.mark.skipif(shutil.which("openssl") is None, reason="no openssl here")
 QUERY = ["--height", "150", "--translation", "120", "--angle", "25"]
@@ -242,22 +242,20 @@ def test_key_files_are_told_apart(keys: dict[str, Path], tmp_path: Path) -> None
 # --- the gateway: at start, at reload, and it keeps running -----------------------------
 
 
-def gateway_run(
+async def gateway_run(
     tmp_path: Path, model: Path, key: Path, body: Callable[[Any], Any], extra: str = ""
 ) -> None:
-    async def main() -> None:
-        async with running_system(
-            tmp_path,
-            model=model,
-            compensation_extra=f'model_key_file = "{key}"',
-            extra_config=extra,
-        ) as system:
-            await body(system)
-
-    run(main(), 40.0)
+    async with running_system(
+        tmp_path,
+        model=model,
+        compensation_extra=f'model_key_file = "{key}"',
+        extra_config=extra,
+    ) as system:
+        await body(system)
 
 
-def test_the_gateway_refuses_a_shifted_model_at_start(
+@pytest.mark.timeout(40)
+async def test_the_gateway_refuses_a_shifted_model_at_start(
     tmp_path: Path, signed: Path, keys: dict[str, Path]
 ) -> None:
     forged = shifted(signed, tmp_path / "forged.json")
@@ -272,10 +270,11 @@ def test_the_gateway_refuses_a_shifted_model_at_start(
         assert warnings
         assert "signature" in warnings[0]["message"]
 
-    gateway_run(tmp_path, forged, keys["public"], body)
+    await gateway_run(tmp_path, forged, keys["public"], body)
 
 
-def test_the_gateway_refuses_a_shifted_model_at_reload_and_serves_on(
+@pytest.mark.timeout(40)
+async def test_the_gateway_refuses_a_shifted_model_at_reload_and_serves_on(
     tmp_path: Path, signed: Path, keys: dict[str, Path]
 ) -> None:
     async def body(system: Any) -> None:
@@ -291,10 +290,11 @@ def test_the_gateway_refuses_a_shifted_model_at_reload_and_serves_on(
         assert (await system.gateway.reload())["model_problem"] is None
         assert (await system.feed(PlcCommand.FEED, rod=3))[-1] == 0x02
 
-    gateway_run(tmp_path, signed, keys["public"], body)
+    await gateway_run(tmp_path, signed, keys["public"], body)
 
 
-def test_the_gateway_refuses_an_unsigned_model_and_a_refit(
+@pytest.mark.timeout(40)
+async def test_the_gateway_refuses_an_unsigned_model_and_a_refit(
     tmp_path: Path, model: Path, keys: dict[str, Path]
 ) -> None:
     async def body(system: Any) -> None:
@@ -304,7 +304,7 @@ def test_the_gateway_refuses_an_unsigned_model_and_a_refit(
         with pytest.raises(CommandError, match="cannot sign a model"):
             await system.gateway.commands.refit()
 
-    gateway_run(tmp_path, model, keys["public"], body)
+    await gateway_run(tmp_path, model, keys["public"], body)
 
 
 def test_the_model_reader_checks_the_signature(signed: Path, keys: dict[str, Path]) -> None:

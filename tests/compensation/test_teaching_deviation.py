@@ -16,61 +16,58 @@ from compensation.teaching import parse_teaching_csv
 from config import ConfigError, RodfeedConfig, load_config
 from gateway.errors import CommandError
 from tests.support.cli import lines, rodfeed
-from tests.support.gateway_harness import run, running_system, wait_for
+from tests.support.gateway_harness import running_system, wait_for
 from tests.support.paths import PAPER_TABLE4
 
 # The paper's 16 taught poses (Table 4), as ../shared/data has them.
 PAPER_DATA = PAPER_TABLE4
 
 
-def test_a_live_teach_690_mm_off_is_refused_and_nothing_is_appended(tmp_path: Path) -> None:
-    async def body() -> None:
-        async with running_system(tmp_path, model=None) as system:
-            robot = system.robot
-            robot.pose = dataclasses.replace(robot.pose, x_mm=robot.pose.x_mm + 690.0)
-            status = system.gateway.links.status
-            await wait_for(
-                lambda: (
-                    status.latest is not None
-                    and abs(status.latest.pose.x_mm - robot.pose.x_mm) < 0.01
-                ),
-                3.0,
-                "the moved pose reported",
-            )
-            with pytest.raises(CommandError, match=r"6[89]\d\.\d mm from the theoretical pose"):
-                await system.gateway.teach("far")
-            refused = system.events_of("teach-refused")
-            assert len(refused) == 1
-            assert refused[0]["label"] == "far"
-            assert "max_deviation_mm (100)" in refused[0]["reason"]
-            assert not system.events_of("taught")
-            # A turn beyond the degrees' limit is refused as well.
-            robot.pose = dataclasses.replace(
-                robot.pose, x_mm=robot.pose.x_mm - 690.0, b_deg=robot.pose.b_deg - 12.0
-            )
-            await wait_for(
-                lambda: (
-                    status.latest is not None
-                    and abs(status.latest.pose.b_deg - robot.pose.b_deg) < 0.01
-                ),
-                3.0,
-                "the turned pose reported",
-            )
-            with pytest.raises(CommandError, match="max_deviation_deg"):
-                await system.gateway.teach("turned")
-            # Back at the rod: taught.
-            robot.pose = dataclasses.replace(robot.pose, b_deg=robot.pose.b_deg + 12.0)
-            await wait_for(
-                lambda: (
-                    status.latest is not None
-                    and abs(status.latest.pose.b_deg - robot.pose.b_deg) < 0.01
-                ),
-                3.0,
-                "the pose back",
-            )
-            assert (await system.gateway.teach("near"))["already_taught"] is False
-
-    run(body(), 30.0)
+@pytest.mark.timeout(30)
+async def test_a_live_teach_690_mm_off_is_refused_and_nothing_is_appended(tmp_path: Path) -> None:
+    async with running_system(tmp_path, model=None) as system:
+        robot = system.robot
+        robot.pose = dataclasses.replace(robot.pose, x_mm=robot.pose.x_mm + 690.0)
+        status = system.gateway.links.status
+        await wait_for(
+            lambda: (
+                status.latest is not None and abs(status.latest.pose.x_mm - robot.pose.x_mm) < 0.01
+            ),
+            3.0,
+            "the moved pose reported",
+        )
+        with pytest.raises(CommandError, match=r"6[89]\d\.\d mm from the theoretical pose"):
+            await system.gateway.teach("far")
+        refused = system.events_of("teach-refused")
+        assert len(refused) == 1
+        assert refused[0]["label"] == "far"
+        assert "max_deviation_mm (100)" in refused[0]["reason"]
+        assert not system.events_of("taught")
+        # A turn beyond the degrees' limit is refused as well.
+        robot.pose = dataclasses.replace(
+            robot.pose, x_mm=robot.pose.x_mm - 690.0, b_deg=robot.pose.b_deg - 12.0
+        )
+        await wait_for(
+            lambda: (
+                status.latest is not None
+                and abs(status.latest.pose.b_deg - robot.pose.b_deg) < 0.01
+            ),
+            3.0,
+            "the turned pose reported",
+        )
+        with pytest.raises(CommandError, match="max_deviation_deg"):
+            await system.gateway.teach("turned")
+        # Back at the rod: taught.
+        robot.pose = dataclasses.replace(robot.pose, b_deg=robot.pose.b_deg + 12.0)
+        await wait_for(
+            lambda: (
+                status.latest is not None
+                and abs(status.latest.pose.b_deg - robot.pose.b_deg) < 0.01
+            ),
+            3.0,
+            "the pose back",
+        )
+        assert (await system.gateway.teach("near"))["already_taught"] is False
     teaching = parse_teaching_csv((tmp_path / "state" / "teach.csv").read_text())
     assert [row[0] for row in teaching.extra_values] == ["near"]
 

@@ -25,7 +25,7 @@ from compensation.teaching import TeachingSet, format_teaching_csv
 from config import RodfeedConfig
 from gateway.shared import fitting
 from tests.support.cli import at, lines, rodfeed
-from tests.support.gateway_harness import run, running_system
+from tests.support.gateway_harness import running_system
 from tests.support.rig import WORKING_HIGH, WORKING_LOW
 
 # Taught in one corner of the range (H 0…200 mm, θ −90…0°), every L.
@@ -144,7 +144,7 @@ def test_predict_prints_the_std(tmp_path: Path, chain: Chain) -> None:
     assert "0x84" in far.stderr
 
 
-def test_a_refused_region_is_0x84_over_can(
+async def test_a_refused_region_is_0x84_over_can(
     tmp_path: Path, config: RodfeedConfig, chain: Chain
 ) -> None:
     teach, model = tmp_path / "teach.csv", tmp_path / "model.json"
@@ -160,8 +160,8 @@ def test_a_refused_region_is_0x84_over_can(
             answers = await system.feed()
             return answers, system.gateway.history[-1].message
 
-    answers, message = run(body(FAR))
+    answers, message = await body(FAR)
     assert answers == [0x84]
     assert "predictive std" in message
-    answers, _ = run(body(TAUGHT))
+    answers, _ = await body(TAUGHT)
     assert answers == [0x00, 0x01, 0x02]

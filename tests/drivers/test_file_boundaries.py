@@ -25,7 +25,7 @@ from drivers.files import FileStoreError, append_durable, read_text, write_atomi
 from gateway.errors import CommandError
 from gateway.service.store import StateStore
 from tests.support.cli import rodfeed
-from tests.support.gateway_harness import run, running_system, wait_for
+from tests.support.gateway_harness import running_system, wait_for
 from tests.support.paths import PAPER_TABLE4
 
 # The paper's 16 taught poses (Table 4), as ../shared/data has them.
@@ -76,35 +76,29 @@ def test_evaluate_report_replaces_planted_links_and_leaves_their_victims(tmp_pat
     assert (report / "report.md").read_text().startswith("# rodfeed compensation report")
 
 
-def test_a_taught_pose_is_never_appended_through_a_planted_link(tmp_path: Path) -> None:
+async def test_a_taught_pose_is_never_appended_through_a_planted_link(tmp_path: Path) -> None:
     state = tmp_path / "state"
     state.mkdir()
     victim = tmp_path / "victim.csv"
     plant(state / "teach.csv", victim, "")  # empty: a new teaching file, on the baseline
 
-    async def body() -> None:
-        async with running_system(tmp_path, model=None) as system:
-            with pytest.raises(CommandError, match=r"teach\.csv.*symbolic link"):
-                await system.gateway.teach("p1")
-
-    run(body())
+    async with running_system(tmp_path, model=None) as system:
+        with pytest.raises(CommandError, match=r"teach\.csv.*symbolic link"):
+            await system.gateway.teach("p1")
     assert victim.read_text() == ""
     assert (state / "teach.csv").is_symlink()  # left as it is, for the operator to see
 
 
-def test_the_health_file_replaces_planted_links(tmp_path: Path) -> None:
+async def test_the_health_file_replaces_planted_links(tmp_path: Path) -> None:
     state = tmp_path / "state"
     state.mkdir()
     victim, other = tmp_path / "victim", tmp_path / "other"
     plant(state / "health.tmp", victim)  # the temporary name the health file once used
     plant(state / "health.json", other)
 
-    async def body() -> None:
-        async with running_system(tmp_path, model=None) as system:
-            health = Path(system.config.paths.state_dir) / "health.json"
-            await wait_for(lambda: not health.is_symlink(), 5.0, "health written")
-
-    run(body())
+    async with running_system(tmp_path, model=None) as system:
+        health = Path(system.config.paths.state_dir) / "health.json"
+        await wait_for(lambda: not health.is_symlink(), 5.0, "health written")
     assert victim.read_text() == VICTIM
     assert other.read_text() == VICTIM
     health = json.loads((state / "health.json").read_text())
@@ -339,7 +333,7 @@ def test_read_text_stops_at_its_limit_on_a_pipe(tmp_path: Path) -> None:
 # --- large files off the event loop ----------------------------------------------------
 
 
-def test_the_teaching_file_is_never_parsed_on_the_event_loop(
+async def test_the_teaching_file_is_never_parsed_on_the_event_loop(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from gateway.service import taught  # noqa: PLC0415
@@ -358,17 +352,14 @@ def test_the_teaching_file_is_never_parsed_on_the_event_loop(
     header = ",".join((*TEACHING_COLUMNS, "label", "taught_at")) + "\n"
     (state / "teach.csv").write_text(header + row * 50)
 
-    async def body() -> None:
-        async with running_system(tmp_path, model=None) as system:
-            gateway = system.gateway
-            assert gateway.state_json()["teaching"]["rows"] == 50
-            await gateway.teach("p1")
-            assert gateway.state_json()["teaching"]["rows"] == 51
-            with (state / "teach.csv").open("a") as handle:  # by hand, meanwhile
-                handle.write(row)
-            await wait_for(lambda: gateway.state_json()["teaching"]["rows"] == 52, 5.0, "52")
-
-    run(body())
+    async with running_system(tmp_path, model=None) as system:
+        gateway = system.gateway
+        assert gateway.state_json()["teaching"]["rows"] == 50
+        await gateway.teach("p1")
+        assert gateway.state_json()["teaching"]["rows"] == 51
+        with (state / "teach.csv").open("a") as handle:  # by hand, meanwhile
+            handle.write(row)
+        await wait_for(lambda: gateway.state_json()["teaching"]["rows"] == 52, 5.0, "52")
     assert on_loop
     assert not any(on_loop), "the teaching file was parsed on the event loop's thread"
 

@@ -866,21 +866,21 @@ async def write_against(oracle: ModbusOracle) -> Exception | None:
         return None
 
 
-def test_a_write_answered_for_another_block_ends_the_handshake() -> None:
+async def test_a_write_answered_for_another_block_ends_the_handshake() -> None:
     # Connect reads 14, then 20-22; the write of 0-13 is applied, but answered as if it
     # had gone to register 1: something else was written, so no sequence follows.
     normal = Behaviour("normal")
     oracle = oracle_with([normal, normal, Behaviour("wrong_echo")])
-    error = run(write_against(oracle))
+    error = await write_against(oracle)
     assert isinstance(error, RobotProtocolError)
     assert "answered for 14 registers at 1" in str(error)
     assert [offset for offset, _ in oracle.writes] == [0]
     assert not oracle.failures
 
 
-def test_a_read_answered_with_another_function_is_refused() -> None:
+async def test_a_read_answered_with_another_function_is_refused() -> None:
     oracle = oracle_with([Behaviour("wrong_function")])
-    error = run(write_against(oracle))
+    error = await write_against(oracle)
     # Some pymodbus releases hand the reply over (a protocol error naming the function);
     # 3.16 drops it and waits (a timeout). Either way it is refused and nothing is written.
     assert isinstance(error, RobotProtocolError | RobotTimeoutError)
@@ -889,7 +889,7 @@ def test_a_read_answered_with_another_function_is_refused() -> None:
     assert oracle.writes == []
 
 
-def test_a_sequence_whose_write_may_have_landed_is_not_allocated_again() -> None:
+async def test_a_sequence_whose_write_may_have_landed_is_not_allocated_again() -> None:
     normal = Behaviour("normal")
     oracle = oracle_with([normal, normal, normal, Behaviour("wrong_echo")])
     # 20-22 on each read: unchanged; the robot acknowledges 5; then 20 reads 4 again.
@@ -899,15 +899,12 @@ def test_a_sequence_whose_write_may_have_landed_is_not_allocated_again() -> None
         ProgramRegisters("behind", 2, 0),
     ]
 
-    async def body() -> None:
-        async with oracle, mailbox_against(oracle) as mailbox:
-            # The write of 14 lands, but its reply is wrong: 5 may be in register 14.
-            with contextlib.suppress(RobotProtocolError):
-                await mailbox.write_target(INSIDE, Command.FEED)
-            assert mailbox.pending_sequence == 5
-            assert await mailbox.settle_pending()
-            assert await mailbox.write_target(INSIDE, Command.FEED) == 6
-
-    run(body())
+    async with oracle, mailbox_against(oracle) as mailbox:
+        # The write of 14 lands, but its reply is wrong: 5 may be in register 14.
+        with contextlib.suppress(RobotProtocolError):
+            await mailbox.write_target(INSIDE, Command.FEED)
+        assert mailbox.pending_sequence == 5
+        assert await mailbox.settle_pending()
+        assert await mailbox.write_target(INSIDE, Command.FEED) == 6
     assert [values for offset, values in oracle.writes if offset == REG_SEQUENCE] == [[5], [6]]
     assert not oracle.failures

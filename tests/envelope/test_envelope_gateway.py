@@ -38,7 +38,8 @@ from drivers.efort.fake_robot import Faults
 from gateway.offline import replay
 from gateway.shared import models
 from tests.envelope import envelope
-from tests.support.gateway_harness import finished, run, running_system
+from tests.support.deadline import run
+from tests.support.gateway_harness import finished, running_system
 
 LAYOUT = CanLayout()
 NODES = (0x11, 0x12, 0x13)
@@ -205,17 +206,14 @@ def test_the_running_service_keeps_the_envelope(
     run(body(), timeout_s=90.0)
 
 
-def test_the_service_suite_checks_something(tmp_path: Path, model: Path) -> None:
+async def test_the_service_suite_checks_something(tmp_path: Path, model: Path) -> None:
     """The invariants above are not vacuous: a plain script writes targets and aborts."""
 
-    async def body() -> None:
-        async with running_system(
-            tmp_path, model=model, faults=Faults(acknowledge_delay_ms=500)
-        ) as system:
-            first, _ = await system.abort_once_written()
-            assert (await system.wait_answer(first, finished))[-1] == 0x87
-            assert len(system.gateway.cycle.aborted_s) == 1
-            assert system.gateway.history[-1].written_s is not None
-            assert time.monotonic() > system.gateway.cycle.aborted_s[0]
-
-    run(body())
+    async with running_system(
+        tmp_path, model=model, faults=Faults(acknowledge_delay_ms=500)
+    ) as system:
+        first, _ = await system.abort_once_written()
+        assert (await system.wait_answer(first, finished))[-1] == 0x87
+        assert len(system.gateway.cycle.aborted_s) == 1
+        assert system.gateway.history[-1].written_s is not None
+        assert time.monotonic() > system.gateway.cycle.aborted_s[0]

@@ -1,8 +1,9 @@
 """The dashboard in a real browser: headless Chromium (Debian's ``chromium``) driven by
 Playwright's async API, with no browser download (`executable_path`).
 
-`require_chromium()` gives the browser's path, or skips, except under ``CI=true``,
-where a missing browser (or Playwright) fails: CI must not pass by skipping the page.
+The fixture `chromium` gives the browser's path, or skips, except under ``CI=true``,
+where a missing browser (or Playwright) fails: CI must not pass by skipping the page. A
+test that asks for it is marked `browser` (tests/support/markers.py).
 `dashboard_process` runs ``rodfeed dashboard`` as a process of its own on a free port
 against a test broker (with the broker's credentials, if it has any) and yields its
 URL; `browser` launches Chromium.
@@ -46,6 +47,12 @@ def require_chromium() -> str:
         _missing("chromium is not installed (apt-get install chromium)")
     assert found is not None
     return found
+
+
+@pytest.fixture(scope="session")
+def chromium() -> str:
+    """The path of Debian's chromium, for `browser`."""
+    return require_chromium()
 
 
 def dashboard_config(

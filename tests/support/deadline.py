@@ -1,11 +1,18 @@
-"""Deadlines for async tests: a hang is a failure with a stack, never a stuck CI job.
+"""Deadlines for async code in the tests: a hang is a failure with a stack, never a stuck
+CI job.
 
-`run(coro, timeout_s)` runs a coroutine to completion within a deadline; when it runs
+The `async def` tests are run by pytest-asyncio, each in an event loop of its own, and
+bounded as every test is by pytest-timeout: the suite's `timeout` (pyproject.toml), or a
+test's or a module's `pytest.mark.timeout`. When one runs out, the report shows where
+each task of its loop was waiting (tests/support/markers.py).
+
+`run(coro, timeout_s)` is for the hypothesis suites, each of whose examples runs in an
+event loop of its own: it runs a coroutine to completion within a deadline; when it runs
 out it prints every task's stack (for the CI log) and raises TimeoutError. It uses
 `asyncio.timeout`, not `asyncio.wait_for`, which on Python 3.11 can swallow a
-cancellation that races its timeout (see CHANGELOG, 0.1.0).
-
-`run_link` is `run` with the shorter deadline of a test of one link on loopback.
+cancellation that races its timeout (see CHANGELOG, 0.1.0). `run_link` is `run` with
+`LINK_DEADLINE_S`, the deadline of a test of one link on loopback (the modules of such
+tests give it to each test as its `pytest.mark.timeout`).
 
 `eventually(predicate, timeout_s, what)` polls a condition from inside the loop.
 """

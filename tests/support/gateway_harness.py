@@ -258,7 +258,4 @@ async def running_system(
                     await rig_task
 
 
-run = deadline.run
-
-
-__all__ = ["FEED_AT", "GatewayState", "System", "finished", "run", "running_system", "wait_for"]
+__all__ = ["FEED_AT", "GatewayState", "System", "finished", "running_system", "wait_for"]

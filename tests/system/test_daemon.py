@@ -28,7 +28,6 @@ from drivers.can.frames import PlcCommand
 from gateway import __version__
 from tests.support.broker import free_port
 from tests.support.cli import RODFEED
-from tests.support.deadline import run
 from tests.support.gateway_harness import running_system
 
 Samples = dict[tuple[str, tuple[tuple[str, str], ...]], float]
@@ -171,43 +170,44 @@ def test_elsewhere_each_line_is_stamped_and_the_level_is_obeyed(tmp_path: Path) 
 # --- the metrics of a running gateway ---------------------------------------------------------
 
 
-def test_metrics_of_a_serving_gateway_agree_with_what_it_did(tmp_path: Path, model: Path) -> None:
+async def test_metrics_of_a_serving_gateway_agree_with_what_it_did(
+    tmp_path: Path, model: Path
+) -> None:
     port = free_port()
 
-    async def body() -> None:
-        extra = f"[metrics]\nenabled = true\nport = {port}\n"
-        async with running_system(tmp_path, model=model, extra_config=extra) as system:
-            for rod in (1, 2, 3):
-                assert await system.feed(rod=rod) == [0x00, 0x01, 0x02]
-            assert await system.feed(PlcCommand.UNLOAD, rod=4) == [0x00, 0x01, 0x02]
-            samples = await asyncio.to_thread(fetch, port)
-            gateway = system.gateway
-            latencies_s = list(gateway.latencies_s)
-            snapshot = gateway.tracker.snapshot(time.monotonic())
-        assert value(samples, "rodfeed_state", state="ready") == 1.0
-        assert sum(v for (n, _), v in samples.items() if n == "rodfeed_state") == 1.0
-        placed = "placed"
-        assert value(samples, "rodfeed_plc_requests_total", command="feed", outcome=placed) == 3
-        assert value(samples, "rodfeed_plc_requests_total", command="unload", outcome=placed) == 1
-        # The histogram holds exactly the cycle's own request-to-write latencies.
-        assert value(samples, "rodfeed_feed_latency_seconds_count") == len(latencies_s) == 4
-        total_s = value(samples, "rodfeed_feed_latency_seconds_sum")
-        assert total_s == pytest.approx(sum(latencies_s), rel=1e-9)
-        for reading in snapshot.readings:
-            got = value(samples, "rodfeed_sensor_value", sensor=reading.name)
-            assert got == pytest.approx(reading.value, abs=1.0), reading
-            age_s = value(samples, "rodfeed_sensor_age_seconds", sensor=reading.name)
-            assert age_s is not None
-            assert 0.0 <= age_s < 1.0
-        assert (value(samples, "rodfeed_can_frames_total", kind="pdo") or 0) > 10
-        assert value(samples, "rodfeed_can_frames_total", kind="plc_request") == 4
-        # MQTT is off here: no value (not a 0 that would look like a lost broker).
-        assert value(samples, "rodfeed_mqtt_connected") is None
-
-    run(body())
+    extra = f"[metrics]\nenabled = true\nport = {port}\n"
+    async with running_system(tmp_path, model=model, extra_config=extra) as system:
+        for rod in (1, 2, 3):
+            assert await system.feed(rod=rod) == [0x00, 0x01, 0x02]
+        assert await system.feed(PlcCommand.UNLOAD, rod=4) == [0x00, 0x01, 0x02]
+        samples = await asyncio.to_thread(fetch, port)
+        gateway = system.gateway
+        latencies_s = list(gateway.latencies_s)
+        snapshot = gateway.tracker.snapshot(time.monotonic())
+    assert value(samples, "rodfeed_state", state="ready") == 1.0
+    assert sum(v for (n, _), v in samples.items() if n == "rodfeed_state") == 1.0
+    placed = "placed"
+    assert value(samples, "rodfeed_plc_requests_total", command="feed", outcome=placed) == 3
+    assert value(samples, "rodfeed_plc_requests_total", command="unload", outcome=placed) == 1
+    # The histogram holds exactly the cycle's own request-to-write latencies.
+    assert value(samples, "rodfeed_feed_latency_seconds_count") == len(latencies_s) == 4
+    total_s = value(samples, "rodfeed_feed_latency_seconds_sum")
+    assert total_s == pytest.approx(sum(latencies_s), rel=1e-9)
+    for reading in snapshot.readings:
+        got = value(samples, "rodfeed_sensor_value", sensor=reading.name)
+        assert got == pytest.approx(reading.value, abs=1.0), reading
+        age_s = value(samples, "rodfeed_sensor_age_seconds", sensor=reading.name)
+        assert age_s is not None
+        assert 0.0 <= age_s < 1.0
+    assert (value(samples, "rodfeed_can_frames_total", kind="pdo") or 0) > 10
+    assert value(samples, "rodfeed_can_frames_total", kind="plc_request") == 4
+    # MQTT is off here: no value (not a 0 that would look like a lost broker).
+    assert value(samples, "rodfeed_mqtt_connected") is None
 
 
-def test_a_metrics_port_in_use_is_said_and_the_rig_is_served(tmp_path: Path, model: Path) -> None:
+async def test_a_metrics_port_in_use_is_said_and_the_rig_is_served(
+    tmp_path: Path, model: Path
+) -> None:
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
         taken.listen()
@@ -221,7 +221,7 @@ def test_a_metrics_port_in_use_is_said_and_the_rig_is_served(tmp_path: Path, mod
             assert [f["what"] for f in faults] == ["metrics"], faults
             assert str(port) in faults[0]["message"]
 
-        run(body())
+        await body()
 
 
 def test_curl_of_metrics_during_the_demo(tmp_path: Path) -> None:

@@ -96,83 +96,74 @@ def command(name: str, command_id: str) -> str:
 # -- the ACL -----------------------------------------------------------------------------
 
 
-def test_only_the_users_the_acl_names_reach_the_gateway_with_a_command(
+async def test_only_the_users_the_acl_names_reach_the_gateway_with_a_command(
     sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority
 ) -> None:
     site = rig_broker(sites, tmp_path, rig_ca)
     b = site.broker
 
-    async def body() -> None:
-        received: list[Command] = []
-        async with gateway_link(site) as link:
-            await deadline.eventually(lambda: link.connected, 5.0, "the gateway's link")
-            reader = asyncio.create_task(collect(link, received))
-            for user in MAY_PUBLISH:
-                with Observer(b, credentials=creds(user)).connect() as client:
-                    for name in COMMANDS:
-                        client.publish(f"{BASE}/cmd/{name}", command(name, f"{user}-{name}"))
-            # Another rig's gateway may neither command this rig nor read its commands.
-            with Observer(b, credentials=creds("other-rig")).connect(f"{BASE}/cmd/+") as other:
-                other.publish(f"{BASE}/cmd/abort", command("abort", "other-rig-abort"))
-                # Last, and allowed: once it is in, everything before it has been decided.
-                with Observer(b, credentials=creds("operator")).connect() as operator:
-                    operator.publish(f"{BASE}/cmd/abort", command("abort", "end"))
-                await deadline.eventually(
-                    lambda: any(c.id == "end" for c in received), 5.0, "the last command"
-                )
-                assert other.messages == []
-            reader.cancel()
-        got = {str(c.id) for c in received} - {"end"}
-        expected = {f"{user}-{name}" for user, names in MAY_PUBLISH.items() for name in names}
-        assert got == expected
-
-    deadline.run_link(body())
+    received: list[Command] = []
+    async with gateway_link(site) as link:
+        await deadline.eventually(lambda: link.connected, 5.0, "the gateway's link")
+        reader = asyncio.create_task(collect(link, received))
+        for user in MAY_PUBLISH:
+            with Observer(b, credentials=creds(user)).connect() as client:
+                for name in COMMANDS:
+                    client.publish(f"{BASE}/cmd/{name}", command(name, f"{user}-{name}"))
+        # Another rig's gateway may neither command this rig nor read its commands.
+        with Observer(b, credentials=creds("other-rig")).connect(f"{BASE}/cmd/+") as other:
+            other.publish(f"{BASE}/cmd/abort", command("abort", "other-rig-abort"))
+            # Last, and allowed: once it is in, everything before it has been decided.
+            with Observer(b, credentials=creds("operator")).connect() as operator:
+                operator.publish(f"{BASE}/cmd/abort", command("abort", "end"))
+            await deadline.eventually(
+                lambda: any(c.id == "end" for c in received), 5.0, "the last command"
+            )
+            assert other.messages == []
+        reader.cancel()
+    got = {str(c.id) for c in received} - {"end"}
+    expected = {f"{user}-{name}" for user, names in MAY_PUBLISH.items() for name in names}
+    assert got == expected
     assert any("Denied PUBLISH from" in line for line in full_log(b))
 
 
-def test_nobody_but_the_gateway_publishes_in_its_name(
+async def test_nobody_but_the_gateway_publishes_in_its_name(
     sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority
 ) -> None:
     site = rig_broker(sites, tmp_path, rig_ca)
     b = site.broker
 
-    async def body() -> None:
-        with Observer(b, credentials=creds("dashboard")).connect(f"{BASE}/#") as watcher:
-            for user in ("dashboard", "operator", "commissioning", "other-rig"):
-                with Observer(b, credentials=creds(user)).connect() as client:
-                    client.publish(f"{BASE}/state", '{"state": "ready"}')
-                    client.publish(f"{BASE}/cmd/feed/result", '{"id": "x", "ok": true}')
-                    client.publish(f"{BASE}/events", '{"event": "placed"}')
-            async with gateway_link(site) as link:
-                await deadline.eventually(lambda: link.connected, 5.0, "the gateway's link")
-                link.publish_event({"event": "from-the-gateway"})
-                await watcher.wait_topic(f"{BASE}/events")
-            topics = {(m.topic, m.payload) for m in watcher.messages}
-        assert (f"{BASE}/events", b'{"event":"from-the-gateway"}') in topics
-        assert {t for t, _ in topics} <= {f"{BASE}/events", f"{BASE}/status"}
-        assert len([t for t, _ in topics if t.endswith("/events")]) == 1
-
-    deadline.run_link(body())
+    with Observer(b, credentials=creds("dashboard")).connect(f"{BASE}/#") as watcher:
+        for user in ("dashboard", "operator", "commissioning", "other-rig"):
+            with Observer(b, credentials=creds(user)).connect() as client:
+                client.publish(f"{BASE}/state", '{"state": "ready"}')
+                client.publish(f"{BASE}/cmd/feed/result", '{"id": "x", "ok": true}')
+                client.publish(f"{BASE}/events", '{"event": "placed"}')
+        async with gateway_link(site) as link:
+            await deadline.eventually(lambda: link.connected, 5.0, "the gateway's link")
+            link.publish_event({"event": "from-the-gateway"})
+            await watcher.wait_topic(f"{BASE}/events")
+        topics = {(m.topic, m.payload) for m in watcher.messages}
+    assert (f"{BASE}/events", b'{"event":"from-the-gateway"}') in topics
+    assert {t for t, _ in topics} <= {f"{BASE}/events", f"{BASE}/status"}
+    assert len([t for t, _ in topics if t.endswith("/events")]) == 1
 
 
-def test_only_the_commissioning_user_publishes_the_guides_progress(
+async def test_only_the_commissioning_user_publishes_the_guides_progress(
     sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority
 ) -> None:
     site = rig_broker(sites, tmp_path, rig_ca)
     b = site.broker
     topic = f"{BASE}/commissioning"
 
-    async def body() -> None:
-        with Observer(b, credentials=creds("dashboard")).connect(topic) as watcher:
-            for user in ("dashboard", "operator", "other-rig", "commissioning"):
-                with Observer(b, credentials=creds(user)).connect() as client:
-                    client.publish(topic, json.dumps({"from": user}))
-            await watcher.wait_topic(topic)
-            await asyncio.sleep(0.3)  # what the broker would still pass on
-            senders = [json.loads(m.payload)["from"] for m in watcher.on(topic)]
-        assert senders == ["commissioning"]
-
-    deadline.run_link(body())
+    with Observer(b, credentials=creds("dashboard")).connect(topic) as watcher:
+        for user in ("dashboard", "operator", "other-rig", "commissioning"):
+            with Observer(b, credentials=creds(user)).connect() as client:
+                client.publish(topic, json.dumps({"from": user}))
+        await watcher.wait_topic(topic)
+        await asyncio.sleep(0.3)  # what the broker would still pass on
+        senders = [json.loads(m.payload)["from"] for m in watcher.on(topic)]
+    assert senders == ["commissioning"]
 
 
 PERSONS = ("dashboard", "operator", "commissioning")
@@ -189,7 +180,7 @@ def rig_topics(name: str) -> list[str]:
     ]
 
 
-def test_no_person_publishes_a_rig_of_its_own_name(
+async def test_no_person_publishes_a_rig_of_its_own_name(
     sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority
 ) -> None:
     """A user who is not a rig cannot make one appear: `dashboard` publishing
@@ -211,13 +202,13 @@ def test_no_person_publishes_a_rig_of_its_own_name(
             await watcher.wait_topic("rodfeed/other-rig/state")
             return [m.topic for m in watcher.messages]
 
-    topics = deadline.run_link(body())
+    topics = await body()
     assert topics == ["rodfeed/other-rig/state"]
     denied = [line for line in full_log(b) if "Denied PUBLISH" in line]
     assert len(denied) == len(PERSONS) * len(rig_topics("x"))
 
 
-def test_commissioning_writes_the_progress_of_the_rigs_the_acl_names_alone(
+async def test_commissioning_writes_the_progress_of_the_rigs_the_acl_names_alone(
     sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority
 ) -> None:
     site = rig_broker(sites, tmp_path, rig_ca)
@@ -234,44 +225,41 @@ def test_commissioning_writes_the_progress_of_the_rigs_the_acl_names_alone(
             await asyncio.sleep(0.3)  # what the broker would still pass on
             return {m.topic for m in w.messages}
 
-    assert deadline.run_link(body()) == set(listed)
+    assert await body() == set(listed)
 
 
-def test_a_dashboard_cannot_feed_and_an_operator_can(
+async def test_a_dashboard_cannot_feed_and_an_operator_can(
     sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority, model: Path
 ) -> None:
     site = rig_broker(sites, tmp_path, rig_ca)
     b = site.broker
 
-    async def body() -> None:
-        link = gateway_link(site)
-        async with running_system(tmp_path, model=model, mqtt=link) as system:
-            await deadline.eventually(lambda: link.connected, 5.0, "the gateway's link")
-            with Observer(b, credentials=creds("operator")).connect(
-                f"{BASE}/cmd/feed/result"
-            ) as operator:
-                with Observer(
-                    b, credentials=creds("dashboard"), client_id="dashboard-panel"
-                ).connect() as dashboard:
-                    dashboard.publish(f"{BASE}/cmd/feed", command("feed", "from-dashboard"))
-                operator.publish(f"{BASE}/cmd/feed", command("feed", "from-operator"))
-                results = await operator.wait_topic(f"{BASE}/cmd/feed/result", timeout_s=15.0)
-                answer = json.loads(results[0].payload)
-                assert answer["id"] == "from-operator"
-                assert answer["ok"] is True, answer
-                await asyncio.sleep(0.5)
-                assert len(operator.on(f"{BASE}/cmd/feed/result")) == 1
-            # The gateway saw one feed over MQTT: the operator's.
-            ids = [r.request.mqtt.id for r in system.gateway.history if r.request.mqtt]
-            assert ids == ["from-operator"]
-
-    deadline.run(body())
+    link = gateway_link(site)
+    async with running_system(tmp_path, model=model, mqtt=link) as system:
+        await deadline.eventually(lambda: link.connected, 5.0, "the gateway's link")
+        with Observer(b, credentials=creds("operator")).connect(
+            f"{BASE}/cmd/feed/result"
+        ) as operator:
+            with Observer(
+                b, credentials=creds("dashboard"), client_id="dashboard-panel"
+            ).connect() as dashboard:
+                dashboard.publish(f"{BASE}/cmd/feed", command("feed", "from-dashboard"))
+            operator.publish(f"{BASE}/cmd/feed", command("feed", "from-operator"))
+            results = await operator.wait_topic(f"{BASE}/cmd/feed/result", timeout_s=15.0)
+            answer = json.loads(results[0].payload)
+            assert answer["id"] == "from-operator"
+            assert answer["ok"] is True, answer
+            await asyncio.sleep(0.5)
+            assert len(operator.on(f"{BASE}/cmd/feed/result")) == 1
+        # The gateway saw one feed over MQTT: the operator's.
+        ids = [r.request.mqtt.id for r in system.gateway.history if r.request.mqtt]
+        assert ids == ["from-operator"]
     denied = [line for line in full_log(b) if "Denied PUBLISH from dashboard-panel" in line]
     assert len(denied) == 1
     assert f"'{BASE}/cmd/feed'" in denied[0]
 
 
-def test_a_rig_writes_its_own_discovery_configs_and_dashboards_read_them(
+async def test_a_rig_writes_its_own_discovery_configs_and_dashboards_read_them(
     sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority, model: Path
 ) -> None:
     """interfaces §12 through the shipped ACL: the gateway's user writes its six configs
@@ -309,7 +297,7 @@ def test_a_rig_writes_its_own_discovery_configs_and_dashboards_read_them(
             for reader in readers.values():
                 reader.close()
 
-    seen = deadline.run(body())
+    seen = await body()
     assert seen.pop("forged") == set()
     expected = seen.pop("expected")
     assert len(expected) == 6
@@ -319,7 +307,7 @@ def test_a_rig_writes_its_own_discovery_configs_and_dashboards_read_them(
     assert len(denied) == 4
 
 
-def test_the_gateway_logs_in_by_certificate_on_the_mutual_tls_listener(
+async def test_the_gateway_logs_in_by_certificate_on_the_mutual_tls_listener(
     sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority
 ) -> None:
     site = rig_broker(sites, tmp_path, rig_ca)
@@ -333,22 +321,17 @@ def test_the_gateway_logs_in_by_certificate_on_the_mutual_tls_listener(
         allow_motion_commands=True,
     )
 
-    async def body() -> None:
-        received: list[Command] = []
-        with Observer(b, credentials=creds("dashboard")).connect(f"{BASE}/status") as watcher:
-            async with MqttLink(mqtt, RIG, timeout_s=2.0) as link:
-                await deadline.eventually(lambda: link.connected, 5.0, "mutual TLS link")
-                await watcher.wait_for(
-                    lambda ms: any(m.text() == "online" for m in ms), what="online"
-                )
-                reader = asyncio.create_task(collect(link, received))
-                with Observer(b, credentials=creds("operator")).connect() as operator:
-                    operator.publish(f"{BASE}/cmd/feed", command("feed", "by-certificate"))
-                await deadline.eventually(lambda: bool(received), 5.0, "the command")
-                reader.cancel()
-        assert [c.id for c in received] == ["by-certificate"]
-
-    deadline.run_link(body())
+    received: list[Command] = []
+    with Observer(b, credentials=creds("dashboard")).connect(f"{BASE}/status") as watcher:
+        async with MqttLink(mqtt, RIG, timeout_s=2.0) as link:
+            await deadline.eventually(lambda: link.connected, 5.0, "mutual TLS link")
+            await watcher.wait_for(lambda ms: any(m.text() == "online" for m in ms), what="online")
+            reader = asyncio.create_task(collect(link, received))
+            with Observer(b, credentials=creds("operator")).connect() as operator:
+                operator.publish(f"{BASE}/cmd/feed", command("feed", "by-certificate"))
+            await deadline.eventually(lambda: bool(received), 5.0, "the command")
+            reader.cancel()
+    assert [c.id for c in received] == ["by-certificate"]
 
 
 # -- the bridge --------------------------------------------------------------------------
@@ -414,7 +397,8 @@ def bridge_state(observer: Observer) -> str | None:
     return states[-1] if states else None
 
 
-def test_the_bridge_queues_events_while_the_mine_network_is_away(
+@pytest.mark.timeout(90)
+async def test_the_bridge_queues_events_while_the_mine_network_is_away(
     sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority
 ) -> None:
     mine_ca = CertificateAuthority.create(tmp_path / "pki", "mine CA")
@@ -422,63 +406,58 @@ def test_the_bridge_queues_events_while_the_mine_network_is_away(
     sites.append(mine)
     mine.broker.start()
 
-    async def body() -> None:
-        async with proxy_to(mine.broker.port) as network:
-            rig = rig_broker(sites, tmp_path, rig_ca, bridge_to=(network.port, mine_ca))
-            with (
-                Observer(mine.broker, credentials=creds("dashboard")).connect(
-                    f"{BASE}/#"
-                ) as at_mine,
-                Observer(rig.broker, credentials=creds("dashboard")).connect(
-                    f"{BASE}/bridge"
-                ) as at_rig,
-            ):
-                await at_mine.wait_for(lambda _: bridge_state(at_mine) == "1", 15.0, "bridge")
-                async with gateway_link(rig) as link:
-                    await deadline.eventually(lambda: link.connected, 5.0, "the gateway's link")
-                    for n in range(5):
-                        link.publish_event({"event": "test", "n": n})
-                    await at_mine.wait_for(
-                        lambda _: event_numbers(at_mine) == list(range(5)), 10.0, "events"
-                    )
+    async with proxy_to(mine.broker.port) as network:
+        rig = rig_broker(sites, tmp_path, rig_ca, bridge_to=(network.port, mine_ca))
+        with (
+            Observer(mine.broker, credentials=creds("dashboard")).connect(f"{BASE}/#") as at_mine,
+            Observer(rig.broker, credentials=creds("dashboard")).connect(
+                f"{BASE}/bridge"
+            ) as at_rig,
+        ):
+            await at_mine.wait_for(lambda _: bridge_state(at_mine) == "1", 15.0, "bridge")
+            async with gateway_link(rig) as link:
+                await deadline.eventually(lambda: link.connected, 5.0, "the gateway's link")
+                for n in range(5):
+                    link.publish_event({"event": "test", "n": n})
+                await at_mine.wait_for(
+                    lambda _: event_numbers(at_mine) == list(range(5)), 10.0, "events"
+                )
 
-                    await network.cut()
-                    await at_rig.wait_for(lambda _: bridge_state(at_rig) == "0", 10.0, "down")
-                    # Its will: the mine's dashboards learn that the rig is out of reach.
-                    await at_mine.wait_for(lambda _: bridge_state(at_mine) == "0", 10.0, "will")
-                    for n in range(5, 60):
-                        link.publish_event({"event": "test", "n": n})
-                    # A command given at the mine meanwhile is not kept for later.
-                    with Observer(mine.broker, credentials=creds("operator")).connect() as op:
-                        op.publish(f"{BASE}/cmd/feed", command("feed", "while-away"))
-                    await deadline.eventually(lambda: link.pending == 0, 5.0, "published")
-                    await asyncio.sleep(0.5)
-                    assert event_numbers(at_mine) == list(range(5))
+                await network.cut()
+                await at_rig.wait_for(lambda _: bridge_state(at_rig) == "0", 10.0, "down")
+                # Its will: the mine's dashboards learn that the rig is out of reach.
+                await at_mine.wait_for(lambda _: bridge_state(at_mine) == "0", 10.0, "will")
+                for n in range(5, 60):
+                    link.publish_event({"event": "test", "n": n})
+                # A command given at the mine meanwhile is not kept for later.
+                with Observer(mine.broker, credentials=creds("operator")).connect() as op:
+                    op.publish(f"{BASE}/cmd/feed", command("feed", "while-away"))
+                await deadline.eventually(lambda: link.pending == 0, 5.0, "published")
+                await asyncio.sleep(0.5)
+                assert event_numbers(at_mine) == list(range(5))
 
-                    received: list[Command] = []
-                    reader = asyncio.create_task(collect(link, received))
-                    await network.restore()
-                    # QoS 1 is at least once: an event in flight when the network went
-                    # may come twice. Each comes, and in order of its first arrival.
-                    await at_mine.wait_for(
-                        lambda _: list(dict.fromkeys(event_numbers(at_mine))) == list(range(60)),
-                        30.0,
-                        "the queued events, in order",
-                    )
-                    assert bridge_state(at_mine) == "1"
-                    # Commands come back over the bridge: an operator at the mine aborts.
-                    with Observer(mine.broker, credentials=creds("operator")).connect(
-                        f"{BASE}/cmd/abort/result"
-                    ) as operator:
-                        operator.publish(f"{BASE}/cmd/abort", command("abort", "from-mine"))
-                        await deadline.eventually(lambda: bool(received), 10.0, "the command")
-                        await link.answer(received[0], ok=True, result={})
-                        answer = await operator.wait_topic(f"{BASE}/cmd/abort/result")
-                    reader.cancel()
-                    assert [c.id for c in received] == ["from-mine"]
-                    assert json.loads(answer[0].payload)["id"] == "from-mine"
-
-    deadline.run(body(), 90.0)
+                received: list[Command] = []
+                reader = asyncio.create_task(collect(link, received))
+                await network.restore()
+                # QoS 1 is at least once: an event in flight when the network went
+                # may come twice. Each comes, and in order of its first arrival.
+                await at_mine.wait_for(
+                    lambda _: list(dict.fromkeys(event_numbers(at_mine))) == list(range(60)),
+                    30.0,
+                    "the queued events, in order",
+                )
+                assert bridge_state(at_mine) == "1"
+                # Commands come back over the bridge: an operator at the mine aborts.
+                with Observer(mine.broker, credentials=creds("operator")).connect(
+                    f"{BASE}/cmd/abort/result"
+                ) as operator:
+                    operator.publish(f"{BASE}/cmd/abort", command("abort", "from-mine"))
+                    await deadline.eventually(lambda: bool(received), 10.0, "the command")
+                    await link.answer(received[0], ok=True, result={})
+                    answer = await operator.wait_topic(f"{BASE}/cmd/abort/result")
+                reader.cancel()
+                assert [c.id for c in received] == ["from-mine"]
+                assert json.loads(answer[0].payload)["id"] == "from-mine"
 
 
 # -- packet sizes ------------------------------------------------------------------------
@@ -522,7 +501,7 @@ def blast(broker: Broker, topic: str, size: int, **observer: Any) -> bool:
 
 
 @pytest.mark.parametrize("listener", ["password", "mutual-tls"])
-def test_an_oversize_command_is_refused_by_the_broker_not_read_by_the_gateway(
+async def test_an_oversize_command_is_refused_by_the_broker_not_read_by_the_gateway(
     sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority, listener: str
 ) -> None:
     site = rig_broker(sites, tmp_path, rig_ca)
@@ -552,33 +531,31 @@ def test_an_oversize_command_is_refused_by_the_broker_not_read_by_the_gateway(
             return [(m.topic, len(m.payload)) for m in watcher.messages]
 
     # Not passed on to anyone: the gateway had nothing to refuse (no result at all).
-    assert deadline.run_link(body()) == [(f"{BASE}/cmd/abort", len(command("abort", "after")))]
+    assert await body() == [(f"{BASE}/cmd/abort", len(command("abort", "after")))]
     assert any("disconnected due to oversize packet" in line for line in full_log(b))
 
 
-def test_the_gateway_never_sends_what_would_get_it_disconnected(
+async def test_the_gateway_never_sends_what_would_get_it_disconnected(
     sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority
 ) -> None:
     site = rig_broker(sites, tmp_path, rig_ca)
     b = site.broker
 
-    async def body() -> None:
-        with Observer(b, credentials=creds("dashboard")).connect(f"{BASE}/#") as watcher:
-            async with gateway_link(site) as link:
-                await deadline.eventually(lambda: link.connected, 5.0, "the gateway's link")
-                big = {"state": "ready", "pad": "x" * (MAX_PACKET_BYTES + 10)}
-                link.publish_retained("state", big)
-                link.publish_event({"event": "after"})
-                await watcher.wait_topic(f"{BASE}/events")
-                assert link.connected
-                assert link.reconnects == 0
-                assert link.dropped == 1
-            assert watcher.on(f"{BASE}/state") == []
-
-    deadline.run_link(body())
+    with Observer(b, credentials=creds("dashboard")).connect(f"{BASE}/#") as watcher:
+        async with gateway_link(site) as link:
+            await deadline.eventually(lambda: link.connected, 5.0, "the gateway's link")
+            big = {"state": "ready", "pad": "x" * (MAX_PACKET_BYTES + 10)}
+            link.publish_retained("state", big)
+            link.publish_event({"event": "after"})
+            await watcher.wait_topic(f"{BASE}/events")
+            assert link.connected
+            assert link.reconnects == 0
+            assert link.dropped == 1
+        assert watcher.on(f"{BASE}/state") == []
 
 
-def test_the_largest_state_crosses_the_bridge_and_an_oversize_message_does_not(
+@pytest.mark.timeout(60)
+async def test_the_largest_state_crosses_the_bridge_and_an_oversize_message_does_not(
     sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority
 ) -> None:
     mine_ca = CertificateAuthority.create(tmp_path / "pki", "mine CA")
@@ -588,35 +565,33 @@ def test_the_largest_state_crosses_the_bridge_and_an_oversize_message_does_not(
     largest = {"state": "ready", "pad": ""}
     largest["pad"] = "x" * (LARGEST_STATE_BYTES - len(json.dumps(largest)))
 
-    async def body() -> None:
-        rig = rig_broker(sites, tmp_path, rig_ca, bridge_to=(mine.broker.port, mine_ca))
-        with Observer(mine.broker, credentials=creds("dashboard")).connect(f"{BASE}/#") as at_mine:
-            await at_mine.wait_for(lambda _: bridge_state(at_mine) == "1", 15.0, "bridge")
-            async with gateway_link(rig) as link:
-                await deadline.eventually(lambda: link.connected, 5.0, "the gateway's link")
-                link.publish_retained("state", largest)
-                got = await at_mine.wait_topic(f"{BASE}/state", timeout_s=10.0)
-                assert json.loads(got[-1].payload) == largest
-            # Over the limit, from the rig's own user on the rig's broker: never at the mine.
-            assert not await asyncio.to_thread(
-                blast, rig.broker, f"{BASE}/events", MAX_PACKET_BYTES + 1, credentials=creds(RIG)
-            )
-            # And at the mine, for the rig's commands: never over the bridge to the rig.
-            assert not await asyncio.to_thread(
-                blast,
-                mine.broker,
-                f"{BASE}/cmd/feed",
-                MAX_PACKET_BYTES + 1,
-                credentials=creds("operator"),
-            )
-            await asyncio.sleep(0.5)
-            assert at_mine.on(f"{BASE}/events") == []
-            assert bridge_state(at_mine) == "1"
-
-    deadline.run(body(), 60.0)
+    rig = rig_broker(sites, tmp_path, rig_ca, bridge_to=(mine.broker.port, mine_ca))
+    with Observer(mine.broker, credentials=creds("dashboard")).connect(f"{BASE}/#") as at_mine:
+        await at_mine.wait_for(lambda _: bridge_state(at_mine) == "1", 15.0, "bridge")
+        async with gateway_link(rig) as link:
+            await deadline.eventually(lambda: link.connected, 5.0, "the gateway's link")
+            link.publish_retained("state", largest)
+            got = await at_mine.wait_topic(f"{BASE}/state", timeout_s=10.0)
+            assert json.loads(got[-1].payload) == largest
+        # Over the limit, from the rig's own user on the rig's broker: never at the mine.
+        assert not await asyncio.to_thread(
+            blast, rig.broker, f"{BASE}/events", MAX_PACKET_BYTES + 1, credentials=creds(RIG)
+        )
+        # And at the mine, for the rig's commands: never over the bridge to the rig.
+        assert not await asyncio.to_thread(
+            blast,
+            mine.broker,
+            f"{BASE}/cmd/feed",
+            MAX_PACKET_BYTES + 1,
+            credentials=creds("operator"),
+        )
+        await asyncio.sleep(0.5)
+        assert at_mine.on(f"{BASE}/events") == []
+        assert bridge_state(at_mine) == "1"
 
 
-def test_the_guides_progress_crosses_the_bridge_to_the_mine(
+@pytest.mark.timeout(60)
+async def test_the_guides_progress_crosses_the_bridge_to_the_mine(
     sites: list[Site], tmp_path: Path, rig_ca: CertificateAuthority
 ) -> None:
     """`rodfeed commission` on the rig's broker: the mine's dashboards see its progress,
@@ -627,13 +602,10 @@ def test_the_guides_progress_crosses_the_bridge_to_the_mine(
     mine.broker.start()
     topic = f"{BASE}/commissioning"
 
-    async def body() -> None:
-        rig = rig_broker(sites, tmp_path, rig_ca, bridge_to=(mine.broker.port, mine_ca))
-        with Observer(mine.broker, credentials=creds("dashboard")).connect(f"{BASE}/#") as at_mine:
-            await at_mine.wait_for(lambda _: bridge_state(at_mine) == "1", 15.0, "bridge")
-            with Observer(rig.broker, credentials=creds("commissioning")).connect() as guide:
-                guide.publish(topic, '{"phase": "teaching", "k": 3}', retain=True)
-            got = await at_mine.wait_topic(topic, timeout_s=10.0)
-            assert json.loads(got[-1].payload) == {"phase": "teaching", "k": 3}
-
-    deadline.run(body(), 60.0)
+    rig = rig_broker(sites, tmp_path, rig_ca, bridge_to=(mine.broker.port, mine_ca))
+    with Observer(mine.broker, credentials=creds("dashboard")).connect(f"{BASE}/#") as at_mine:
+        await at_mine.wait_for(lambda _: bridge_state(at_mine) == "1", 15.0, "bridge")
+        with Observer(rig.broker, credentials=creds("commissioning")).connect() as guide:
+            guide.publish(topic, '{"phase": "teaching", "k": 3}', retain=True)
+        got = await at_mine.wait_topic(topic, timeout_s=10.0)
+        assert json.loads(got[-1].payload) == {"phase": "teaching", "k": 3}

@@ -59,7 +59,7 @@ from tests.support.canopen_tap import (
     assert_configured_then_started,
 )
 from tests.support.cli import RODFEED
-from tests.support.deadline import eventually, run
+from tests.support.deadline import eventually
 from tests.support.gateway_harness import write_config
 
 SEED = 4  # its first stop after the start is about 3 s in (gateway/demo/sim_rig.py)
@@ -252,12 +252,13 @@ class Scene:
         return str((await self.event_for("refused", request))["message"])
 
 
+@pytest.mark.timeout(120)
 @pytest.mark.parametrize("interface", BUSES)
-def test_rodfeed_run_is_served_by_a_sim_rig_process(
+async def test_rodfeed_run_is_served_by_a_sim_rig_process(
     tmp_path: Path, broker: Broker, rehearsal_model: Path, config: RodfeedConfig, interface: str
 ) -> None:
     channel = "vcan0" if interface == "socketcan" else f"sim-rig-{uuid.uuid4().hex[:8]}"
-    run(_rehearse(tmp_path, broker, rehearsal_model, interface, channel, config), 120.0)
+    await _rehearse(tmp_path, broker, rehearsal_model, interface, channel, config)
 
 
 async def _rehearse(
@@ -385,8 +386,9 @@ async def _an_emergency_refuses_until_reset(scene: Scene) -> None:
 # ------------------------------------------------ the cross-process bus, and the PLC
 
 
+@pytest.mark.timeout(10)
 @pytest.mark.skipif(not _multicast_ready(), reason="msgpack is not installed")
-def test_udp_multicast_channels_stay_on_this_machine_apart_and_deaf_to_their_echo() -> None:
+async def test_udp_multicast_channels_stay_on_this_machine_apart_and_deaf_to_their_echo() -> None:
     name = f"apart-{uuid.uuid4().hex[:8]}"
     group = ipaddress.IPv6Address(udp_multicast.group_for(name))
     # Interface-local scope (RFC 4291: ffX1): the kernel never transmits it.
@@ -399,20 +401,17 @@ def test_udp_multicast_channels_stay_on_this_machine_apart_and_deaf_to_their_ech
     def port(channel: str, **options: Any) -> PythonCanPort:
         return PythonCanPort(CanConfig(interface="udp_multicast", channel=channel), **options)
 
-    async def body() -> None:
-        sender, peer, other = port(name), port(name), port(f"{name}-other")
-        loud = port(name, receive_own_messages=True)
-        async with sender, peer, other, loud:
-            await sender.send(Frame(0x123, b"\x01"))
-            await loud.send(Frame(0x124, b"\x02"))
-            await eventually(lambda: peer.health.rx_frames == 2, 2.0, "both frames at the peer")
-            await asyncio.sleep(0.1)  # for anything that should not come
-            assert [(await peer.recv()).arbitration_id for _ in range(2)] == [0x123, 0x124]
-            assert sender.health.rx_frames == 1  # the other's, not its own
-            assert loud.health.rx_frames == 2  # its own too, as asked
-            assert other.health.rx_frames == 0  # another channel is another bus
-
-    run(body(), 10.0)
+    sender, peer, other = port(name), port(name), port(f"{name}-other")
+    loud = port(name, receive_own_messages=True)
+    async with sender, peer, other, loud:
+        await sender.send(Frame(0x123, b"\x01"))
+        await loud.send(Frame(0x124, b"\x02"))
+        await eventually(lambda: peer.health.rx_frames == 2, 2.0, "both frames at the peer")
+        await asyncio.sleep(0.1)  # for anything that should not come
+        assert [(await peer.recv()).arbitration_id for _ in range(2)] == [0x123, 0x124]
+        assert sender.health.rx_frames == 1  # the other's, not its own
+        assert loud.health.rx_frames == 2  # its own too, as asked
+        assert other.health.rx_frames == 0  # another channel is another bus
 
 
 def test_the_plc_asks_at_stops_and_not_before_a_master_could_be_ready(

@@ -30,7 +30,6 @@ from drivers.can.reducer import CanReducer, DeviceErrorsRead, DeviceJudged, Outp
 from drivers.sim.canopen_nodes import EncoderSlave
 from drivers.sim.faults import ClearEmergency
 from gateway.service.device_events import errors_event, judged_events
-from tests.support import deadline
 from tests.support.canopen_tap import ANGLE, LIFT, NODES, TRANSLATION, BusTap
 from tests.support.gateway_harness import running_system, wait_for
 
@@ -279,7 +278,7 @@ def test_the_simulated_node_keeps_its_errors_as_canopennode_does() -> None:
     assert (slave.error_register, slave.error_field) == (0, [])
 
 
-def test_started_after_an_erring_node_the_gateway_says_why_and_starts_it_once_clear(
+async def test_started_after_an_erring_node_the_gateway_says_why_and_starts_it_once_clear(
     tmp_path: Path, model: Path
 ) -> None:
     """The attack pass's run against CANopenNode, on the simulated rig: the lift node
@@ -287,38 +286,35 @@ def test_started_after_an_erring_node_the_gateway_says_why_and_starts_it_once_cl
     and refuses every NMT start while the register is set. The gateway never saw the
     EMCY; it reads the register and says so; once the error clears the node starts."""
 
-    async def body() -> None:
-        async with (
-            BusTap("virtual", "canopen-truth") as tap,
-            running_system(
-                tmp_path,
-                model=model,
-                channel="canopen-truth",
-                wait_ready=False,
-                rig_options={"boot_errors": {"lift": (0x5000, 0x01)}},
-                rig_lead_s=0.3,
-            ) as system,
-        ):
+    async with (
+        BusTap("virtual", "canopen-truth") as tap,
+        running_system(
+            tmp_path,
+            model=model,
+            channel="canopen-truth",
+            wait_ready=False,
+            rig_options={"boot_errors": {"lift": (0x5000, 0x01)}},
+            rig_lead_s=0.3,
+        ) as system,
+    ):
 
-            def lift() -> str:
-                return system.gateway.tracker.snapshot(time.monotonic()).lift.detail
+        def lift() -> str:
+            return system.gateway.tracker.snapshot(time.monotonic()).lift.detail
 
-            await wait_for(lambda: STAYS in lift(), 5.0, "the lift's error register said")
-            assert not system.events_of("emergency")  # the boot EMCY went unheard
-            (error,) = [e for e in system.events_of("device-error") if e["sensor"] == "lift"]
-            assert error["error_register"] == 0x01
-            await asyncio.sleep(1.5)
-            assert len(tap.nmt_start_s(LIFT)) >= 2  # started, and again: it refused
-            assert STAYS in lift()
-            await system.rig_commands.put(ClearEmergency("lift"))
-            await wait_for(
-                lambda: (
-                    system.gateway.tracker.snapshot(time.monotonic()).all_ok
-                    and system.gateway.links.status.connected
-                ),
-                5.0,
-                "the lift started once clear",
-            )
-            assert await system.feed() == [0x00, 0x01, 0x02]
-
-    deadline.run(body())
+        await wait_for(lambda: STAYS in lift(), 5.0, "the lift's error register said")
+        assert not system.events_of("emergency")  # the boot EMCY went unheard
+        (error,) = [e for e in system.events_of("device-error") if e["sensor"] == "lift"]
+        assert error["error_register"] == 0x01
+        await asyncio.sleep(1.5)
+        assert len(tap.nmt_start_s(LIFT)) >= 2  # started, and again: it refused
+        assert STAYS in lift()
+        await system.rig_commands.put(ClearEmergency("lift"))
+        await wait_for(
+            lambda: (
+                system.gateway.tracker.snapshot(time.monotonic()).all_ok
+                and system.gateway.links.status.connected
+            ),
+            5.0,
+            "the lift started once clear",
+        )
+        assert await system.feed() == [0x00, 0x01, 0x02]

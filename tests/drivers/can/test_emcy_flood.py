@@ -18,12 +18,14 @@ import asyncio
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 from config import RodfeedConfig
 from config.links import CanConfig
 from drivers.can import reducer as can_reducer
 from drivers.can.frames import Frame, NmtState, encode_emcy, encode_heartbeat, encode_tpdo
 from drivers.can.reducer import CanReducer, EmergencyReceived
-from tests.support.gateway_harness import System, run, running_system, wait_for
+from tests.support.gateway_harness import System, running_system, wait_for
 
 LIFT, ANGLE = 0x11, 0x13
 
@@ -107,31 +109,29 @@ def _count_state_publishes(system: System) -> list[int]:
     return counter
 
 
-def test_an_emcy_flood_is_two_events_and_feeds_go_on(tmp_path: Path, model: Path) -> None:
-    async def body() -> None:
-        async with running_system(tmp_path, model=model) as system:
-            states = _count_state_publishes(system)
-            layout = system.gateway.reducer.layout
-            flood = asyncio.create_task(
-                _flood(system, encode_emcy(LIFT, 0, layout=layout), 2000.0, 1.5)
-            )
-            await wait_for(lambda: bool(system.events_of("emergency-flood")), 3.0, "the flood")
-            # A flood of resets refuses nothing: feeds are served through it.
-            assert await system.feed() == [0x00, 0x01, 0x02]
-            sent = await flood
-            assert sent > 2000
-            # Over once within bounds for traffic_clear_ms (5 s).
-            await wait_for(lambda: len(system.events_of("emergency-flood")) == 2, 10.0, "its end")
-            start, end = system.events_of("emergency-flood")
-            assert (start["sensor"], start["node"], start["active"]) == ("lift", LIFT, True)
-            assert end["active"] is False
-            assert end["frames"] == sent
-            assert system.events_of("emergency") == []
-            # State publishes: the feed's and the periodic ones, none per frame.
-            assert states[0] < 100, states[0]
-            assert system.gateway.reducer.frames["emcy"] == sent
-
-    run(body(), timeout_s=60.0)
+@pytest.mark.timeout(60)
+async def test_an_emcy_flood_is_two_events_and_feeds_go_on(tmp_path: Path, model: Path) -> None:
+    async with running_system(tmp_path, model=model) as system:
+        states = _count_state_publishes(system)
+        layout = system.gateway.reducer.layout
+        flood = asyncio.create_task(
+            _flood(system, encode_emcy(LIFT, 0, layout=layout), 2000.0, 1.5)
+        )
+        await wait_for(lambda: bool(system.events_of("emergency-flood")), 3.0, "the flood")
+        # A flood of resets refuses nothing: feeds are served through it.
+        assert await system.feed() == [0x00, 0x01, 0x02]
+        sent = await flood
+        assert sent > 2000
+        # Over once within bounds for traffic_clear_ms (5 s).
+        await wait_for(lambda: len(system.events_of("emergency-flood")) == 2, 10.0, "its end")
+        start, end = system.events_of("emergency-flood")
+        assert (start["sensor"], start["node"], start["active"]) == ("lift", LIFT, True)
+        assert end["active"] is False
+        assert end["frames"] == sent
+        assert system.events_of("emergency") == []
+        # State publishes: the feed's and the periodic ones, none per frame.
+        assert states[0] < 100, states[0]
+        assert system.gateway.reducer.frames["emcy"] == sent
 
 
 def test_a_flood_with_an_error_in_it_refuses_until_it_is_over(config: RodfeedConfig) -> None:

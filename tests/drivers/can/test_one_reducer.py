@@ -98,8 +98,11 @@ def _live(config: RodfeedConfig, frames: list[Frame], robot: FakeRobot) -> tuple
     return port, gateway
 
 
+@pytest.mark.timeout(120)
 @pytest.mark.parametrize("name", LOGS)
-def test_replay_and_the_live_gateway_answer_alike(tmp_path: Path, model: Path, name: str) -> None:
+async def test_replay_and_the_live_gateway_answer_alike(
+    tmp_path: Path, model: Path, name: str
+) -> None:
     frames = list(replay.read_log(FIXTURES / f"{name}.log"))
 
     async def body() -> tuple[list[tuple[int, Frame]], list[Any], RodfeedConfig]:
@@ -119,7 +122,7 @@ def test_replay_and_the_live_gateway_answer_alike(tmp_path: Path, model: Path, n
             await task
             return port.sent, list(robot.received), config
 
-    sent, received, config = deadline.run(body(), 120.0)
+    sent, received, config = await body()
     predictor = models.load_predictor(config, model)
     lines = list(replay.replay(config, iter(frames), predictor))
 

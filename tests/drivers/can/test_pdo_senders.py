@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 from pathlib import Path
 
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -31,7 +32,7 @@ from drivers.sim.traffic import SimulatedRig
 from gateway.offline import replay
 from gateway.shared import models
 from tests.envelope import envelope
-from tests.support.gateway_harness import FEED_AT, finished, run, running_system, wait_for
+from tests.support.gateway_harness import FEED_AT, finished, running_system, wait_for
 
 ANGLE, COB_ID = 0x13, 0x193
 # 0.43° off the real angle: five counts of 0.0863°.
@@ -80,41 +81,41 @@ def test_a_second_sender_on_the_angle_tpdo_is_refused_in_replay(
     assert "angle sensor (node 0x13)" in refused["message"]
 
 
-def test_a_second_sender_live_is_refused_named_and_cleared(tmp_path: Path, model: Path) -> None:
-    async def body() -> None:
-        async with running_system(tmp_path, model=model) as system:
-            assert await system.feed() == [0x00, 0x01, 0x02]
-            layout = system.gateway.reducer.layout
-            count = system.gateway.tracker.snapshot(0.0).angle.count
-            assert count is not None
+@pytest.mark.timeout(60)
+async def test_a_second_sender_live_is_refused_named_and_cleared(
+    tmp_path: Path, model: Path
+) -> None:
+    async with running_system(tmp_path, model=model) as system:
+        assert await system.feed() == [0x00, 0x01, 0x02]
+        layout = system.gateway.reducer.layout
+        count = system.gateway.tracker.snapshot(0.0).angle.count
+        assert count is not None
 
-            async def second_sender() -> None:
-                while True:
-                    await system.rig_port.send(encode_tpdo(ANGLE, count + OFF_COUNTS, layout))
-                    await asyncio.sleep(0.02)
+        async def second_sender() -> None:
+            while True:
+                await system.rig_port.send(encode_tpdo(ANGLE, count + OFF_COUNTS, layout))
+                await asyncio.sleep(0.02)
 
-            task = asyncio.create_task(second_sender())
-            try:
-                await wait_for(lambda: bool(system.events_of("two-senders")), 5.0, "the event")
-                answers = await system.feed()
-                assert answers == [0x81], answers
-                record = system.gateway.history[-1]
-                assert "two senders on TPDO 0x193?" in record.message
-                (event,) = system.events_of("two-senders")
-                assert (event["sensor"], event["cob_id"], event["active"]) == (
-                    "angle",
-                    COB_ID,
-                    True,
-                )
-                assert "0x193" in event["message"]
-            finally:
-                task.cancel()
-            # Clean for traffic_clear_ms (5 s): believed again, and said so.
-            await wait_for(lambda: len(system.events_of("two-senders")) == 2, 10.0, "the all-clear")
-            assert system.events_of("two-senders")[-1]["active"] is False
-            assert (await system.wait_answer(await system.request(), finished))[-1] == 0x02
-
-    run(body(), timeout_s=60.0)
+        task = asyncio.create_task(second_sender())
+        try:
+            await wait_for(lambda: bool(system.events_of("two-senders")), 5.0, "the event")
+            answers = await system.feed()
+            assert answers == [0x81], answers
+            record = system.gateway.history[-1]
+            assert "two senders on TPDO 0x193?" in record.message
+            (event,) = system.events_of("two-senders")
+            assert (event["sensor"], event["cob_id"], event["active"]) == (
+                "angle",
+                COB_ID,
+                True,
+            )
+            assert "0x193" in event["message"]
+        finally:
+            task.cancel()
+        # Clean for traffic_clear_ms (5 s): believed again, and said so.
+        await wait_for(lambda: len(system.events_of("two-senders")) == 2, 10.0, "the all-clear")
+        assert system.events_of("two-senders")[-1]["active"] is False
+        assert (await system.wait_answer(await system.request(), finished))[-1] == 0x02
 
 
 # -- the properties --------------------------------------------------------------------------

@@ -218,7 +218,7 @@ def test_canopen_logs_no_error_for_an_abort_rodfeed_reports_itself(
 # ------------------------------------------------- the master against one node
 
 
-def test_a_one_byte_value_is_a_failure_of_that_node_not_an_exception(
+async def test_a_one_byte_value_is_a_failure_of_that_node_not_an_exception(
     config: RodfeedConfig,
 ) -> None:
     def one_byte(node_id: int, request: bytes) -> Sequence[bytes]:
@@ -226,21 +226,18 @@ def test_a_one_byte_value_is_a_failure_of_that_node_not_an_exception(
             return [expedited(*multiplexer(request), b"\x01")]
         return encoder_answer(request)
 
-    async def body() -> None:
-        async with scripted_master(config, one_byte) as (master, _):
-            lift, translation = await asyncio.gather(
-                master.identify(Identify(LIFT, 1, "test")),
-                master.identify(Identify(TRANSLATION, 1, "test")),
-            )
-        assert lift.identity is None
-        assert lift.failure is not None
-        assert lift.failure.object == "0x1000"
-        assert "an answer of 1 byte does not decode" in lift.failure.message
-        assert lift.configured == ()  # nothing more asked of it
-        assert translation.identity is not None
-        assert translation.identity.device_type == ENCODER
-
-    deadline.run(body())
+    async with scripted_master(config, one_byte) as (master, _):
+        lift, translation = await asyncio.gather(
+            master.identify(Identify(LIFT, 1, "test")),
+            master.identify(Identify(TRANSLATION, 1, "test")),
+        )
+    assert lift.identity is None
+    assert lift.failure is not None
+    assert lift.failure.object == "0x1000"
+    assert "an answer of 1 byte does not decode" in lift.failure.message
+    assert lift.configured == ()  # nothing more asked of it
+    assert translation.identity is not None
+    assert translation.identity.device_type == ENCODER
 
 
 def _endless(node_id: int, request: bytes) -> Sequence[bytes]:
@@ -253,25 +250,22 @@ def _endless(node_id: int, request: bytes) -> Sequence[bytes]:
     return []
 
 
-def test_an_endless_segmented_upload_is_aborted_at_its_bound(config: RodfeedConfig) -> None:
-    async def body() -> None:
-        async with scripted_master(config, _endless) as (master, port):
-            started_s = time.monotonic()
-            report = await master.identify(Identify(LIFT, 1, "test"))
-            took_s = time.monotonic() - started_s
-        assert report.failure is not None
-        assert report.failure.abort_code == ABORT_LENGTH_HIGH
-        assert "more than 8 bytes" in report.failure.message
-        lift = [data for node, data in port.requests if node == LIFT]
-        # Initiate, two segment requests, the abort naming 0x1000; nothing after it.
-        assert [data[0] & 0xE0 for data in lift] == [0x40, 0x60, 0x60, 0x80]
-        assert lift[-1] == abort_request(0x1000, 0, ABORT_LENGTH_HIGH)
-        assert took_s < master.transfer_bound_s
-
-    deadline.run(body())
+async def test_an_endless_segmented_upload_is_aborted_at_its_bound(config: RodfeedConfig) -> None:
+    async with scripted_master(config, _endless) as (master, port):
+        started_s = time.monotonic()
+        report = await master.identify(Identify(LIFT, 1, "test"))
+        took_s = time.monotonic() - started_s
+    assert report.failure is not None
+    assert report.failure.abort_code == ABORT_LENGTH_HIGH
+    assert "more than 8 bytes" in report.failure.message
+    lift = [data for node, data in port.requests if node == LIFT]
+    # Initiate, two segment requests, the abort naming 0x1000; nothing after it.
+    assert [data[0] & 0xE0 for data in lift] == [0x40, 0x60, 0x60, 0x80]
+    assert lift[-1] == abort_request(0x1000, 0, ABORT_LENGTH_HIGH)
+    assert took_s < master.transfer_bound_s
 
 
-def test_a_transfer_that_outlasts_its_deadline_is_aborted(config: RodfeedConfig) -> None:
+async def test_a_transfer_that_outlasts_its_deadline_is_aborted(config: RodfeedConfig) -> None:
     """Each answer in time, the whole transfer not: aborted with 0x05040000 when the
     deadline comes, whatever the next answer would have been."""
 
@@ -279,42 +273,36 @@ def test_a_transfer_that_outlasts_its_deadline_is_aborted(config: RodfeedConfig)
         time.sleep(0.03)  # on the loop: the answer comes 30 ms late
         return _endless(node_id, request)
 
-    async def body() -> None:
-        async with scripted_master(config, slow, sdo_timeout_ms=1000) as (master, port):
-            master.transfer_bound_s = 0.05
-            report = await master.identify(Identify(LIFT, 1, "test"))
-        assert report.failure is not None
-        assert report.failure.abort_code == ABORT_TIMED_OUT
-        assert "not done within 50 ms" in report.failure.message
-        lift = [data for node, data in port.requests if node == LIFT]
-        assert lift[-1] == abort_request(0x1000, 0, ABORT_TIMED_OUT)
-        assert len(lift) <= MAX_EXCHANGES + 1
-
-    deadline.run(body())
+    async with scripted_master(config, slow, sdo_timeout_ms=1000) as (master, port):
+        master.transfer_bound_s = 0.05
+        report = await master.identify(Identify(LIFT, 1, "test"))
+    assert report.failure is not None
+    assert report.failure.abort_code == ABORT_TIMED_OUT
+    assert "not done within 50 ms" in report.failure.message
+    lift = [data for node, data in port.requests if node == LIFT]
+    assert lift[-1] == abort_request(0x1000, 0, ABORT_TIMED_OUT)
+    assert len(lift) <= MAX_EXCHANGES + 1
 
 
-def test_a_node_of_another_profile_is_not_configured(config: RodfeedConfig) -> None:
+async def test_a_node_of_another_profile_is_not_configured(config: RodfeedConfig) -> None:
     def inclinometer(node_id: int, request: bytes) -> Sequence[bytes]:
         if command(request) == 0x40 and multiplexer(request) == (0x1000, 0):
             return [expedited(0x1000, 0, (0x0002_019A).to_bytes(4, "little"))]  # CiA 410
         return encoder_answer(request)
 
-    async def body() -> None:
-        async with scripted_master(config, inclinometer) as (master, port):
-            report = await master.identify(Identify(LIFT, 1, "test"))
-        assert report.identity is not None
-        assert report.expected_device_type == ENCODER
-        assert report.configured == ()
-        assert not [data for _, data in port.requests if command(data) == 0x20]  # no write
-        verdict = assess(report.identity, None, expected_device_type=ENCODER)
-        assert verdict.kind is VerdictKind.WRONG_DEVICE
-        assert "expected device type 0x00080196 (CiA 406 profile)" in verdict.message
-        assert "found 0x0002019a (CiA 410 profile)" in verdict.message
-
-    deadline.run(body())
+    async with scripted_master(config, inclinometer) as (master, port):
+        report = await master.identify(Identify(LIFT, 1, "test"))
+    assert report.identity is not None
+    assert report.expected_device_type == ENCODER
+    assert report.configured == ()
+    assert not [data for _, data in port.requests if command(data) == 0x20]  # no write
+    verdict = assess(report.identity, None, expected_device_type=ENCODER)
+    assert verdict.kind is VerdictKind.WRONG_DEVICE
+    assert "expected device type 0x00080196 (CiA 406 profile)" in verdict.message
+    assert "found 0x0002019a (CiA 410 profile)" in verdict.message
 
 
-def test_the_error_register_and_the_newest_error_are_read(config: RodfeedConfig) -> None:
+async def test_the_error_register_and_the_newest_error_are_read(config: RodfeedConfig) -> None:
     def erring(node_id: int, request: bytes) -> Sequence[bytes]:
         if command(request) == 0x40:
             values = {(0x1001, 0): b"\x01", (0x1003, 0): b"\x02", (0x1003, 1): b"\x00\x50\x00\x00"}
@@ -323,36 +311,30 @@ def test_the_error_register_and_the_newest_error_are_read(config: RodfeedConfig)
                 return [expedited(*multiplexer(request), value)]
         return encoder_answer(request)
 
-    async def body() -> None:
-        async with scripted_master(config, erring) as (master, _):
-            report = await master.identify(Identify(LIFT, 1, "test"))
-            checked = await master.check_errors(CheckErrors(LIFT, 1, "stays pre-operational"))
-        assert report.errors is not None
-        assert report.errors.error_register == 0x01
-        assert report.errors.error_field == (0x5000,)
-        assert report.errors.describe(LIFT) == (
-            "node 0x11 reports error register 0x01 (generic error), newest error code "
-            "0x5000: it will not start until that clears"
-        )
-        assert checked.errors == report.errors
-
-    deadline.run(body())
+    async with scripted_master(config, erring) as (master, _):
+        report = await master.identify(Identify(LIFT, 1, "test"))
+        checked = await master.check_errors(CheckErrors(LIFT, 1, "stays pre-operational"))
+    assert report.errors is not None
+    assert report.errors.error_register == 0x01
+    assert report.errors.error_field == (0x5000,)
+    assert report.errors.describe(LIFT) == (
+        "node 0x11 reports error register 0x01 (generic error), newest error code "
+        "0x5000: it will not start until that clears"
+    )
+    assert checked.errors == report.errors
 
 
-def test_answers_between_transfers_reach_no_queue(config: RodfeedConfig) -> None:
+async def test_answers_between_transfers_reach_no_queue(config: RodfeedConfig) -> None:
     """A node flooding its response id while no transfer of it runs: dropped, counted."""
 
-    async def body() -> None:
-        async with scripted_master(config, _encoder) as (master, _):
-            junk = expedited(0x1000, 0, b"\x01")
-            for _ in range(1000):
-                master.notify(canopen_frame(LIFT, junk))
-            assert master.dropped_responses == 1000
-            report = await master.identify(Identify(LIFT, 1, "test"))
-        assert report.identity is not None
-        assert report.identity.device_type == ENCODER
-
-    deadline.run(body())
+    async with scripted_master(config, _encoder) as (master, _):
+        junk = expedited(0x1000, 0, b"\x01")
+        for _ in range(1000):
+            master.notify(canopen_frame(LIFT, junk))
+        assert master.dropped_responses == 1000
+        report = await master.identify(Identify(LIFT, 1, "test"))
+    assert report.identity is not None
+    assert report.identity.device_type == ENCODER
 
 
 def canopen_frame(node_id: int, data: bytes) -> Any:

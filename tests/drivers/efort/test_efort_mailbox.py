@@ -58,7 +58,8 @@ POSE = Pose(1234.5, -250.25, 3000.0, 90.0, -45.5, 179.75)
 NEAR_HOME = Pose(850.0, 20.0, 1180.0, 5.0, 85.0, -5.0)
 
 
-run = deadline.run_link
+# Each test of one link on loopback within the link's deadline.
+pytestmark = pytest.mark.timeout(deadline.LINK_DEADLINE_S)
 
 
 def words(value: float) -> tuple[int, int]:
@@ -199,7 +200,7 @@ async def with_robot(
         await body(robot)
 
 
-def test_feed_handshake_writes_the_spec_registers_and_arrives() -> None:
+async def test_feed_handshake_writes_the_spec_registers_and_arrives() -> None:
     async def body(robot: FakeRobot) -> None:
         cfg = config_for(robot, configuration_flags=0x0102)
         async with StatusClient(cfg) as status, MailboxClient(cfg, status) as mailbox:
@@ -222,10 +223,10 @@ def test_feed_handshake_writes_the_spec_registers_and_arrives() -> None:
             assert robot.received[0].pose == NEAR_HOME
             assert mailbox.pending_sequence is None
 
-    run(with_robot(body))
+    await with_robot(body)
 
 
-def test_base_register_and_low_word_first() -> None:
+async def test_base_register_and_low_word_first() -> None:
     async def body(robot: FakeRobot) -> None:
         cfg = config_for(robot, mailbox_base_register=100, word_order="low_first")
         async with MailboxClient(cfg, StubStatus()) as mailbox:
@@ -236,10 +237,10 @@ def test_base_register_and_low_word_first() -> None:
         assert regs[13:15] == [2, 1]
         assert robot.received[0].pose == POSE
 
-    run(with_robot(body, base_register=100, word_order="low_first"))
+    await with_robot(body, base_register=100, word_order="low_first")
 
 
-def test_two_feeds_in_a_row_and_same_sequence_is_refused() -> None:
+async def test_two_feeds_in_a_row_and_same_sequence_is_refused() -> None:
     async def body(robot: FakeRobot) -> None:
         cfg = config_for(robot)
         async with MailboxClient(cfg, StubStatus()) as mailbox:
@@ -250,10 +251,10 @@ def test_two_feeds_in_a_row_and_same_sequence_is_refused() -> None:
             await mailbox.send_target(DEFAULT_HOME, Command.UNLOAD, 2)
             assert [t.sequence for t in robot.received] == [1, 2]
 
-    run(with_robot(body))
+    await with_robot(body)
 
 
-def test_restarted_client_learns_the_robots_sequence() -> None:
+async def test_restarted_client_learns_the_robots_sequence() -> None:
     async def body(robot: FakeRobot) -> None:
         cfg = config_for(robot)
         async with MailboxClient(cfg, StubStatus()) as mailbox:
@@ -264,10 +265,10 @@ def test_restarted_client_learns_the_robots_sequence() -> None:
             with pytest.raises(ValueError, match="41"):
                 await fresh.send_target(NEAR_HOME, Command.FEED, 41)
 
-    run(with_robot(body))
+    await with_robot(body)
 
 
-def test_refused_connection_is_a_link_error_and_the_next_call_reconnects() -> None:
+async def test_refused_connection_is_a_link_error_and_the_next_call_reconnects() -> None:
     async def body(robot: FakeRobot) -> None:
         cfg = config_for(robot)
         async with MailboxClient(cfg, StubStatus()) as mailbox:
@@ -280,10 +281,10 @@ def test_refused_connection_is_a_link_error_and_the_next_call_reconnects() -> No
             assert await mailbox.send_target(NEAR_HOME, Command.FEED, 1) == "accepted"
             assert mailbox.connected
 
-    run(with_robot(body, Faults(refuse_modbus=True)))
+    await with_robot(body, Faults(refuse_modbus=True))
 
 
-def test_link_dropped_mid_handshake_never_leads_to_a_second_target() -> None:
+async def test_link_dropped_mid_handshake_never_leads_to_a_second_target() -> None:
     async def body(robot: FakeRobot) -> None:
         cfg = config_for(robot)
         async with MailboxClient(cfg, StubStatus()) as mailbox:
@@ -305,10 +306,10 @@ def test_link_dropped_mid_handshake_never_leads_to_a_second_target() -> None:
             assert await mailbox.send_target(DEFAULT_HOME, Command.UNLOAD, 6) == "accepted"
             assert [t.sequence for t in robot.received] == [5, 6]
 
-    run(with_robot(body, Faults(drop_mid_handshake=True)))
+    await with_robot(body, Faults(drop_mid_handshake=True))
 
 
-def test_never_acknowledged_is_a_handshake_timeout_and_blocks_new_targets() -> None:
+async def test_never_acknowledged_is_a_handshake_timeout_and_blocks_new_targets() -> None:
     async def body(robot: FakeRobot) -> None:
         cfg = config_for(robot, acknowledge_timeout_ms=300.0)
         async with MailboxClient(cfg, StubStatus()) as mailbox:
@@ -322,10 +323,10 @@ def test_never_acknowledged_is_a_handshake_timeout_and_blocks_new_targets() -> N
             assert [t.sequence for t in robot.received] == [9]
             assert robot.modbus_writes == [(0, 14), (14, 1)]
 
-    run(with_robot(body, Faults(never_acknowledge=True)))
+    await with_robot(body, Faults(never_acknowledge=True))
 
 
-def test_slow_acknowledgement_times_out_then_is_picked_up_later() -> None:
+async def test_slow_acknowledgement_times_out_then_is_picked_up_later() -> None:
     async def body(robot: FakeRobot) -> None:
         cfg = config_for(robot, acknowledge_timeout_ms=150.0)
         async with MailboxClient(cfg, StubStatus()) as mailbox:
@@ -338,10 +339,10 @@ def test_slow_acknowledgement_times_out_then_is_picked_up_later() -> None:
             assert await mailbox.send_target(DEFAULT_HOME, Command.FEED, 4) == "accepted"
             assert [t.sequence for t in robot.received] == [3, 4]
 
-    run(with_robot(body, Faults(acknowledge_delay_ms=400.0)))
+    await with_robot(body, Faults(acknowledge_delay_ms=400.0))
 
 
-def test_slow_acknowledgement_within_the_timeout_is_accepted() -> None:
+async def test_slow_acknowledgement_within_the_timeout_is_accepted() -> None:
     async def body(robot: FakeRobot) -> None:
         cfg = config_for(robot, acknowledge_timeout_ms=1000.0)
         async with MailboxClient(cfg, StubStatus()) as mailbox:
@@ -349,7 +350,7 @@ def test_slow_acknowledgement_within_the_timeout_is_accepted() -> None:
             assert await mailbox.send_target(NEAR_HOME, Command.FEED, 1) == "accepted"
             assert time.monotonic() - started >= 0.2
 
-    run(with_robot(body, Faults(acknowledge_delay_ms=200.0)))
+    await with_robot(body, Faults(acknowledge_delay_ms=200.0))
 
 
 @pytest.mark.parametrize(
@@ -363,7 +364,7 @@ def test_slow_acknowledgement_within_the_timeout_is_accepted() -> None:
     ],
     ids=["alarm", "estop", "manual", "servo_off", "no_status"],
 )
-def test_interlock_refuses_and_nothing_is_written_or_moves(faults: Faults, word: str) -> None:
+async def test_interlock_refuses_and_nothing_is_written_or_moves(faults: Faults, word: str) -> None:
     async def body(robot: FakeRobot) -> None:
         cfg = config_for(robot)
         async with StatusClient(cfg) as status, MailboxClient(cfg, status) as mailbox:
@@ -380,10 +381,10 @@ def test_interlock_refuses_and_nothing_is_written_or_moves(faults: Faults, word:
             assert await raw_registers(robot, 0, 15) == [0] * 15
             assert robot.pose == DEFAULT_HOME
 
-    run(with_robot(body, faults))
+    await with_robot(body, faults)
 
 
-def test_fake_refuses_to_move_when_interlocked_and_reports_program_error() -> None:
+async def test_fake_refuses_to_move_when_interlocked_and_reports_program_error() -> None:
     async def body(robot: FakeRobot) -> None:
         cfg = config_for(robot)
         # A status view that sees no interlock: the robot program is the last line.
@@ -395,10 +396,10 @@ def test_fake_refuses_to_move_when_interlocked_and_reports_program_error() -> No
             await asyncio.sleep(0.05)
             assert robot.pose == DEFAULT_HOME
 
-    run(with_robot(body, Faults(estop=True)))
+    await with_robot(body, Faults(estop=True))
 
 
-def test_estop_during_motion_stops_the_wait() -> None:
+async def test_estop_during_motion_stops_the_wait() -> None:
     async def body(robot: FakeRobot) -> None:
         cfg = config_for(robot)
         far = Pose(1400.0, 0.0, 1200.0, 0.0, 90.0, 0.0)
@@ -413,10 +414,10 @@ def test_estop_during_motion_stops_the_wait() -> None:
             assert robot.pose.x_mm < 1300.0
             assert not robot.moving
 
-    run(with_robot(body, speed_mm_s=500.0))
+    await with_robot(body, speed_mm_s=500.0)
 
 
-def test_arrival_is_confirmed_by_the_telegram_pose() -> None:
+async def test_arrival_is_confirmed_by_the_telegram_pose() -> None:
     async def body(robot: FakeRobot) -> None:
         cfg = config_for(robot, arrival_timeout_ms=300.0)
         off = Pose(855.0, 20.0, 1180.0, 5.0, 85.0, -5.0)  # 5 mm from the target
@@ -426,10 +427,10 @@ def test_arrival_is_confirmed_by_the_telegram_pose() -> None:
                 await mailbox.wait_arrival(1)
         assert robot.program_state is ProgramState.ARRIVED
 
-    run(with_robot(body))
+    await with_robot(body)
 
 
-def test_arrival_timeout_when_the_robot_is_too_slow() -> None:
+async def test_arrival_timeout_when_the_robot_is_too_slow() -> None:
     async def body(robot: FakeRobot) -> None:
         cfg = config_for(robot, arrival_timeout_ms=200.0)
         async with StatusClient(cfg) as status, MailboxClient(cfg, status) as mailbox:
@@ -439,7 +440,7 @@ def test_arrival_timeout_when_the_robot_is_too_slow() -> None:
                 await mailbox.wait_arrival(1)
             assert robot.moving
 
-    run(with_robot(body, speed_mm_s=100.0))
+    await with_robot(body, speed_mm_s=100.0)
 
 
 # -- the envelope at the mailbox's edge (interfaces §14) ------------------------------
@@ -467,26 +468,23 @@ class FlakyRobot(FakeRobot):
         )
 
 
-def test_a_failed_read_of_the_sequence_on_connect_is_read_again() -> None:
-    async def body() -> None:
-        async with FlakyRobot() as robot:
-            # A previous gateway run left sequence 1, acknowledged and arrived.
-            robot.registers[14] = robot.registers[20] = 1
-            robot.registers[21] = int(ProgramState.ARRIVED)
-            robot.fail_read_of = 14
-            async with MailboxClient(config_for(robot), StubStatus()) as mailbox:
-                with pytest.raises(RobotProtocolError, match="exception"):
-                    await mailbox.write_target(NEAR_HOME, Command.FEED)
-                assert robot.modbus_writes == []
-                # Not sequence 1 again: the robot would not act, and its old
-                # acknowledgement would pass for a new one.
-                assert await mailbox.send_target(NEAR_HOME, Command.FEED) == "accepted"
-                assert [t.sequence for t in robot.received] == [2]
-
-    run(body())
+async def test_a_failed_read_of_the_sequence_on_connect_is_read_again() -> None:
+    async with FlakyRobot() as robot:
+        # A previous gateway run left sequence 1, acknowledged and arrived.
+        robot.registers[14] = robot.registers[20] = 1
+        robot.registers[21] = int(ProgramState.ARRIVED)
+        robot.fail_read_of = 14
+        async with MailboxClient(config_for(robot), StubStatus()) as mailbox:
+            with pytest.raises(RobotProtocolError, match="exception"):
+                await mailbox.write_target(NEAR_HOME, Command.FEED)
+            assert robot.modbus_writes == []
+            # Not sequence 1 again: the robot would not act, and its old
+            # acknowledgement would pass for a new one.
+            assert await mailbox.send_target(NEAR_HOME, Command.FEED) == "accepted"
+            assert [t.sequence for t in robot.received] == [2]
 
 
-def test_a_sequence_already_in_the_acknowledgement_register_is_never_written() -> None:
+async def test_a_sequence_already_in_the_acknowledgement_register_is_never_written() -> None:
     async def body(robot: FakeRobot) -> None:
         # Register 20 ahead of 14 (a robot program restarted with stale registers): an
         # allocated 5 would look acknowledged before the robot had read the target.
@@ -501,10 +499,10 @@ def test_a_sequence_already_in_the_acknowledgement_register_is_never_written() -
             assert [t.sequence for t in robot.received] == [6]
             assert mailbox.pending_sequence == 6
 
-    run(with_robot(body, Faults(never_acknowledge=True)))
+    await with_robot(body, Faults(never_acknowledge=True))
 
 
-def test_the_workspace_is_checked_on_the_float32_that_is_sent() -> None:
+async def test_the_workspace_is_checked_on_the_float32_that_is_sent() -> None:
     async def body(robot: FakeRobot) -> None:
         # 850.00004 is inside this box, but as a float32 it is 850.000061, outside it.
         cfg = config_for(robot, workspace_max_mm=(850.00004, 5000.0, 5000.0))
@@ -515,10 +513,10 @@ def test_the_workspace_is_checked_on_the_float32_that_is_sent() -> None:
                 await mailbox.write_target(target, Command.FEED)
         assert robot.modbus_writes == []
 
-    run(with_robot(body))
+    await with_robot(body)
 
 
-def test_wait_arrival_refuses_a_sequence_it_did_not_write() -> None:
+async def test_wait_arrival_refuses_a_sequence_it_did_not_write() -> None:
     async def body(robot: FakeRobot) -> None:
         robot.registers[14] = robot.registers[20] = 3
         robot.registers[21] = int(ProgramState.ARRIVED)
@@ -527,10 +525,10 @@ def test_wait_arrival_refuses_a_sequence_it_did_not_write() -> None:
             with pytest.raises(ValueError, match="sequence 3"):
                 await mailbox.wait_arrival(3)
 
-    run(with_robot(body))
+    await with_robot(body)
 
 
-def test_wait_arrival_does_not_take_a_non_finite_pose() -> None:
+async def test_wait_arrival_does_not_take_a_non_finite_pose() -> None:
     async def body(robot: FakeRobot) -> None:
         cfg = config_for(robot, arrival_timeout_ms=150.0)
         broken = Pose(math.nan, 20.0, 1180.0, math.inf, 85.0, -5.0)
@@ -540,10 +538,10 @@ def test_wait_arrival_does_not_take_a_non_finite_pose() -> None:
             with pytest.raises(ArrivalTimeout, match="not finite"):
                 await mailbox.wait_arrival(1)
 
-    run(with_robot(body, speed_mm_s=5000.0))
+    await with_robot(body, speed_mm_s=5000.0)
 
 
-def test_a_pymodbus_error_raised_at_the_call_is_translated() -> None:
+async def test_a_pymodbus_error_raised_at_the_call_is_translated() -> None:
     async def body(robot: FakeRobot) -> None:
         async with MailboxClient(config_for(robot), StubStatus()) as mailbox:
             await mailbox.connect()
@@ -560,4 +558,4 @@ def test_a_pymodbus_error_raised_at_the_call_is_translated() -> None:
             assert isinstance(info.value.__cause__, ConnectionException)
             assert not mailbox.connected
 
-    run(with_robot(body))
+    await with_robot(body)

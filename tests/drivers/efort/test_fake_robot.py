@@ -32,7 +32,8 @@ from tests.support.robot_links import (
     loopback_config,
 )
 
-run = deadline.run_link
+# Each test of one link on loopback within the link's deadline.
+pytestmark = pytest.mark.timeout(deadline.LINK_DEADLINE_S)
 
 
 async def ask(port: int, heartbeats: list[int]) -> list[bytes]:
@@ -66,34 +67,28 @@ def config_for(robot: FakeRobot, **overrides: Any) -> RobotConfig:
 # -- the telegram channel, byte by byte ----------------------------------------------
 
 
-def test_reply_layout_byte_by_byte_in_the_default_state() -> None:
-    async def body() -> None:
-        async with FakeRobot() as robot:
-            (reply,) = await ask(robot.status_port, [0xA55A])
-        assert len(reply) == 788
-        assert reply[0:16] == HEAD16
-        assert reply[772:788] == TAIL16
-        assert struct.unpack_from("<HHH", reply, 16) == (788, 1001, 0xA55A)
-        # alarm, e-stop clear, authority, servo, moving, running, loaded, paused
-        assert list(reply[22:30]) == [0, 1, 1, 1, 0, 1, 1, 0]
-        assert struct.unpack_from("<H", reply, 30) == (3,)
-        assert struct.unpack_from("<H", reply, 32) == (100,)
-        assert pose_at_576(reply) == (800.0, 0.0, 1200.0, 0.0, 90.0, 0.0)
-        assert reply[420:548] == b"\0" * 128
-        assert reply[388:395] == b"MAILBOX"
-        assert struct.unpack_from("<7f", reply, 548)[1] == -90.0
-
-    run(body())
+async def test_reply_layout_byte_by_byte_in_the_default_state() -> None:
+    async with FakeRobot() as robot:
+        (reply,) = await ask(robot.status_port, [0xA55A])
+    assert len(reply) == 788
+    assert reply[0:16] == HEAD16
+    assert reply[772:788] == TAIL16
+    assert struct.unpack_from("<HHH", reply, 16) == (788, 1001, 0xA55A)
+    # alarm, e-stop clear, authority, servo, moving, running, loaded, paused
+    assert list(reply[22:30]) == [0, 1, 1, 1, 0, 1, 1, 0]
+    assert struct.unpack_from("<H", reply, 30) == (3,)
+    assert struct.unpack_from("<H", reply, 32) == (100,)
+    assert pose_at_576(reply) == (800.0, 0.0, 1200.0, 0.0, 90.0, 0.0)
+    assert reply[420:548] == b"\0" * 128
+    assert reply[388:395] == b"MAILBOX"
+    assert struct.unpack_from("<7f", reply, 548)[1] == -90.0
 
 
-def test_each_request_gets_its_heartbeat_echoed_on_one_connection() -> None:
-    async def body() -> None:
-        async with FakeRobot() as robot:
-            replies = await ask(robot.status_port, [0, 1, 0xFFFF, 7])
-            assert list(robot.heartbeats_seen) == [0, 1, 0xFFFF, 7]
-        assert [struct.unpack_from("<H", r, 20)[0] for r in replies] == [0, 1, 0xFFFF, 7]
-
-    run(body())
+async def test_each_request_gets_its_heartbeat_echoed_on_one_connection() -> None:
+    async with FakeRobot() as robot:
+        replies = await ask(robot.status_port, [0, 1, 0xFFFF, 7])
+        assert list(robot.heartbeats_seen) == [0, 1, 0xFFFF, 7]
+    assert [struct.unpack_from("<H", r, 20)[0] for r in replies] == [0, 1, 0xFFFF, 7]
 
 
 @pytest.mark.parametrize(
@@ -106,16 +101,13 @@ def test_each_request_gets_its_heartbeat_echoed_on_one_connection() -> None:
     ],
     ids=["head", "command", "length", "tail"],
 )
-def test_malformed_request_closes_the_connection(bad: bytes) -> None:
-    async def body() -> None:
-        async with FakeRobot() as robot:
-            reader, writer = await asyncio.open_connection("127.0.0.1", robot.status_port)
-            writer.write(bad)
-            assert await asyncio.wait_for(reader.read(788), 2.0) == b""
-            writer.close()
-            assert robot.heartbeats_seen == type(robot.heartbeats_seen)(maxlen=1024)
-
-    run(body())
+async def test_malformed_request_closes_the_connection(bad: bytes) -> None:
+    async with FakeRobot() as robot:
+        reader, writer = await asyncio.open_connection("127.0.0.1", robot.status_port)
+        writer.write(bad)
+        assert await asyncio.wait_for(reader.read(788), 2.0) == b""
+        writer.close()
+        assert robot.heartbeats_seen == type(robot.heartbeats_seen)(maxlen=1024)
 
 
 @pytest.mark.parametrize(
@@ -128,73 +120,61 @@ def test_malformed_request_closes_the_connection(bad: bytes) -> None:
     ],
     ids=["alarm", "estop", "servo_off", "manual"],
 )
-def test_faults_show_in_the_telegram(faults: Faults, offset: int, value: int) -> None:
-    async def body() -> None:
-        async with FakeRobot() as robot:
-            (before,) = await ask(robot.status_port, [1])
-            robot.faults.__dict__.update(faults.__dict__)
-            (after,) = await ask(robot.status_port, [2])
-        assert before[offset] != value
-        assert after[offset] == value
-        if faults.alarm:
-            assert after[420 : 420 + 14] == b"E1042 overload"
-            assert after[434] == 0
-
-    run(body())
+async def test_faults_show_in_the_telegram(faults: Faults, offset: int, value: int) -> None:
+    async with FakeRobot() as robot:
+        (before,) = await ask(robot.status_port, [1])
+        robot.faults.__dict__.update(faults.__dict__)
+        (after,) = await ask(robot.status_port, [2])
+    assert before[offset] != value
+    assert after[offset] == value
+    if faults.alarm:
+        assert after[420 : 420 + 14] == b"E1042 overload"
+        assert after[434] == 0
 
 
-def test_status_delay_fault_answers_late() -> None:
-    async def body() -> None:
-        async with FakeRobot(faults=Faults(status_delay_ms=200.0)) as robot:
-            started = time.monotonic()
-            await ask(robot.status_port, [1])
-            assert time.monotonic() - started >= 0.19
-
-    run(body())
+async def test_status_delay_fault_answers_late() -> None:
+    async with FakeRobot(faults=Faults(status_delay_ms=200.0)) as robot:
+        started = time.monotonic()
+        await ask(robot.status_port, [1])
+        assert time.monotonic() - started >= 0.19
 
 
-def test_refused_listeners_refuse_and_come_back_on_the_same_ports() -> None:
-    async def body() -> None:
-        async with FakeRobot(faults=Faults(refuse_status=True, refuse_modbus=True)) as robot:
-            status_port, modbus_port = robot.status_port, robot.modbus_port
-            with pytest.raises(ConnectionRefusedError):
-                await asyncio.open_connection("127.0.0.1", status_port)
-            client = AsyncModbusTcpClient("127.0.0.1", port=modbus_port, reconnect_delay=0)
-            assert not await client.connect()
-            client.close()
-            await robot.set_faults(refuse_status=False, refuse_modbus=False)
-            assert (robot.status_port, robot.modbus_port) == (status_port, modbus_port)
-            (reply,) = await ask(status_port, [3])
-            assert reply[0:16] == HEAD16
-            client = AsyncModbusTcpClient("127.0.0.1", port=modbus_port, reconnect_delay=0)
-            assert await client.connect()
-            client.close()
-            # Set at runtime as a plain attribute: applied within a tick, open links dropped.
-            reader, writer = await asyncio.open_connection("127.0.0.1", status_port)
-            robot.faults.refuse_status = True
-            assert await asyncio.wait_for(reader.read(1), 2.0) == b""
-            writer.close()
-            with pytest.raises(ConnectionRefusedError):
-                await asyncio.open_connection("127.0.0.1", status_port)
-
-    run(body())
+async def test_refused_listeners_refuse_and_come_back_on_the_same_ports() -> None:
+    async with FakeRobot(faults=Faults(refuse_status=True, refuse_modbus=True)) as robot:
+        status_port, modbus_port = robot.status_port, robot.modbus_port
+        with pytest.raises(ConnectionRefusedError):
+            await asyncio.open_connection("127.0.0.1", status_port)
+        client = AsyncModbusTcpClient("127.0.0.1", port=modbus_port, reconnect_delay=0)
+        assert not await client.connect()
+        client.close()
+        await robot.set_faults(refuse_status=False, refuse_modbus=False)
+        assert (robot.status_port, robot.modbus_port) == (status_port, modbus_port)
+        (reply,) = await ask(status_port, [3])
+        assert reply[0:16] == HEAD16
+        client = AsyncModbusTcpClient("127.0.0.1", port=modbus_port, reconnect_delay=0)
+        assert await client.connect()
+        client.close()
+        # Set at runtime as a plain attribute: applied within a tick, open links dropped.
+        reader, writer = await asyncio.open_connection("127.0.0.1", status_port)
+        robot.faults.refuse_status = True
+        assert await asyncio.wait_for(reader.read(1), 2.0) == b""
+        writer.close()
+        with pytest.raises(ConnectionRefusedError):
+            await asyncio.open_connection("127.0.0.1", status_port)
 
 
-def test_faults_applied_twice_at_once_reopen_the_listener_once() -> None:
+async def test_faults_applied_twice_at_once_reopen_the_listener_once() -> None:
     # CI saw "address already in use": the tick loop applied the faults while
     # set_faults did, and the second opener lost the race for the port.
-    async def body() -> None:
-        async with FakeRobot(faults=Faults(refuse_modbus=True)) as robot:
-            port = robot.modbus_port
-            await asyncio.gather(
-                robot.set_faults(refuse_modbus=False), robot.apply_faults(), robot.apply_faults()
-            )
-            assert robot.modbus_port == port
-            client = AsyncModbusTcpClient("127.0.0.1", port=port, reconnect_delay=0)
-            assert await client.connect()
-            client.close()
-
-    run(body())
+    async with FakeRobot(faults=Faults(refuse_modbus=True)) as robot:
+        port = robot.modbus_port
+        await asyncio.gather(
+            robot.set_faults(refuse_modbus=False), robot.apply_faults(), robot.apply_faults()
+        )
+        assert robot.modbus_port == port
+        client = AsyncModbusTcpClient("127.0.0.1", port=port, reconnect_delay=0)
+        assert await client.connect()
+        client.close()
 
 
 # -- the robot program behind the mailbox ---------------------------------------------
@@ -207,139 +187,119 @@ def hand_target(values: tuple[float, ...], command: int) -> list[int]:
     return [*regs, 0, command]
 
 
-def test_robot_program_moves_linearly_and_reports_live_pose() -> None:
-    async def body() -> None:
-        async with FakeRobot(speed_mm_s=500.0, speed_deg_s=90.0) as robot:
-            client = AsyncModbusTcpClient("127.0.0.1", port=robot.modbus_port, reconnect_delay=0)
-            assert await client.connect()
-            target = (900.0, 0.0, 1200.0, 10.0, 90.0, 0.0)  # 100 mm and 10 deg: 0.2 s
-            await client.write_registers(0, hand_target(target, 1), device_id=1)
-            started = time.monotonic()
-            await client.write_registers(14, [1], device_id=1)
-            await until(lambda: robot.acknowledged_sequence == 1)
+async def test_robot_program_moves_linearly_and_reports_live_pose() -> None:
+    async with FakeRobot(speed_mm_s=500.0, speed_deg_s=90.0) as robot:
+        client = AsyncModbusTcpClient("127.0.0.1", port=robot.modbus_port, reconnect_delay=0)
+        assert await client.connect()
+        target = (900.0, 0.0, 1200.0, 10.0, 90.0, 0.0)  # 100 mm and 10 deg: 0.2 s
+        await client.write_registers(0, hand_target(target, 1), device_id=1)
+        started = time.monotonic()
+        await client.write_registers(14, [1], device_id=1)
+        await until(lambda: robot.acknowledged_sequence == 1)
+        regs = (await client.read_holding_registers(20, count=3, device_id=1)).registers
+        assert list(regs) == [1, 1, 0]
+        await until(lambda: robot.pose.x_mm > 810.0)
+        (mid,) = await ask(robot.status_port, [1])
+        assert mid[26] == 1  # axes moving
+        x, _, _, a, _, _ = pose_at_576(mid)
+        assert 800.0 < x < 900.0
+        # Linear: the angle has covered the same fraction as the position.
+        assert (a / 10.0) == pytest.approx((x - 800.0) / 100.0, abs=0.05)
+        while True:
             regs = (await client.read_holding_registers(20, count=3, device_id=1)).registers
-            assert list(regs) == [1, 1, 0]
-            await until(lambda: robot.pose.x_mm > 810.0)
-            (mid,) = await ask(robot.status_port, [1])
-            assert mid[26] == 1  # axes moving
-            x, _, _, a, _, _ = pose_at_576(mid)
-            assert 800.0 < x < 900.0
-            # Linear: the angle has covered the same fraction as the position.
-            assert (a / 10.0) == pytest.approx((x - 800.0) / 100.0, abs=0.05)
-            while True:
-                regs = (await client.read_holding_registers(20, count=3, device_id=1)).registers
-                if regs[1] == 2:
-                    break
-                await asyncio.sleep(0.005)
-            assert 0.15 <= time.monotonic() - started < 1.5
-            (end,) = await ask(robot.status_port, [2])
-            assert end[26] == 0
-            assert pose_at_576(end) == target
-            client.close()
-
-    run(body())
+            if regs[1] == 2:
+                break
+            await asyncio.sleep(0.005)
+        assert 0.15 <= time.monotonic() - started < 1.5
+        (end,) = await ask(robot.status_port, [2])
+        assert end[26] == 0
+        assert pose_at_576(end) == target
+        client.close()
 
 
-def test_angles_move_the_short_way_round_the_circle() -> None:
-    async def body() -> None:
-        home = Pose(800.0, 0.0, 1200.0, -170.0, 90.0, 0.0)
-        async with FakeRobot(home_pose=home, speed_deg_s=100.0) as robot:
-            client = AsyncModbusTcpClient("127.0.0.1", port=robot.modbus_port, reconnect_delay=0)
-            assert await client.connect()
-            await client.write_registers(0, hand_target((800.0, 0.0, 1200.0, 170.0, 90.0, 0.0), 1))
-            await client.write_registers(14, [1], device_id=1)
-            seen: list[float] = []
-            while robot.program_state != 2:
-                seen.append(robot.pose.a_deg)
-                await asyncio.sleep(0.01)
-            # 20 degrees through ±180 (about 0.2 s), never back through 0.
-            assert len(seen) >= 5
-            assert all(abs(a) >= 169.9 for a in seen)
-            assert any(a < 0 for a in seen)
-            assert any(a > 0 for a in seen)
-            assert robot.pose.a_deg == 170.0
-            client.close()
-
-    run(body())
+async def test_angles_move_the_short_way_round_the_circle() -> None:
+    home = Pose(800.0, 0.0, 1200.0, -170.0, 90.0, 0.0)
+    async with FakeRobot(home_pose=home, speed_deg_s=100.0) as robot:
+        client = AsyncModbusTcpClient("127.0.0.1", port=robot.modbus_port, reconnect_delay=0)
+        assert await client.connect()
+        await client.write_registers(0, hand_target((800.0, 0.0, 1200.0, 170.0, 90.0, 0.0), 1))
+        await client.write_registers(14, [1], device_id=1)
+        seen: list[float] = []
+        while robot.program_state != 2:
+            seen.append(robot.pose.a_deg)
+            await asyncio.sleep(0.01)
+        # 20 degrees through ±180 (about 0.2 s), never back through 0.
+        assert len(seen) >= 5
+        assert all(abs(a) >= 169.9 for a in seen)
+        assert any(a < 0 for a in seen)
+        assert any(a > 0 for a in seen)
+        assert robot.pose.a_deg == 170.0
+        client.close()
 
 
-def test_bad_command_and_command_none() -> None:
-    async def body() -> None:
-        async with FakeRobot() as robot:
-            client = AsyncModbusTcpClient("127.0.0.1", port=robot.modbus_port, reconnect_delay=0)
-            assert await client.connect()
-            await client.write_registers(0, hand_target((900.0, 0, 1200.0, 0, 90.0, 0), 7))
-            await client.write_registers(14, [1])
-            await until(lambda: robot.acknowledged_sequence == 1)
-            assert (await client.read_holding_registers(21, count=2)).registers == [3, 2]
-            await client.write_registers(0, hand_target((900.0, 0, 1200.0, 0, 90.0, 0), 0))
-            await client.write_registers(14, [2])
-            await until(lambda: robot.acknowledged_sequence == 2)
-            assert (await client.read_holding_registers(21, count=2)).registers == [0, 0]
-            assert robot.pose == DEFAULT_HOME
-            assert [t.command for t in robot.received] == [7, 0]
-            client.close()
-
-    run(body())
+async def test_bad_command_and_command_none() -> None:
+    async with FakeRobot() as robot:
+        client = AsyncModbusTcpClient("127.0.0.1", port=robot.modbus_port, reconnect_delay=0)
+        assert await client.connect()
+        await client.write_registers(0, hand_target((900.0, 0, 1200.0, 0, 90.0, 0), 7))
+        await client.write_registers(14, [1])
+        await until(lambda: robot.acknowledged_sequence == 1)
+        assert (await client.read_holding_registers(21, count=2)).registers == [3, 2]
+        await client.write_registers(0, hand_target((900.0, 0, 1200.0, 0, 90.0, 0), 0))
+        await client.write_registers(14, [2])
+        await until(lambda: robot.acknowledged_sequence == 2)
+        assert (await client.read_holding_registers(21, count=2)).registers == [0, 0]
+        assert robot.pose == DEFAULT_HOME
+        assert [t.command for t in robot.received] == [7, 0]
+        client.close()
 
 
-def test_serve_fake_robot_runs_until_cancelled() -> None:
-    async def body() -> None:
-        started: asyncio.Future[FakeRobot] = asyncio.get_running_loop().create_future()
-        task = asyncio.create_task(
-            serve_fake_robot("127.0.0.1", 0, 0, on_started=started.set_result)
-        )
-        robot = await asyncio.wait_for(started, 2.0)
-        port = robot.status_port
-        (reply,) = await ask(port, [5])
-        assert struct.unpack_from("<H", reply, 20) == (5,)
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
-        assert task.cancelled()
-        with pytest.raises(ConnectionRefusedError):
-            await asyncio.open_connection("127.0.0.1", port)
-
-    run(body())
+async def test_serve_fake_robot_runs_until_cancelled() -> None:
+    started: asyncio.Future[FakeRobot] = asyncio.get_running_loop().create_future()
+    task = asyncio.create_task(serve_fake_robot("127.0.0.1", 0, 0, on_started=started.set_result))
+    robot = await asyncio.wait_for(started, 2.0)
+    port = robot.status_port
+    (reply,) = await ask(port, [5])
+    assert struct.unpack_from("<H", reply, 20) == (5,)
+    task.cancel()
+    with contextlib.suppress(asyncio.CancelledError):
+        await task
+    assert task.cancelled()
+    with pytest.raises(ConnectionRefusedError):
+        await asyncio.open_connection("127.0.0.1", port)
 
 
 # -- StatusClient against the fake ----------------------------------------------------
 
 
-def test_status_client_polls_with_incrementing_heartbeat() -> None:
-    async def body() -> None:
-        async with FakeRobot() as robot:
-            async with StatusClient(config_for(robot)) as client:
-                first = await client.wait_for_status(2.0)
-                assert client.connected
-                assert client.interlock_reason() is None
-                assert first.mode is RobotMode.REMOTE
-                assert client.current_pose() == DEFAULT_HOME
-                t1 = client.received_s
-                await until(lambda: len(robot.heartbeats_seen) >= 5)
-                seen = list(robot.heartbeats_seen)
-                assert seen[:5] == [0, 1, 2, 3, 4]
-                assert client.received_s is not None
-                assert t1 is not None
-                assert client.received_s >= t1
-                snap = client.snapshot()
-                assert snap.connected
-                assert snap.last_error is None
-            assert not client.connected
-
-    run(body())
+async def test_status_client_polls_with_incrementing_heartbeat() -> None:
+    async with FakeRobot() as robot:
+        async with StatusClient(config_for(robot)) as client:
+            first = await client.wait_for_status(2.0)
+            assert client.connected
+            assert client.interlock_reason() is None
+            assert first.mode is RobotMode.REMOTE
+            assert client.current_pose() == DEFAULT_HOME
+            t1 = client.received_s
+            await until(lambda: len(robot.heartbeats_seen) >= 5)
+            seen = list(robot.heartbeats_seen)
+            assert seen[:5] == [0, 1, 2, 3, 4]
+            assert client.received_s is not None
+            assert t1 is not None
+            assert client.received_s >= t1
+            snap = client.snapshot()
+            assert snap.connected
+            assert snap.last_error is None
+        assert not client.connected
 
 
-def test_status_heartbeat_wraps() -> None:
-    async def body() -> None:
-        async with FakeRobot() as robot:
-            client = StatusClient(config_for(robot))
-            client._heartbeat = 0xFFFE  # start near the wrap rather than polling 65535 times
-            async with client:
-                await until(lambda: len(robot.heartbeats_seen) >= 3)
-            assert list(robot.heartbeats_seen)[:3] == [0xFFFE, 0xFFFF, 0]
-
-    run(body())
+async def test_status_heartbeat_wraps() -> None:
+    async with FakeRobot() as robot:
+        client = StatusClient(config_for(robot))
+        client._heartbeat = 0xFFFE  # start near the wrap rather than polling 65535 times
+        async with client:
+            await until(lambda: len(robot.heartbeats_seen) >= 3)
+        assert list(robot.heartbeats_seen)[:3] == [0xFFFE, 0xFFFF, 0]
 
 
 async def recovers(client: StatusClient, timeout_s: float) -> None:
@@ -349,75 +309,63 @@ async def recovers(client: StatusClient, timeout_s: float) -> None:
     assert client.interlock_reason() is None
 
 
-def test_refused_status_is_state_with_exponential_backoff_and_recovers() -> None:
-    async def body() -> None:
-        async with FakeRobot(faults=Faults(refuse_status=True)) as robot:
-            cfg = config_for(robot)
-            async with StatusClient(cfg, rng=random.Random(1)) as client:
-                await until(lambda: len(client.recent_backoffs_s) >= 5)
-                assert not client.connected
-                assert isinstance(client.last_error, RobotConnectError)
-                reason = client.interlock_reason()
-                assert reason is not None
-                assert "no status telegram" in reason
-                waits = list(client.recent_backoffs_s)[:5]
-                steps = [min(0.02 * 2**k, 0.16) for k in range(5)]
-                for wait, step in zip(waits, steps, strict=True):
-                    assert 0.5 * step <= wait <= step
-                assert waits[3] > waits[0]
-                await robot.set_faults(refuse_status=False)
-                await recovers(client, 2.0)
-
-    run(body())
+async def test_refused_status_is_state_with_exponential_backoff_and_recovers() -> None:
+    async with FakeRobot(faults=Faults(refuse_status=True)) as robot:
+        cfg = config_for(robot)
+        async with StatusClient(cfg, rng=random.Random(1)) as client:
+            await until(lambda: len(client.recent_backoffs_s) >= 5)
+            assert not client.connected
+            assert isinstance(client.last_error, RobotConnectError)
+            reason = client.interlock_reason()
+            assert reason is not None
+            assert "no status telegram" in reason
+            waits = list(client.recent_backoffs_s)[:5]
+            steps = [min(0.02 * 2**k, 0.16) for k in range(5)]
+            for wait, step in zip(waits, steps, strict=True):
+                assert 0.5 * step <= wait <= step
+            assert waits[3] > waits[0]
+            await robot.set_faults(refuse_status=False)
+            await recovers(client, 2.0)
 
 
-def test_slow_status_reply_is_a_timeout_then_recovers() -> None:
-    async def body() -> None:
-        async with FakeRobot() as robot:
-            cfg = config_for(robot)
-            async with StatusClient(cfg) as client:
-                await client.wait_for_status(2.0)
-                robot.faults.status_delay_ms = 400.0
-                await until(lambda: isinstance(client.last_error, RobotTimeoutError))
-                await until(lambda: not client.connected)
-                assert client.interlock_reason() is not None
-                assert client.current_pose() is None
-                robot.faults.status_delay_ms = 0.0
-                await recovers(client, 3.0)
-
-    run(body())
-
-
-def test_updates_reports_link_changes_as_data() -> None:
-    async def body() -> None:
-        async with FakeRobot() as robot, StatusClient(config_for(robot)) as client:
+async def test_slow_status_reply_is_a_timeout_then_recovers() -> None:
+    async with FakeRobot() as robot:
+        cfg = config_for(robot)
+        async with StatusClient(cfg) as client:
             await client.wait_for_status(2.0)
-            seen_down = False
-            await robot.set_faults(refuse_status=True)
-            async for snap in client.updates():
-                if not snap.connected:
-                    seen_down = True
-                    assert snap.last_error is not None
-                    assert snap.status is not None  # last known status kept
-                    break
-            assert seen_down
-
-    run(body())
+            robot.faults.status_delay_ms = 400.0
+            await until(lambda: isinstance(client.last_error, RobotTimeoutError))
+            await until(lambda: not client.connected)
+            assert client.interlock_reason() is not None
+            assert client.current_pose() is None
+            robot.faults.status_delay_ms = 0.0
+            await recovers(client, 3.0)
 
 
-def test_wait_for_status_times_out_naming_the_link_error() -> None:
-    async def body() -> None:
-        async with (
-            FakeRobot(faults=Faults(refuse_status=True)) as robot,
-            StatusClient(config_for(robot)) as client,
-        ):
-            with pytest.raises(RobotTimeoutError, match="last error"):
-                await client.wait_for_status(0.2)
+async def test_updates_reports_link_changes_as_data() -> None:
+    async with FakeRobot() as robot, StatusClient(config_for(robot)) as client:
+        await client.wait_for_status(2.0)
+        seen_down = False
+        await robot.set_faults(refuse_status=True)
+        async for snap in client.updates():
+            if not snap.connected:
+                seen_down = True
+                assert snap.last_error is not None
+                assert snap.status is not None  # last known status kept
+                break
+        assert seen_down
 
-    run(body())
+
+async def test_wait_for_status_times_out_naming_the_link_error() -> None:
+    async with (
+        FakeRobot(faults=Faults(refuse_status=True)) as robot,
+        StatusClient(config_for(robot)) as client,
+    ):
+        with pytest.raises(RobotTimeoutError, match="last error"):
+            await client.wait_for_status(0.2)
 
 
-def test_a_crash_of_the_background_task_is_not_silent() -> None:
+async def test_a_crash_of_the_background_task_is_not_silent() -> None:
     calls = {"n": 0}
 
     def exploding_clock() -> float:
@@ -442,30 +390,27 @@ def test_a_crash_of_the_background_task_is_not_silent() -> None:
                 await client.aclose()
             return reason
 
-    reason = run(body())
+    reason = await body()
     assert reason is not None
     assert "stopped" in reason
     assert calls["n"] > 6
 
 
-def test_the_judge_tells_whether_a_placement_would_succeed() -> None:
+async def test_the_judge_tells_whether_a_placement_would_succeed() -> None:
     verdicts: list[tuple[float, int]] = []
 
     def judge(pose: Pose, command: int) -> str:
         verdicts.append((pose.x_mm, command))
         return "hit" if abs(pose.x_mm - 500.0) < 2.0 else "collision"
 
-    async def body() -> None:
-        async with FakeRobot(judge=judge) as robot:
-            status = StatusClient(config_for(robot))
-            async with status, MailboxClient(config_for(robot), status) as mailbox:
-                await status.wait_for_status(timeout_s=2.0)
-                await mailbox.send_target(Pose(500.5, 0, 1200, 0, 90, 0), Command.FEED, 1)
-                await mailbox.send_target(Pose(520.0, 0, 1200, 0, 90, 0), Command.UNLOAD, 2)
-            assert [r.verdict for r in robot.received] == ["hit", "collision"]
-        assert verdicts == [(pytest.approx(500.5), 1), (520.0, 2)]
-
-    run(body())
+    async with FakeRobot(judge=judge) as robot:
+        status = StatusClient(config_for(robot))
+        async with status, MailboxClient(config_for(robot), status) as mailbox:
+            await status.wait_for_status(timeout_s=2.0)
+            await mailbox.send_target(Pose(500.5, 0, 1200, 0, 90, 0), Command.FEED, 1)
+            await mailbox.send_target(Pose(520.0, 0, 1200, 0, 90, 0), Command.UNLOAD, 2)
+        assert [r.verdict for r in robot.received] == ["hit", "collision"]
+    assert verdicts == [(pytest.approx(500.5), 1), (520.0, 2)]
 
 
 # -- StatusClient against a scripted telegram server ----------------------------------
@@ -503,7 +448,7 @@ def scripted_config(port: int) -> RobotConfig:
     return loopback_config(**(TIMINGS | {"reconnect_max_ms": 40.0}), status_port=port)
 
 
-def test_a_reply_with_another_heartbeat_is_a_protocol_error_and_is_not_taken() -> None:
+async def test_a_reply_with_another_heartbeat_is_a_protocol_error_and_is_not_taken() -> None:
     def answer(n: int, heartbeat: int) -> bytes:
         if n == 3:  # a stale reply, or another client's: not the answer to this request
             return encode_status_reply(dataclasses.replace(READY, x_mm=999.0), heartbeat ^ 0x5555)
@@ -528,7 +473,7 @@ def test_a_reply_with_another_heartbeat_is_a_protocol_error_and_is_not_taken() -
             assert server.connections == 2  # dropped, then reconnected
             return seen
 
-    seen = run(body())
+    seen = await body()
     assert all(s.status is None or s.status.x_mm == 800.0 for s in seen)
     errors = [s for s in seen if s.last_error is not None]
     assert errors
@@ -537,7 +482,7 @@ def test_a_reply_with_another_heartbeat_is_a_protocol_error_and_is_not_taken() -
     assert not errors[0].connected
 
 
-def test_after_a_reconnect_the_old_status_is_not_taken_as_fresh() -> None:
+async def test_after_a_reconnect_the_old_status_is_not_taken_as_fresh() -> None:
     reasons: list[str | None] = []
     client: StatusClient | None = None
 
@@ -559,13 +504,15 @@ def test_after_a_reconnect_the_old_status_is_not_taken_as_fresh() -> None:
                 assert client.interlock_reason() is None
             assert server.connections == 2
 
-    run(body())
+    await body()
     assert len(reasons) == 1
     assert reasons[0] is not None
     assert "no status telegram" in reasons[0]
 
 
-def test_a_broken_link_is_reported_before_it_is_closed(monkeypatch: pytest.MonkeyPatch) -> None:
+async def test_a_broken_link_is_reported_before_it_is_closed(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     server: ScriptedTelegrams | None = None
     client: StatusClient | None = None
     while_closing: list[str | None] = []
@@ -589,6 +536,6 @@ def test_a_broken_link_is_reported_before_it_is_closed(monkeypatch: pytest.Monke
             async with client:
                 await until(lambda: server is not None and server.requests >= 6)
 
-    run(body())
+    await body()
     assert while_closing
     assert all(reason is not None for reason in while_closing)

@@ -10,7 +10,6 @@ tests/gateway/service/test_command_replay.py.
 
 from __future__ import annotations
 
-import asyncio
 import datetime as dt
 import json
 import os
@@ -188,10 +187,10 @@ def test_a_store_holds_no_file_descriptor(tmp_path: Path) -> None:
     assert len(os.listdir("/proc/self/fd")) <= before
 
 
-def test_a_payload_signed_for_another_rig_is_not_even_sent() -> None:
+async def test_a_payload_signed_for_another_rig_is_not_even_sent() -> None:
     payload = sign("reload", {"id": 1}, KEY, rig="rig-a", now=NOW, nonce="n")
     nowhere = MqttConfig(enabled=True, host="127.0.0.1", port=9)
     with pytest.raises(ValueError, match="signed for rig 'rig-a'"):
-        asyncio.run(send_command(nowhere, "rig-b", "reload", payload, timeout_s=1.0))
+        await send_command(nowhere, "rig-b", "reload", payload, timeout_s=1.0)
     with pytest.raises(ValueError, match="names rig 'rig-a'"):
         sign("reload", {"id": 1, "rig": "rig-a"}, KEY, rig="rig-b", now=NOW, nonce="n")

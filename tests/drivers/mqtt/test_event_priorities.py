@@ -20,7 +20,6 @@ from drivers.mqtt import outbox as mqtt_outbox
 from drivers.mqtt.outbox import Message, Outbox
 from drivers.systemd import Notifier
 from gateway.telemetry import publish
-from tests.support import deadline
 from tests.support.broker import BrokerFactory, Observer
 from tests.support.mqtt_links import BASE, make_link, wait_until
 from tests.support.paths import ROOT
@@ -70,37 +69,34 @@ def test_every_event_kind_of_the_gateway_has_a_priority() -> None:
     assert all(publish.EVENT_PRIORITY[k] > mqtt_outbox.Priority.LOW for k in safety)
 
 
-def test_chatter_never_evicts_feed_or_safety_events(broker_factory: BrokerFactory) -> None:
+async def test_chatter_never_evicts_feed_or_safety_events(broker_factory: BrokerFactory) -> None:
     """The gateway's publisher while the broker is away: a bound of 20 events, a feed and
     an emergency, then 500 events of bus chatter; what arrives once it is back."""
     b = broker_factory(persistence=True)
     events = f"{BASE}/events"
 
-    async def main() -> None:
-        Observer(b, client_id="dashboard", clean_session=False).connect(events, qos=1).close()
-        async with make_link(b, event_buffer=20) as link:
-            await wait_until(lambda: link.connected, what="connected")
-            publisher = publish.Publisher(link, Notifier({}), lambda: dt.datetime.now(dt.UTC))
-            b.stop()
-            await wait_until(lambda: not link.connected, what="disconnected")
-            publisher.event("requested", command="feed", sequence=1, rod=1, source="plc")
-            publisher.event("emergency", sensor="angle", node=0x13, error_code=0x4210)
-            for n in range(250):
-                publisher.event("can-bus", state="warning" if n % 2 else "active", detail="")
-                publisher.event("retransmission", sequence=1, answers=[0])
-            publisher.event("placed", command="feed", sequence=1, rod=1, source="plc")
-            assert link.events_dropped == 503 - 20
-            b.start()
-            await wait_until(lambda: link.connected and link.pending == 0, 10.0, "flushed")
-            with Observer(b, client_id="dashboard", clean_session=False).connect() as back:
-                await back.wait_topic(events, count=20)
-                await asyncio.sleep(0.1)
-                got = [json.loads(m.payload) for m in back.on(events)]
-            kinds = [e["event"] for e in got]
-            assert kinds[:2] == ["requested", "emergency"]
-            assert kinds[-1] == "placed"
-            assert len(kinds) == 20
-            seqs = [e["seq"] for e in got]
-            assert seqs == sorted(seqs)
-
-    deadline.run_link(main())
+    Observer(b, client_id="dashboard", clean_session=False).connect(events, qos=1).close()
+    async with make_link(b, event_buffer=20) as link:
+        await wait_until(lambda: link.connected, what="connected")
+        publisher = publish.Publisher(link, Notifier({}), lambda: dt.datetime.now(dt.UTC))
+        b.stop()
+        await wait_until(lambda: not link.connected, what="disconnected")
+        publisher.event("requested", command="feed", sequence=1, rod=1, source="plc")
+        publisher.event("emergency", sensor="angle", node=0x13, error_code=0x4210)
+        for n in range(250):
+            publisher.event("can-bus", state="warning" if n % 2 else "active", detail="")
+            publisher.event("retransmission", sequence=1, answers=[0])
+        publisher.event("placed", command="feed", sequence=1, rod=1, source="plc")
+        assert link.events_dropped == 503 - 20
+        b.start()
+        await wait_until(lambda: link.connected and link.pending == 0, 10.0, "flushed")
+        with Observer(b, client_id="dashboard", clean_session=False).connect() as back:
+            await back.wait_topic(events, count=20)
+            await asyncio.sleep(0.1)
+            got = [json.loads(m.payload) for m in back.on(events)]
+        kinds = [e["event"] for e in got]
+        assert kinds[:2] == ["requested", "emergency"]
+        assert kinds[-1] == "placed"
+        assert len(kinds) == 20
+        seqs = [e["seq"] for e in got]
+        assert seqs == sorted(seqs)

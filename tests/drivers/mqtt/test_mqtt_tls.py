@@ -80,55 +80,46 @@ def online(observer: Observer) -> bool:
     return [m.text() for m in observer.on(f"{BASE}/status")][-1:] == ["online"]
 
 
-def test_the_link_connects_with_the_right_ca(broker_factory: BrokerFactory, pki: Pki) -> None:
+async def test_the_link_connects_with_the_right_ca(broker_factory: BrokerFactory, pki: Pki) -> None:
     b = tls_broker(broker_factory, pki)
 
-    async def body() -> None:
-        with Observer(b).connect(f"{BASE}/#") as observer:
-            async with make_link(b.mqtt_config()) as link:
-                await deadline.eventually(lambda: link.connected, 5.0, "TLS connection")
-                link.publish_event({"event": "hello"})
-                await observer.wait_topic(f"{BASE}/events")
-                await observer.wait_for(lambda _: online(observer), what="online")
-                stats = link.stats()
-                assert stats.tls is True
-                assert stats.broker == f"mqtts://127.0.0.1:{b.port}"
-                assert stats.last_error is None
-                assert stats.tls_failure is None
-
-    deadline.run_link(body())
+    with Observer(b).connect(f"{BASE}/#") as observer:
+        async with make_link(b.mqtt_config()) as link:
+            await deadline.eventually(lambda: link.connected, 5.0, "TLS connection")
+            link.publish_event({"event": "hello"})
+            await observer.wait_topic(f"{BASE}/events")
+            await observer.wait_for(lambda _: online(observer), what="online")
+            stats = link.stats()
+            assert stats.tls is True
+            assert stats.broker == f"mqtts://127.0.0.1:{b.port}"
+            assert stats.last_error is None
+            assert stats.tls_failure is None
 
 
-def test_the_host_name_is_checked_for_a_dns_name_too(
+async def test_the_host_name_is_checked_for_a_dns_name_too(
     broker_factory: BrokerFactory, pki: Pki
 ) -> None:
     # The broker's certificate names both; connecting by name works like by address.
     b = tls_broker(broker_factory, pki)
 
-    async def body() -> None:
-        async with make_link(b.mqtt_config(host="localhost")) as link:
-            await deadline.eventually(lambda: link.connected, 5.0, "TLS connection by name")
-
-    deadline.run_link(body())
+    async with make_link(b.mqtt_config(host="localhost")) as link:
+        await deadline.eventually(lambda: link.connected, 5.0, "TLS connection by name")
 
 
-def test_mutual_tls_connects_with_the_client_certificate(
+async def test_mutual_tls_connects_with_the_client_certificate(
     broker_factory: BrokerFactory, pki: Pki
 ) -> None:
     b = tls_broker(broker_factory, pki, require_certificate=True)
     config = b.mqtt_config(cert_file=str(pki.client.cert), key_file=str(pki.client.key))
 
-    async def body() -> None:
-        with Observer(b, client_cert=(pki.client.cert, pki.client.key)).connect(
-            f"{BASE}/#"
-        ) as observer:
-            async with make_link(config) as link:
-                await deadline.eventually(lambda: link.connected, 5.0, "mutual TLS")
-                await observer.wait_for(lambda _: online(observer), what="online")
-                # The broker authenticates us by the certificate: motion needs credentials.
-                assert link.has_credentials
-
-    deadline.run_link(body())
+    with Observer(b, client_cert=(pki.client.cert, pki.client.key)).connect(
+        f"{BASE}/#"
+    ) as observer:
+        async with make_link(config) as link:
+            await deadline.eventually(lambda: link.connected, 5.0, "mutual TLS")
+            await observer.wait_for(lambda _: online(observer), what="online")
+            # The broker authenticates us by the certificate: motion needs credentials.
+            assert link.has_credentials
     assert "New client connected" in b.log()
 
 
@@ -168,7 +159,7 @@ async def first_failure(link: MqttLink, attempts: int = 3) -> MqttTlsError:
         ),
     ],
 )
-def test_a_bad_broker_certificate_is_reported_retried_and_never_connects(
+async def test_a_bad_broker_certificate_is_reported_retried_and_never_connects(
     broker_factory: BrokerFactory,
     pki: Pki,
     caplog: pytest.LogCaptureFixture,
@@ -183,57 +174,49 @@ def test_a_bad_broker_certificate_is_reported_retried_and_never_connects(
     config = b.mqtt_config(ca_file=str(ca_file))
     expected = message.format(port=b.port, ca_file=ca_file)
 
-    async def body() -> None:
-        with caplog.at_level(logging.WARNING, logger="drivers.mqtt.link"):
-            async with make_link(config) as link:
-                error = await first_failure(link)
-                assert str(error) == expected
-                assert error.failure is failure
-                stats = link.stats()
-                assert stats.last_error == expected
-                assert stats.tls_failure == failure.value
-                assert stats.connected is False
-                assert stats.as_json()["tls_failure"] == failure.value
-        # Said once in the log, not once per attempt, with the wait before the next try.
-        said = [r.getMessage() for r in caplog.records if expected in r.getMessage()]
-        assert len(said) == 1, said
-        assert said[0].startswith(f"MQTT: {expected}; retrying (next in ")
-
-    deadline.run_link(body())
+    with caplog.at_level(logging.WARNING, logger="drivers.mqtt.link"):
+        async with make_link(config) as link:
+            error = await first_failure(link)
+            assert str(error) == expected
+            assert error.failure is failure
+            stats = link.stats()
+            assert stats.last_error == expected
+            assert stats.tls_failure == failure.value
+            assert stats.connected is False
+            assert stats.as_json()["tls_failure"] == failure.value
+    # Said once in the log, not once per attempt, with the wait before the next try.
+    said = [r.getMessage() for r in caplog.records if expected in r.getMessage()]
+    assert len(said) == 1, said
+    assert said[0].startswith(f"MQTT: {expected}; retrying (next in ")
     # No MQTT connection was ever made: the broker never got as far as a CONNECT.
     assert "New client connected" not in b.log()
 
 
-def test_a_broker_that_wants_a_client_certificate_says_so(
+async def test_a_broker_that_wants_a_client_certificate_says_so(
     broker_factory: BrokerFactory, pki: Pki
 ) -> None:
     b = tls_broker(broker_factory, pki, require_certificate=True)
 
-    async def body() -> None:
-        async with make_link(b.mqtt_config()) as link:
-            error = await first_failure(link, attempts=2)
-        assert error.failure is TlsFailure.CLIENT_CERTIFICATE_REQUIRED
-        assert str(error) == (
-            f"cannot connect to mqtts://127.0.0.1:{b.port}: TLS: the broker requires a client "
-            "certificate (set [mqtt] cert_file and key_file)"
-        )
+    async with make_link(b.mqtt_config()) as link:
+        error = await first_failure(link, attempts=2)
+    assert error.failure is TlsFailure.CLIENT_CERTIFICATE_REQUIRED
+    assert str(error) == (
+        f"cannot connect to mqtts://127.0.0.1:{b.port}: TLS: the broker requires a client "
+        "certificate (set [mqtt] cert_file and key_file)"
+    )
 
-        rogue = b.mqtt_config(
-            cert_file=str(pki.rogue_client.cert), key_file=str(pki.rogue_client.key)
-        )
-        async with make_link(rogue) as link:
-            error = await first_failure(link, attempts=2)
-        assert error.failure is TlsFailure.CLIENT_CERTIFICATE_REFUSED
-        assert str(error) == (
-            f"cannot connect to mqtts://127.0.0.1:{b.port}: TLS: the broker refused our client "
-            f"certificate {pki.rogue_client.cert} (tlsv1 alert unknown ca)"
-        )
-
-    deadline.run_link(body())
+    rogue = b.mqtt_config(cert_file=str(pki.rogue_client.cert), key_file=str(pki.rogue_client.key))
+    async with make_link(rogue) as link:
+        error = await first_failure(link, attempts=2)
+    assert error.failure is TlsFailure.CLIENT_CERTIFICATE_REFUSED
+    assert str(error) == (
+        f"cannot connect to mqtts://127.0.0.1:{b.port}: TLS: the broker refused our client "
+        f"certificate {pki.rogue_client.cert} (tlsv1 alert unknown ca)"
+    )
     assert "New client connected" not in b.log()
 
 
-def test_can_is_served_while_tls_fails_and_the_link_recovers(
+async def test_can_is_served_while_tls_fails_and_the_link_recovers(
     tmp_path: Path, model: Path, broker_factory: BrokerFactory, pki: Pki
 ) -> None:
     # The broker's certificate has expired: the gateway goes on serving the PLC, and once
@@ -243,38 +226,35 @@ def test_can_is_served_while_tls_fails_and_the_link_recovers(
         start=False, port=b.port, tls=BrokerTls(pki.ca.cert, pki.broker.cert, pki.broker.key)
     )
 
-    async def body() -> None:
-        link = make_link(b.mqtt_config())
-        async with running_system(tmp_path, model=model, mqtt=link) as system:
-            await first_failure(link, attempts=2)
-            assert await system.feed(rod=3) == [0x00, 0x01, 0x02]
-            assert await system.feed(rod=4) == [0x00, 0x01, 0x02]
-            assert system.gateway.state.value == "ready"
-            assert link.stats().tls_failure == "expired"
-            # Said in the state document (and STATUS=), not only in the log.
-            mqtt = system.gateway.state_json()["mqtt"]
-            assert mqtt["connected"] is False
-            assert mqtt["tls_failure"] == "expired"
-            assert "the broker's certificate has expired" in mqtt["last_error"]
-            assert system.gateway.status_line() == (f"rodfeed ready (MQTT: {mqtt['last_error']})")
-            b.kill()
-            good.start()
-            await deadline.eventually(lambda: link.connected, 10.0, "the link back")
+    link = make_link(b.mqtt_config())
+    async with running_system(tmp_path, model=model, mqtt=link) as system:
+        await first_failure(link, attempts=2)
+        assert await system.feed(rod=3) == [0x00, 0x01, 0x02]
+        assert await system.feed(rod=4) == [0x00, 0x01, 0x02]
+        assert system.gateway.state.value == "ready"
+        assert link.stats().tls_failure == "expired"
+        # Said in the state document (and STATUS=), not only in the log.
+        mqtt = system.gateway.state_json()["mqtt"]
+        assert mqtt["connected"] is False
+        assert mqtt["tls_failure"] == "expired"
+        assert "the broker's certificate has expired" in mqtt["last_error"]
+        assert system.gateway.status_line() == (f"rodfeed ready (MQTT: {mqtt['last_error']})")
+        b.kill()
+        good.start()
+        await deadline.eventually(lambda: link.connected, 10.0, "the link back")
 
-            def states(messages: list[Any]) -> list[dict[str, Any]]:
-                return [json.loads(x.payload) for x in messages if x.topic.endswith("/state")]
+        def states(messages: list[Any]) -> list[dict[str, Any]]:
+            return [json.loads(x.payload) for x in messages if x.topic.endswith("/state")]
 
-            with Observer(good).connect(f"{BASE}/#") as observer:
-                received = await observer.wait_for(
-                    lambda m: any(s["mqtt"]["connected"] for s in states(m)),
-                    what="a state made while connected",
-                )
-            # Once connected again, the state says what had failed.
-            state = [s for s in states(received) if s["mqtt"]["connected"]][-1]
-            assert state["mqtt"]["tls_failure"] == "expired"
-            assert await system.feed(rod=5) == [0x00, 0x01, 0x02]
-
-    deadline.run(body())
+        with Observer(good).connect(f"{BASE}/#") as observer:
+            received = await observer.wait_for(
+                lambda m: any(s["mqtt"]["connected"] for s in states(m)),
+                what="a state made while connected",
+            )
+        # Once connected again, the state says what had failed.
+        state = [s for s in states(received) if s["mqtt"]["connected"]][-1]
+        assert state["mqtt"]["tls_failure"] == "expired"
+        assert await system.feed(rod=5) == [0x00, 0x01, 0x02]
 
 
 # -- files that cannot be used: configuration errors -----------------------------------------
@@ -345,7 +325,7 @@ def test_rodfeed_command_refuses_an_unusable_ca_file(tmp_path: Path) -> None:
     assert f"[mqtt] ca_file {missing}: No such file or directory" in done.stderr
 
 
-def test_rodfeed_command_speaks_mutual_tls(
+async def test_rodfeed_command_speaks_mutual_tls(
     tmp_path: Path, broker_factory: BrokerFactory, pki: Pki
 ) -> None:
     b = tls_broker(broker_factory, pki, require_certificate=True)
@@ -357,26 +337,23 @@ def test_rodfeed_command_speaks_mutual_tls(
     )
     gateway = b.mqtt_config(cert_file=str(pki.client.cert), key_file=str(pki.client.key))
 
-    async def body() -> None:
-        async with MqttLink(gateway, "zdy4500lk-01") as link:
-            await deadline.eventually(lambda: link.connected, 5.0, "gateway link")
+    async with MqttLink(gateway, "zdy4500lk-01") as link:
+        await deadline.eventually(lambda: link.connected, 5.0, "gateway link")
 
-            async def answer() -> None:
-                async for command in link.commands():
-                    await link.answer(command, ok=True, result={"aborted": []})
-                    return
+        async def answer() -> None:
+            async for command in link.commands():
+                await link.answer(command, ok=True, result={"aborted": []})
+                return
 
-            answering = asyncio.create_task(answer())
-            done = await asyncio.to_thread(
-                subprocess.run,
-                [RODFEED, "command", "abort", "--timeout", "10", "--config", str(config)],
-                capture_output=True,
-                text=True,
-                timeout=60,
-                check=False,
-            )
-            await answering
-            assert done.returncode == 0, done.stdout + done.stderr
-            assert json.loads(done.stdout)["ok"] is True
-
-    deadline.run(body())
+        answering = asyncio.create_task(answer())
+        done = await asyncio.to_thread(
+            subprocess.run,
+            [RODFEED, "command", "abort", "--timeout", "10", "--config", str(config)],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=False,
+        )
+        await answering
+        assert done.returncode == 0, done.stdout + done.stderr
+        assert json.loads(done.stdout)["ok"] is True

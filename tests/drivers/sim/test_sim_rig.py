@@ -354,7 +354,7 @@ def test_judge_placement(config: RodfeedConfig) -> None:
     assert not judge_placement(pose, (150.0, 124.0, 25.0), truth).success
 
 
-def test_live_rig_answers_an_nmt_start(config: RodfeedConfig, layout: CanLayout) -> None:
+async def test_live_rig_answers_an_nmt_start(config: RodfeedConfig, layout: CanLayout) -> None:
     can_config = CanConfig(interface="virtual", channel=f"rig-{uuid.uuid4().hex}")
     script = [PlcRequestScript(0.5, PlcCommand.FEED, 5, 2)]
     rig = _rig(config, plc_requests=script, heartbeat_period_s=0.1)
@@ -372,7 +372,7 @@ def test_live_rig_answers_an_nmt_start(config: RodfeedConfig, layout: CanLayout)
             await asyncio.wait_for(task, timeout=3.0)
         return received, start_sent_s
 
-    received, start_sent_s = asyncio.run(scenario())
+    received, start_sent_s = await scenario()
     before = [e for t, e in received if t < start_sent_s]
     after = [e for t, e in received if t >= start_sent_s]
     assert not [e for e in before if isinstance(e, TpdoPosition)]
@@ -385,7 +385,7 @@ def test_live_rig_answers_an_nmt_start(config: RodfeedConfig, layout: CanLayout)
     assert any(isinstance(e, NmtCommand) for e in answers)
 
 
-def test_live_rig_stops_on_cancel(config: RodfeedConfig) -> None:
+async def test_live_rig_stops_on_cancel(config: RodfeedConfig) -> None:
     can_config = CanConfig(interface="virtual", channel=f"rig-{uuid.uuid4().hex}")
 
     async def scenario() -> bool:
@@ -397,7 +397,7 @@ def test_live_rig_stops_on_cancel(config: RodfeedConfig) -> None:
                 await asyncio.wait_for(task, timeout=1.0)
             return task.cancelled()
 
-    assert asyncio.run(scenario())
+    assert await scenario()
 
 
 def test_fixtures_on_disk_equal_the_generator(tmp_path: Path) -> None:
@@ -475,7 +475,7 @@ def test_sensor_truth_is_seeded(config: RodfeedConfig) -> None:
     assert exact.lift.coefficient == config.sensors.lift.coefficient
 
 
-def test_live_preop_drop_ignores_starts_until_restart_time(
+async def test_live_preop_drop_ignores_starts_until_restart_time(
     config: RodfeedConfig, layout: CanLayout
 ) -> None:
     """Live, the gateway restarts the node at once; the device only comes back once its
@@ -495,7 +495,7 @@ def test_live_preop_drop_ignores_starts_until_restart_time(
             await asyncio.wait_for(task, timeout=3.0)
         return received
 
-    received = asyncio.run(scenario())
+    received = await scenario()
     angle_s = [t for t, e in received if isinstance(e, TpdoPosition) and e.node_id == ANGLE]
     lift_s = [t for t, e in received if isinstance(e, TpdoPosition) and e.node_id == LIFT]
     assert [t for t in angle_s if 0.12 < t < 0.28]

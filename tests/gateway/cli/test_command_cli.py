@@ -15,7 +15,7 @@ import pytest
 from drivers.mqtt import MqttLink
 from tests.support.broker import Broker, Observer, Received
 from tests.support.cli import RODFEED
-from tests.support.gateway_harness import run, running_system, wait_for
+from tests.support.gateway_harness import running_system, wait_for
 
 RIG = "zdy4500lk-01"
 KEY = "9f2d6c1e0b7a4f3e8d5c2b1a0f9e8d7c6b5a4f3e2d1c0b9a8f7e6d5c4b3a2f1e"
@@ -38,7 +38,7 @@ async def _command(*args: str | Path) -> subprocess.CompletedProcess[str]:
     )
 
 
-def test_a_signed_command_is_carried_out_and_an_unsigned_one_is_not(
+async def test_a_signed_command_is_carried_out_and_an_unsigned_one_is_not(
     tmp_path: Path, model: Path, broker: Broker
 ) -> None:
     key_file = tmp_path / "command.key"
@@ -48,29 +48,26 @@ def test_a_signed_command_is_carried_out_and_an_unsigned_one_is_not(
         allow_commissioning_commands=True, command_key_file=str(key_file)
     )
 
-    async def body() -> None:
-        link = MqttLink(gateway_mqtt, RIG)
-        async with running_system(tmp_path, model=model, mqtt=link) as system:
-            await wait_for(lambda: link.connected, 5.0, "link")
-            unsigned = await _command("zero", "sensor=lift", "value=150", "--config", operator)
-            assert unsigned.returncode == 1, unsigned.stderr
-            assert "must be signed" in json.loads(unsigned.stdout)["error"]
-            signed = await _command(
-                "zero", "sensor=lift", "value=150", "--key-file", key_file, "--config", operator
-            )
-            assert signed.returncode == 0, signed.stdout + signed.stderr
-            result = json.loads(signed.stdout)
-            assert result["ok"] is True
-            assert result["result"]["zero_value"] == 150.0
-            state_dir = Path(system.config.paths.state_dir)
-            assert json.loads((state_dir / "calibration.json").read_text())["lift"][
-                "zero_value"
-            ] == pytest.approx(150.0)
-            aborted = await _command("abort", "--config", operator)
-            assert aborted.returncode == 0, aborted.stdout
-            assert json.loads(aborted.stdout)["ok"] is True
-
-    run(body())
+    link = MqttLink(gateway_mqtt, RIG)
+    async with running_system(tmp_path, model=model, mqtt=link) as system:
+        await wait_for(lambda: link.connected, 5.0, "link")
+        unsigned = await _command("zero", "sensor=lift", "value=150", "--config", operator)
+        assert unsigned.returncode == 1, unsigned.stderr
+        assert "must be signed" in json.loads(unsigned.stdout)["error"]
+        signed = await _command(
+            "zero", "sensor=lift", "value=150", "--key-file", key_file, "--config", operator
+        )
+        assert signed.returncode == 0, signed.stdout + signed.stderr
+        result = json.loads(signed.stdout)
+        assert result["ok"] is True
+        assert result["result"]["zero_value"] == 150.0
+        state_dir = Path(system.config.paths.state_dir)
+        assert json.loads((state_dir / "calibration.json").read_text())["lift"][
+            "zero_value"
+        ] == pytest.approx(150.0)
+        aborted = await _command("abort", "--config", operator)
+        assert aborted.returncode == 0, aborted.stdout
+        assert json.loads(aborted.stdout)["ok"] is True
 
 
 @pytest.mark.parametrize(
@@ -176,7 +173,7 @@ async def _result(observer: Observer, rig: str, name: str, command_id: object) -
     )
 
 
-def test_a_signed_command_is_carried_out_by_its_rig_once_even_over_a_restart(
+async def test_a_signed_command_is_carried_out_by_its_rig_once_even_over_a_restart(
     tmp_path: Path, broker: Broker
 ) -> None:
     """Two `rodfeed run` sharing one key (as the dashboard signs for every rig): what
@@ -229,7 +226,7 @@ def test_a_signed_command_is_carried_out_by_its_rig_once_even_over_a_restart(
             assert "used before" in again["error"]
 
     try:
-        run(body())
+        await body()
     finally:
         for process in services.values():
             process.kill()

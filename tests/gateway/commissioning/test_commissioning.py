@@ -13,7 +13,7 @@ from compensation.teaching import parse_query_csv, parse_teaching_csv
 from config import RodfeedConfig
 from drivers.can.frames import PlcCommand
 from tests.support.cli import lines, rodfeed
-from tests.support.gateway_harness import run, running_system
+from tests.support.gateway_harness import running_system
 from tests.support.paths import CAN_LOGS
 from tests.support.rig import paper_sector_csv
 
@@ -210,18 +210,17 @@ def test_bad_commissioning_input_exits_2(sets: dict[str, Path]) -> None:
         assert len(result.stderr.strip().splitlines()) == 1
 
 
-def test_replay_and_the_gateway_use_a_fitted_model(sets: dict[str, Path], tmp_path: Path) -> None:
+async def test_replay_and_the_gateway_use_a_fitted_model(
+    sets: dict[str, Path], tmp_path: Path
+) -> None:
     replayed = lines(rodfeed("replay", CAN_LOGS / "feed_ok.log", "--model", sets["model"]))
     assert all(line["outcome"] == "target" for line in replayed)
     assert {line["method"] for line in replayed} <= {"kinematic", "kinematic+gp"}
 
-    async def body() -> None:
-        async with running_system(tmp_path, model=sets["model"]) as system:
-            assert await system.feed(PlcCommand.FEED) == [0x00, 0x01, 0x02]
-            assert system.gateway.model_info is not None
-            assert system.gateway.model_info["method"] in ("kinematic", "kinematic+gp")
-
-    run(body())
+    async with running_system(tmp_path, model=sets["model"]) as system:
+        assert await system.feed(PlcCommand.FEED) == [0x00, 0x01, 0x02]
+        assert system.gateway.model_info is not None
+        assert system.gateway.model_info["method"] in ("kinematic", "kinematic+gp")
 
 
 def test_the_report_shows_that_refused_poses_are_the_ones_with_large_errors(

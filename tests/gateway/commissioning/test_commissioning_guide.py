@@ -38,7 +38,7 @@ from tests.support.commissioning_rig import (
     guide_process,
     teaching_labels,
 )
-from tests.support.gateway_harness import run, running_system, wait_for
+from tests.support.gateway_harness import running_system, wait_for
 
 
 def plan_bytes(n: int, seed: int = 0) -> bytes:
@@ -223,35 +223,33 @@ def test_verdict_ready_only_with_margin_and_says_why_not() -> None:
 # --- teach, idempotent by label ---------------------------------------------------------
 
 
-def test_teach_by_a_known_label_appends_nothing_and_answers_the_row(tmp_path: Path) -> None:
-    async def body() -> None:
-        async with running_system(tmp_path, model=None) as system:
-            gateway = system.gateway
-            first = await gateway.teach("plan-abc-1")
-            assert first["already_taught"] is False
-            moved_x = first["pose"]["x"] + 5.0  # another pose now
-            system.robot.pose = replace(system.robot.pose, x_mm=moved_x)
-            status = gateway.links.status
-            await wait_for(
-                lambda: status.latest is not None and abs(status.latest.pose.x_mm - moved_x) < 0.01,
-                3.0,
-            )
-            again = await gateway.teach("plan-abc-1")
-            assert again["already_taught"] is True
-            assert again["pose"] == first["pose"]
-            assert again["sensors"] == first["sensors"]
-            other = await gateway.teach("plan-abc-2")
-            assert other["pose"]["x"] == pytest.approx(moved_x, abs=0.01)
-            summary = gateway.state_json()["teaching"]
-            assert summary == {
-                "rows": 2,
-                "labels": ["plan-abc-1", "plan-abc-2"],
-                "poses": [[round(v, 3) for v in first["sensors"].values()]] * 2,
-                "poses_truncated": False,
-            }
-            assert gateway.state_json()["teaching"] is summary  # until the file changes
-
-    run(body(), 30.0)
+@pytest.mark.timeout(30)
+async def test_teach_by_a_known_label_appends_nothing_and_answers_the_row(tmp_path: Path) -> None:
+    async with running_system(tmp_path, model=None) as system:
+        gateway = system.gateway
+        first = await gateway.teach("plan-abc-1")
+        assert first["already_taught"] is False
+        moved_x = first["pose"]["x"] + 5.0  # another pose now
+        system.robot.pose = replace(system.robot.pose, x_mm=moved_x)
+        status = gateway.links.status
+        await wait_for(
+            lambda: status.latest is not None and abs(status.latest.pose.x_mm - moved_x) < 0.01,
+            3.0,
+        )
+        again = await gateway.teach("plan-abc-1")
+        assert again["already_taught"] is True
+        assert again["pose"] == first["pose"]
+        assert again["sensors"] == first["sensors"]
+        other = await gateway.teach("plan-abc-2")
+        assert other["pose"]["x"] == pytest.approx(moved_x, abs=0.01)
+        summary = gateway.state_json()["teaching"]
+        assert summary == {
+            "rows": 2,
+            "labels": ["plan-abc-1", "plan-abc-2"],
+            "poses": [[round(v, 3) for v in first["sensors"].values()]] * 2,
+            "poses_truncated": False,
+        }
+        assert gateway.state_json()["teaching"] is summary  # until the file changes
     teaching = parse_teaching_csv((tmp_path / "state" / "teach.csv").read_text())
     assert [v[0] for v in teaching.extra_values] == ["plan-abc-1", "plan-abc-2"]
 
@@ -335,7 +333,8 @@ def test_the_panel_shows_the_distance_and_when_within_tolerance() -> None:
     assert "WITHIN" not in console.export_text()
 
 
-def test_a_commissioning_run_through_the_guide_survives_being_killed(
+@pytest.mark.timeout(90)
+async def test_a_commissioning_run_through_the_guide_survives_being_killed(
     tmp_path: Path, broker_factory: BrokerFactory
 ) -> None:
     broker: Broker = broker_factory(credentials=OPERATOR)
@@ -348,21 +347,18 @@ def test_a_commissioning_run_through_the_guide_survives_being_killed(
     teach_file = tmp_path / "state" / "teach.csv"
     outputs: dict[str, str] = {}
 
-    async def body() -> None:
-        async with commissioning_rig(tmp_path, broker, plan, model_path):
-            config_path = tmp_path / "rodfeed.toml"
-            killed = guide_process(config_path, plan_path)
-            await wait_for(lambda: len(teaching_labels(teach_file)) >= 4, 30.0, "4 poses")
-            killed.kill()  # SIGKILL: nothing of the guide's memory survives
-            outputs["killed"] = killed.communicate(timeout=10)[0]
-            resumed = guide_process(config_path, plan_path)
-            await wait_for(lambda: resumed.poll() is not None, 45.0, "the verdict")
-            out, err = resumed.communicate(timeout=10)
-            assert resumed.returncode == 0, err
-            outputs["resumed"] = out
-
     started = time.monotonic()
-    run(body(), 90.0)
+    async with commissioning_rig(tmp_path, broker, plan, model_path):
+        config_path = tmp_path / "rodfeed.toml"
+        killed = guide_process(config_path, plan_path)
+        await wait_for(lambda: len(teaching_labels(teach_file)) >= 4, 30.0, "4 poses")
+        killed.kill()  # SIGKILL: nothing of the guide's memory survives
+        outputs["killed"] = killed.communicate(timeout=10)[0]
+        resumed = guide_process(config_path, plan_path)
+        await wait_for(lambda: resumed.poll() is not None, 45.0, "the verdict")
+        out, err = resumed.communicate(timeout=10)
+        assert resumed.returncode == 0, err
+        outputs["resumed"] = out
     lines = [json.loads(line) for line in outputs["resumed"].splitlines()]
     labels = teaching_labels(teach_file)
     # Every pose of the plan exactly once: none lost, none repeated.

@@ -315,7 +315,9 @@ def test_a_rig_that_says_nothing_goes_stale_after_three_state_periods() -> None:
     assert model.section(RIG, "sensors", 21.0)[0]["stale"] is True
 
 
-def test_large_payloads_are_parsed_off_the_event_loop(monkeypatch: pytest.MonkeyPatch) -> None:
+async def test_large_payloads_are_parsed_off_the_event_loop(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     from config.links import MqttConfig  # noqa: PLC0415
     from gateway.dashboard import fields  # noqa: PLC0415
     from gateway.dashboard.mqtt_side import BrokerWatch  # noqa: PLC0415
@@ -335,12 +337,9 @@ def test_large_payloads_are_parsed_off_the_event_loop(monkeypatch: pytest.Monkey
     large = json.dumps(big).encode()
     assert len(small) < fields.THREAD_PARSE_BYTES < len(large) < fields.MAX_PAYLOAD_BYTES
 
-    async def body() -> None:
-        await watch.take(f"{BASE}/state", small)
-        await watch.take(f"{BASE}/state", large)
-        await watch.take(f"{BASE}/status", b"online")
-
-    asyncio.run(body())
+    await watch.take(f"{BASE}/state", small)
+    await watch.take(f"{BASE}/state", large)
+    await watch.take(f"{BASE}/status", b"online")
     assert threaded == [len(large)]
     assert len(model.section(RIG, "state", 0.0)["why"]) == 1000
 

@@ -33,9 +33,7 @@ from tests.support.dashboard_browser import (
     browser,
     dashboard_config,
     dashboard_process,
-    require_chromium,
 )
-from tests.support.gateway_harness import run
 
 if TYPE_CHECKING:
     from playwright.async_api import Page
@@ -139,10 +137,10 @@ def test_the_states_poses_are_read_tolerantly_and_bounded() -> None:
     assert len(_points(model)) == MAX_TAUGHT
 
 
-def test_the_page_follows_the_guide_through_a_commissioning_run(
-    tmp_path: Path, broker_factory: BrokerFactory
+@pytest.mark.timeout(60)
+async def test_the_page_follows_the_guide_through_a_commissioning_run(
+    tmp_path: Path, broker_factory: BrokerFactory, chromium: str
 ) -> None:
-    chromium = require_chromium()
     broker = broker_factory(credentials=OPERATOR)
     plan_path = tmp_path / "plan.csv"
     rodfeed("plan", "--budget", "12", "--out", plan_path)
@@ -153,55 +151,52 @@ def test_the_page_follows_the_guide_through_a_commissioning_run(
     first_dir.mkdir()
     later_dir.mkdir()
 
-    async def body() -> None:
-        from playwright.async_api import expect  # noqa: PLC0415
-
-        expect.set_options(timeout=15_000)
-        async with (
-            dashboard_process(dashboard_config(first_dir, broker)) as url,
-            browser(chromium) as launched,
-            commissioning_rig(tmp_path, broker, plan, tmp_path / "model.json"),
-        ):
-            page = await launched.new_page(viewport={"width": 1600, "height": 1000})
-            await page.goto(f"{url}#rig={RIG}")
-            await expect(page.locator(f'.rig-btn[data-rig="{RIG}"]')).to_be_visible()
-            await expect(page.locator("#guide")).to_contain_text("no commissioning")
-            assert await page.locator(CIRCLES).count() == 0
-            guide_run = guide_process(tmp_path / "rodfeed.toml", plan_path)
-            try:
-                for k in range(STEPS + 1):
-                    # k of N, and each pose the guide taught on the plot, with its label.
-                    await expect(page.locator("#guide-k")).to_have_text(f"{k} of {n}")
-                    await page.wait_for_function(
-                        "k => document.querySelectorAll('#plot-wrap circle.taught').length >= k",
-                        arg=k,
-                    )
-                    if k < STEPS:  # the next pose: the rig goes there, the guide shows it
-                        nxt = plan.teach[k]
-                        await expect(page.locator("#guide")).to_contain_text(nxt.label)
-                    await expect(page.locator("#taught-count")).to_contain_text(f"{k} of {n}")
-            finally:
-                guide_run.kill()
-                guide_run.communicate(timeout=10)
-            await asyncio.sleep(0.5)  # a teach it sent as it was killed
-            taught = taught_positions(teach_file)
-            labels = teaching_labels(teach_file)
-            assert labels[:STEPS] == [p.label for p in plan.teach[:STEPS]]
-            await expect(page.locator(CIRCLES)).to_have_count(len(taught))
-            live = await tips(page)
-            assert_drawn_as_taught(live, taught)
-            assert sorted(label or "" for _, label in drawn(live)) == sorted(labels)
-
-            # A dashboard that starts now saw no `taught` event: the state's poses.
-            async with dashboard_process(dashboard_config(later_dir, broker)) as later_url:
-                later = await launched.new_page(viewport={"width": 820, "height": 1180})
-                await later.goto(f"{later_url}#rig={RIG}")
-                await expect(later.locator(CIRCLES)).to_have_count(len(taught))
-                await expect(later.locator("#taught-count")).to_contain_text(
-                    f"{len(taught)} in the teaching file"
-                )
-                assert_drawn_as_taught(await tips(later), taught)
-
     started = time.monotonic()
-    run(body(), 60.0)
+    from playwright.async_api import expect  # noqa: PLC0415
+
+    expect.set_options(timeout=15_000)
+    async with (
+        dashboard_process(dashboard_config(first_dir, broker)) as url,
+        browser(chromium) as launched,
+        commissioning_rig(tmp_path, broker, plan, tmp_path / "model.json"),
+    ):
+        page = await launched.new_page(viewport={"width": 1600, "height": 1000})
+        await page.goto(f"{url}#rig={RIG}")
+        await expect(page.locator(f'.rig-btn[data-rig="{RIG}"]')).to_be_visible()
+        await expect(page.locator("#guide")).to_contain_text("no commissioning")
+        assert await page.locator(CIRCLES).count() == 0
+        guide_run = guide_process(tmp_path / "rodfeed.toml", plan_path)
+        try:
+            for k in range(STEPS + 1):
+                # k of N, and each pose the guide taught on the plot, with its label.
+                await expect(page.locator("#guide-k")).to_have_text(f"{k} of {n}")
+                await page.wait_for_function(
+                    "k => document.querySelectorAll('#plot-wrap circle.taught').length >= k",
+                    arg=k,
+                )
+                if k < STEPS:  # the next pose: the rig goes there, the guide shows it
+                    nxt = plan.teach[k]
+                    await expect(page.locator("#guide")).to_contain_text(nxt.label)
+                await expect(page.locator("#taught-count")).to_contain_text(f"{k} of {n}")
+        finally:
+            guide_run.kill()
+            guide_run.communicate(timeout=10)
+        await asyncio.sleep(0.5)  # a teach it sent as it was killed
+        taught = taught_positions(teach_file)
+        labels = teaching_labels(teach_file)
+        assert labels[:STEPS] == [p.label for p in plan.teach[:STEPS]]
+        await expect(page.locator(CIRCLES)).to_have_count(len(taught))
+        live = await tips(page)
+        assert_drawn_as_taught(live, taught)
+        assert sorted(label or "" for _, label in drawn(live)) == sorted(labels)
+
+        # A dashboard that starts now saw no `taught` event: the state's poses.
+        async with dashboard_process(dashboard_config(later_dir, broker)) as later_url:
+            later = await launched.new_page(viewport={"width": 820, "height": 1180})
+            await later.goto(f"{later_url}#rig={RIG}")
+            await expect(later.locator(CIRCLES)).to_have_count(len(taught))
+            await expect(later.locator("#taught-count")).to_contain_text(
+                f"{len(taught)} in the teaching file"
+            )
+            assert_drawn_as_taught(await tips(later), taught)
     print(f"dashboard commissioning run: {time.monotonic() - started:.1f} s")

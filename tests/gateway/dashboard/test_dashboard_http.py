@@ -43,9 +43,8 @@ from tests.support.dashboard_browser import (
     browser,
     dashboard_config,
     dashboard_process,
-    require_chromium,
 )
-from tests.support.gateway_harness import FEED_AT, System, run, running_system, wait_for
+from tests.support.gateway_harness import FEED_AT, System, running_system, wait_for
 
 RIG = "zdy4500lk-01"
 BASE = f"rodfeed/{RIG}"
@@ -77,109 +76,95 @@ def origin(test_client: TestClient) -> str:
     return str(test_client.make_url("/")).rstrip("/")
 
 
-def http(coro: Any) -> Any:
-    return asyncio.run(asyncio.wait_for(coro, 30))
+@pytest.mark.timeout(30)
+async def test_read_only_serves_the_page_and_refuses_every_post() -> None:
+    sent = Sent()
+    async with client(DashboardConfig(), sent) as c:
+        page = await c.get("/")
+        assert page.status == 200
+        assert "default-src 'self'" in page.headers["Content-Security-Policy"]
+        assert page.headers["X-Frame-Options"] == "DENY"
+        for name in ("dashboard.js", "dashboard.css"):
+            assert (await c.get(f"/static/{name}")).status == 200
+        assert (await c.get("/static/..%2Fserver.py")).status == 404
+        assert (await c.get("/static/server.py")).status == 404
+        session = await (await c.get("/api/session")).json()
+        assert session == {"commands": False, "logged_in": False, "csrf": None}
+        for path in ("/api/login", "/api/command/abort", "/api/logout", "/"):
+            response = await c.post(path, json={"password": PASSWORD})
+            assert response.status == 403, path
+            assert "read-only" in (await response.json())["error"]
+    assert sent.calls == []
 
 
-def test_read_only_serves_the_page_and_refuses_every_post() -> None:
-    async def body() -> None:
-        sent = Sent()
-        async with client(DashboardConfig(), sent) as c:
-            page = await c.get("/")
-            assert page.status == 200
-            assert "default-src 'self'" in page.headers["Content-Security-Policy"]
-            assert page.headers["X-Frame-Options"] == "DENY"
-            for name in ("dashboard.js", "dashboard.css"):
-                assert (await c.get(f"/static/{name}")).status == 200
-            assert (await c.get("/static/..%2Fserver.py")).status == 404
-            assert (await c.get("/static/server.py")).status == 404
-            session = await (await c.get("/api/session")).json()
-            assert session == {"commands": False, "logged_in": False, "csrf": None}
-            for path in ("/api/login", "/api/command/abort", "/api/logout", "/"):
-                response = await c.post(path, json={"password": PASSWORD})
-                assert response.status == 403, path
-                assert "read-only" in (await response.json())["error"]
-        assert sent.calls == []
-
-    http(body())
-
-
-def test_login_csrf_and_commands() -> None:
+@pytest.mark.timeout(30)
+async def test_login_csrf_and_commands() -> None:
     config = DashboardConfig(allow_commands=True, operator_password_hash=HASH)
 
-    async def body() -> None:
-        sent = Sent()
-        async with client(config, sent) as c:
-            wrong = await c.post("/api/login", json={"password": "guess"})
-            assert wrong.status == 401
-            assert (await c.post("/api/command/teach", json={"rig": RIG})).status == 401
-            form = await c.post("/api/login", data={"password": PASSWORD})
-            assert form.status == 415  # a cross-site form cannot send JSON
-            good = await c.post("/api/login", json={"password": PASSWORD})
-            assert good.status == 200
-            csrf = (await good.json())["csrf"]
-            cookie = good.headers["Set-Cookie"]
-            assert f"{COOKIE}=" in cookie
-            assert "HttpOnly" in cookie
-            assert "SameSite=Strict" in cookie
-            no_token = await c.post("/api/command/teach", json={"rig": RIG})
-            assert no_token.status == 403
-            headers = {CSRF_HEADER: csrf}
-            bad = await c.post("/api/command/feed", json={"rig": RIG, "fields": {"rod": -1}},
-                               headers=headers)  # fmt: skip
-            assert bad.status == 400
-            assert "rod" in (await bad.json())["error"]
-            assert (
-                await c.post("/api/command/zero", json={"rig": RIG}, headers=headers)
-            ).status == 400
-            ok = await c.post(
-                "/api/command/feed", json={"rig": RIG, "fields": {"rod": 2}}, headers=headers
-            )
-            assert (await ok.json())["ok"] is True
-            assert (await (await c.get("/api/session")).json())["logged_in"] is True
-            assert (await c.post("/api/logout", json={}, headers=headers)).status == 200
-            assert (
-                await c.post("/api/command/teach", json={"rig": RIG}, headers=headers)
-            ).status == 401
-        assert [(rig, name, p["rod"]) for rig, name, p in sent.calls] == [(RIG, "feed", 2)]
-
-    http(body())
+    sent = Sent()
+    async with client(config, sent) as c:
+        wrong = await c.post("/api/login", json={"password": "guess"})
+        assert wrong.status == 401
+        assert (await c.post("/api/command/teach", json={"rig": RIG})).status == 401
+        form = await c.post("/api/login", data={"password": PASSWORD})
+        assert form.status == 415  # a cross-site form cannot send JSON
+        good = await c.post("/api/login", json={"password": PASSWORD})
+        assert good.status == 200
+        csrf = (await good.json())["csrf"]
+        cookie = good.headers["Set-Cookie"]
+        assert f"{COOKIE}=" in cookie
+        assert "HttpOnly" in cookie
+        assert "SameSite=Strict" in cookie
+        no_token = await c.post("/api/command/teach", json={"rig": RIG})
+        assert no_token.status == 403
+        headers = {CSRF_HEADER: csrf}
+        bad = await c.post("/api/command/feed", json={"rig": RIG, "fields": {"rod": -1}},
+                           headers=headers)  # fmt: skip
+        assert bad.status == 400
+        assert "rod" in (await bad.json())["error"]
+        assert (await c.post("/api/command/zero", json={"rig": RIG}, headers=headers)).status == 400
+        ok = await c.post(
+            "/api/command/feed", json={"rig": RIG, "fields": {"rod": 2}}, headers=headers
+        )
+        assert (await ok.json())["ok"] is True
+        assert (await (await c.get("/api/session")).json())["logged_in"] is True
+        assert (await c.post("/api/logout", json={}, headers=headers)).status == 200
+        assert (
+            await c.post("/api/command/teach", json={"rig": RIG}, headers=headers)
+        ).status == 401
+    assert [(rig, name, p["rod"]) for rig, name, p in sent.calls] == [(RIG, "feed", 2)]
 
 
-def test_failed_logins_are_limited() -> None:
+@pytest.mark.timeout(30)
+async def test_failed_logins_are_limited() -> None:
     config = DashboardConfig(allow_commands=True, operator_password_hash=HASH)
 
-    async def body() -> None:
-        async with client(config) as c:
-            for _ in range(auth.MAX_FAILURES):
-                assert (await c.post("/api/login", json={"password": "x"})).status == 401
-            limited = await c.post("/api/login", json={"password": PASSWORD})
-            assert limited.status == 429
-            assert int(limited.headers["Retry-After"]) > 0
-
-    http(body())
+    async with client(config) as c:
+        for _ in range(auth.MAX_FAILURES):
+            assert (await c.post("/api/login", json={"password": "x"})).status == 401
+        limited = await c.post("/api/login", json={"password": PASSWORD})
+        assert limited.status == 429
+        assert int(limited.headers["Retry-After"]) > 0
 
 
-def test_the_event_stream_sends_every_section_then_changes() -> None:
-    async def body() -> None:
-        model = Dashboard()
-        hub = Hub()
-        server = DashboardServer(DashboardConfig(), model, hub, Sent())
-        async with TestClient(TestServer(server.app())) as c:
-            response = await c.get(f"/events?rig={RIG}")
-            assert response.headers["Content-Type"] == "text/event-stream"
-            text = ""
-            while "event: target" not in text:
-                text += (await response.content.readany()).decode()
-            assert "event: rigs\ndata: []" in text
-            hub.changed(model.apply(f"{BASE}/status", b"online", 0.0))
-            text = ""
-            while "event: rigs" not in text:
-                text += (await response.content.readany()).decode()
-            assert '"status": "online"' in text
-            response.close()
-
-    http(body())
+@pytest.mark.timeout(30)
+async def test_the_event_stream_sends_every_section_then_changes() -> None:
+    model = Dashboard()
+    hub = Hub()
+    server = DashboardServer(DashboardConfig(), model, hub, Sent())
+    async with TestClient(TestServer(server.app())) as c:
+        response = await c.get(f"/events?rig={RIG}")
+        assert response.headers["Content-Type"] == "text/event-stream"
+        text = ""
+        while "event: target" not in text:
+            text += (await response.content.readany()).decode()
+        assert "event: rigs\ndata: []" in text
+        hub.changed(model.apply(f"{BASE}/status", b"online", 0.0))
+        text = ""
+        while "event: rigs" not in text:
+            text += (await response.content.readany()).decode()
+        assert '"status": "online"' in text
+        response.close()
 
 
 # -- the command line ----------------------------------------------------------------------
@@ -259,73 +244,70 @@ def test_isfinite_guard() -> None:
 # -- in a real browser ---------------------------------------------------------------------
 
 
-def test_the_page_follows_a_live_rig(tmp_path: Path, model: Path, broker: Broker) -> None:
+@pytest.mark.timeout(90)
+async def test_the_page_follows_a_live_rig(
+    tmp_path: Path, model: Path, broker: Broker, chromium: str
+) -> None:
     """Sensor values change, a feed is placed, a refusal is said in words, the guide
     advances, an operator aborts, and the page lives through a broker restart."""
-    chromium = require_chromium()
     config = dashboard_config(tmp_path, broker, password_hash=HASH)
     # Water in the lift's encoder: its value creeps for a few seconds (and stays).
     drift = WaterDrift("lift", start_s=0.0, rate_counts_per_s=150.0, end_s=6.0)
 
-    async def body() -> None:
-        from playwright.async_api import expect  # noqa: PLC0415
+    from playwright.async_api import expect  # noqa: PLC0415
 
-        expect.set_options(timeout=10_000)
-        link = MqttLink(broker.mqtt_config(), RIG, backoff_initial_s=0.05, backoff_max_s=0.5)
-        async with dashboard_process(config) as url, browser(chromium) as launched:
-            page = await launched.new_page(viewport={"width": 1600, "height": 1000})
-            await page.goto(url)
-            await expect(page.locator("#rigs")).to_contain_text("no rig")
-            async with running_system(
-                tmp_path, model=model, mqtt=link, rig_faults=[drift]
-            ) as system:
-                rig = page.locator(f'.rig-btn[data-rig="{RIG}"]')
-                await expect(rig).to_contain_text("ready")
-                await expect(page.locator("#state-word")).to_have_text("ready")
-                lift = page.locator('[data-sensor="lift"] .v')
-                await expect(lift).not_to_have_text("—")
-                first = await lift.text_content()
-                await expect(lift).not_to_have_text(first or "")
+    expect.set_options(timeout=10_000)
+    link = MqttLink(broker.mqtt_config(), RIG, backoff_initial_s=0.05, backoff_max_s=0.5)
+    async with dashboard_process(config) as url, browser(chromium) as launched:
+        page = await launched.new_page(viewport={"width": 1600, "height": 1000})
+        await page.goto(url)
+        await expect(page.locator("#rigs")).to_contain_text("no rig")
+        async with running_system(tmp_path, model=model, mqtt=link, rig_faults=[drift]) as system:
+            rig = page.locator(f'.rig-btn[data-rig="{RIG}"]')
+            await expect(rig).to_contain_text("ready")
+            await expect(page.locator("#state-word")).to_have_text("ready")
+            lift = page.locator('[data-sensor="lift"] .v')
+            await expect(lift).not_to_have_text("—")
+            first = await lift.text_content()
+            await expect(lift).not_to_have_text(first or "")
 
-                assert (await system.feed())[-1] == 0x02
-                placed = page.locator('.feed[data-outcome="placed"]')
-                await expect(placed).to_contain_text("feed #1 (rod 1)")
+            assert (await system.feed())[-1] == 0x02
+            placed = page.locator('.feed[data-outcome="placed"]')
+            await expect(placed).to_contain_text("feed #1 (rod 1)")
 
-                await system.robot.set_faults(estop=True)
-                await expect(page.locator("#robot")).to_contain_text("PRESSED")
-                assert (await system.feed())[-1] == 0x83
-                refused = page.locator('.feed[data-outcome="refused"] .why-text')
-                await expect(refused).to_contain_text("the robot is not ready")
-                await system.robot.clear_faults()
+            await system.robot.set_faults(estop=True)
+            await expect(page.locator("#robot")).to_contain_text("PRESSED")
+            assert (await system.feed())[-1] == 0x83
+            refused = page.locator('.feed[data-outcome="refused"] .why-text')
+            await expect(refused).to_contain_text("the robot is not ready")
+            await system.robot.clear_faults()
 
-                with Observer(broker).connect() as observer:
-                    topic = f"{BASE}/commissioning"
-                    far = (FEED_AT[0] + 50.0, FEED_AT[1], FEED_AT[2])
-                    moved = {"height_mm": -50.0, "translation_mm": 0.0, "angle_deg": 0.0}
-                    observer.publish(topic, guide(0, 3, far, distance=moved), retain=True)
-                    await expect(page.locator("#guide-k")).to_have_text("0 of 3")
-                    await expect(page.locator("#guide-banner")).to_contain_text("move the rig")
-                    near = {"height_mm": 0.2, "translation_mm": 0.0, "angle_deg": 0.01}
-                    there = guide(1, 3, FEED_AT, distance=near, within_tolerance=True)
-                    observer.publish(topic, there, retain=True)
-                    await expect(page.locator("#guide-k")).to_have_text("1 of 3")
-                    await expect(page.locator("#guide-banner")).to_contain_text("in position")
+            with Observer(broker).connect() as observer:
+                topic = f"{BASE}/commissioning"
+                far = (FEED_AT[0] + 50.0, FEED_AT[1], FEED_AT[2])
+                moved = {"height_mm": -50.0, "translation_mm": 0.0, "angle_deg": 0.0}
+                observer.publish(topic, guide(0, 3, far, distance=moved), retain=True)
+                await expect(page.locator("#guide-k")).to_have_text("0 of 3")
+                await expect(page.locator("#guide-banner")).to_contain_text("move the rig")
+                near = {"height_mm": 0.2, "translation_mm": 0.0, "angle_deg": 0.01}
+                there = guide(1, 3, FEED_AT, distance=near, within_tolerance=True)
+                observer.publish(topic, there, retain=True)
+                await expect(page.locator("#guide-k")).to_have_text("1 of 3")
+                await expect(page.locator("#guide-banner")).to_contain_text("in position")
 
-                await page.click("#login-open")
-                await page.fill("#password", PASSWORD)
-                await page.click("#login-submit")
-                await expect(page.locator("#controls")).to_be_visible()
-                await page.click("#cmd-abort")
-                await expect(page.locator("#cmd-result")).to_contain_text("abort: done")
-                assert system.events_of("abort")
+            await page.click("#login-open")
+            await page.fill("#password", PASSWORD)
+            await page.click("#login-submit")
+            await expect(page.locator("#controls")).to_be_visible()
+            await page.click("#cmd-abort")
+            await expect(page.locator("#cmd-result")).to_contain_text("abort: done")
+            assert system.events_of("abort")
 
-                await asyncio.to_thread(broker.stop)
-                await expect(page.locator("#broker")).to_contain_text("lost")
-                await asyncio.to_thread(broker.start)
-                await expect(page.locator("#broker")).to_contain_text("connected")
-                await expect(rig).to_contain_text("ready")
-
-    run(body(), 90.0)
+            await asyncio.to_thread(broker.stop)
+            await expect(page.locator("#broker")).to_contain_text("lost")
+            await asyncio.to_thread(broker.start)
+            await expect(page.locator("#broker")).to_contain_text("connected")
+            await expect(rig).to_contain_text("ready")
 
 
 # -- the screenshots of docs/ --------------------------------------------------------------
@@ -374,11 +356,11 @@ async def _robot_at_the_rod(system: System, pose: tuple[float, float, float]) ->
     await wait_for(seen, 5.0, "the robot's telegram at the rod")
 
 
+@pytest.mark.timeout(120)
 @pytest.mark.skipif(not SCREENSHOTS, reason="set DASHBOARD_SCREENSHOTS=DIR to take them")
-def test_screenshots(tmp_path: Path, model: Path, broker: Broker) -> None:
+async def test_screenshots(tmp_path: Path, model: Path, broker: Broker, chromium: str) -> None:
     """docs/dashboard-desktop.png and docs/dashboard-tablet.png, from a live run: the rig
     taught at a plan's poses, feeds placed and one refused, the guide half way."""
-    chromium = require_chromium()
     out = Path(SCREENSHOTS)
     config = dashboard_config(tmp_path, broker, password_hash=HASH)
     segments: list[Hold | MoveTo] = [Hold(8.0)]
@@ -386,69 +368,66 @@ def test_screenshots(tmp_path: Path, model: Path, broker: Broker) -> None:
         segments += [MoveTo(2.5, *pose), Hold(3.0)]
     motion = Motion(PLAN[0], [*segments, Hold(3600.0)])
 
-    async def body() -> None:
-        from playwright.async_api import expect  # noqa: PLC0415
+    from playwright.async_api import expect  # noqa: PLC0415
 
-        expect.set_options(timeout=15_000)
-        link = MqttLink(broker.mqtt_config(), RIG)
-        async with (
-            dashboard_process(config) as url,
-            browser(chromium) as launched,
-            running_system(tmp_path, model=model, mqtt=link, motion=motion) as system,
-        ):
-            desktop = await launched.new_page(viewport={"width": 1600, "height": 1000})
-            await desktop.goto(url)
-            with Observer(broker).connect() as observer:
-                topic = f"{BASE}/commissioning"
-                for k, pose in enumerate(PLAN[:TAUGHT]):
-                    await _at(system, pose)
-                    await _robot_at_the_rod(system, pose)
-                    await system.gateway.teach(label=f"plan-{k + 1}")
-                    guide_pose = PLAN[k + 1]
-                    observer.publish(topic, guide(k + 1, len(PLAN), guide_pose), retain=True)
-                assert (await system.feed())[-1] == 0x02
-                await system.robot.set_faults(estop=True)
-                await expect(desktop.locator("#robot")).to_contain_text("PRESSED")
-                assert (await system.feed())[-1] == 0x83
-                await system.robot.clear_faults()
-                await wait_for(lambda: system.gateway.links.status.connected, 5.0, "robot")
-                await asyncio.sleep(0.5)
-                assert (await system.feed(PlcCommand.FEED, rod=2))[-1] == 0x02
-                here, nxt = PLAN[TAUGHT - 1], PLAN[TAUGHT]
-                # The guide's distance: live minus planned, per axis.
-                to_go = dict(
-                    zip(
-                        ("height_mm", "translation_mm", "angle_deg"),
-                        (round(a - b, 2) for a, b in zip(here, nxt, strict=True)),
-                        strict=True,
-                    )
+    expect.set_options(timeout=15_000)
+    link = MqttLink(broker.mqtt_config(), RIG)
+    async with (
+        dashboard_process(config) as url,
+        browser(chromium) as launched,
+        running_system(tmp_path, model=model, mqtt=link, motion=motion) as system,
+    ):
+        desktop = await launched.new_page(viewport={"width": 1600, "height": 1000})
+        await desktop.goto(url)
+        with Observer(broker).connect() as observer:
+            topic = f"{BASE}/commissioning"
+            for k, pose in enumerate(PLAN[:TAUGHT]):
+                await _at(system, pose)
+                await _robot_at_the_rod(system, pose)
+                await system.gateway.teach(label=f"plan-{k + 1}")
+                guide_pose = PLAN[k + 1]
+                observer.publish(topic, guide(k + 1, len(PLAN), guide_pose), retain=True)
+            assert (await system.feed())[-1] == 0x02
+            await system.robot.set_faults(estop=True)
+            await expect(desktop.locator("#robot")).to_contain_text("PRESSED")
+            assert (await system.feed())[-1] == 0x83
+            await system.robot.clear_faults()
+            await wait_for(lambda: system.gateway.links.status.connected, 5.0, "robot")
+            await asyncio.sleep(0.5)
+            assert (await system.feed(PlcCommand.FEED, rod=2))[-1] == 0x02
+            here, nxt = PLAN[TAUGHT - 1], PLAN[TAUGHT]
+            # The guide's distance: live minus planned, per axis.
+            to_go = dict(
+                zip(
+                    ("height_mm", "translation_mm", "angle_deg"),
+                    (round(a - b, 2) for a, b in zip(here, nxt, strict=True)),
+                    strict=True,
                 )
-                progress = guide(
-                    TAUGHT,
-                    len(PLAN),
-                    nxt,
-                    distance=to_go,
-                    taught=TAUGHT,
-                    to_teach=len(PLAN) - 2,
-                    kept_back=2,
-                    message=f"taught plan-3fa2c1d0-{TAUGHT}",
-                )
-                observer.publish(topic, progress, retain=True)
-                await expect(desktop.locator("#guide-k")).to_have_text(f"{TAUGHT} of {len(PLAN)}")
-                await desktop.click("#login-open")
-                await desktop.fill("#password", PASSWORD)
-                await desktop.click("#login-submit")
-                await expect(desktop.locator("#controls")).to_be_visible()
-                await asyncio.sleep(1.0)
-                await desktop.screenshot(path=str(out / "dashboard-desktop.png"))
-                tablet = await launched.new_page(viewport={"width": 820, "height": 1180})
-                await tablet.goto(url)
-                await expect(tablet.locator("#guide-k")).to_have_text(f"{TAUGHT} of {len(PLAN)}")
-                await expect(tablet.locator('.feed[data-outcome="placed"]').first).to_be_visible()
-                await asyncio.sleep(1.0)
-                await tablet.screenshot(path=str(out / "dashboard-tablet.png"))
-
-    run(body(), 120.0)
+            )
+            progress = guide(
+                TAUGHT,
+                len(PLAN),
+                nxt,
+                distance=to_go,
+                taught=TAUGHT,
+                to_teach=len(PLAN) - 2,
+                kept_back=2,
+                message=f"taught plan-3fa2c1d0-{TAUGHT}",
+            )
+            observer.publish(topic, progress, retain=True)
+            await expect(desktop.locator("#guide-k")).to_have_text(f"{TAUGHT} of {len(PLAN)}")
+            await desktop.click("#login-open")
+            await desktop.fill("#password", PASSWORD)
+            await desktop.click("#login-submit")
+            await expect(desktop.locator("#controls")).to_be_visible()
+            await asyncio.sleep(1.0)
+            await desktop.screenshot(path=str(out / "dashboard-desktop.png"))
+            tablet = await launched.new_page(viewport={"width": 820, "height": 1180})
+            await tablet.goto(url)
+            await expect(tablet.locator("#guide-k")).to_have_text(f"{TAUGHT} of {len(PLAN)}")
+            await expect(tablet.locator('.feed[data-outcome="placed"]').first).to_be_visible()
+            await asyncio.sleep(1.0)
+            await tablet.screenshot(path=str(out / "dashboard-tablet.png"))
 
 
 # -- the boundaries: logins, hosts, origins, streams, paths, TLS ----------------------------
@@ -461,7 +440,8 @@ def _from(address: str, origin_header: str) -> aiohttp.ClientSession:
     return aiohttp.ClientSession(connector=connector, headers={"Origin": origin_header})
 
 
-def test_sixty_logins_at_once_from_one_address_are_five_hashes(
+@pytest.mark.timeout(30)
+async def test_sixty_logins_at_once_from_one_address_are_five_hashes(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """Each attempt is counted before its hash is computed: attempts that come together
@@ -482,30 +462,29 @@ def test_sixty_logins_at_once_from_one_address_are_five_hashes(
             tries = [c.post("/api/login", json={"password": f"guess {i}"}) for i in range(60)]
             return sorted(r.status for r in await asyncio.gather(*tries))
 
-    statuses = http(body())
+    statuses = await body()
     assert len(hashed) == auth.MAX_FAILURES
     assert statuses == [401] * auth.MAX_FAILURES + [429] * (60 - auth.MAX_FAILURES)
 
 
-def test_wrong_logins_from_other_addresses_never_lock_out_the_operator() -> None:
+@pytest.mark.timeout(30)
+async def test_wrong_logins_from_other_addresses_never_lock_out_the_operator() -> None:
     config = DashboardConfig(allow_commands=True, operator_password_hash=HASH)
 
-    async def body() -> None:
-        async with client(config) as c:
-            url = c.make_url("/api/login")
-            for i in range(2, 8):  # six addresses, five wrong passwords each
-                async with _from(f"127.0.0.{i}", origin(c)) as other:
-                    for _ in range(auth.MAX_FAILURES):
-                        wrong = await other.post(url, json={"password": "guess"})
-                        assert wrong.status == 401
-                    assert (await other.post(url, json={"password": "guess"})).status == 429
-            good = await c.post("/api/login", json={"password": PASSWORD})
-            assert good.status == 200, await good.text()
-
-    http(body())
+    async with client(config) as c:
+        url = c.make_url("/api/login")
+        for i in range(2, 8):  # six addresses, five wrong passwords each
+            async with _from(f"127.0.0.{i}", origin(c)) as other:
+                for _ in range(auth.MAX_FAILURES):
+                    wrong = await other.post(url, json={"password": "guess"})
+                    assert wrong.status == 401
+                assert (await other.post(url, json={"password": "guess"})).status == 429
+        good = await c.post("/api/login", json={"password": PASSWORD})
+        assert good.status == 200, await good.text()
 
 
-def test_abort_is_never_behind_a_login_or_a_lockout_but_never_from_another_site() -> None:
+@pytest.mark.timeout(30)
+async def test_abort_is_never_behind_a_login_or_a_lockout_but_never_from_another_site() -> None:
     config = DashboardConfig(allow_commands=True, operator_password_hash=HASH)
 
     async def body() -> Sent:
@@ -528,11 +507,12 @@ def test_abort_is_never_behind_a_login_or_a_lockout_but_never_from_another_site(
             assert form.status == 415
         return sent
 
-    sent = http(body())
+    sent = await body()
     assert [(rig, name) for rig, name, _ in sent.calls] == [(RIG, "abort")]
 
 
-def test_a_page_under_another_name_can_neither_read_nor_post() -> None:
+@pytest.mark.timeout(30)
+async def test_a_page_under_another_name_can_neither_read_nor_post() -> None:
     """DNS rebinding: a page whose name now points at the dashboard sends its own name
     in Host; and a page on another site sends its own Origin."""
     config = DashboardConfig(allow_commands=True, operator_password_hash=HASH)
@@ -562,7 +542,7 @@ def test_a_page_under_another_name_can_neither_read_nor_post() -> None:
                 assert (await c.get("/", headers={"Host": name})).status == 200, name
             assert (await c.post("/api/login", json={"password": PASSWORD})).status == 200
 
-    http(body())
+    await body()
     listed = DashboardConfig(allowed_hosts=("rig-pc.control.example",))
 
     async def named() -> None:
@@ -570,69 +550,63 @@ def test_a_page_under_another_name_can_neither_read_nor_post() -> None:
             assert (await c.get("/", headers={"Host": "rig-pc.control.example:80"})).status == 200
             assert (await c.get("/", headers={"Host": "localhost"})).status == 421
 
-    http(named())
+    await named()
 
 
-def test_one_address_cannot_take_every_event_stream() -> None:
-    async def body() -> None:
-        model = Dashboard()
-        hub = Hub()
-        server = DashboardServer(DashboardConfig(), model, hub, Sent())
-        async with TestClient(TestServer(server.app())) as c:
-            opened = [await c.get(f"/events?rig={RIG}") for _ in range(64)]
-            try:
-                async with _from("127.0.0.2", origin(c)) as other:
-                    response = await other.get(c.make_url("/events"))
-                    assert response.status == 200
-                    assert response.headers["Content-Type"] == "text/event-stream"
-                    response.close()
-                mine = [r for r in opened if r.status == 200]
-                assert len(mine) == DashboardConfig().max_streams_per_address
-                refused = [r for r in opened if r.status != 200]
-                assert {r.status for r in refused} == {429}
-                assert "close a tab" in (await refused[0].json())["error"]
-            finally:
-                for response in opened:
-                    response.close()
-
-    http(body())
+@pytest.mark.timeout(30)
+async def test_one_address_cannot_take_every_event_stream() -> None:
+    model = Dashboard()
+    hub = Hub()
+    server = DashboardServer(DashboardConfig(), model, hub, Sent())
+    async with TestClient(TestServer(server.app())) as c:
+        opened = [await c.get(f"/events?rig={RIG}") for _ in range(64)]
+        try:
+            async with _from("127.0.0.2", origin(c)) as other:
+                response = await other.get(c.make_url("/events"))
+                assert response.status == 200
+                assert response.headers["Content-Type"] == "text/event-stream"
+                response.close()
+            mine = [r for r in opened if r.status == 200]
+            assert len(mine) == DashboardConfig().max_streams_per_address
+            refused = [r for r in opened if r.status != 200]
+            assert {r.status for r in refused} == {429}
+            assert "close a tab" in (await refused[0].json())["error"]
+        finally:
+            for response in opened:
+                response.close()
 
 
-def test_a_stream_whose_browser_reads_nothing_is_dropped() -> None:
+@pytest.mark.timeout(90)
+async def test_a_stream_whose_browser_reads_nothing_is_dropped() -> None:
     # model_copy: a knob of the test, set without the schema (the shipped default is 10 s).
     config = DashboardConfig().model_copy(update={"stream_send_timeout_s": 1.0})
 
-    async def body() -> None:
-        model = Dashboard()
-        hub = Hub()
-        server = DashboardServer(config, model, hub, Sent())
-        model.apply(f"{BASE}/status", b"online", 0.0)
-        async with TestServer(server.app()) as test_server:
-            sock = socket.socket()
-            # A small window: the server's buffers fill quickly.
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-            sock.setblocking(False)
-            loop = asyncio.get_running_loop()
-            await loop.sock_connect(sock, ("127.0.0.1", test_server.port))
-            request = (
-                f"GET /events?rig={RIG} HTTP/1.1\r\nHost: 127.0.0.1:{test_server.port}\r\n\r\n"
-            )
-            await loop.sock_sendall(sock, request.encode())
-            await wait_for(lambda: len(hub.streams) == 1, 5.0, "the stream")
-            try:
-                deadline = time.monotonic() + 15.0
-                i = 0
-                while hub.streams and time.monotonic() < deadline:
-                    i += 1
-                    why = [f"reason {i}-{k} " + "x" * 200 for k in range(400)]
-                    state = {"state": "degraded", "why": why}
-                    hub.changed(model.apply(f"{BASE}/state", json.dumps(state).encode(), 1.0))
-                    await asyncio.sleep(0.05)
-                assert not hub.streams, "a stream nobody reads still holds its place"
-            finally:
-                sock.close()
-
-    asyncio.run(asyncio.wait_for(body(), 90))
+    model = Dashboard()
+    hub = Hub()
+    server = DashboardServer(config, model, hub, Sent())
+    model.apply(f"{BASE}/status", b"online", 0.0)
+    async with TestServer(server.app()) as test_server:
+        sock = socket.socket()
+        # A small window: the server's buffers fill quickly.
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        sock.setblocking(False)
+        loop = asyncio.get_running_loop()
+        await loop.sock_connect(sock, ("127.0.0.1", test_server.port))
+        request = f"GET /events?rig={RIG} HTTP/1.1\r\nHost: 127.0.0.1:{test_server.port}\r\n\r\n"
+        await loop.sock_sendall(sock, request.encode())
+        await wait_for(lambda: len(hub.streams) == 1, 5.0, "the stream")
+        try:
+            deadline = time.monotonic() + 15.0
+            i = 0
+            while hub.streams and time.monotonic() < deadline:
+                i += 1
+                why = [f"reason {i}-{k} " + "x" * 200 for k in range(400)]
+                state = {"state": "degraded", "why": why}
+                hub.changed(model.apply(f"{BASE}/state", json.dumps(state).encode(), 1.0))
+                await asyncio.sleep(0.05)
+            assert not hub.streams, "a stream nobody reads still holds its place"
+        finally:
+            sock.close()
 
 
 class Served:
@@ -737,43 +711,41 @@ def _https_config(tmp_path: Path, extra: str = "") -> tuple[Path, CertificateAut
     return path, ca
 
 
-def test_https_serves_the_page_and_a_secure_cookie(tmp_path: Path) -> None:
+@pytest.mark.timeout(60)
+async def test_https_serves_the_page_and_a_secure_cookie(tmp_path: Path) -> None:
     config, ca = _https_config(tmp_path)
 
-    async def body() -> None:
-        async with dashboard_process(config) as url:
-            assert url.startswith("https://127.0.0.1:"), url
-            page_origin = url.rstrip("/")
-            trust = ssl.create_default_context(cafile=str(ca.cert))
-            port = int(page_origin.rsplit(":", 1)[1])
-            # Connections that never start TLS are connections too: no more are held than
-            # the limit from one address, and a real client still gets through.
-            idle = [socket.create_connection(("127.0.0.1", port)) for _ in range(40)]
-            try:
-                async with aiohttp.ClientSession(headers={"Origin": page_origin}) as s:
-                    page = await s.get(url, ssl=trust)
-                    assert page.status == 200
-                    assert "default-src 'self'" in page.headers["Content-Security-Policy"]
-                    login = await s.post(f"{url}api/login", json={"password": PASSWORD}, ssl=trust)
-                    assert login.status == 200, await login.text()
-                    cookie = login.headers["Set-Cookie"]
-                    assert f"{COOKIE}=" in cookie
-                    assert "Secure" in cookie
-                    assert "HttpOnly" in cookie
-                    abort = await s.post(f"{url}api/command/abort", json={"rig": RIG}, ssl=trust)
-                    assert abort.status == 200
-                await asyncio.sleep(0.5)  # beyond their grace (drivers.http.GRACE_S)
-                closed = sum(_closed(sock) for sock in idle)
-                assert closed >= len(idle) - DashboardConfig().max_connections_per_address
-            finally:
-                for sock in idle:
-                    sock.close()
-            # Plain HTTP on the HTTPS port gets no page.
-            async with aiohttp.ClientSession() as plain:
-                with pytest.raises(aiohttp.ClientError):
-                    await plain.get(url.replace("https://", "http://"))
-
-    run(body(), 60.0)
+    async with dashboard_process(config) as url:
+        assert url.startswith("https://127.0.0.1:"), url
+        page_origin = url.rstrip("/")
+        trust = ssl.create_default_context(cafile=str(ca.cert))
+        port = int(page_origin.rsplit(":", 1)[1])
+        # Connections that never start TLS are connections too: no more are held than
+        # the limit from one address, and a real client still gets through.
+        idle = [socket.create_connection(("127.0.0.1", port)) for _ in range(40)]
+        try:
+            async with aiohttp.ClientSession(headers={"Origin": page_origin}) as s:
+                page = await s.get(url, ssl=trust)
+                assert page.status == 200
+                assert "default-src 'self'" in page.headers["Content-Security-Policy"]
+                login = await s.post(f"{url}api/login", json={"password": PASSWORD}, ssl=trust)
+                assert login.status == 200, await login.text()
+                cookie = login.headers["Set-Cookie"]
+                assert f"{COOKIE}=" in cookie
+                assert "Secure" in cookie
+                assert "HttpOnly" in cookie
+                abort = await s.post(f"{url}api/command/abort", json={"rig": RIG}, ssl=trust)
+                assert abort.status == 200
+            await asyncio.sleep(0.5)  # beyond their grace (drivers.http.GRACE_S)
+            closed = sum(_closed(sock) for sock in idle)
+            assert closed >= len(idle) - DashboardConfig().max_connections_per_address
+        finally:
+            for sock in idle:
+                sock.close()
+        # Plain HTTP on the HTTPS port gets no page.
+        async with aiohttp.ClientSession() as plain:
+            with pytest.raises(aiohttp.ClientError):
+                await plain.get(url.replace("https://", "http://"))
 
 
 def _closed(sock: socket.socket) -> bool:
@@ -792,10 +764,10 @@ def _closed(sock: socket.socket) -> bool:
 BROWSER_SHOTS = os.environ.get("DASHBOARD_BOUNDARY_SHOTS", "")
 
 
-def test_the_page_over_https_logs_in_with_a_secure_cookie_and_aborts_without(
-    tmp_path: Path, broker: Broker
+@pytest.mark.timeout(90)
+async def test_the_page_over_https_logs_in_with_a_secure_cookie_and_aborts_without(
+    tmp_path: Path, broker: Broker, chromium: str
 ) -> None:
-    chromium = require_chromium()
     config, _ca = _https_config(tmp_path)
     config.write_text(
         config.read_text().replace(
@@ -804,37 +776,34 @@ def test_the_page_over_https_logs_in_with_a_secure_cookie_and_aborts_without(
         )
     )
 
-    async def body() -> None:
-        from playwright.async_api import expect  # noqa: PLC0415
+    from playwright.async_api import expect  # noqa: PLC0415
 
-        expect.set_options(timeout=10_000)
-        with Observer(broker).connect() as observer:
-            observer.publish(f"{BASE}/status", "online", retain=True)
-            observer.publish(f"{BASE}/state", json.dumps(STATE_READY), retain=True)
-            async with dashboard_process(config) as url, browser(chromium) as launched:
-                assert url.startswith("https://")
-                # The test's own CA is not the browser's: its errors are ignored, and the
-                # page is still a secure context (a Secure cookie is kept).
-                context = await launched.new_context(ignore_https_errors=True)
-                page = await context.new_page()
-                await page.goto(url)
-                await expect(page.locator("#state-word")).to_have_text("ready")
-                # Abort is there before any login; what moves the robot is not.
-                await expect(page.locator("#cmd-abort")).to_be_visible()
-                await expect(page.locator("#cmd-feed")).to_be_hidden()
-                await page.click("#cmd-abort")
-                await expect(page.locator("#cmd-result")).to_contain_text("abort:")
-                await page.click("#login-open")
-                await page.fill("#password", PASSWORD)
-                await page.click("#login-submit")
-                await expect(page.locator("#cmd-feed")).to_be_visible()
-                [cookie] = [c for c in await context.cookies() if c["name"] == COOKIE]
-                assert cookie["secure"] is True
-                assert cookie["httpOnly"] is True
-                assert cookie["sameSite"] == "Strict"
-                await context.close()
-
-    run(body(), 90.0)
+    expect.set_options(timeout=10_000)
+    with Observer(broker).connect() as observer:
+        observer.publish(f"{BASE}/status", "online", retain=True)
+        observer.publish(f"{BASE}/state", json.dumps(STATE_READY), retain=True)
+        async with dashboard_process(config) as url, browser(chromium) as launched:
+            assert url.startswith("https://")
+            # The test's own CA is not the browser's: its errors are ignored, and the
+            # page is still a secure context (a Secure cookie is kept).
+            context = await launched.new_context(ignore_https_errors=True)
+            page = await context.new_page()
+            await page.goto(url)
+            await expect(page.locator("#state-word")).to_have_text("ready")
+            # Abort is there before any login; what moves the robot is not.
+            await expect(page.locator("#cmd-abort")).to_be_visible()
+            await expect(page.locator("#cmd-feed")).to_be_hidden()
+            await page.click("#cmd-abort")
+            await expect(page.locator("#cmd-result")).to_contain_text("abort:")
+            await page.click("#login-open")
+            await page.fill("#password", PASSWORD)
+            await page.click("#login-submit")
+            await expect(page.locator("#cmd-feed")).to_be_visible()
+            [cookie] = [c for c in await context.cookies() if c["name"] == COOKIE]
+            assert cookie["secure"] is True
+            assert cookie["httpOnly"] is True
+            assert cookie["sameSite"] == "Strict"
+            await context.close()
 
 
 def _port_of(config: Path) -> int:
@@ -854,61 +823,56 @@ STATE_READY = {
 }
 
 
-def test_the_page_says_a_state_it_cannot_read_and_a_rig_gone_silent(
-    tmp_path: Path, broker: Broker
+@pytest.mark.timeout(90)
+async def test_the_page_says_a_state_it_cannot_read_and_a_rig_gone_silent(
+    tmp_path: Path, broker: Broker, chromium: str
 ) -> None:
     """A state over the page's limit (the rig in fault, e-stop pressed) is said on the
     page, with its time, and the last readable one (ready, e-stop clear) is no longer
     shown as now; a rig whose state stops coming goes to "unknown" on its own."""
-    chromium = require_chromium()
     # The gateways' state period, as the dashboard reads it: stale after 3 × 0.2 + 2 s.
     config = dashboard_config(tmp_path, broker, extra="[service]\nstate_period_ms = 200\n")
     shots = Path(BROWSER_SHOTS) if BROWSER_SHOTS else tmp_path
 
-    async def body() -> None:
-        from playwright.async_api import expect  # noqa: PLC0415
+    from playwright.async_api import expect  # noqa: PLC0415
 
-        expect.set_options(timeout=10_000)
-        with Observer(broker).connect() as observer:
-            observer.publish(f"{BASE}/status", "online", retain=True)
-            async with dashboard_process(config) as url, browser(chromium) as launched:
-                page = await launched.new_page(viewport={"width": 1600, "height": 1000})
-                await page.goto(f"{url}#rig={RIG}")
-                observer.publish(f"{BASE}/state", json.dumps(STATE_READY), retain=True)
-                await expect(page.locator("#state-word")).to_have_text("ready")
-                await expect(page.locator("#robot")).to_contain_text("clear")
-                lift = page.locator('[data-sensor="lift"] .v')
-                await expect(lift).to_have_text("150.0")
+    expect.set_options(timeout=10_000)
+    with Observer(broker).connect() as observer:
+        observer.publish(f"{BASE}/status", "online", retain=True)
+        async with dashboard_process(config) as url, browser(chromium) as launched:
+            page = await launched.new_page(viewport={"width": 1600, "height": 1000})
+            await page.goto(f"{url}#rig={RIG}")
+            observer.publish(f"{BASE}/state", json.dumps(STATE_READY), retain=True)
+            await expect(page.locator("#state-word")).to_have_text("ready")
+            await expect(page.locator("#robot")).to_contain_text("clear")
+            lift = page.locator('[data-sensor="lift"] .v')
+            await expect(lift).to_have_text("150.0")
 
-                fault = {
-                    **STATE_READY,
-                    "state": "fault",
-                    "why": ["e-stop pressed"] + ["label " + "x" * 1000] * 300,
-                    "robot": {**STATE_READY["robot"], "estop": True},
-                }
-                too_large = json.dumps(fault)
-                assert len(too_large) > 256 * 1024
-                observer.publish(f"{BASE}/state", too_large, retain=True)
-                why = page.locator("#why")
-                await expect(why).to_contain_text(f"state of rig {RIG} too large (")
-                await expect(why).to_contain_text(" since ")
-                await expect(page.locator("#state-word")).to_have_text("state unknown")
-                await expect(page.locator("#robot")).not_to_contain_text("clear")
-                await expect(page.locator("#robot")).to_contain_text("unknown")
-                rig = page.locator(f'.rig-btn[data-rig="{RIG}"]')
-                await expect(rig).to_contain_text("state unreadable")
-                await page.screenshot(path=str(shots / "dashboard-state-too-large.png"))
+            fault = {
+                **STATE_READY,
+                "state": "fault",
+                "why": ["e-stop pressed"] + ["label " + "x" * 1000] * 300,
+                "robot": {**STATE_READY["robot"], "estop": True},
+            }
+            too_large = json.dumps(fault)
+            assert len(too_large) > 256 * 1024
+            observer.publish(f"{BASE}/state", too_large, retain=True)
+            why = page.locator("#why")
+            await expect(why).to_contain_text(f"state of rig {RIG} too large (")
+            await expect(why).to_contain_text(" since ")
+            await expect(page.locator("#state-word")).to_have_text("state unknown")
+            await expect(page.locator("#robot")).not_to_contain_text("clear")
+            await expect(page.locator("#robot")).to_contain_text("unknown")
+            rig = page.locator(f'.rig-btn[data-rig="{RIG}"]')
+            await expect(rig).to_contain_text("state unreadable")
+            await page.screenshot(path=str(shots / "dashboard-state-too-large.png"))
 
-                # A readable state again, then silence.
-                observer.publish(f"{BASE}/state", json.dumps(STATE_READY), retain=True)
-                await expect(page.locator("#state-word")).to_have_text("ready")
-                await expect(why).to_contain_text(f"no state from rig {RIG} for ")
-                await expect(page.locator("#state-word")).to_have_text("state unknown")
-                await expect(lift).to_have_text("—")
-                await expect(page.locator('[data-sensor="lift"] .age')).to_contain_text(
-                    "no value for"
-                )
-                await expect(rig).to_contain_text("no news")
-                await page.screenshot(path=str(shots / "dashboard-rig-silent.png"))
-
-    run(body(), 90.0)
+            # A readable state again, then silence.
+            observer.publish(f"{BASE}/state", json.dumps(STATE_READY), retain=True)
+            await expect(page.locator("#state-word")).to_have_text("ready")
+            await expect(why).to_contain_text(f"no state from rig {RIG} for ")
+            await expect(page.locator("#state-word")).to_have_text("state unknown")
+            await expect(lift).to_have_text("—")
+            await expect(page.locator('[data-sensor="lift"] .age')).to_contain_text("no value for")
+            await expect(rig).to_contain_text("no news")
+            await page.screenshot(path=str(shots / "dashboard-rig-silent.png"))

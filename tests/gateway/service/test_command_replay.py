@@ -21,7 +21,7 @@ from drivers.mqtt import MqttLink
 from gateway.dashboard import actions
 from tests.support.broker import Broker, Observer
 from tests.support.cli import RODFEED
-from tests.support.gateway_harness import run, running_system, wait_for
+from tests.support.gateway_harness import running_system, wait_for
 
 KEY = b"one-key-for-the-whole-fleet-0123456789"
 ZERO = (RODFEED, "command", "zero", "sensor=lift", "value=150")
@@ -52,31 +52,28 @@ def _teach(rig: str, label: str) -> bytes:
     return json.dumps(payload).encode()
 
 
-def test_what_the_dashboard_signed_for_one_rig_another_rig_refuses(
+async def test_what_the_dashboard_signed_for_one_rig_another_rig_refuses(
     tmp_path: Path, model: Path, broker: Broker
 ) -> None:
-    async def body() -> None:
-        link = _keyed(tmp_path, broker, "rig-b")
-        with Observer(broker).connect("rodfeed/rig-b/cmd/+/result") as observer:
-            async with running_system(tmp_path, model=model, mqtt=link) as system:
-                await wait_for(lambda: link.connected, 5.0, "link")
-                observer.publish("rodfeed/rig-b/cmd/teach", _teach("rig-a", "for-a"))
-                refused = await _answer(observer, "rig-b", "teach", 1)
-                assert refused["ok"] is False, refused
-                assert "another rig" in refused["error"]
-                assert "'rig-a'" in refused["error"]
-                teaching = Path(system.config.paths.state_dir) / "teach.csv"
-                assert not teaching.exists()
-                # Signed for rig-b, by the same page with the same key: carried out.
-                observer.publish("rodfeed/rig-b/cmd/teach", _teach("rig-b", "for-b"))
-                done = await _answer(observer, "rig-b", "teach", 2)
-                assert done["ok"] is True, done
-                assert "for-b" in teaching.read_text()
-
-    run(body())
+    link = _keyed(tmp_path, broker, "rig-b")
+    with Observer(broker).connect("rodfeed/rig-b/cmd/+/result") as observer:
+        async with running_system(tmp_path, model=model, mqtt=link) as system:
+            await wait_for(lambda: link.connected, 5.0, "link")
+            observer.publish("rodfeed/rig-b/cmd/teach", _teach("rig-a", "for-a"))
+            refused = await _answer(observer, "rig-b", "teach", 1)
+            assert refused["ok"] is False, refused
+            assert "another rig" in refused["error"]
+            assert "'rig-a'" in refused["error"]
+            teaching = Path(system.config.paths.state_dir) / "teach.csv"
+            assert not teaching.exists()
+            # Signed for rig-b, by the same page with the same key: carried out.
+            observer.publish("rodfeed/rig-b/cmd/teach", _teach("rig-b", "for-b"))
+            done = await _answer(observer, "rig-b", "teach", 2)
+            assert done["ok"] is True, done
+            assert "for-b" in teaching.read_text()
 
 
-def test_a_signed_zero_accepted_before_a_restart_is_refused_after_it(
+async def test_a_signed_zero_accepted_before_a_restart_is_refused_after_it(
     tmp_path: Path, model: Path, broker: Broker
 ) -> None:
     """`rodfeed command zero sensor=lift value=150`, signed, carried out; the gateway
@@ -111,9 +108,9 @@ def test_a_signed_zero_accepted_before_a_restart_is_refused_after_it(
                 observer.publish(f"rodfeed/{RIG}/cmd/zero", payload)
                 return await _answer(observer, RIG, "zero", 1)
 
-    payload = run(first())
+    payload = await first()
     zeroed = json.loads(calibration.read_text())["lift"]
-    replay = run(second(payload))
+    replay = await second(payload)
     assert replay["ok"] is False, replay
     assert "used before" in replay["error"]
     assert json.loads(calibration.read_text())["lift"] == zeroed

@@ -16,10 +16,10 @@ from drivers.can.frames import PlcCommand
 from drivers.efort.fake_robot import Faults
 from drivers.sim.faults import ImplausibleValue, StalePdo
 from tests.support.cli import lines, rodfeed
-from tests.support.gateway_harness import finished, run, running_system, wait_for
+from tests.support.gateway_harness import finished, running_system, wait_for
 
 
-def test_full_feed_cycle_target_equals_predict(tmp_path: Path, model: Path) -> None:
+async def test_full_feed_cycle_target_equals_predict(tmp_path: Path, model: Path) -> None:
     async def body() -> None:
         async with running_system(tmp_path, model=model) as system:
             assert await system.feed(PlcCommand.FEED, rod=5) == [0x00, 0x01, 0x02]
@@ -30,7 +30,7 @@ def test_full_feed_cycle_target_equals_predict(tmp_path: Path, model: Path) -> N
             assert received.command == 1
             return sensors, received.pose, record.arrived
 
-    sensors, sent, arrived = run(body())
+    sensors, sent, arrived = await body()
     predicted = lines(
         rodfeed(
             "predict",
@@ -54,13 +54,10 @@ def test_full_feed_cycle_target_equals_predict(tmp_path: Path, model: Path) -> N
     assert arrived is not None
 
 
-def test_unload_is_the_same_cycle(tmp_path: Path, model: Path) -> None:
-    async def body() -> None:
-        async with running_system(tmp_path, model=model) as system:
-            assert await system.feed(PlcCommand.UNLOAD) == [0x00, 0x01, 0x02]
-            assert system.robot.received[-1].command == 2
-
-    run(body())
+async def test_unload_is_the_same_cycle(tmp_path: Path, model: Path) -> None:
+    async with running_system(tmp_path, model=model) as system:
+        assert await system.feed(PlcCommand.UNLOAD) == [0x00, 0x01, 0x02]
+        assert system.robot.received[-1].command == 2
 
 
 @pytest.mark.parametrize(
@@ -72,184 +69,144 @@ def test_unload_is_the_same_cycle(tmp_path: Path, model: Path) -> None:
         (Faults(alarm="axis 3 overload"), "alarm"),
     ],
 )
-def test_robot_not_ready_is_refused_and_nothing_moves(
+async def test_robot_not_ready_is_refused_and_nothing_moves(
     tmp_path: Path, model: Path, fault: Faults, why: str
 ) -> None:
-    async def body() -> None:
-        async with running_system(tmp_path, model=model, faults=fault) as system:
-            assert await system.feed() == [0x83]
-            assert system.robot.received == []
-            assert why in system.gateway.history[-1].message.lower()
-
-    run(body())
+    async with running_system(tmp_path, model=model, faults=fault) as system:
+        assert await system.feed() == [0x83]
+        assert system.robot.received == []
+        assert why in system.gateway.history[-1].message.lower()
 
 
-def test_stale_sensor_is_refused(tmp_path: Path, model: Path) -> None:
-    async def body() -> None:
-        async with running_system(
-            tmp_path, model=model, rig_faults=[StalePdo("translation", 1.0, 3600.0)]
-        ) as system:
-            await asyncio.sleep(1.3)
-            assert await system.feed() == [0x81]
-            assert "translation" in system.gateway.history[-1].message
-            assert system.robot.received == []
-
-    run(body())
+async def test_stale_sensor_is_refused(tmp_path: Path, model: Path) -> None:
+    async with running_system(
+        tmp_path, model=model, rig_faults=[StalePdo("translation", 1.0, 3600.0)]
+    ) as system:
+        await asyncio.sleep(1.3)
+        assert await system.feed() == [0x81]
+        assert "translation" in system.gateway.history[-1].message
+        assert system.robot.received == []
 
 
-def test_implausible_value_is_refused(tmp_path: Path, model: Path) -> None:
-    async def body() -> None:
-        async with running_system(
-            tmp_path, model=model, rig_faults=[ImplausibleValue("angle", 0.8, 3600.0, 150.0)]
-        ) as system:
-            await asyncio.sleep(1.0)
-            assert await system.feed() == [0x85]
-
-    run(body())
+async def test_implausible_value_is_refused(tmp_path: Path, model: Path) -> None:
+    async with running_system(
+        tmp_path, model=model, rig_faults=[ImplausibleValue("angle", 0.8, 3600.0, 150.0)]
+    ) as system:
+        await asyncio.sleep(1.0)
+        assert await system.feed() == [0x85]
 
 
-def test_out_of_range_is_refused(tmp_path: Path, model: Path) -> None:
-    async def body() -> None:
-        async with running_system(tmp_path, model=model, at=(405.0, 0.0, 10.0)) as system:
-            assert await system.feed() == [0x82]
-
-    run(body())
+async def test_out_of_range_is_refused(tmp_path: Path, model: Path) -> None:
+    async with running_system(tmp_path, model=model, at=(405.0, 0.0, 10.0)) as system:
+        assert await system.feed() == [0x82]
 
 
-def test_no_model_is_no_compensation(tmp_path: Path) -> None:
-    async def body() -> None:
-        async with running_system(tmp_path, model=None) as system:
-            assert await system.feed() == [0x84]
-            assert system.gateway.state.value == "degraded"
-
-    run(body())
+async def test_no_model_is_no_compensation(tmp_path: Path) -> None:
+    async with running_system(tmp_path, model=None) as system:
+        assert await system.feed() == [0x84]
+        assert system.gateway.state.value == "degraded"
 
 
-def test_robot_never_acknowledges(tmp_path: Path, model: Path) -> None:
-    async def body() -> None:
-        async with running_system(
-            tmp_path, model=model, faults=Faults(never_acknowledge=True)
-        ) as system:
-            assert await system.feed() == [0x00, 0x86]
-            assert len(system.robot.received) == 1
-
-    run(body())
+async def test_robot_never_acknowledges(tmp_path: Path, model: Path) -> None:
+    async with running_system(
+        tmp_path, model=model, faults=Faults(never_acknowledge=True)
+    ) as system:
+        assert await system.feed() == [0x00, 0x86]
+        assert len(system.robot.received) == 1
 
 
-def test_link_dropped_mid_handshake(tmp_path: Path, model: Path) -> None:
-    async def body() -> None:
-        async with running_system(
-            tmp_path, model=model, faults=Faults(drop_mid_handshake=True)
-        ) as system:
-            answers = await system.feed()
-            assert answers[-1] == 0x86
-            assert len(system.robot.received) == 1
-            # The robot may act on the unacknowledged target: no second one is written.
-            system.robot.faults.drop_mid_handshake = False
-            assert await system.feed() == [0x83]
-            assert len(system.robot.received) == 1
-
-    run(body())
+async def test_link_dropped_mid_handshake(tmp_path: Path, model: Path) -> None:
+    async with running_system(
+        tmp_path, model=model, faults=Faults(drop_mid_handshake=True)
+    ) as system:
+        answers = await system.feed()
+        assert answers[-1] == 0x86
+        assert len(system.robot.received) == 1
+        # The robot may act on the unacknowledged target: no second one is written.
+        system.robot.faults.drop_mid_handshake = False
+        assert await system.feed() == [0x83]
+        assert len(system.robot.received) == 1
 
 
-def test_abort_stops_waiting(tmp_path: Path, model: Path) -> None:
-    async def body() -> None:
-        async with running_system(
-            tmp_path, model=model, faults=Faults(acknowledge_delay_ms=400)
-        ) as system:
-            seq, abort_seq = await system.abort_once_written()
-            answers = await system.wait_answer(seq, finished)
-            assert answers[-1] == 0x87
-            assert system.answers_for(abort_seq) == [0x87]
-
-    run(body())
+async def test_abort_stops_waiting(tmp_path: Path, model: Path) -> None:
+    async with running_system(
+        tmp_path, model=model, faults=Faults(acknowledge_delay_ms=400)
+    ) as system:
+        seq, abort_seq = await system.abort_once_written()
+        answers = await system.wait_answer(seq, finished)
+        assert answers[-1] == 0x87
+        assert system.answers_for(abort_seq) == [0x87]
 
 
-def test_retransmission_is_acted_on_once(tmp_path: Path, model: Path) -> None:
-    async def body() -> None:
-        async with running_system(tmp_path, model=model) as system:
-            seq = await system.request(rod=3)
-            await system.wait_answer(seq, finished)
-            await system.request(rod=3, sequence=seq)
-            await wait_for(lambda: len(system.answers_for(seq)) == 6, 3.0, "answers repeated")
-            assert system.answers_for(seq) == [0x00, 0x01, 0x02] * 2
-            assert len(system.robot.received) == 1
-
-    run(body())
+async def test_retransmission_is_acted_on_once(tmp_path: Path, model: Path) -> None:
+    async with running_system(tmp_path, model=model) as system:
+        seq = await system.request(rod=3)
+        await system.wait_answer(seq, finished)
+        await system.request(rod=3, sequence=seq)
+        await wait_for(lambda: len(system.answers_for(seq)) == 6, 3.0, "answers repeated")
+        assert system.answers_for(seq) == [0x00, 0x01, 0x02] * 2
+        assert len(system.robot.received) == 1
 
 
-def test_state_machine_names_its_state(tmp_path: Path, model: Path) -> None:
-    async def body() -> None:
-        async with running_system(
-            tmp_path, model=model, faults=Faults(acknowledge_delay_ms=300)
-        ) as system:
-            assert system.gateway.state.value == "ready"
-            seq = await system.request()
-            await wait_for(lambda: system.gateway.state.value == "feeding", 2.0, "feeding")
-            await system.wait_answer(seq, finished)
-            await wait_for(lambda: system.gateway.state.value == "ready", 2.0, "ready again")
-            system.robot.faults.estop = True
-            await wait_for(lambda: system.gateway.state.value == "degraded", 2.0, "degraded")
-            state = system.gateway.state_json()
-            assert state["robot"]["estop"] is True
-            assert set(state["sensors"]) == {"lift", "translation", "angle"}
-            json.dumps(state)
-
-    run(body())
+async def test_state_machine_names_its_state(tmp_path: Path, model: Path) -> None:
+    async with running_system(
+        tmp_path, model=model, faults=Faults(acknowledge_delay_ms=300)
+    ) as system:
+        assert system.gateway.state.value == "ready"
+        seq = await system.request()
+        await wait_for(lambda: system.gateway.state.value == "feeding", 2.0, "feeding")
+        await system.wait_answer(seq, finished)
+        await wait_for(lambda: system.gateway.state.value == "ready", 2.0, "ready again")
+        system.robot.faults.estop = True
+        await wait_for(lambda: system.gateway.state.value == "degraded", 2.0, "degraded")
+        state = system.gateway.state_json()
+        assert state["robot"]["estop"] is True
+        assert set(state["sensors"]) == {"lift", "translation", "angle"}
+        json.dumps(state)
 
 
 @pytest.mark.vcan
-def test_full_feed_cycle_on_socketcan_vcan(tmp_path: Path, model: Path) -> None:
+async def test_full_feed_cycle_on_socketcan_vcan(tmp_path: Path, model: Path) -> None:
     from drivers.can.vcan import vcan_available  # noqa: PLC0415
 
     if not vcan_available("vcan0"):
         pytest.skip("no vcan0 here; tests/uml/run-vcan-tests.sh runs these in user-mode Linux")
 
-    async def body() -> None:
-        async with running_system(
-            tmp_path, model=model, interface="socketcan", channel="vcan0"
-        ) as system:
-            assert await system.feed(PlcCommand.FEED) == [0x00, 0x01, 0x02]
-            seq = await system.request(rod=2)
-            await system.wait_answer(seq, finished)
-            await system.request(rod=2, sequence=seq)
-            await wait_for(lambda: len(system.answers_for(seq)) == 6, 3.0, "answers repeated")
-            assert len(system.robot.received) == 2
-
-    run(body())
+    async with running_system(
+        tmp_path, model=model, interface="socketcan", channel="vcan0"
+    ) as system:
+        assert await system.feed(PlcCommand.FEED) == [0x00, 0x01, 0x02]
+        seq = await system.request(rod=2)
+        await system.wait_answer(seq, finished)
+        await system.request(rod=2, sequence=seq)
+        await wait_for(lambda: len(system.answers_for(seq)) == 6, 3.0, "answers repeated")
+        assert len(system.robot.received) == 2
 
 
-def test_a_replaced_sensor_is_refused_until_zeroed(tmp_path: Path, model: Path) -> None:
-    async def body() -> None:
-        extra = (
-            "[sensors.angle]\nreplaced_at = 2026-01-01\n[maintenance]\n"
-            "last_reassembly = 2026-01-01\n"
-        )
-        async with running_system(tmp_path, model=model, extra_config=extra) as system:
-            warnings, blocking = system.gateway.calibration_problems()
-            assert "angle" in blocking
-            assert "lift" in warnings  # never zeroed since the reassembly
-            assert await system.feed() == [0x85]
-            assert "replaced" in system.gateway.history[-1].message
-            assert system.gateway.state.value == "degraded"
-            reading = system.gateway.tracker.snapshot(time.monotonic()).angle
-            await system.gateway.zero("angle", float(reading.value))
-            assert "angle" not in system.gateway.calibration_problems()[1]
-            assert await system.feed() == [0x00, 0x01, 0x02]
-
-    run(body())
+async def test_a_replaced_sensor_is_refused_until_zeroed(tmp_path: Path, model: Path) -> None:
+    extra = (
+        "[sensors.angle]\nreplaced_at = 2026-01-01\n[maintenance]\nlast_reassembly = 2026-01-01\n"
+    )
+    async with running_system(tmp_path, model=model, extra_config=extra) as system:
+        warnings, blocking = system.gateway.calibration_problems()
+        assert "angle" in blocking
+        assert "lift" in warnings  # never zeroed since the reassembly
+        assert await system.feed() == [0x85]
+        assert "replaced" in system.gateway.history[-1].message
+        assert system.gateway.state.value == "degraded"
+        reading = system.gateway.tracker.snapshot(time.monotonic()).angle
+        await system.gateway.zero("angle", float(reading.value))
+        assert "angle" not in system.gateway.calibration_problems()[1]
+        assert await system.feed() == [0x00, 0x01, 0x02]
 
 
-def test_teach_then_refit_without_enough_points_is_an_error(tmp_path: Path) -> None:
+async def test_teach_then_refit_without_enough_points_is_an_error(tmp_path: Path) -> None:
     from gateway.service.root import GatewayCommandError  # noqa: PLC0415
 
-    async def body() -> None:
-        async with running_system(tmp_path, model=None) as system:
-            point = await system.gateway.teach("first")
-            assert point["label"] == "first"
-            with pytest.raises(GatewayCommandError, match="refit failed"):
-                await system.gateway.teach("second", refit=True)
-            rows = (Path(system.config.paths.state_dir) / "teach.csv").read_text().splitlines()
-            assert len(rows) == 3  # header and both points, whatever the refit said
-
-    run(body())
+    async with running_system(tmp_path, model=None) as system:
+        point = await system.gateway.teach("first")
+        assert point["label"] == "first"
+        with pytest.raises(GatewayCommandError, match="refit failed"):
+            await system.gateway.teach("second", refit=True)
+        rows = (Path(system.config.paths.state_dir) / "teach.csv").read_text().splitlines()
+        assert len(rows) == 3  # header and both points, whatever the refit said

@@ -20,7 +20,7 @@ from drivers.can.frames import PlcCommand
 from drivers.mqtt import MqttLink
 from tests.support.broker import Broker, BrokerFactory, Observer
 from tests.support.cli import RODFEED
-from tests.support.gateway_harness import finished, run, running_system
+from tests.support.gateway_harness import finished, running_system
 from tests.support.paths import ROOT
 
 RIG = "zdy4500lk-01"
@@ -48,174 +48,152 @@ def retained_on(topic: str):  # type: ignore[no-untyped-def]
     return lambda messages: any(m.topic == topic and m.retain for m in messages)
 
 
-def test_a_feed_is_reported_on_mqtt(tmp_path: Path, model: Path, broker: Broker) -> None:
-    async def body() -> None:
-        link = MqttLink(broker.mqtt_config(), RIG)
-        with Observer(broker).connect(f"{BASE}/#") as observer:
-            async with running_system(tmp_path, model=model, mqtt=link) as system:
-                await observer.wait_for(
-                    lambda m: (
-                        [x.text() for x in m if x.topic == f"{BASE}/status"][-1:] == ["online"]
-                    ),
-                    what="online",
-                )
-                assert await system.feed(rod=9) == [0x00, 0x01, 0x02]
-                await observer.wait_for(
-                    has_events("requested", "sent", "accepted", "placed"), what="feed events"
-                )
-                await observer.wait_for(
-                    lambda m: any(x.topic == f"{BASE}/target" for x in m), what="target"
-                )
-                target = json.loads(observer.on(f"{BASE}/target")[-1].payload)
-                assert target["method"] == "paper"
-                assert set(target["corrected"]) == set("xyzabc")
-                await observer.wait_for(
-                    lambda m: any(x.topic == f"{BASE}/sensors" for x in m), what="sensors"
-                )
-                state = json.loads(observer.on(f"{BASE}/state")[-1].payload)
-                assert state["state"] in ("ready", "feeding")
-                assert state["model"]["method"] == "paper"
-                placed = [e for e in events(observer) if e["event"] == "placed"][-1]
-                assert placed["rod"] == 9
-            # A late subscriber sees what a dashboard needs, retained.
-            with Observer(broker).connect(f"{BASE}/#") as late:
-                await late.wait_for(retained_on(f"{BASE}/target"), what="retained target")
-                await late.wait_for(retained_on(f"{BASE}/state"), what="retained state")
-                status = [m.text() for m in late.on(f"{BASE}/status")]
-                assert status == ["offline"]  # the gateway stopped cleanly
-
-    run(body())
+async def test_a_feed_is_reported_on_mqtt(tmp_path: Path, model: Path, broker: Broker) -> None:
+    link = MqttLink(broker.mqtt_config(), RIG)
+    with Observer(broker).connect(f"{BASE}/#") as observer:
+        async with running_system(tmp_path, model=model, mqtt=link) as system:
+            await observer.wait_for(
+                lambda m: [x.text() for x in m if x.topic == f"{BASE}/status"][-1:] == ["online"],
+                what="online",
+            )
+            assert await system.feed(rod=9) == [0x00, 0x01, 0x02]
+            await observer.wait_for(
+                has_events("requested", "sent", "accepted", "placed"), what="feed events"
+            )
+            await observer.wait_for(
+                lambda m: any(x.topic == f"{BASE}/target" for x in m), what="target"
+            )
+            target = json.loads(observer.on(f"{BASE}/target")[-1].payload)
+            assert target["method"] == "paper"
+            assert set(target["corrected"]) == set("xyzabc")
+            await observer.wait_for(
+                lambda m: any(x.topic == f"{BASE}/sensors" for x in m), what="sensors"
+            )
+            state = json.loads(observer.on(f"{BASE}/state")[-1].payload)
+            assert state["state"] in ("ready", "feeding")
+            assert state["model"]["method"] == "paper"
+            placed = [e for e in events(observer) if e["event"] == "placed"][-1]
+            assert placed["rod"] == 9
+        # A late subscriber sees what a dashboard needs, retained.
+        with Observer(broker).connect(f"{BASE}/#") as late:
+            await late.wait_for(retained_on(f"{BASE}/target"), what="retained target")
+            await late.wait_for(retained_on(f"{BASE}/state"), what="retained state")
+            status = [m.text() for m in late.on(f"{BASE}/status")]
+            assert status == ["offline"]  # the gateway stopped cleanly
 
 
-def test_refusals_are_events_with_their_reason(tmp_path: Path, broker: Broker) -> None:
-    async def body() -> None:
-        link = MqttLink(broker.mqtt_config(), RIG)
-        with Observer(broker).connect(f"{BASE}/events") as observer:
-            async with running_system(tmp_path, model=None, mqtt=link) as system:
-                assert await system.feed() == [0x84]
-                await observer.wait_for(has_events("refused"), what="refused event")
-        refused = [e for e in events(observer) if e["event"] == "refused"][-1]
-        assert refused["reason"] == 0x84
-        assert refused["reason_name"] == "no_compensation"
-
-    run(body())
+async def test_refusals_are_events_with_their_reason(tmp_path: Path, broker: Broker) -> None:
+    link = MqttLink(broker.mqtt_config(), RIG)
+    with Observer(broker).connect(f"{BASE}/events") as observer:
+        async with running_system(tmp_path, model=None, mqtt=link) as system:
+            assert await system.feed() == [0x84]
+            await observer.wait_for(has_events("refused"), what="refused event")
+    refused = [e for e in events(observer) if e["event"] == "refused"][-1]
+    assert refused["reason"] == 0x84
+    assert refused["reason_name"] == "no_compensation"
 
 
-def test_motion_commands_need_permission_and_credentials(
+async def test_motion_commands_need_permission_and_credentials(
     tmp_path: Path, model: Path, broker_factory: BrokerFactory
 ) -> None:
     secured = broker_factory(credentials=("rig", "s3cret"))
 
-    async def body() -> None:
-        link = MqttLink(secured.mqtt_config(allow_motion_commands=True), RIG)
-        with Observer(secured).connect(f"{BASE}/cmd/+/result") as observer:
-            async with running_system(tmp_path, model=model, mqtt=link) as system:
-                await asyncio.sleep(0.3)
-                observer.publish(f"{BASE}/cmd/feed", json.dumps({"id": "f1", "rod": 4}))
-                await observer.wait_for(
-                    lambda m: any(x.topic == f"{BASE}/cmd/feed/result" for x in m),
-                    10.0,
-                    "feed result",
-                )
-                result = json.loads(observer.on(f"{BASE}/cmd/feed/result")[-1].payload)
-                assert result["id"] == "f1"
-                assert result["ok"] is True, result
-                assert result["result"]["outcome"] == "placed"
-                assert len(system.robot.received) == 1
-
-    run(body())
+    link = MqttLink(secured.mqtt_config(allow_motion_commands=True), RIG)
+    with Observer(secured).connect(f"{BASE}/cmd/+/result") as observer:
+        async with running_system(tmp_path, model=model, mqtt=link) as system:
+            await asyncio.sleep(0.3)
+            observer.publish(f"{BASE}/cmd/feed", json.dumps({"id": "f1", "rod": 4}))
+            await observer.wait_for(
+                lambda m: any(x.topic == f"{BASE}/cmd/feed/result" for x in m),
+                10.0,
+                "feed result",
+            )
+            result = json.loads(observer.on(f"{BASE}/cmd/feed/result")[-1].payload)
+            assert result["id"] == "f1"
+            assert result["ok"] is True, result
+            assert result["result"]["outcome"] == "placed"
+            assert len(system.robot.received) == 1
 
 
-def test_motion_commands_are_refused_without_credentials(
+async def test_motion_commands_are_refused_without_credentials(
     tmp_path: Path, model: Path, broker: Broker
 ) -> None:
-    async def body() -> None:
-        link = MqttLink(broker.mqtt_config(allow_motion_commands=True), RIG)
-        with Observer(broker).connect(f"{BASE}/cmd/+/result") as observer:
-            async with running_system(tmp_path, model=model, mqtt=link) as system:
-                await asyncio.sleep(0.3)
-                observer.publish(f"{BASE}/cmd/feed", json.dumps({"id": 7}))
-                await observer.wait_for(bool, what="result")
-                result = json.loads(observer.messages[-1].payload)
-                assert (result["id"], result["ok"]) == (7, False)
-                assert "credentials" in result["error"]
-                assert system.robot.received == []
-
-    run(body())
+    link = MqttLink(broker.mqtt_config(allow_motion_commands=True), RIG)
+    with Observer(broker).connect(f"{BASE}/cmd/+/result") as observer:
+        async with running_system(tmp_path, model=model, mqtt=link) as system:
+            await asyncio.sleep(0.3)
+            observer.publish(f"{BASE}/cmd/feed", json.dumps({"id": 7}))
+            await observer.wait_for(bool, what="result")
+            result = json.loads(observer.messages[-1].payload)
+            assert (result["id"], result["ok"]) == (7, False)
+            assert "credentials" in result["error"]
+            assert system.robot.received == []
 
 
-def test_teach_and_zero_commands(tmp_path: Path, model: Path, broker: Broker) -> None:
-    async def body() -> None:
-        link = MqttLink(broker.mqtt_config(allow_commissioning_commands=True), RIG)
-        with Observer(broker).connect(f"{BASE}/cmd/+/result", f"{BASE}/events") as observer:
-            async with running_system(tmp_path, model=model, mqtt=link) as system:
-                await asyncio.sleep(0.3)
-                observer.publish(
-                    f"{BASE}/cmd/teach", json.dumps({"id": "t1", "label": "line 100/20"})
-                )
-                observer.publish(
-                    f"{BASE}/cmd/zero", json.dumps({"id": "z1", "sensor": "lift", "value": 150.0})
-                )
-                observer.publish(
-                    f"{BASE}/cmd/zero", json.dumps({"id": "z2", "sensor": "depth", "value": 1.0})
-                )
-                await observer.wait_for(
-                    lambda m: sum(x.topic.endswith("/result") for x in m) >= 3, 10.0, "results"
-                )
-                results = {
-                    json.loads(x.payload)["id"]: json.loads(x.payload)
-                    for x in observer.messages
-                    if x.topic.endswith("/result")
-                }
-                assert results["t1"]["ok"] is True, results["t1"]
-                assert results["z1"]["ok"] is True, results["z1"]
-                assert results["z2"]["ok"] is False
-                state_dir = Path(system.config.paths.state_dir)
-                calibration = json.loads((state_dir / "calibration.json").read_text())
-                assert calibration["lift"]["zero_value"] == 150.0
-                reading = system.gateway.tracker.snapshot(time.monotonic()).lift
-                assert reading.value == pytest.approx(150.0)
-                await observer.wait_for(has_events("taught", "zeroed"), what="events")
-        teaching = parse_teaching_csv((state_dir / "teach.csv").read_text())
-        assert len(teaching) == 1
-        assert teaching.extra_columns == ("label", "taught_at")
-        assert teaching.extra_values[0][0] == "line 100/20"
-        assert teaching.poses[0][0] == pytest.approx(system.robot.pose.x_mm, abs=1e-3)
-
-    run(body())
+async def test_teach_and_zero_commands(tmp_path: Path, model: Path, broker: Broker) -> None:
+    link = MqttLink(broker.mqtt_config(allow_commissioning_commands=True), RIG)
+    with Observer(broker).connect(f"{BASE}/cmd/+/result", f"{BASE}/events") as observer:
+        async with running_system(tmp_path, model=model, mqtt=link) as system:
+            await asyncio.sleep(0.3)
+            observer.publish(f"{BASE}/cmd/teach", json.dumps({"id": "t1", "label": "line 100/20"}))
+            observer.publish(
+                f"{BASE}/cmd/zero", json.dumps({"id": "z1", "sensor": "lift", "value": 150.0})
+            )
+            observer.publish(
+                f"{BASE}/cmd/zero", json.dumps({"id": "z2", "sensor": "depth", "value": 1.0})
+            )
+            await observer.wait_for(
+                lambda m: sum(x.topic.endswith("/result") for x in m) >= 3, 10.0, "results"
+            )
+            results = {
+                json.loads(x.payload)["id"]: json.loads(x.payload)
+                for x in observer.messages
+                if x.topic.endswith("/result")
+            }
+            assert results["t1"]["ok"] is True, results["t1"]
+            assert results["z1"]["ok"] is True, results["z1"]
+            assert results["z2"]["ok"] is False
+            state_dir = Path(system.config.paths.state_dir)
+            calibration = json.loads((state_dir / "calibration.json").read_text())
+            assert calibration["lift"]["zero_value"] == 150.0
+            reading = system.gateway.tracker.snapshot(time.monotonic()).lift
+            assert reading.value == pytest.approx(150.0)
+            await observer.wait_for(has_events("taught", "zeroed"), what="events")
+    teaching = parse_teaching_csv((state_dir / "teach.csv").read_text())
+    assert len(teaching) == 1
+    assert teaching.extra_columns == ("label", "taught_at")
+    assert teaching.extra_values[0][0] == "line 100/20"
+    assert teaching.poses[0][0] == pytest.approx(system.robot.pose.x_mm, abs=1e-3)
 
 
-def test_broker_restart_mid_run_loses_nothing(
+async def test_broker_restart_mid_run_loses_nothing(
     tmp_path: Path, model: Path, broker_factory: BrokerFactory
 ) -> None:
     server = broker_factory(persistence=True)
 
-    async def body() -> None:
-        link = MqttLink(server.mqtt_config(), RIG, backoff_initial_s=0.05, backoff_max_s=0.2)
-        async with running_system(tmp_path, model=model, mqtt=link) as system:
-            with Observer(server, client_id="dash", clean_session=False).connect(
-                f"{BASE}/events"
-            ) as observer:
-                await asyncio.sleep(0.3)
-            # In a thread: stopping mosquitto blocks, and the encoders must stay fresh.
-            await asyncio.to_thread(server.stop)
+    link = MqttLink(server.mqtt_config(), RIG, backoff_initial_s=0.05, backoff_max_s=0.2)
+    async with running_system(tmp_path, model=model, mqtt=link) as system:
+        with Observer(server, client_id="dash", clean_session=False).connect(
+            f"{BASE}/events"
+        ) as observer:
             await asyncio.sleep(0.3)
-            # A feed while the broker is away: its events wait in the gateway's buffer.
-            seq = await system.request()
-            assert await system.wait_answer(seq, finished) == [0x00, 0x01, 0x02]
-            await asyncio.to_thread(server.start)
-            with Observer(server, client_id="dash", clean_session=False).connect(
-                f"{BASE}/events"
-            ) as observer:
-                await observer.wait_for(
-                    has_events("requested", "sent", "accepted", "placed"), 10.0, "buffered events"
-                )
-            with Observer(server).connect(f"{BASE}/state", f"{BASE}/status") as late:
-                await late.wait_for(retained_on(f"{BASE}/state"), 5.0, "state restored")
-                await late.wait_for(retained_on(f"{BASE}/status"), 5.0, "status restored")
-                assert [m.text() for m in late.on(f"{BASE}/status")] == ["online"]
-
-    run(body())
+        # In a thread: stopping mosquitto blocks, and the encoders must stay fresh.
+        await asyncio.to_thread(server.stop)
+        await asyncio.sleep(0.3)
+        # A feed while the broker is away: its events wait in the gateway's buffer.
+        seq = await system.request()
+        assert await system.wait_answer(seq, finished) == [0x00, 0x01, 0x02]
+        await asyncio.to_thread(server.start)
+        with Observer(server, client_id="dash", clean_session=False).connect(
+            f"{BASE}/events"
+        ) as observer:
+            await observer.wait_for(
+                has_events("requested", "sent", "accepted", "placed"), 10.0, "buffered events"
+            )
+        with Observer(server).connect(f"{BASE}/state", f"{BASE}/status") as late:
+            await late.wait_for(retained_on(f"{BASE}/state"), 5.0, "state restored")
+            await late.wait_for(retained_on(f"{BASE}/status"), 5.0, "status restored")
+            assert [m.text() for m in late.on(f"{BASE}/status")] == ["online"]
 
 
 def _service_config(tmp_path: Path, broker: Broker) -> Path:
@@ -332,7 +310,7 @@ asyncio.run(main())
 """
 
 
-def test_a_taught_point_survives_kill_9(tmp_path: Path, broker: Broker) -> None:
+async def test_a_taught_point_survives_kill_9(tmp_path: Path, broker: Broker) -> None:
     script = tmp_path / "teach_and_hang.py"
     script.write_text(TEACH_AND_HANG)
     process = subprocess.Popen(
@@ -352,11 +330,7 @@ def test_a_taught_point_survives_kill_9(tmp_path: Path, broker: Broker) -> None:
         with Observer(broker).connect(f"{BASE}/cmd/teach/result") as observer:
             for n in range(3):
                 observer.publish(f"{BASE}/cmd/teach", json.dumps({"id": n, "label": f"p{n}"}))
-
-            async def acknowledged() -> None:
-                await observer.wait_for(lambda m: len(m) >= 3, 10.0, "teach results")
-
-            asyncio.run(acknowledged())
+            await observer.wait_for(lambda m: len(m) >= 3, 10.0, "teach results")
             results = [json.loads(m.payload) for m in observer.messages]
         assert all(r["ok"] for r in results), results
         process.kill()  # no chance to flush anything
@@ -367,16 +341,13 @@ def test_a_taught_point_survives_kill_9(tmp_path: Path, broker: Broker) -> None:
     assert [v[0] for v in teaching.extra_values] == ["p0", "p1", "p2"]
 
 
-def test_mqtt_trouble_never_touches_the_can_side(
+async def test_mqtt_trouble_never_touches_the_can_side(
     tmp_path: Path, model: Path, broker: Broker
 ) -> None:
-    async def body() -> None:
-        link = MqttLink(broker.mqtt_config(), RIG, backoff_initial_s=0.05, backoff_max_s=0.2)
-        async with running_system(tmp_path, model=model, mqtt=link) as system:
-            await asyncio.to_thread(broker.kill)
-            await asyncio.sleep(0.3)
-            assert await system.feed(PlcCommand.FEED) == [0x00, 0x01, 0x02]
-            await asyncio.to_thread(broker.start)
-            assert await system.feed(PlcCommand.UNLOAD) == [0x00, 0x01, 0x02]
-
-    run(body())
+    link = MqttLink(broker.mqtt_config(), RIG, backoff_initial_s=0.05, backoff_max_s=0.2)
+    async with running_system(tmp_path, model=model, mqtt=link) as system:
+        await asyncio.to_thread(broker.kill)
+        await asyncio.sleep(0.3)
+        assert await system.feed(PlcCommand.FEED) == [0x00, 0x01, 0x02]
+        await asyncio.to_thread(broker.start)
+        assert await system.feed(PlcCommand.UNLOAD) == [0x00, 0x01, 0x02]

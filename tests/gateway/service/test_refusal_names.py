@@ -16,7 +16,7 @@ from drivers.sim.faults import ClearEmergency, RaiseEmergency
 from gateway.service.feed import FeedPlanner
 from gateway.shared import models
 from gateway.telemetry.discovery import LAST_FEED_OPTIONS
-from tests.support.gateway_harness import run, running_system, wait_for
+from tests.support.gateway_harness import running_system, wait_for
 
 
 def _plc_requests(page: bytes) -> dict[str, float]:
@@ -28,30 +28,25 @@ def _plc_requests(page: bytes) -> dict[str, float]:
     }
 
 
-def test_an_emcy_refusal_is_named_sensor_emergency_live(tmp_path: Path, model: Path) -> None:
-    async def body() -> None:
-        async with running_system(tmp_path, model=model) as system:
-            gateway = system.gateway
-            await system.rig_commands.put(RaiseEmergency("translation", 0x4210, 0x09))
-            await wait_for(lambda: bool(system.events_of("emergency")), 5.0, "the EMCY")
-            assert await system.feed() == [0x81]
-            (refused,) = system.events_of("refused")
-            assert refused["reason"] == 0x81
-            assert refused["reason_name"] == "sensor_emergency"
-            last = gateway.state_json()["last_feed"]
-            assert (last["outcome"], last["code"]) == ("sensor_emergency", 0x81)
-            assert _plc_requests(gateway.metrics.page().body) == {"sensor_emergency": 1.0}
-            await system.rig_commands.put(ClearEmergency("translation"))
-            await wait_for(
-                lambda: system.events_of("emergency")[-1]["active"] is False, 5.0, "reset"
-            )
-            assert await system.feed() == [0x00, 0x01, 0x02]
-            assert _plc_requests(gateway.metrics.page().body) == {
-                "sensor_emergency": 1.0,
-                "placed": 1.0,
-            }
-
-    run(body())
+async def test_an_emcy_refusal_is_named_sensor_emergency_live(tmp_path: Path, model: Path) -> None:
+    async with running_system(tmp_path, model=model) as system:
+        gateway = system.gateway
+        await system.rig_commands.put(RaiseEmergency("translation", 0x4210, 0x09))
+        await wait_for(lambda: bool(system.events_of("emergency")), 5.0, "the EMCY")
+        assert await system.feed() == [0x81]
+        (refused,) = system.events_of("refused")
+        assert refused["reason"] == 0x81
+        assert refused["reason_name"] == "sensor_emergency"
+        last = gateway.state_json()["last_feed"]
+        assert (last["outcome"], last["code"]) == ("sensor_emergency", 0x81)
+        assert _plc_requests(gateway.metrics.page().body) == {"sensor_emergency": 1.0}
+        await system.rig_commands.put(ClearEmergency("translation"))
+        await wait_for(lambda: system.events_of("emergency")[-1]["active"] is False, 5.0, "reset")
+        assert await system.feed() == [0x00, 0x01, 0x02]
+        assert _plc_requests(gateway.metrics.page().body) == {
+            "sensor_emergency": 1.0,
+            "placed": 1.0,
+        }
 
 
 def test_only_the_emergency_has_a_name_of_its_own(config: RodfeedConfig, model: Path) -> None:

@@ -28,7 +28,7 @@ from drivers.mqtt.commands import sign
 from gateway.errors import CommandError
 from tests.support.broker import Broker, Observer
 from tests.support.cli import INTERIOR, lines, rodfeed
-from tests.support.gateway_harness import finished, run, running_system, wait_for
+from tests.support.gateway_harness import finished, running_system, wait_for
 
 RIG = "zdy4500lk-01"
 BASE = f"rodfeed/{RIG}"
@@ -38,26 +38,21 @@ KEY = b"a-shared-secret-of-the-mine-0123456789"
 # -- 1. an abort ends the request in progress and every queued one ------------------------
 
 
-def test_an_abort_ends_the_queued_requests_too(tmp_path: Path, model: Path) -> None:
-    async def body() -> None:
-        async with running_system(
-            tmp_path, model=model, faults=Faults(acknowledge_delay_ms=1000)
-        ) as system:
-            first = await system.request(rod=1)
-            await wait_for(lambda: len(system.robot.received) == 1, 3.0, "first target")
-            second = await system.request(rod=2)
-            await asyncio.sleep(0.3)
-            abort = await system.request(PlcCommand.ABORT)
-            assert (await system.wait_answer(first, finished))[-1] == 0x87
-            assert await system.wait_answer(second, finished) == [0x87]
-            assert system.answers_for(abort) == [0x87]
-            await asyncio.sleep(1.5)  # the first target's late acknowledgement comes and goes
-            assert [r.pose.x_mm for r in system.robot.received] == [
-                system.robot.received[0].pose.x_mm
-            ]
-            assert len(system.robot.received) == 1  # nothing for the request queued behind
-
-    run(body())
+async def test_an_abort_ends_the_queued_requests_too(tmp_path: Path, model: Path) -> None:
+    async with running_system(
+        tmp_path, model=model, faults=Faults(acknowledge_delay_ms=1000)
+    ) as system:
+        first = await system.request(rod=1)
+        await wait_for(lambda: len(system.robot.received) == 1, 3.0, "first target")
+        second = await system.request(rod=2)
+        await asyncio.sleep(0.3)
+        abort = await system.request(PlcCommand.ABORT)
+        assert (await system.wait_answer(first, finished))[-1] == 0x87
+        assert await system.wait_answer(second, finished) == [0x87]
+        assert system.answers_for(abort) == [0x87]
+        await asyncio.sleep(1.5)  # the first target's late acknowledgement comes and goes
+        assert [r.pose.x_mm for r in system.robot.received] == [system.robot.received[0].pose.x_mm]
+        assert len(system.robot.received) == 1  # nothing for the request queued behind
 
 
 # -- 2. a model's numbers are bounded -----------------------------------------------------
@@ -87,20 +82,19 @@ def test_a_model_beyond_the_limits_is_refused_by_predict(
     assert len(result.stderr.strip().splitlines()) == 1
 
 
-def test_a_model_beyond_the_limits_never_reaches_the_robot(tmp_path: Path, model: Path) -> None:
+async def test_a_model_beyond_the_limits_never_reaches_the_robot(
+    tmp_path: Path, model: Path
+) -> None:
     path = _shifted_model(model, tmp_path, 1e6, resign=True)
 
-    async def body() -> None:
-        async with running_system(tmp_path, model=path) as system:
-            assert await system.feed() == [0x84]
-            assert system.robot.received == []
-            assert system.gateway.state.value == "degraded"
-            why = system.gateway.state_json()["why"]
-            assert any("target limit" in reason for reason in why), why
-            # The service is alive and answers the next request as well.
-            assert await system.feed() == [0x84]
-
-    run(body())
+    async with running_system(tmp_path, model=path) as system:
+        assert await system.feed() == [0x84]
+        assert system.robot.received == []
+        assert system.gateway.state.value == "degraded"
+        why = system.gateway.state_json()["why"]
+        assert any("target limit" in reason for reason in why), why
+        # The service is alive and answers the next request as well.
+        assert await system.feed() == [0x84]
 
 
 # -- 3. a malformed calibration.json never stops the service -----------------------------
@@ -115,7 +109,7 @@ BAD_CALIBRATIONS = {
 
 
 @pytest.mark.parametrize("kind", sorted(BAD_CALIBRATIONS))
-def test_a_malformed_calibration_file_degrades_and_is_kept(
+async def test_a_malformed_calibration_file_degrades_and_is_kept(
     tmp_path: Path, model: Path, kind: str
 ) -> None:
     state_dir = tmp_path / "state"
@@ -124,24 +118,21 @@ def test_a_malformed_calibration_file_degrades_and_is_kept(
     calibration.write_text(BAD_CALIBRATIONS[kind])
     before = calibration.read_bytes()
 
-    async def body() -> None:
-        async with running_system(tmp_path, model=model) as system:
-            assert await system.feed() == [0x85]
-            assert "calibration.json" in system.gateway.history[-1].message
-            assert system.robot.received == []
-            assert system.gateway.state.value == "degraded"
-            with pytest.raises(CommandError, match=r"calibration\.json"):
-                await system.gateway.zero("lift", 150.0)
-            # A reload reads it again and keeps running.
-            result = await system.gateway.reload()
-            assert "calibration.json" in (result["calibration_problem"] or "")
-            assert system.gateway.state.value == "degraded"
-            # Fixed by the operator: the next reload makes the rig ready again.
-            calibration.unlink()
-            await system.gateway.reload()
-            assert await system.feed() == [0x00, 0x01, 0x02]
-
-    run(body())
+    async with running_system(tmp_path, model=model) as system:
+        assert await system.feed() == [0x85]
+        assert "calibration.json" in system.gateway.history[-1].message
+        assert system.robot.received == []
+        assert system.gateway.state.value == "degraded"
+        with pytest.raises(CommandError, match=r"calibration\.json"):
+            await system.gateway.zero("lift", 150.0)
+        # A reload reads it again and keeps running.
+        result = await system.gateway.reload()
+        assert "calibration.json" in (result["calibration_problem"] or "")
+        assert system.gateway.state.value == "degraded"
+        # Fixed by the operator: the next reload makes the rig ready again.
+        calibration.unlink()
+        await system.gateway.reload()
+        assert await system.feed() == [0x00, 0x01, 0x02]
     assert not calibration.exists() or calibration.read_bytes() == before
 
 
@@ -165,56 +156,50 @@ async def _answer(observer: Observer, name: str, command_id: Any) -> dict[str, A
     return result
 
 
-def test_a_deeply_nested_retained_payload_cannot_stop_the_reader(
+async def test_a_deeply_nested_retained_payload_cannot_stop_the_reader(
     tmp_path: Path, broker: Broker
 ) -> None:
-    async def body() -> None:
-        link = MqttLink(broker.mqtt_config(allow_commissioning_commands=True), RIG)
-        with Observer(broker).connect(f"{BASE}/cmd/+/result") as observer:
-            observer.publish(f"{BASE}/cmd/zero", b"[" * 60_000, retain=True)
-            async with running_system(tmp_path, model=None, mqtt=link):
-                await observer.wait_for(
-                    lambda ms: any(b"nested deeper" in m.payload for m in ms), 10.0, "refusal"
-                )
-                observer.publish(f"{BASE}/cmd/abort", json.dumps({"id": "a1"}))
-                assert (await _answer(observer, "abort", "a1"))["ok"] is True
-                observer.publish(f"{BASE}/cmd/zero", b"", retain=True)  # cleared
-                observer.publish(f"{BASE}/cmd/reload", json.dumps({"id": "r1"}))
-                assert (await _answer(observer, "reload", "r1"))["ok"] is True
-                assert link.connected
-
-    run(body())
+    link = MqttLink(broker.mqtt_config(allow_commissioning_commands=True), RIG)
+    with Observer(broker).connect(f"{BASE}/cmd/+/result") as observer:
+        observer.publish(f"{BASE}/cmd/zero", b"[" * 60_000, retain=True)
+        async with running_system(tmp_path, model=None, mqtt=link):
+            await observer.wait_for(
+                lambda ms: any(b"nested deeper" in m.payload for m in ms), 10.0, "refusal"
+            )
+            observer.publish(f"{BASE}/cmd/abort", json.dumps({"id": "a1"}))
+            assert (await _answer(observer, "abort", "a1"))["ok"] is True
+            observer.publish(f"{BASE}/cmd/zero", b"", retain=True)  # cleared
+            observer.publish(f"{BASE}/cmd/reload", json.dumps({"id": "r1"}))
+            assert (await _answer(observer, "reload", "r1"))["ok"] is True
+            assert link.connected
 
 
-def test_state_changing_commands_are_off_by_default(
+async def test_state_changing_commands_are_off_by_default(
     tmp_path: Path, model: Path, broker: Broker
 ) -> None:
-    async def body() -> None:
-        link = MqttLink(broker.mqtt_config(), RIG)
-        with Observer(broker).connect(f"{BASE}/cmd/+/result") as observer:
-            async with running_system(tmp_path, model=model, mqtt=link) as system:
-                await wait_for(lambda: link.connected, 5.0, "link")
-                for n, (name, fields) in enumerate(
-                    [
-                        ("zero", {"sensor": "lift", "value": 200.0}),
-                        ("teach", {"label": "x"}),
-                        ("refit", {}),
-                        ("reload", {}),
-                    ]
-                ):
-                    observer.publish(f"{BASE}/cmd/{name}", json.dumps({"id": n, **fields}))
-                    answer = await _answer(observer, name, n)
-                    assert answer["ok"] is False
-                    assert "allow_commissioning_commands" in answer["error"]
-                state_dir = Path(system.config.paths.state_dir)
-                assert not (state_dir / "calibration.json").exists()
-                assert not (state_dir / "teach.csv").exists()
-                assert await system.feed() == [0x00, 0x01, 0x02]
-                assert system.gateway.history[-1].decision is not None
-                lift = system.gateway.history[-1].decision.sensors.height_mm
-                assert lift == pytest.approx(150.0, abs=0.1)  # not moved by 50 mm
-
-    run(body())
+    link = MqttLink(broker.mqtt_config(), RIG)
+    with Observer(broker).connect(f"{BASE}/cmd/+/result") as observer:
+        async with running_system(tmp_path, model=model, mqtt=link) as system:
+            await wait_for(lambda: link.connected, 5.0, "link")
+            for n, (name, fields) in enumerate(
+                [
+                    ("zero", {"sensor": "lift", "value": 200.0}),
+                    ("teach", {"label": "x"}),
+                    ("refit", {}),
+                    ("reload", {}),
+                ]
+            ):
+                observer.publish(f"{BASE}/cmd/{name}", json.dumps({"id": n, **fields}))
+                answer = await _answer(observer, name, n)
+                assert answer["ok"] is False
+                assert "allow_commissioning_commands" in answer["error"]
+            state_dir = Path(system.config.paths.state_dir)
+            assert not (state_dir / "calibration.json").exists()
+            assert not (state_dir / "teach.csv").exists()
+            assert await system.feed() == [0x00, 0x01, 0x02]
+            assert system.gateway.history[-1].decision is not None
+            lift = system.gateway.history[-1].decision.sensors.height_mm
+            assert lift == pytest.approx(150.0, abs=0.1)  # not moved by 50 mm
 
 
 def _signed(name: str, fields: dict[str, Any], *, key: bytes = KEY, **kw: Any) -> dict[str, Any]:
@@ -223,7 +208,7 @@ def _signed(name: str, fields: dict[str, Any], *, key: bytes = KEY, **kw: Any) -
     return sign(name, fields, key, rig=RIG, now=now, nonce=nonce)
 
 
-def test_with_a_key_only_signed_commands_are_carried_out(
+async def test_with_a_key_only_signed_commands_are_carried_out(
     tmp_path: Path, model: Path, broker_factory: Any
 ) -> None:
     secured = broker_factory(credentials=("rig", "s3cret"))
@@ -235,62 +220,56 @@ def test_with_a_key_only_signed_commands_are_carried_out(
         command_key_file=str(key_file),
     )
 
-    async def body() -> None:
-        link = MqttLink(config, RIG)
-        with Observer(secured).connect(f"{BASE}/cmd/+/result") as observer:
-            async with running_system(tmp_path, model=model, mqtt=link) as system:
-                await wait_for(lambda: link.connected, 5.0, "link")
-                publish = observer.publish
-                publish(f"{BASE}/cmd/zero", json.dumps({"id": 1, "sensor": "lift", "value": 150}))
-                assert "must be signed" in (await _answer(observer, "zero", 1))["error"]
-                good = _signed("zero", {"id": 2, "sensor": "lift", "value": 150.0})
-                publish(f"{BASE}/cmd/zero", json.dumps(good))
-                assert (await _answer(observer, "zero", 2))["ok"] is True
-                publish(f"{BASE}/cmd/zero", json.dumps({**good, "id": 2}))  # replayed
-                replay = await observer.wait_for(
-                    lambda ms: sum(m.topic.endswith("zero/result") for m in ms) >= 3, 10.0, "3"
-                )
-                assert "used before" in json.loads(replay[-1].payload)["error"]
-                stale = _signed(
-                    "zero",
-                    {"id": 3, "sensor": "lift", "value": 150.0},
-                    now=dt.datetime.now(dt.UTC) - dt.timedelta(seconds=90),
-                )
-                publish(f"{BASE}/cmd/zero", json.dumps(stale))
-                assert "off the gateway's clock" in (await _answer(observer, "zero", 3))["error"]
-                forged = _signed("zero", {"id": 4, "sensor": "lift", "value": 1.0}, key=b"x" * 32)
-                publish(f"{BASE}/cmd/zero", json.dumps(forged))
-                assert "does not match" in (await _answer(observer, "zero", 4))["error"]
-                moved = _signed("feed", {"id": 5, "rod": 1})
-                publish(f"{BASE}/cmd/unload", json.dumps({**moved, "id": 5}))
-                assert "must name itself" in (await _answer(observer, "unload", 5))["error"]
-                publish(f"{BASE}/cmd/feed", json.dumps({"id": 6, "rod": 1}))
-                assert "must be signed" in (await _answer(observer, "feed", 6))["error"]
-                assert system.robot.received == []
-                publish(f"{BASE}/cmd/feed", json.dumps(_signed("feed", {"id": 7, "rod": 1})))
-                placed = await _answer(observer, "feed", 7)
-                assert placed["ok"] is True, placed
-                assert len(system.robot.received) == 1
-                publish(f"{BASE}/cmd/abort", json.dumps({"id": 8}))  # abort needs no signature
-                assert (await _answer(observer, "abort", 8))["ok"] is True
-
-    run(body())
+    link = MqttLink(config, RIG)
+    with Observer(secured).connect(f"{BASE}/cmd/+/result") as observer:
+        async with running_system(tmp_path, model=model, mqtt=link) as system:
+            await wait_for(lambda: link.connected, 5.0, "link")
+            publish = observer.publish
+            publish(f"{BASE}/cmd/zero", json.dumps({"id": 1, "sensor": "lift", "value": 150}))
+            assert "must be signed" in (await _answer(observer, "zero", 1))["error"]
+            good = _signed("zero", {"id": 2, "sensor": "lift", "value": 150.0})
+            publish(f"{BASE}/cmd/zero", json.dumps(good))
+            assert (await _answer(observer, "zero", 2))["ok"] is True
+            publish(f"{BASE}/cmd/zero", json.dumps({**good, "id": 2}))  # replayed
+            replay = await observer.wait_for(
+                lambda ms: sum(m.topic.endswith("zero/result") for m in ms) >= 3, 10.0, "3"
+            )
+            assert "used before" in json.loads(replay[-1].payload)["error"]
+            stale = _signed(
+                "zero",
+                {"id": 3, "sensor": "lift", "value": 150.0},
+                now=dt.datetime.now(dt.UTC) - dt.timedelta(seconds=90),
+            )
+            publish(f"{BASE}/cmd/zero", json.dumps(stale))
+            assert "off the gateway's clock" in (await _answer(observer, "zero", 3))["error"]
+            forged = _signed("zero", {"id": 4, "sensor": "lift", "value": 1.0}, key=b"x" * 32)
+            publish(f"{BASE}/cmd/zero", json.dumps(forged))
+            assert "does not match" in (await _answer(observer, "zero", 4))["error"]
+            moved = _signed("feed", {"id": 5, "rod": 1})
+            publish(f"{BASE}/cmd/unload", json.dumps({**moved, "id": 5}))
+            assert "must name itself" in (await _answer(observer, "unload", 5))["error"]
+            publish(f"{BASE}/cmd/feed", json.dumps({"id": 6, "rod": 1}))
+            assert "must be signed" in (await _answer(observer, "feed", 6))["error"]
+            assert system.robot.received == []
+            publish(f"{BASE}/cmd/feed", json.dumps(_signed("feed", {"id": 7, "rod": 1})))
+            placed = await _answer(observer, "feed", 7)
+            assert placed["ok"] is True, placed
+            assert len(system.robot.received) == 1
+            publish(f"{BASE}/cmd/abort", json.dumps({"id": 8}))  # abort needs no signature
+            assert (await _answer(observer, "abort", 8))["ok"] is True
 
 
 # -- 6. teaching keeps the file valid ------------------------------------------------------
 
 
 @pytest.mark.parametrize("x_mm", [math.nan, 1e30])
-def test_a_bad_pose_is_never_taught(tmp_path: Path, x_mm: float) -> None:
-    async def body() -> None:
-        async with running_system(tmp_path, model=None) as system:
-            system.robot.pose = Pose(x_mm, 1345.0, 900.0, 0.0, 160.0, -90.0)
-            await asyncio.sleep(0.2)
-            with pytest.raises(CommandError, match="cannot teach"):
-                await system.gateway.teach("bad")
-            assert not (Path(system.config.paths.state_dir) / "teach.csv").exists()
-
-    run(body())
+async def test_a_bad_pose_is_never_taught(tmp_path: Path, x_mm: float) -> None:
+    async with running_system(tmp_path, model=None) as system:
+        system.robot.pose = Pose(x_mm, 1345.0, 900.0, 0.0, 160.0, -90.0)
+        await asyncio.sleep(0.2)
+        with pytest.raises(CommandError, match="cannot teach"):
+            await system.gateway.teach("bad")
+        assert not (Path(system.config.paths.state_dir) / "teach.csv").exists()
 
 
 @pytest.mark.parametrize(
@@ -302,37 +281,33 @@ def test_a_bad_pose_is_never_taught(tmp_path: Path, x_mm: float) -> None:
     ],
     ids=["documented-9-columns", "no-final-newline", "header-only"],
 )
-def test_teaching_appends_rows_that_keep_the_file_valid(tmp_path: Path, existing: str) -> None:
+async def test_teaching_appends_rows_that_keep_the_file_valid(
+    tmp_path: Path, existing: str
+) -> None:
     state_dir = tmp_path / "state"
     state_dir.mkdir()
     teach = state_dir / "teach.csv"
     teach.write_text(existing)
 
-    async def body() -> None:
-        async with running_system(tmp_path, model=None) as system:
-            await system.gateway.teach("p1")
-            await system.gateway.teach("p2")
-
-    run(body())
+    async with running_system(tmp_path, model=None) as system:
+        await system.gateway.teach("p1")
+        await system.gateway.teach("p2")
     text = teach.read_text()
     assert text.startswith(existing)
     teaching = parse_teaching_csv(text)
     assert len(teaching) == existing.count("\n") - 1 + (not existing.endswith("\n")) + 2
 
 
-def test_a_corrupt_teaching_file_is_refused_and_kept(tmp_path: Path) -> None:
+async def test_a_corrupt_teaching_file_is_refused_and_kept(tmp_path: Path) -> None:
     state_dir = tmp_path / "state"
     state_dir.mkdir()
     teach = state_dir / "teach.csv"
     teach.write_text(",".join(TEACHING_COLUMNS) + "\n1,2,oops,4,5,6,7,8,9\n")
     before = teach.read_bytes()
 
-    async def body() -> None:
-        async with running_system(tmp_path, model=None) as system:
-            with pytest.raises(CommandError, match=r"teach\.csv:2"):
-                await system.gateway.teach("p1")
-
-    run(body())
+    async with running_system(tmp_path, model=None) as system:
+        with pytest.raises(CommandError, match=r"teach\.csv:2"):
+            await system.gateway.teach("p1")
     assert teach.read_bytes() == before
 
 
@@ -340,82 +315,70 @@ def test_a_corrupt_teaching_file_is_refused_and_kept(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("fault", ["never_acknowledge", "drop_mid_handshake"])
-def test_one_unacknowledged_target_does_not_lock_out_later_feeds(
+async def test_one_unacknowledged_target_does_not_lock_out_later_feeds(
     tmp_path: Path, model: Path, fault: str
 ) -> None:
-    async def body() -> None:
-        async with running_system(tmp_path, model=model, faults=Faults(**{fault: True})) as system:
-            assert (await system.feed())[-1] == 0x86
-            assert system.gateway.state.value == "degraded"
-            assert any("never acknowledged" in w for w in system.gateway.state_json()["why"])
-            await system.robot.set_faults(**{fault: False})
-            # Idle for an acknowledgement timeout (600 ms here): the sequence is abandoned.
-            await wait_for(lambda: system.gateway.state.value == "ready", 5.0, "ready again")
-            assert await system.feed() == [0x00, 0x01, 0x02]
-            assert len(system.robot.received) == 2
-
-    run(body())
+    async with running_system(tmp_path, model=model, faults=Faults(**{fault: True})) as system:
+        assert (await system.feed())[-1] == 0x86
+        assert system.gateway.state.value == "degraded"
+        assert any("never acknowledged" in w for w in system.gateway.state_json()["why"])
+        await system.robot.set_faults(**{fault: False})
+        # Idle for an acknowledgement timeout (600 ms here): the sequence is abandoned.
+        await wait_for(lambda: system.gateway.state.value == "ready", 5.0, "ready again")
+        assert await system.feed() == [0x00, 0x01, 0x02]
+        assert len(system.robot.received) == 2
 
 
-def test_an_abort_abandons_a_stuck_handshake(tmp_path: Path, model: Path) -> None:
-    async def body() -> None:
-        async with running_system(
-            tmp_path, model=model, faults=Faults(never_acknowledge=True)
-        ) as system:
-            assert (await system.feed())[-1] == 0x86
-            await system.robot.set_faults(never_acknowledge=False)
-            await system.request(PlcCommand.ABORT)
-            await wait_for(lambda: system.gateway.state.value == "ready", 2.0, "ready")
-            assert await system.feed() == [0x00, 0x01, 0x02]
-
-    run(body())
+async def test_an_abort_abandons_a_stuck_handshake(tmp_path: Path, model: Path) -> None:
+    async with running_system(
+        tmp_path, model=model, faults=Faults(never_acknowledge=True)
+    ) as system:
+        assert (await system.feed())[-1] == 0x86
+        await system.robot.set_faults(never_acknowledge=False)
+        await system.request(PlcCommand.ABORT)
+        await wait_for(lambda: system.gateway.state.value == "ready", 2.0, "ready")
+        assert await system.feed() == [0x00, 0x01, 0x02]
 
 
 # -- 8. a single encoder jump is not believed ---------------------------------------------
 
 
-def test_a_single_encoder_jump_is_implausible_until_readings_agree(
+async def test_a_single_encoder_jump_is_implausible_until_readings_agree(
     tmp_path: Path, model: Path
 ) -> None:
-    async def body() -> None:
-        async with running_system(tmp_path, model=model) as system:
-            layout = CanLayout.from_config(system.config.can, system.config.sensors)
-            lift = system.config.sensors.lift
-            count = round((350.0 - lift.zero_value) / lift.coefficient) + lift.zero_count
-            await system.rig_port.send(encode_tpdo(lift.node_id, count, layout))
-            assert await system.feed() == [0x85]
-            assert "jumped" in system.gateway.history[-1].message
-            assert system.robot.received == []
-            # The rig's own PDOs agree again after stale_after_cycles readings.
-            await wait_for(lambda: system.gateway.state.value == "ready", 3.0, "believed")
-            assert await system.feed() == [0x00, 0x01, 0x02]
-            assert system.gateway.history[-1].decision is not None
-            height = system.gateway.history[-1].decision.sensors.height_mm
-            assert height == pytest.approx(150.0, abs=0.1)
-
-    run(body())
+    async with running_system(tmp_path, model=model) as system:
+        layout = CanLayout.from_config(system.config.can, system.config.sensors)
+        lift = system.config.sensors.lift
+        count = round((350.0 - lift.zero_value) / lift.coefficient) + lift.zero_count
+        await system.rig_port.send(encode_tpdo(lift.node_id, count, layout))
+        assert await system.feed() == [0x85]
+        assert "jumped" in system.gateway.history[-1].message
+        assert system.robot.received == []
+        # The rig's own PDOs agree again after stale_after_cycles readings.
+        await wait_for(lambda: system.gateway.state.value == "ready", 3.0, "believed")
+        assert await system.feed() == [0x00, 0x01, 0x02]
+        assert system.gateway.history[-1].decision is not None
+        height = system.gateway.history[-1].decision.sensors.height_mm
+        assert height == pytest.approx(150.0, abs=0.1)
 
 
 # -- 9. a full queue is busy, not "robot not ready" --------------------------------------
 
 
-def test_a_full_request_queue_is_answered_busy(tmp_path: Path, model: Path) -> None:
-    async def body() -> None:
-        async with running_system(
-            tmp_path,
-            model=model,
-            faults=Faults(acknowledge_delay_ms=500),
-            extra_config="max_queued_requests = 1\n",
-        ) as system:
-            first = await system.request()
-            await wait_for(lambda: len(system.robot.received) == 1, 3.0, "first target")
-            second = await system.request()
-            third = await system.request()
-            assert await system.wait_answer(third, finished) == [0x88]
-            assert await system.wait_answer(first, finished) == [0x00, 0x01, 0x02]
-            assert await system.wait_answer(second, finished) == [0x00, 0x01, 0x02]
-
-    run(body())
+async def test_a_full_request_queue_is_answered_busy(tmp_path: Path, model: Path) -> None:
+    async with running_system(
+        tmp_path,
+        model=model,
+        faults=Faults(acknowledge_delay_ms=500),
+        extra_config="max_queued_requests = 1\n",
+    ) as system:
+        first = await system.request()
+        await wait_for(lambda: len(system.robot.received) == 1, 3.0, "first target")
+        second = await system.request()
+        third = await system.request()
+        assert await system.wait_answer(third, finished) == [0x88]
+        assert await system.wait_answer(first, finished) == [0x00, 0x01, 0x02]
+        assert await system.wait_answer(second, finished) == [0x00, 0x01, 0x02]
 
 
 def test_fit_never_overwrites_its_input(tmp_path: Path, model: Path) -> None:

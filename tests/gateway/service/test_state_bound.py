@@ -15,12 +15,14 @@ import json
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 from drivers.mqtt import MqttLink
 from gateway.service.state import GatewayState
 from gateway.service.store import MAX_HEALTH_BYTES, StateStore, read_health
 from gateway.telemetry.publish import STATUS_CHARS, status_line
 from tests.support.broker import Broker, Observer
-from tests.support.gateway_harness import run, running_system
+from tests.support.gateway_harness import running_system
 from tests.support.state_document import WORST_LABEL, teaching_file
 
 RIG = "zdy4500lk-01"
@@ -32,7 +34,8 @@ PAGE_LIMIT_BYTES = 256 * 1024  # what a dashboard takes in (gateway.dashboard.fi
 # -- end to end: a teaching file of 100 000 rows ----------------------------------------
 
 
-def test_a_teaching_file_of_100000_long_labels_keeps_the_state_a_dashboard_takes(
+@pytest.mark.timeout(120)
+async def test_a_teaching_file_of_100000_long_labels_keeps_the_state_a_dashboard_takes(
     tmp_path: Path, broker: Broker
 ) -> None:
     state_dir = tmp_path / "state"
@@ -53,7 +56,7 @@ def test_a_teaching_file_of_100000_long_labels_keeps_the_state_a_dashboard_takes
         last: dict[str, Any] = json.loads(found[-1].payload)
         return last
 
-    state = run(body(), 120.0)
+    state = await body()
     teaching = state["teaching"]
     assert teaching["rows"] == 100_000
     assert teaching["poses_truncated"] is True

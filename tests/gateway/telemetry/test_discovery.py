@@ -310,80 +310,75 @@ def _configs(observer: Observer) -> dict[str, dict[str, Any]]:
     }
 
 
-def test_every_discovery_config_is_one_home_assistant_takes(
+async def test_every_discovery_config_is_one_home_assistant_takes(
     broker: Broker, tmp_path: Path, model: Path
 ) -> None:
-    async def body() -> None:
-        link = _link(broker)
-        async with running_system(tmp_path, model=model, mqtt=link) as system:
-            expected = set(discovery_configs(system.config, __version__))
-            assert len(expected) == 6
-            await system.feed()  # a last feed for its sensor
-            with Observer(broker).connect(f"{PREFIX}/#", f"{BASE}/state", f"{BASE}/sensors") as ha:
-                await ha.wait_for(lambda _: set(_configs(ha)) >= expected, 10.0, "configs")
-                await ha.wait_topic(f"{BASE}/sensors")
-                await ha.wait_for(
-                    lambda ms: any(
-                        json.loads(m.payload)["last_feed"] for m in ms if m.topic == f"{BASE}/state"
-                    ),
-                    5.0,
-                    "a state with its last feed",
-                )
-                configs = _configs(ha)
-                retained = {m.topic for m in ha.messages if m.retain}
-                sensors = json.loads(ha.on(f"{BASE}/sensors")[-1].payload)
-                state = json.loads(ha.on(f"{BASE}/state")[-1].payload)
-                snapshot = system.gateway.tracker.snapshot(time.monotonic())
-        assert set(configs) == expected
-        assert expected <= retained
-        problems = [p for topic, c in configs.items() for p in schema_problems(topic, c)]
-        assert problems == []
-        by_id = {c["unique_id"]: c for c in configs.values()}
-        for name in ("lift", "translation", "angle"):
-            entity = by_id[f"{RIG}_{name}"]
-            assert entity["unit_of_measurement"] == ("°" if name == "angle" else "mm")
-            assert entity["state_class"] == "measurement"
-            # The rig holds still: what Home Assistant shows is the gateway's value, rounded.
-            internal = getattr(snapshot, name).value
-            assert render(entity["value_template"], sensors) == str(round(internal, 3))
-        for entity in configs.values():
-            assert entity["availability_topic"] == f"{BASE}/status"
-            assert (entity["payload_available"], entity["payload_not_available"]) == (
-                "online",
-                "offline",
+    link = _link(broker)
+    async with running_system(tmp_path, model=model, mqtt=link) as system:
+        expected = set(discovery_configs(system.config, __version__))
+        assert len(expected) == 6
+        await system.feed()  # a last feed for its sensor
+        with Observer(broker).connect(f"{PREFIX}/#", f"{BASE}/state", f"{BASE}/sensors") as ha:
+            await ha.wait_for(lambda _: set(_configs(ha)) >= expected, 10.0, "configs")
+            await ha.wait_topic(f"{BASE}/sensors")
+            await ha.wait_for(
+                lambda ms: any(
+                    json.loads(m.payload)["last_feed"] for m in ms if m.topic == f"{BASE}/state"
+                ),
+                5.0,
+                "a state with its last feed",
             )
-            assert entity["device"] == {
-                "identifiers": [RIG],
-                "name": f"rodfeed {RIG}",
-                "model": "ZDY4500LK",
-                "manufacturer": "rodfeed",
-                "sw_version": __version__,
-            }
-            if "json_attributes_template" in entity:
-                assert isinstance(
-                    json.loads(render(entity["json_attributes_template"], state)), dict
-                )
-        assert render(by_id[f"{RIG}_state"]["value_template"], state) == state["state"]
-        assert state["state"] in by_id[f"{RIG}_state"]["options"]
-        robot = state["robot"]
-        ready = robot["connected"] and robot["not_ready"] is None  # slow machines: not always
-        assert render(by_id[f"{RIG}_robot_ready"]["value_template"], state) == (
-            "ON" if ready else "OFF"
+            configs = _configs(ha)
+            retained = {m.topic for m in ha.messages if m.retain}
+            sensors = json.loads(ha.on(f"{BASE}/sensors")[-1].payload)
+            state = json.loads(ha.on(f"{BASE}/state")[-1].payload)
+            snapshot = system.gateway.tracker.snapshot(time.monotonic())
+    assert set(configs) == expected
+    assert expected <= retained
+    problems = [p for topic, c in configs.items() for p in schema_problems(topic, c)]
+    assert problems == []
+    by_id = {c["unique_id"]: c for c in configs.values()}
+    for name in ("lift", "translation", "angle"):
+        entity = by_id[f"{RIG}_{name}"]
+        assert entity["unit_of_measurement"] == ("°" if name == "angle" else "mm")
+        assert entity["state_class"] == "measurement"
+        # The rig holds still: what Home Assistant shows is the gateway's value, rounded.
+        internal = getattr(snapshot, name).value
+        assert render(entity["value_template"], sensors) == str(round(internal, 3))
+    for entity in configs.values():
+        assert entity["availability_topic"] == f"{BASE}/status"
+        assert (entity["payload_available"], entity["payload_not_available"]) == (
+            "online",
+            "offline",
         )
-        is_ready = {**state, "robot": {**robot, "connected": True, "not_ready": None}}
-        assert render(by_id[f"{RIG}_robot_ready"]["value_template"], is_ready) == "ON"
-        outcome = render(by_id[f"{RIG}_last_feed"]["value_template"], state)
-        assert outcome == "placed"
-        assert outcome in by_id[f"{RIG}_last_feed"]["options"]
-        not_ready = {**state, "robot": {**state["robot"], "not_ready": "servo off"}}
-        assert render(by_id[f"{RIG}_robot_ready"]["value_template"], not_ready) == "OFF"
-        no_feed = {**state, "last_feed": None}
-        assert render(by_id[f"{RIG}_last_feed"]["value_template"], no_feed) == "none"
+        assert entity["device"] == {
+            "identifiers": [RIG],
+            "name": f"rodfeed {RIG}",
+            "model": "ZDY4500LK",
+            "manufacturer": "rodfeed",
+            "sw_version": __version__,
+        }
+        if "json_attributes_template" in entity:
+            assert isinstance(json.loads(render(entity["json_attributes_template"], state)), dict)
+    assert render(by_id[f"{RIG}_state"]["value_template"], state) == state["state"]
+    assert state["state"] in by_id[f"{RIG}_state"]["options"]
+    robot = state["robot"]
+    ready = robot["connected"] and robot["not_ready"] is None  # slow machines: not always
+    assert render(by_id[f"{RIG}_robot_ready"]["value_template"], state) == (
+        "ON" if ready else "OFF"
+    )
+    is_ready = {**state, "robot": {**robot, "connected": True, "not_ready": None}}
+    assert render(by_id[f"{RIG}_robot_ready"]["value_template"], is_ready) == "ON"
+    outcome = render(by_id[f"{RIG}_last_feed"]["value_template"], state)
+    assert outcome == "placed"
+    assert outcome in by_id[f"{RIG}_last_feed"]["options"]
+    not_ready = {**state, "robot": {**state["robot"], "not_ready": "servo off"}}
+    assert render(by_id[f"{RIG}_robot_ready"]["value_template"], not_ready) == "OFF"
+    no_feed = {**state, "last_feed": None}
+    assert render(by_id[f"{RIG}_last_feed"]["value_template"], no_feed) == "none"
 
-    deadline.run(body())
 
-
-def test_the_published_payloads_are_rounded_and_name_their_units(
+async def test_the_published_payloads_are_rounded_and_name_their_units(
     broker: Broker, tmp_path: Path, model: Path
 ) -> None:
     async def body() -> None:
@@ -429,51 +424,45 @@ def test_the_published_payloads_are_rounded_and_name_their_units(
         assert "value_mm" in sensors["lift"]
         assert "value_mm" in sensors["translation"]
 
-    deadline.run(body())
+    await body()
 
 
-def test_an_empty_prefix_publishes_no_discovery(
+async def test_an_empty_prefix_publishes_no_discovery(
     broker: Broker, tmp_path: Path, model: Path
 ) -> None:
-    async def body() -> None:
-        link = _link(broker, discovery_prefix="")
-        off = '[mqtt]\ndiscovery_prefix = ""\n'
-        with Observer(broker).connect("#") as watcher:
-            async with running_system(tmp_path, model=model, mqtt=link, extra_config=off):
-                await watcher.wait_topic(f"{BASE}/state")
-                await watcher.wait_topic(f"{BASE}/sensors", count=3)
-            topics = {m.topic for m in watcher.messages}
-        assert topics
-        assert all(t.startswith(f"{BASE}/") for t in topics), topics
-
-    deadline.run(body())
+    link = _link(broker, discovery_prefix="")
+    off = '[mqtt]\ndiscovery_prefix = ""\n'
+    with Observer(broker).connect("#") as watcher:
+        async with running_system(tmp_path, model=model, mqtt=link, extra_config=off):
+            await watcher.wait_topic(f"{BASE}/state")
+            await watcher.wait_topic(f"{BASE}/sensors", count=3)
+        topics = {m.topic for m in watcher.messages}
+    assert topics
+    assert all(t.startswith(f"{BASE}/") for t in topics), topics
 
 
-def test_the_configs_come_back_after_a_broker_restart(
+async def test_the_configs_come_back_after_a_broker_restart(
     broker_factory: BrokerFactory, tmp_path: Path, model: Path
 ) -> None:
     # No persistence: a restarted broker has forgotten every retained message.
     server = broker_factory()
 
-    async def body() -> None:
-        link = _link(server)
-        async with running_system(tmp_path, model=model, mqtt=link) as system:
-            expected = set(discovery_configs(system.config, __version__))
-            with Observer(server).connect(f"{PREFIX}/#") as before:
-                await before.wait_for(lambda _: set(_configs(before)) >= expected, 10.0, "first")
-            connections = link.connections
-            server.restart()
-            await deadline.eventually(
-                lambda: link.connected and link.connections > connections, 10.0, "reconnect"
-            )
-            with Observer(server).connect(f"{PREFIX}/#") as after:
-                await after.wait_for(lambda _: set(_configs(after)) >= expected, 10.0, "again")
-            # Retained again: a subscriber that comes later gets them from the broker.
-            with Observer(server).connect(f"{PREFIX}/#") as late:
-                await late.wait_for(lambda _: set(_configs(late)) >= expected, 10.0, "retained")
-                assert all(m.retain for m in late.messages)
-                again = _configs(late)
-        assert again == {t: c for t, c in again.items() if t in expected}
-        assert all(not schema_problems(t, c) for t, c in again.items())
-
-    deadline.run(body())
+    link = _link(server)
+    async with running_system(tmp_path, model=model, mqtt=link) as system:
+        expected = set(discovery_configs(system.config, __version__))
+        with Observer(server).connect(f"{PREFIX}/#") as before:
+            await before.wait_for(lambda _: set(_configs(before)) >= expected, 10.0, "first")
+        connections = link.connections
+        server.restart()
+        await deadline.eventually(
+            lambda: link.connected and link.connections > connections, 10.0, "reconnect"
+        )
+        with Observer(server).connect(f"{PREFIX}/#") as after:
+            await after.wait_for(lambda _: set(_configs(after)) >= expected, 10.0, "again")
+        # Retained again: a subscriber that comes later gets them from the broker.
+        with Observer(server).connect(f"{PREFIX}/#") as late:
+            await late.wait_for(lambda _: set(_configs(late)) >= expected, 10.0, "retained")
+            assert all(m.retain for m in late.messages)
+            again = _configs(late)
+    assert again == {t: c for t, c in again.items() if t in expected}
+    assert all(not schema_problems(t, c) for t, c in again.items())

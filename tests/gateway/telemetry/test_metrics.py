@@ -29,7 +29,7 @@ from drivers.can.frames import TpdoPosition
 from drivers.http import HttpEndpoint, HttpError
 from gateway.service.state import GatewayState
 from gateway.telemetry.metrics import LATENCY_BUCKETS_S, GatewayMetrics, MqttView
-from tests.support.deadline import eventually, run
+from tests.support.deadline import eventually
 
 
 @dataclass
@@ -139,28 +139,27 @@ async def _get(url: str) -> tuple[int, str, str]:
         return response.status, response.headers["Content-Type"], await response.text()
 
 
-def test_served_over_http_in_the_text_format(source: Source) -> None:
+@pytest.mark.timeout(20)
+async def test_served_over_http_in_the_text_format(source: Source) -> None:
     metrics = GatewayMetrics(source)
     metrics.feed_latency(0.003)
 
-    async def scenario() -> None:
-        async with HttpEndpoint("127.0.0.1", 0, {"/metrics": metrics.page}) as endpoint:
-            base = f"http://127.0.0.1:{endpoint.bound_port}"
-            status, content_type, text = await _get(f"{base}/metrics")
-            assert status == 200
-            assert content_type == CONTENT_TYPE_LATEST
-            names = {f.name for f in text_string_to_metric_families(text)}
-            assert {"rodfeed_state", "rodfeed_feed_latency_seconds"} <= names
-            # Only the pages it was given.
-            assert (await _get(f"{base}/other"))[0] == 404
-        # Closed: the port no longer answers.
-        with pytest.raises(aiohttp.ClientConnectionError):
-            await _get(f"{base}/metrics")
-
-    run(scenario(), 20.0)
+    async with HttpEndpoint("127.0.0.1", 0, {"/metrics": metrics.page}) as endpoint:
+        base = f"http://127.0.0.1:{endpoint.bound_port}"
+        status, content_type, text = await _get(f"{base}/metrics")
+        assert status == 200
+        assert content_type == CONTENT_TYPE_LATEST
+        names = {f.name for f in text_string_to_metric_families(text)}
+        assert {"rodfeed_state", "rodfeed_feed_latency_seconds"} <= names
+        # Only the pages it was given.
+        assert (await _get(f"{base}/other"))[0] == 404
+    # Closed: the port no longer answers.
+    with pytest.raises(aiohttp.ClientConnectionError):
+        await _get(f"{base}/metrics")
 
 
-def test_a_port_in_use_is_a_clear_error(source: Source) -> None:
+@pytest.mark.timeout(20)
+async def test_a_port_in_use_is_a_clear_error(source: Source) -> None:
     async def scenario(port: int) -> None:
         endpoint = HttpEndpoint("127.0.0.1", port, {"/metrics": GatewayMetrics(source).page})
         async with endpoint:
@@ -171,7 +170,7 @@ def test_a_port_in_use_is_a_clear_error(source: Source) -> None:
         taken.listen()
         port = taken.getsockname()[1]
         with pytest.raises(HttpError, match=f"cannot serve http://127.0.0.1:{port}"):
-            run(scenario(port), 20.0)
+            await scenario(port)
 
 
 # -- the listener's bounds (drivers.http): connections, idle time ----------------------------
@@ -201,36 +200,35 @@ def _descriptors() -> int:
     return len(os.listdir("/proc/self/fd"))
 
 
-def test_a_crowd_of_idle_connections_leaves_room_for_a_scrape(source: Source) -> None:
+@pytest.mark.timeout(30)
+async def test_a_crowd_of_idle_connections_leaves_room_for_a_scrape(source: Source) -> None:
     """More idle connections than the listener holds, from the scraper's own address:
     the scrape is answered, and the endpoint holds no more descriptors than its limit."""
     metrics = GatewayMetrics(source)
     limit = 16  # [metrics] max_connections, as shipped (checked at the end)
 
-    async def scenario() -> None:
-        async with HttpEndpoint("127.0.0.1", 0, {"/metrics": metrics.page}) as endpoint:
-            port = endpoint.bound_port
-            idle = [socket.socket() for _ in range(100)]
-            clients = _descriptors()  # the crowd's own sockets, not yet connected
-            try:
-                await asyncio.gather(*(_connect(sock, port) for sock in idle))
-                await asyncio.sleep(0.5)
-                status, _, text = await _get(f"http://127.0.0.1:{port}/metrics")
-                assert status == 200
-                assert "rodfeed_state" in text
-                await asyncio.sleep(0.2)
-                # What the process holds beyond the crowd is the listener's.
-                assert _descriptors() - clients <= limit + 2
-                assert len(endpoint.guard.connections) <= limit
-                assert MetricsConfig().max_connections == limit
-            finally:
-                for sock in idle:
-                    sock.close()
-
-    run(scenario(), 30.0)
+    async with HttpEndpoint("127.0.0.1", 0, {"/metrics": metrics.page}) as endpoint:
+        port = endpoint.bound_port
+        idle = [socket.socket() for _ in range(100)]
+        clients = _descriptors()  # the crowd's own sockets, not yet connected
+        try:
+            await asyncio.gather(*(_connect(sock, port) for sock in idle))
+            await asyncio.sleep(0.5)
+            status, _, text = await _get(f"http://127.0.0.1:{port}/metrics")
+            assert status == 200
+            assert "rodfeed_state" in text
+            await asyncio.sleep(0.2)
+            # What the process holds beyond the crowd is the listener's.
+            assert _descriptors() - clients <= limit + 2
+            assert len(endpoint.guard.connections) <= limit
+            assert MetricsConfig().max_connections == limit
+        finally:
+            for sock in idle:
+                sock.close()
 
 
-def test_a_request_head_sent_a_byte_a_second_is_cut_off(source: Source) -> None:
+@pytest.mark.timeout(90)
+async def test_a_request_head_sent_a_byte_a_second_is_cut_off(source: Source) -> None:
     """Slowloris: at the shipped idle timeout (10 s) a connection whose request head never
     ends is closed, however steadily its bytes come."""
     metrics = GatewayMetrics(source)
@@ -255,12 +253,13 @@ def test_a_request_head_sent_a_byte_a_second_is_cut_off(source: Source) -> None:
                 writer.close()
             return sent
 
-    sent = run(scenario(), 90.0)
+    sent = await scenario()
     assert sent < len(head), "the request head was taken to its end, a byte a second"
     assert sent <= MetricsConfig().idle_timeout_s + 3
 
 
-def test_a_request_body_that_does_not_come_is_cut_off(source: Source) -> None:
+@pytest.mark.timeout(20)
+async def test_a_request_body_that_does_not_come_is_cut_off(source: Source) -> None:
     from drivers.http import HttpLimits  # noqa: PLC0415
 
     metrics = GatewayMetrics(source)
@@ -276,48 +275,46 @@ def test_a_request_body_that_does_not_come_is_cut_off(source: Source) -> None:
             writer.close()
             return answer
 
-    answer = run(scenario(), 20.0)
+    answer = await scenario()
     # Closed, with or without a 408 first; never the page.
     assert b"rodfeed_state" not in answer
 
 
-def test_connections_in_a_request_are_never_closed_to_make_room() -> None:
+@pytest.mark.timeout(30)
+async def test_connections_in_a_request_are_never_closed_to_make_room() -> None:
     """Beyond the limit, idle connections are closed, never one that is in a request: with
     every other connection busy, the new one (idle) goes, and the busy ones finish."""
     from aiohttp import web  # noqa: PLC0415
 
     from drivers.http import ConnectionGuard, GuardedSite, HttpLimits, make_runner  # noqa: PLC0415
 
-    async def scenario() -> None:
-        release = asyncio.Event()
+    release = asyncio.Event()
 
-        async def slow(_request: web.Request) -> web.Response:
-            await release.wait()
-            return web.Response(text="done")
+    async def slow(_request: web.Request) -> web.Response:
+        await release.wait()
+        return web.Response(text="done")
 
-        guard = ConnectionGuard(HttpLimits(max_connections=2, max_connections_per_address=2), "t")
-        app = web.Application(middlewares=[guard.middleware])
-        app.router.add_get("/", slow)
-        runner = make_runner(app, guard.limits)
-        await runner.setup()
-        site = GuardedSite(runner, "127.0.0.1", 0, guard)
-        await site.start()
-        port = runner.addresses[0][1]
-        try:
-            busy = [asyncio.create_task(_get_text(f"http://127.0.0.1:{port}/")) for _ in range(2)]
-            await eventually(lambda: sum(c.busy for c in guard.connections) == 2, 5.0, "busy")
-            reader, writer = await asyncio.open_connection("127.0.0.1", port)
-            async with asyncio.timeout(5):
-                assert await reader.read() == b""  # closed: the one not in a request
-            writer.close()
-            assert guard.evicted == 1
-            assert all(c.busy for c in guard.connections)
-            release.set()
-            assert await asyncio.gather(*busy) == ["done", "done"]
-        finally:
-            await runner.cleanup()
-
-    run(scenario(), 30.0)
+    guard = ConnectionGuard(HttpLimits(max_connections=2, max_connections_per_address=2), "t")
+    app = web.Application(middlewares=[guard.middleware])
+    app.router.add_get("/", slow)
+    runner = make_runner(app, guard.limits)
+    await runner.setup()
+    site = GuardedSite(runner, "127.0.0.1", 0, guard)
+    await site.start()
+    port = runner.addresses[0][1]
+    try:
+        busy = [asyncio.create_task(_get_text(f"http://127.0.0.1:{port}/")) for _ in range(2)]
+        await eventually(lambda: sum(c.busy for c in guard.connections) == 2, 5.0, "busy")
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        async with asyncio.timeout(5):
+            assert await reader.read() == b""  # closed: the one not in a request
+        writer.close()
+        assert guard.evicted == 1
+        assert all(c.busy for c in guard.connections)
+        release.set()
+        assert await asyncio.gather(*busy) == ["done", "done"]
+    finally:
+        await runner.cleanup()
 
 
 async def _get_text(url: str) -> str:

@@ -21,11 +21,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 from drivers.can.frames import PlcCommand
 from drivers.efort.fake_robot import Faults
 from drivers.mqtt import MqttLink
 from drivers.sim.faults import AbortWrites, ClearEmergency, RaiseEmergency, SwapNode
-from tests.support import deadline
 from tests.support.broker import Broker, BrokerFactory, Observer, Received
 from tests.support.gateway_harness import System, finished, running_system, wait_for
 from tests.support.paths import ROOT
@@ -146,38 +147,35 @@ def _link(server: Broker) -> MqttLink:
     return MqttLink(config, RIG, backoff_initial_s=0.05, backoff_max_s=0.2)
 
 
-def run_examples(server: Broker, tmp_path: Path, model: Path) -> dict[str, Any]:
+async def run_examples(server: Broker, tmp_path: Path, model: Path) -> dict[str, Any]:
     examples: dict[str, Any] = {}
     sent: list[tuple[str, dict[str, Any]]] = []
 
-    async def body() -> None:
-        for part in ("run", "bare"):
-            (tmp_path / part).mkdir()
-        faults = Faults()
-        busy = _busy_port()
-        extra = SENSORS + f"[metrics]\nenabled = true\nport = {busy.getsockname()[1]}\n"
-        try:
-            with Observer(server).connect("#") as observer:
-                async with running_system(
-                    tmp_path / "run",
-                    model=model,
-                    mqtt=_link(server),
-                    faults=faults,
-                    extra_config=extra,
-                    wait_ready=False,
-                ) as system:
-                    sent.extend(await _scenario(system, faults, observer))
-                    await asyncio.sleep(0.3)  # the last state
-                # Without a model: the warning of a gateway that cannot compensate.
-                async with running_system(tmp_path / "bare", model=None, mqtt=_link(server)):
-                    await observer.wait_for(
-                        lambda ms: any(b'"model-warning"' in m.payload for m in ms), 5.0
-                    )
-                collect(list(observer.messages), examples)
-        finally:
-            busy.close()
-
-    deadline.run(body(), 120.0)
+    for part in ("run", "bare"):
+        (tmp_path / part).mkdir()
+    faults = Faults()
+    busy = _busy_port()
+    extra = SENSORS + f"[metrics]\nenabled = true\nport = {busy.getsockname()[1]}\n"
+    try:
+        with Observer(server).connect("#") as observer:
+            async with running_system(
+                tmp_path / "run",
+                model=model,
+                mqtt=_link(server),
+                faults=faults,
+                extra_config=extra,
+                wait_ready=False,
+            ) as system:
+                sent.extend(await _scenario(system, faults, observer))
+                await asyncio.sleep(0.3)  # the last state
+            # Without a model: the warning of a gateway that cannot compensate.
+            async with running_system(tmp_path / "bare", model=None, mqtt=_link(server)):
+                await observer.wait_for(
+                    lambda ms: any(b'"model-warning"' in m.payload for m in ms), 5.0
+                )
+            collect(list(observer.messages), examples)
+    finally:
+        busy.close()
     for name, command in sent:
         if command["id"] != "feed-bad":
             examples.setdefault(f"cmd/{name}", command)
@@ -200,11 +198,14 @@ def render(example: Any) -> str:
     return json.dumps(example, indent=2, ensure_ascii=False)
 
 
-def test_docs_show_every_payload_of_a_real_run(
+@pytest.mark.timeout(120)
+async def test_docs_show_every_payload_of_a_real_run(
     broker_factory: BrokerFactory, tmp_path: Path, model: Path
 ) -> None:
     # With credentials: motion commands are refused over a connection without them.
-    examples = run_examples(broker_factory(credentials=("rodfeed", "secret")), tmp_path, model)
+    examples = await run_examples(
+        broker_factory(credentials=("rodfeed", "secret")), tmp_path, model
+    )
     text = DOC.read_text()
     documented = dict(MARKER.findall(text))
     if os.environ.get("RODFEED_WRITE_MQTT_EXAMPLES") == "1":
