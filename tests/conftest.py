@@ -20,10 +20,12 @@ from config import RodfeedConfig, load_config
 from tests.support.rig import make_teaching, rigid_error
 
 # Fixtures and hooks of their own modules: the brokers (`broker`, `broker_factory`), the
-# browser (`chromium`), and the envelope suites' --long and their count of examples.
+# browser (`chromium`), every test's markers, and the envelope suites' --long and their
+# count of examples.
 pytest_plugins = [
     "tests.support.broker",
     "tests.support.dashboard_browser",
+    "tests.support.markers",
     "tests.envelope.plugin",
 ]
 

@@ -3,6 +3,9 @@
 #
 #   tests/uml/run-vcan-tests.sh [PYTEST ARGS]
 #
+# PYTEST ARGS narrow the selection (paths, -k, node ids); without paths, pytest's
+# testpaths (tests/) are searched.
+#
 # Where the kernel has CAN (vcan0 exists, or can be created), they run directly.
 # Where it has none (the development and CI machines), a user-mode Linux kernel is
 # booted with the host's root file system, creates vcan0 and runs them inside; its
@@ -14,7 +17,7 @@ here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 repo=$(cd "$here/../.." && pwd)
 python="$repo/.venv/bin/python"
 timeout_s=${RODFEED_UML_TIMEOUT_S:-600}
-pytest_args=(-q -p no:cacheprovider -m vcan "$@" tests/)
+pytest_args=(-q -p no:cacheprovider -m vcan "$@")
 
 [ -x "$python" ] || { echo "run-vcan-tests: no venv at $repo/.venv (run ./dev setup)" >&2; exit 2; }
 
