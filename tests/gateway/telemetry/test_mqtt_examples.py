@@ -185,7 +185,7 @@ async def run_examples(server: Broker, tmp_path: Path, model: Path) -> dict[str,
 def source_event_kinds() -> set[str]:
     """Every kind the gateway's source can publish (`.event("kind"` and device events)."""
     kinds: set[str] = set()
-    for path in (ROOT / "gateway").glob("*.py"):
+    for path in (ROOT / "gateway").rglob("*.py"):
         text = path.read_text()
         kinds |= set(re.findall(r"\.event\(\s*\"([a-z-]+)\"", text))
         kinds |= set(re.findall(r"^\s+\"([a-z]+-[a-z-]+|emergency)\",\n\s+\{", text, re.M))
