@@ -188,21 +188,18 @@ async def test_no_person_publishes_a_rig_of_its_own_name(
     site = rig_broker(sites, tmp_path, rig_ca)
     b = site.broker
 
-    async def body() -> list[str]:
-        with Observer(b, credentials=creds("dashboard")).connect(
-            "rodfeed/#", "homeassistant/#"
-        ) as watcher:
-            for user in PERSONS:
-                with Observer(b, credentials=creds(user)).connect() as client:
-                    for topic in rig_topics(user):
-                        client.publish(topic, json.dumps({"fake": user}), retain=True)
-            # Last, and allowed: once it is in, everything before it has been decided.
-            with Observer(b, credentials=creds("other-rig")).connect() as rig:
-                rig.publish("rodfeed/other-rig/state", '{"state": "ready"}', retain=True)
-            await watcher.wait_topic("rodfeed/other-rig/state")
-            return [m.topic for m in watcher.messages]
-
-    topics = await body()
+    with Observer(b, credentials=creds("dashboard")).connect(
+        "rodfeed/#", "homeassistant/#"
+    ) as watcher:
+        for user in PERSONS:
+            with Observer(b, credentials=creds(user)).connect() as client:
+                for topic in rig_topics(user):
+                    client.publish(topic, json.dumps({"fake": user}), retain=True)
+        # Last, and allowed: once it is in, everything before it has been decided.
+        with Observer(b, credentials=creds("other-rig")).connect() as rig:
+            rig.publish("rodfeed/other-rig/state", '{"state": "ready"}', retain=True)
+        await watcher.wait_topic("rodfeed/other-rig/state")
+        topics = [m.topic for m in watcher.messages]
     assert topics == ["rodfeed/other-rig/state"]
     denied = [line for line in full_log(b) if "Denied PUBLISH" in line]
     assert len(denied) == len(PERSONS) * len(rig_topics("x"))

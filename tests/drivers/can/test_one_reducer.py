@@ -13,7 +13,6 @@ import asyncio
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
@@ -105,24 +104,21 @@ async def test_replay_and_the_live_gateway_answer_alike(
 ) -> None:
     frames = list(replay.read_log(FIXTURES / f"{name}.log"))
 
-    async def body() -> tuple[list[tuple[int, Frame]], list[Any], RodfeedConfig]:
-        async with FakeRobot(speed_mm_s=50_000.0, speed_deg_s=5_000.0) as robot:
-            config = _config(tmp_path, robot, model)
-            port, gateway = _live(config, frames, robot)
-            stop = asyncio.Event()
-            ready = asyncio.Event()
-            idle = port.idle
-            # The log starts once the robot's telegram is there, as on a rig in service.
-            port.idle = lambda: ready.is_set() and idle()
-            task = asyncio.create_task(gateway.run(stop))
-            await deadline.eventually(lambda: gateway.links.status.connected, 5.0, "robot")
-            ready.set()
-            await deadline.eventually(lambda: port.index == len(frames), 60.0, "the log")
-            stop.set()
-            await task
-            return port.sent, list(robot.received), config
-
-    sent, received, config = await body()
+    async with FakeRobot(speed_mm_s=50_000.0, speed_deg_s=5_000.0) as robot:
+        config = _config(tmp_path, robot, model)
+        port, gateway = _live(config, frames, robot)
+        stop = asyncio.Event()
+        ready = asyncio.Event()
+        idle = port.idle
+        # The log starts once the robot's telegram is there, as on a rig in service.
+        port.idle = lambda: ready.is_set() and idle()
+        task = asyncio.create_task(gateway.run(stop))
+        await deadline.eventually(lambda: gateway.links.status.connected, 5.0, "robot")
+        ready.set()
+        await deadline.eventually(lambda: port.index == len(frames), 60.0, "the log")
+        stop.set()
+        await task
+        sent, received = port.sent, list(robot.received)
     predictor = models.load_predictor(config, model)
     lines = list(replay.replay(config, iter(frames), predictor))
 

@@ -378,19 +378,15 @@ async def test_a_crash_of_the_background_task_is_not_silent() -> None:
         for _ in range(50):
             await client.wait_for_status(1.0)
 
-    async def body() -> str | None:
-        async with FakeRobot() as robot:
-            client = StatusClient(config_for(robot), clock=exploding_clock)
-            await client.__aenter__()
-            with pytest.raises(RobotError, match="stopped"):
-                await keep_waiting(client)
-            reason = client.interlock_reason()
-            # Closing re-raises the crash: it is not swallowed there either.
-            with pytest.raises(ZeroDivisionError):
-                await client.aclose()
-            return reason
-
-    reason = await body()
+    async with FakeRobot() as robot:
+        client = StatusClient(config_for(robot), clock=exploding_clock)
+        await client.__aenter__()
+        with pytest.raises(RobotError, match="stopped"):
+            await keep_waiting(client)
+        reason = client.interlock_reason()
+        # Closing re-raises the crash: it is not swallowed there either.
+        with pytest.raises(ZeroDivisionError):
+            await client.aclose()
     assert reason is not None
     assert "stopped" in reason
     assert calls["n"] > 6
@@ -454,26 +450,22 @@ async def test_a_reply_with_another_heartbeat_is_a_protocol_error_and_is_not_tak
             return encode_status_reply(dataclasses.replace(READY, x_mm=999.0), heartbeat ^ 0x5555)
         return encode_status_reply(READY, heartbeat)
 
-    async def body() -> list[Any]:
-        async with ScriptedTelegrams(answer) as server:
-            client = StatusClient(scripted_config(server.port))
-            seen = []
-            async with client:
+    async with ScriptedTelegrams(answer) as server:
+        client = StatusClient(scripted_config(server.port))
+        seen = []
+        async with client:
 
-                async def watch() -> None:
-                    async for snap in client.updates():
-                        seen.append(snap)
+            async def watch() -> None:
+                async for snap in client.updates():
+                    seen.append(snap)
 
-                watcher = asyncio.create_task(watch())
-                await until(lambda: server.requests >= 6)
-                await until(lambda: client.interlock_reason() is None)
-                watcher.cancel()
-                with contextlib.suppress(asyncio.CancelledError):
-                    await watcher
-            assert server.connections == 2  # dropped, then reconnected
-            return seen
-
-    seen = await body()
+            watcher = asyncio.create_task(watch())
+            await until(lambda: server.requests >= 6)
+            await until(lambda: client.interlock_reason() is None)
+            watcher.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await watcher
+        assert server.connections == 2  # dropped, then reconnected
     assert all(s.status is None or s.status.x_mm == 800.0 for s in seen)
     errors = [s for s in seen if s.last_error is not None]
     assert errors

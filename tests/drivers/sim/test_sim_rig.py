@@ -360,19 +360,15 @@ async def test_live_rig_answers_an_nmt_start(config: RodfeedConfig, layout: CanL
     rig = _rig(config, plc_requests=script, heartbeat_period_s=0.1)
     answers: list[object] = []
 
-    async def scenario() -> tuple[list[tuple[float, object]], float]:
-        received: list[tuple[float, object]] = []
-        async with PythonCanPort(can_config) as rig_port, PythonCanPort(can_config) as gateway:
-            started = time.monotonic()
-            task = asyncio.create_task(rig.run(rig_port, duration_s=1.2, on_event=answers.append))
-            await _receive_until(gateway, layout, started, 0.3, received)
-            start_sent_s = time.monotonic() - started
-            await gateway.send(encode_nmt_start(0, layout))
-            await _receive_until(gateway, layout, started, 1.0, received)
-            await asyncio.wait_for(task, timeout=3.0)
-        return received, start_sent_s
-
-    received, start_sent_s = await scenario()
+    received: list[tuple[float, object]] = []
+    async with PythonCanPort(can_config) as rig_port, PythonCanPort(can_config) as gateway:
+        started = time.monotonic()
+        task = asyncio.create_task(rig.run(rig_port, duration_s=1.2, on_event=answers.append))
+        await _receive_until(gateway, layout, started, 0.3, received)
+        start_sent_s = time.monotonic() - started
+        await gateway.send(encode_nmt_start(0, layout))
+        await _receive_until(gateway, layout, started, 1.0, received)
+        await asyncio.wait_for(task, timeout=3.0)
     before = [e for t, e in received if t < start_sent_s]
     after = [e for t, e in received if t >= start_sent_s]
     assert not [e for e in before if isinstance(e, TpdoPosition)]
@@ -483,19 +479,15 @@ async def test_live_preop_drop_ignores_starts_until_restart_time(
     can_config = CanConfig(interface="virtual", channel=f"rig-{uuid.uuid4().hex}")
     rig = _rig(config, faults=[PreOperationalDrop("angle", 0.3, restart_s=0.6)])
 
-    async def scenario() -> list[tuple[float, object]]:
-        received: list[tuple[float, object]] = []
-        async with PythonCanPort(can_config) as rig_port, PythonCanPort(can_config) as gateway:
-            started = time.monotonic()
-            task = asyncio.create_task(rig.run(rig_port, duration_s=1.0))
-            for at_s, node in ((0.1, 0), (0.45, ANGLE), (0.7, ANGLE), (1.05, -1)):
-                await _receive_until(gateway, layout, started, at_s, received)
-                if node >= 0:
-                    await gateway.send(encode_nmt_start(node, layout))
-            await asyncio.wait_for(task, timeout=3.0)
-        return received
-
-    received = await scenario()
+    received: list[tuple[float, object]] = []
+    async with PythonCanPort(can_config) as rig_port, PythonCanPort(can_config) as gateway:
+        started = time.monotonic()
+        task = asyncio.create_task(rig.run(rig_port, duration_s=1.0))
+        for at_s, node in ((0.1, 0), (0.45, ANGLE), (0.7, ANGLE), (1.05, -1)):
+            await _receive_until(gateway, layout, started, at_s, received)
+            if node >= 0:
+                await gateway.send(encode_nmt_start(node, layout))
+        await asyncio.wait_for(task, timeout=3.0)
     angle_s = [t for t, e in received if isinstance(e, TpdoPosition) and e.node_id == ANGLE]
     lift_s = [t for t, e in received if isinstance(e, TpdoPosition) and e.node_id == LIFT]
     assert [t for t in angle_s if 0.12 < t < 0.28]

@@ -457,12 +457,9 @@ async def test_sixty_logins_at_once_from_one_address_are_five_hashes(
 
     monkeypatch.setattr(auth, "check_password", counted)
 
-    async def body() -> list[int]:
-        async with client(config) as c:
-            tries = [c.post("/api/login", json={"password": f"guess {i}"}) for i in range(60)]
-            return sorted(r.status for r in await asyncio.gather(*tries))
-
-    statuses = await body()
+    async with client(config) as c:
+        tries = [c.post("/api/login", json={"password": f"guess {i}"}) for i in range(60)]
+        statuses = sorted(r.status for r in await asyncio.gather(*tries))
     assert len(hashed) == auth.MAX_FAILURES
     assert statuses == [401] * auth.MAX_FAILURES + [429] * (60 - auth.MAX_FAILURES)
 
@@ -487,27 +484,23 @@ async def test_wrong_logins_from_other_addresses_never_lock_out_the_operator() -
 async def test_abort_is_never_behind_a_login_or_a_lockout_but_never_from_another_site() -> None:
     config = DashboardConfig(allow_commands=True, operator_password_hash=HASH)
 
-    async def body() -> Sent:
-        sent = Sent()
-        async with client(config, sent) as c:
-            for _ in range(auth.MAX_FAILURES):
-                await c.post("/api/login", json={"password": "guess"})
-            locked = await c.post("/api/login", json={"password": PASSWORD})
-            assert locked.status == 429
-            abort = await c.post("/api/command/abort", json={"rig": RIG})
-            assert abort.status == 200, await abort.text()
-            assert (await abort.json())["ok"] is True
-            # What moves the robot still needs the operator.
-            assert (await c.post("/api/command/feed", json={"rig": RIG})).status == 401
-            # Another site's page, or no page at all, cannot abort.
-            for headers in ({"Origin": "http://evil.example"}, {"Origin": "null"}):
-                other = await c.post("/api/command/abort", json={"rig": RIG}, headers=headers)
-                assert other.status == 403, headers
-            form = await c.post("/api/command/abort", data={"rig": RIG})
-            assert form.status == 415
-        return sent
-
-    sent = await body()
+    sent = Sent()
+    async with client(config, sent) as c:
+        for _ in range(auth.MAX_FAILURES):
+            await c.post("/api/login", json={"password": "guess"})
+        locked = await c.post("/api/login", json={"password": PASSWORD})
+        assert locked.status == 429
+        abort = await c.post("/api/command/abort", json={"rig": RIG})
+        assert abort.status == 200, await abort.text()
+        assert (await abort.json())["ok"] is True
+        # What moves the robot still needs the operator.
+        assert (await c.post("/api/command/feed", json={"rig": RIG})).status == 401
+        # Another site's page, or no page at all, cannot abort.
+        for headers in ({"Origin": "http://evil.example"}, {"Origin": "null"}):
+            other = await c.post("/api/command/abort", json={"rig": RIG}, headers=headers)
+            assert other.status == 403, headers
+        form = await c.post("/api/command/abort", data={"rig": RIG})
+        assert form.status == 415
     assert [(rig, name) for rig, name, _ in sent.calls] == [(RIG, "abort")]
 
 
@@ -517,40 +510,34 @@ async def test_a_page_under_another_name_can_neither_read_nor_post() -> None:
     in Host; and a page on another site sends its own Origin."""
     config = DashboardConfig(allow_commands=True, operator_password_hash=HASH)
 
-    async def body() -> None:
-        async with client(config) as c:
-            rebound = {"Host": "rebind.evil.example:8080"}
-            for path in ("/", "/events?rig=x", "/api/session", "/static/dashboard.js"):
-                response = await c.get(path, headers=rebound)
-                assert response.status == 421, path
-                assert "allowed_hosts" in (await response.json())["error"]
-            posted = await c.post(
-                "/api/login",
-                json={"password": PASSWORD},
-                headers={**rebound, "Origin": "http://rebind.evil.example:8080"},
+    async with client(config) as c:
+        rebound = {"Host": "rebind.evil.example:8080"}
+        for path in ("/", "/events?rig=x", "/api/session", "/static/dashboard.js"):
+            response = await c.get(path, headers=rebound)
+            assert response.status == 421, path
+            assert "allowed_hosts" in (await response.json())["error"]
+        posted = await c.post(
+            "/api/login",
+            json={"password": PASSWORD},
+            headers={**rebound, "Origin": "http://rebind.evil.example:8080"},
+        )
+        assert posted.status == 421
+        assert (await c.get("/", headers={"Host": ""})).status == 421
+        for foreign in ("http://evil.example", "https://127.0.0.1", "null", ""):
+            response = await c.post(
+                "/api/login", json={"password": PASSWORD}, headers={"Origin": foreign}
             )
-            assert posted.status == 421
-            assert (await c.get("/", headers={"Host": ""})).status == 421
-            for foreign in ("http://evil.example", "https://127.0.0.1", "null", ""):
-                response = await c.post(
-                    "/api/login", json={"password": PASSWORD}, headers={"Origin": foreign}
-                )
-                assert response.status == 403, foreign
-                assert "Origin" in (await response.json())["error"]
-            port = c.make_url("/").port
-            for name in ("localhost", f"localhost:{port}", "127.0.0.1", f"[::1]:{port}"):
-                assert (await c.get("/", headers={"Host": name})).status == 200, name
-            assert (await c.post("/api/login", json={"password": PASSWORD})).status == 200
-
-    await body()
+            assert response.status == 403, foreign
+            assert "Origin" in (await response.json())["error"]
+        port = c.make_url("/").port
+        for name in ("localhost", f"localhost:{port}", "127.0.0.1", f"[::1]:{port}"):
+            assert (await c.get("/", headers={"Host": name})).status == 200, name
+        assert (await c.post("/api/login", json={"password": PASSWORD})).status == 200
     listed = DashboardConfig(allowed_hosts=("rig-pc.control.example",))
 
-    async def named() -> None:
-        async with client(listed) as c:
-            assert (await c.get("/", headers={"Host": "rig-pc.control.example:80"})).status == 200
-            assert (await c.get("/", headers={"Host": "localhost"})).status == 421
-
-    await named()
+    async with client(listed) as c:
+        assert (await c.get("/", headers={"Host": "rig-pc.control.example:80"})).status == 200
+        assert (await c.get("/", headers={"Host": "localhost"})).status == 421
 
 
 @pytest.mark.timeout(30)

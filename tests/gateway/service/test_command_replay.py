@@ -84,22 +84,6 @@ async def test_a_signed_zero_accepted_before_a_restart_is_refused_after_it(
     key_file = tmp_path / "command.key"
     calibration = tmp_path / "state" / "calibration.json"
 
-    async def first() -> bytes:
-        link = _keyed(tmp_path, broker, RIG)
-        with Observer(broker).connect(f"rodfeed/{RIG}/cmd/zero") as observer:
-            async with running_system(tmp_path, model=model, mqtt=link):
-                await wait_for(lambda: link.connected, 5.0, "link")
-                done = await asyncio.to_thread(
-                    subprocess.run,
-                    [*ZERO, "--key-file", str(key_file), "--config", str(operator)],
-                    capture_output=True,
-                    text=True,
-                    timeout=60,
-                    check=False,
-                )
-                assert done.returncode == 0, done.stdout + done.stderr
-            return observer.on(f"rodfeed/{RIG}/cmd/zero")[0].payload
-
     async def second(payload: bytes) -> dict[str, Any]:
         link = _keyed(tmp_path, broker, RIG)
         with Observer(broker).connect(f"rodfeed/{RIG}/cmd/+/result") as observer:
@@ -108,7 +92,20 @@ async def test_a_signed_zero_accepted_before_a_restart_is_refused_after_it(
                 observer.publish(f"rodfeed/{RIG}/cmd/zero", payload)
                 return await _answer(observer, RIG, "zero", 1)
 
-    payload = await first()
+    link = _keyed(tmp_path, broker, RIG)
+    with Observer(broker).connect(f"rodfeed/{RIG}/cmd/zero") as observer:
+        async with running_system(tmp_path, model=model, mqtt=link):
+            await wait_for(lambda: link.connected, 5.0, "link")
+            done = await asyncio.to_thread(
+                subprocess.run,
+                [*ZERO, "--key-file", str(key_file), "--config", str(operator)],
+                capture_output=True,
+                text=True,
+                timeout=60,
+                check=False,
+            )
+            assert done.returncode == 0, done.stdout + done.stderr
+        payload = observer.on(f"rodfeed/{RIG}/cmd/zero")[0].payload
     zeroed = json.loads(calibration.read_text())["lift"]
     replay = await second(payload)
     assert replay["ok"] is False, replay

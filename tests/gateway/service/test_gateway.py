@@ -20,17 +20,14 @@ from tests.support.gateway_harness import finished, running_system, wait_for
 
 
 async def test_full_feed_cycle_target_equals_predict(tmp_path: Path, model: Path) -> None:
-    async def body() -> None:
-        async with running_system(tmp_path, model=model) as system:
-            assert await system.feed(PlcCommand.FEED, rod=5) == [0x00, 0x01, 0x02]
-            record = system.gateway.history[-1]
-            assert record.decision is not None
-            sensors = record.decision.sensors
-            received = system.robot.received[-1]
-            assert received.command == 1
-            return sensors, received.pose, record.arrived
-
-    sensors, sent, arrived = await body()
+    async with running_system(tmp_path, model=model) as system:
+        assert await system.feed(PlcCommand.FEED, rod=5) == [0x00, 0x01, 0x02]
+        record = system.gateway.history[-1]
+        assert record.decision is not None
+        sensors = record.decision.sensors
+        received = system.robot.received[-1]
+        assert received.command == 1
+        sent, arrived = received.pose, record.arrived
     predicted = lines(
         rodfeed(
             "predict",

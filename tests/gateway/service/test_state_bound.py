@@ -42,21 +42,18 @@ async def test_a_teaching_file_of_100000_long_labels_keeps_the_state_a_dashboard
     state_dir.mkdir()
     teaching_file(state_dir / "teach.csv", 100_000, WORST_LABEL)
 
-    async def body() -> dict[str, Any]:
-        link = MqttLink(broker.mqtt_config(), RIG)
-        with Observer(broker).connect(f"rodfeed/{RIG}/state") as observer:
-            async with running_system(tmp_path, model=None, mqtt=link, wait_ready=False):
+    link = MqttLink(broker.mqtt_config(), RIG)
+    with Observer(broker).connect(f"rodfeed/{RIG}/state") as observer:
+        async with running_system(tmp_path, model=None, mqtt=link, wait_ready=False):
 
-                def read(messages: list[Any]) -> bool:
-                    return any(b'"rows": 100000' in m.payload for m in messages)
+            def read(messages: list[Any]) -> bool:
+                return any(b'"rows": 100000' in m.payload for m in messages)
 
-                found = await observer.wait_for(read, 60.0, "a state that counts the rows")
-        sizes = [len(m.payload) for m in found]
-        assert max(sizes) <= MAX_STATE_BYTES < PAGE_LIMIT_BYTES, sizes
-        last: dict[str, Any] = json.loads(found[-1].payload)
-        return last
-
-    state = await body()
+            found = await observer.wait_for(read, 60.0, "a state that counts the rows")
+    sizes = [len(m.payload) for m in found]
+    assert max(sizes) <= MAX_STATE_BYTES < PAGE_LIMIT_BYTES, sizes
+    last: dict[str, Any] = json.loads(found[-1].payload)
+    state = last
     teaching = state["teaching"]
     assert teaching["rows"] == 100_000
     assert teaching["poses_truncated"] is True

@@ -381,50 +381,47 @@ async def test_every_discovery_config_is_one_home_assistant_takes(
 async def test_the_published_payloads_are_rounded_and_name_their_units(
     broker: Broker, tmp_path: Path, model: Path
 ) -> None:
-    async def body() -> None:
-        link = _link(broker)
-        async with running_system(tmp_path, model=model, mqtt=link) as system:
-            with Observer(broker).connect(f"{BASE}/#") as watcher:
-                await system.feed()
-                await watcher.wait_topic(f"{BASE}/sensors")
-                await watcher.wait_for(
-                    lambda ms: any(b'"placed"' in m.payload for m in ms), 5.0, "placed"
-                )
-                messages = list(watcher.messages)
-        found: list[float] = []
+    link = _link(broker)
+    async with running_system(tmp_path, model=model, mqtt=link) as system:
+        with Observer(broker).connect(f"{BASE}/#") as watcher:
+            await system.feed()
+            await watcher.wait_topic(f"{BASE}/sensors")
+            await watcher.wait_for(
+                lambda ms: any(b'"placed"' in m.payload for m in ms), 5.0, "placed"
+            )
+            messages = list(watcher.messages)
+    found: list[float] = []
 
-        def walk(value: Any, key: str = "") -> None:
-            if isinstance(value, dict):
-                assert "value" not in value, f"a bare value under {key}: {value}"
-                for k, v in value.items():
-                    walk(v, k)
-            elif isinstance(value, list):
-                for v in value:
-                    walk(v, key)
-            elif isinstance(value, float) and (key.endswith(("_mm", "_deg")) or key in "xyzabc"):
-                found.append(value)
-                assert value == round(value, 3), (key, value)
-            elif key.endswith("_ms") and value is not None:
-                assert isinstance(value, int), (key, value)
+    def walk(value: Any, key: str = "") -> None:
+        if isinstance(value, dict):
+            assert "value" not in value, f"a bare value under {key}: {value}"
+            for k, v in value.items():
+                walk(v, k)
+        elif isinstance(value, list):
+            for v in value:
+                walk(v, key)
+        elif isinstance(value, float) and (key.endswith(("_mm", "_deg")) or key in "xyzabc"):
+            found.append(value)
+            assert value == round(value, 3), (key, value)
+        elif key.endswith("_ms") and value is not None:
+            assert isinstance(value, int), (key, value)
 
-        topics = {m.topic for m in messages}
-        assert {f"{BASE}/{t}" for t in ("state", "sensors", "target", "events")} <= topics
-        seqs = []
-        for m in messages:
-            if m.topic.endswith(("/state", "/sensors", "/target", "/events")):
-                body = json.loads(m.payload)
-                walk(body)
-                if m.topic.endswith("/events"):
-                    seqs.append(body["seq"])
-                    assert body["time"].endswith("+00:00"), body["time"]
-        assert len(found) > 20  # the walk saw the numbers it is about
-        assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
-        sensors = json.loads([m for m in messages if m.topic.endswith("/sensors")][-1].payload)
-        assert set(sensors["angle"]) >= {"value_deg", "count", "age_ms", "health"}
-        assert "value_mm" in sensors["lift"]
-        assert "value_mm" in sensors["translation"]
-
-    await body()
+    topics = {m.topic for m in messages}
+    assert {f"{BASE}/{t}" for t in ("state", "sensors", "target", "events")} <= topics
+    seqs = []
+    for m in messages:
+        if m.topic.endswith(("/state", "/sensors", "/target", "/events")):
+            body = json.loads(m.payload)
+            walk(body)
+            if m.topic.endswith("/events"):
+                seqs.append(body["seq"])
+                assert body["time"].endswith("+00:00"), body["time"]
+    assert len(found) > 20  # the walk saw the numbers it is about
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    sensors = json.loads([m for m in messages if m.topic.endswith("/sensors")][-1].payload)
+    assert set(sensors["angle"]) >= {"value_deg", "count", "age_ms", "health"}
+    assert "value_mm" in sensors["lift"]
+    assert "value_mm" in sensors["translation"]
 
 
 async def test_an_empty_prefix_publishes_no_discovery(

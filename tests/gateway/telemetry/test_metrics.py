@@ -265,17 +265,13 @@ async def test_a_request_body_that_does_not_come_is_cut_off(source: Source) -> N
     metrics = GatewayMetrics(source)
     limits = HttpLimits(idle_timeout_s=0.5)
 
-    async def scenario() -> bytes:
-        async with HttpEndpoint("127.0.0.1", 0, {"/metrics": metrics.page}, limits) as endpoint:
-            reader, writer = await asyncio.open_connection("127.0.0.1", endpoint.bound_port)
-            writer.write(b"GET /metrics HTTP/1.1\r\nHost: x\r\nContent-Length: 100\r\n\r\nabc")
-            await writer.drain()
-            async with asyncio.timeout(10):
-                answer = await reader.read()
-            writer.close()
-            return answer
-
-    answer = await scenario()
+    async with HttpEndpoint("127.0.0.1", 0, {"/metrics": metrics.page}, limits) as endpoint:
+        reader, writer = await asyncio.open_connection("127.0.0.1", endpoint.bound_port)
+        writer.write(b"GET /metrics HTTP/1.1\r\nHost: x\r\nContent-Length: 100\r\n\r\nabc")
+        await writer.drain()
+        async with asyncio.timeout(10):
+            answer = await reader.read()
+        writer.close()
     # Closed, with or without a 408 first; never the page.
     assert b"rodfeed_state" not in answer
 
