@@ -7,6 +7,7 @@ with the matching private key. Keys are made as docs/cli.md says, with openssl."
 
 from __future__ import annotations
 
+import asyncio
 import json
 import shutil
 import subprocess
@@ -285,8 +286,10 @@ async def test_the_gateway_refuses_a_shifted_model_at_reload_and_serves_on(
         assert "signature: does not match" in result["model_problem"]
         assert await system.feed(PlcCommand.FEED, rod=2) == [0x84]
         assert len(system.robot.received) == 1
-        # Signed again by the authority: taken at the next reload.
-        rodfeed("sign-model", signed, "--key", keys["private"])
+        # Signed again by the authority: taken at the next reload. (In a thread: the
+        # gateway's loop goes on reading the sensors while the command runs; blocked for
+        # that long, a loaded machine saw them stale and the feed refused, 0x81.)
+        await asyncio.to_thread(rodfeed, "sign-model", signed, "--key", keys["private"])
         assert (await system.gateway.reload())["model_problem"] is None
         assert (await system.feed(PlcCommand.FEED, rod=3))[-1] == 0x02
 

@@ -189,19 +189,30 @@ def _beyond(value: Any) -> bool:
     )
 
 
-def reaches_beyond_unit(roots: list[Callable[..., Any]], seen: set[int]) -> bool:
-    stack = [function for root in roots for function in _functions(root)]
-    while stack:
-        function = stack.pop()
-        if id(function) in seen:
-            continue
-        seen.add(id(function))
-        for value in _named(function):
-            if _beyond(value):
-                return True
-            if _ours(value):
-                stack.extend(_functions(value))
-    return False
+# What each function was found to reach, kept over the whole collection: the helpers of
+# tests/support are named by hundreds of tests.
+_reach: dict[Callable[..., Any], bool] = {}
+
+
+def _reaches(function: Callable[..., Any]) -> bool:
+    """Whether a function of tests/ reaches one of `BEYOND_UNIT`, through the code it
+    names (followed into tests/ only). A function met again while it is being read
+    (recursion) counts as reaching nothing there; what else it names is read all the
+    same."""
+    if function in _reach:
+        return _reach[function]
+    _reach[function] = False
+    found = False
+    for value in _named(function):
+        if _beyond(value) or (_ours(value) and any(map(_reaches, _functions(value)))):
+            found = True
+            break
+    _reach[function] = found
+    return found
+
+
+def reaches_beyond_unit(roots: list[Callable[..., Any]]) -> bool:
+    return any(_reaches(function) for root in roots for function in _functions(root))
 
 
 def _fixture_functions(item: pytest.Item) -> list[Callable[..., Any]]:
@@ -229,7 +240,7 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
             continue
         function = getattr(item, "function", None)
         roots = [function, *_fixture_functions(item)] if function is not None else []
-        if not reaches_beyond_unit([root for root in roots if root is not None], set()):
+        if not reaches_beyond_unit([root for root in roots if root is not None]):
             item.add_marker(pytest.mark.unit)
 
 
