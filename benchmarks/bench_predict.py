@@ -29,7 +29,7 @@ from compensation.planning import plan_poses
 from compensation.registry import fit_method
 from compensation.teaching import TeachingSet
 from drivers.sim.truth import GroundTruth
-from tests.conftest import (
+from tests.support.rig import (
     make_teaching,
     random_sensors,
     rigid_error,

@@ -26,7 +26,7 @@ from config import load_config
 from drivers.can.canopen_frames import NmtState, encode_heartbeat, encode_nmt_start, encode_tpdo
 from drivers.can.plc_frames import PlcCommand, encode_plc_request
 from gateway.offline.replay import log_frames, replay
-from tests.conftest import make_teaching, rigid_error, shipped_rig
+from tests.support.rig import make_teaching, rigid_error, shipped_rig
 
 MAX_FRAME_RATE_1MBIT = 7_400
 

@@ -4,7 +4,7 @@ identified chain, the Z-Y-Z conversions and the GP.
 A feed asks for one pose; the vectorised path spends about 150 numpy calls of a few
 µs each on it (about 340 µs). These are the same formulas in plain `math` on floats
 (the GP keeps small numpy: its sums run over every taught pose). Each returns what its
-vectorised twin returns to round-off; tests/test_scalar.py holds them to 1e-9 over the
+vectorised twin returns to round-off; tests/compensation/test_scalar.py holds them to 1e-9 over the
 working range. Rare cases (a refusal, a singular weight) are not repeated here: the
 callers take the vectorised path for them, which defines them.
 
