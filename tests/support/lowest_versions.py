@@ -56,8 +56,14 @@ FAST_TESTS: dict[str, tuple[str, ...]] = {
     "matplotlib": (
         "tests/gateway/commissioning/test_commissioning.py::test_evaluate_prints_one_line_per_method_and_writes_a_report",
     ),
-    # Models signed and checked with Ed25519 keys openssl made.
-    "cryptography": ("tests/compensation/test_model_signing.py",),
+    # Models signed and checked with Ed25519 keys openssl made: signing, verifying, the
+    # kinds of key told apart (the gateway's own reload tests run on the host only).
+    "cryptography": (
+        "tests/compensation/test_model_signing.py::test_sign_model_signs_in_place_and_changes_nothing_else",
+        "tests/compensation/test_model_signing.py::test_predict_refuses_a_shifted_signed_model",
+        "tests/compensation/test_model_signing.py::test_key_files_are_told_apart",
+        "tests/compensation/test_model_signing.py::test_the_model_reader_checks_the_signature",
+    ),
     "numpy": ("tests/compensation/test_kinematics.py", "tests/compensation/test_kabsch.py"),
     "scipy": ("tests/compensation/test_rotations.py", "tests/compensation/test_kabsch.py"),
 }
