@@ -124,12 +124,15 @@ FIELDS: dict[str, type[CommandFields]] = {
 
 @dataclass(frozen=True)
 class Command:
-    """A validated command: its name, the request's id, its typed fields."""
+    """A validated command: its name, the request's id, its typed fields, and the face
+    it came through (`source`: ``mqtt``, ``sparkplug``, ``opcua``), which its late answer
+    goes back to."""
 
     name: str
     id: CommandId
     fields: CommandFields
     signed: bool = False
+    source: str = "mqtt"
 
 
 @dataclass(frozen=True)
@@ -325,6 +328,9 @@ class CommandGate:
     max_clock_skew_s: float = MAX_CLOCK_SKEW_S
     rig_id: str | None = None
     nonces: NonceStore = field(default_factory=NonceCache)
+    # The face whose messages this gate reads: every face has a gate of its own, the same
+    # rules (`Command.source`).
+    source: str = "mqtt"
 
     def __post_init__(self) -> None:
         if self.key is not None and not self.rig_id:
@@ -371,7 +377,8 @@ class CommandGate:
             )
         if fields.rig is not None and self.rig_id is not None and fields.rig != self.rig_id:
             return CommandRefusal(name, command_id, self._other_rig(fields.rig))
-        return Command(name, command_id, fields, signed=self.key is not None and name != "abort")
+        signed = self.key is not None and name != "abort"
+        return Command(name, command_id, fields, signed=signed, source=self.source)
 
     def _other_rig(self, rig: object) -> str:
         return f"the command is for rig {rig!r}, not this rig {self.rig_id!r}"

@@ -215,6 +215,20 @@ def _cmd_methods(config: RodfeedConfig, args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_values(config: RodfeedConfig, args: argparse.Namespace) -> int:
+    from gateway.shared import rig_values  # noqa: PLC0415
+
+    values, commands = rig_values.rig_values(config), rig_values.rig_commands()
+    if args.markdown:
+        print(rig_values.markdown(values, commands), end="")
+        return EXIT_OK
+    for value in values:
+        _emit(rig_values.entry_json(value))
+    for command in commands:
+        _emit(rig_values.command_json(command))
+    return EXIT_OK
+
+
 def _cmd_command(config: RodfeedConfig, args: argparse.Namespace) -> int:
     from gateway.cli.command import run_command  # noqa: PLC0415 - paho only for this command
 
@@ -462,6 +476,7 @@ def build_parser() -> Parser:
         "plan": _cmd_plan,
         "simulate": _cmd_simulate,
         "methods": _cmd_methods,
+        "values": _cmd_values,
         "command": _cmd_command,
         "dashboard": _cmd_dashboard,
         "commission": _cmd_commission,

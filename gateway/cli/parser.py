@@ -408,6 +408,18 @@ def _methods(sub: Subparsers, common: Parser, run: Command) -> None:
     p.set_defaults(run=run)
 
 
+def _values(sub: Subparsers, common: Parser, run: Command) -> None:
+    p = sub.add_parser(
+        "values",
+        parents=[common],
+        help="the rig's values and commands as every face names them (JSON lines)",
+    )
+    p.add_argument(
+        "--markdown", action="store_true", help="the table of docs/rig-values.md instead"
+    )
+    p.set_defaults(run=run)
+
+
 def _command(sub: Subparsers, common: Parser, run: Command) -> None:
     p = sub.add_parser(
         "command", parents=[common], help="send one MQTT command to the gateway, print its result"
@@ -484,6 +496,7 @@ GRAMMARS: dict[str, Grammar] = {
     "plan": _plan,
     "simulate": _simulate,
     "methods": _methods,
+    "values": _values,
     "command": _command,
     "dashboard": _dashboard,
     "commission": _commission,

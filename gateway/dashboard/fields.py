@@ -12,6 +12,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from gateway.shared.rig_values import Unit
+
 MAX_PAYLOAD_BYTES = 256 * 1024
 # Above this a payload is parsed in a thread (mqtt_side), not in the event loop: a few
 # milliseconds of JSON there would delay every stream of every browser.
@@ -87,8 +89,9 @@ def sensor_value(fields: Mapping[str, Any]) -> tuple[float | None, str | None]:
         if key == "value":
             return finite(raw), None
         if key.startswith("value_"):
-            unit = key.removeprefix("value_")
-            return finite(raw), {"deg": "°"}.get(unit, unit)
+            suffix = key.removeprefix("value_")
+            units = {unit.suffix: unit.symbol for unit in Unit}
+            return finite(raw), units.get(suffix, suffix)
     return None, None
 
 

@@ -41,8 +41,10 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from config.base import SENSOR_NAMES
 from gateway.dashboard import fields, words
 from gateway.dashboard.guide_view import commissioning_view
+from gateway.shared.rig_values import SENSOR_UNITS
 
 RIGS = "rigs"
 BROKER = "broker"
@@ -55,8 +57,9 @@ MAX_LOG = 40
 MAX_TAUGHT = 5000
 STALE_PERIODS = 3.0
 STALE_SLACK_S = 2.0
-UNITS = {"lift": "mm", "translation": "mm", "angle": "°"}
-SENSOR_ORDER = ("lift", "translation", "angle")
+# The sensors in the rig's order, each with its unit's symbol (the rig's description).
+UNITS = {name: unit.symbol for name, unit in SENSOR_UNITS.items()}
+SENSOR_ORDER: tuple[str, ...] = SENSOR_NAMES
 _FINAL = frozenset({"placed", "refused"})
 _RANK = {"requested": 0, "sent": 1, "accepted": 2, "placed": 3, "refused": 3}
 

@@ -210,21 +210,21 @@ class Commands:
         c.publish_state()
         return {"sensor": sensor, **fields}
 
-    # -- the MQTT dispatch -------------------------------------------------------------
+    # -- the dispatch of every face's commands ---------------------------------------
 
     async def _motion(self, command: Command) -> dict[str, Any] | None:
         assert isinstance(command.fields, MotionFields)
         kind = PlcCommand.FEED if command.name == "feed" else PlcCommand.UNLOAD
         request = self._c.cycle.submit(
-            kind, command.fields.rod or 0, received_s=self._c.clock(), mqtt=command
+            kind, command.fields.rod or 0, received_s=self._c.clock(), reply_to=command
         )
         if request is None:
             raise CommandError("gateway busy: too many requests queued")
         return None  # answered when the cycle ends
 
     async def _abort(self, command: Command) -> dict[str, Any] | None:
-        self._c.event("abort", source="mqtt")
-        ended = await self._c.cycle.abort("mqtt")
+        self._c.event("abort", source=command.source)
+        ended = await self._c.cycle.abort(command.source)
         return {"aborted": ended}
 
     async def _teach(self, command: Command) -> dict[str, Any] | None:

@@ -63,13 +63,15 @@ class FeedRequest:
     command: PlcCommand
     rod: int
     received_s: float
-    plc_sequence: int | None = None  # None: from MQTT
-    mqtt: Command | None = None  # the MQTT command to answer, if any
+    plc_sequence: int | None = None  # None: a command of a face (MQTT, Sparkplug, OPC UA)
+    reply_to: Command | None = None  # the command to answer, if any
     generation: int = 0  # the abort latch's generation when it arrived
 
     @property
     def source(self) -> str:
-        return "plc" if self.plc_sequence is not None else "mqtt"
+        if self.plc_sequence is not None:
+            return "plc"
+        return "mqtt" if self.reply_to is None else self.reply_to.source
 
     def fields(self) -> dict[str, Any]:
         return {
@@ -200,12 +202,14 @@ class FeedCycle:
         *,
         received_s: float,
         plc_sequence: int | None = None,
-        mqtt: Command | None = None,
+        reply_to: Command | None = None,
     ) -> FeedRequest | None:
         """Queue a feed or unload; None when the queue is full (the caller refuses busy)."""
         if len(self._queue) >= self._max_queued:
             return None
-        request = FeedRequest(command, rod, received_s, plc_sequence, mqtt, self.latch.generation)
+        request = FeedRequest(
+            command, rod, received_s, plc_sequence, reply_to, self.latch.generation
+        )
         self._queue.append(request)
         self._ready.set()
         return request

@@ -35,16 +35,15 @@ import logging
 import time
 from collections import deque
 from collections.abc import Callable, Coroutine, Mapping
-from typing import Any
+from typing import Any, Protocol
 
 from config.base import SensorName
 from config.schema import RodfeedConfig
-from drivers.can.encoders import SensorSnapshot
 from drivers.can.error_frames import BusState
 from drivers.can.plc_frames import Outcome, PlcRequest
 from drivers.can.reducer import CanReducer
 from drivers.http import HttpEndpoint, HttpError, HttpLimits
-from drivers.mqtt.commands import MAX_CLOCK_SKEW_S
+from drivers.mqtt.commands import MAX_CLOCK_SKEW_S, Command
 from drivers.mqtt.nonces import NONCE_FILE
 from drivers.repeats import LoopErrors
 from drivers.systemd import Notifier
@@ -58,7 +57,6 @@ from gateway.service.knowledge import LoadedModel, ZeroPoints, read_model
 from gateway.service.links import Links
 from gateway.service.state import (
     Conditions,
-    GatewayState,
     RobotView,
     StateView,
     derive_state,
@@ -67,6 +65,7 @@ from gateway.service.state import (
 from gateway.service.store import HEALTH_STOPPED, Persistence, StateStore
 from gateway.shared.models import target_limits
 from gateway.shared.poses import pose_json
+from gateway.shared.rig_values import GatewayState, rig_values
 from gateway.telemetry.discovery import discovery_configs
 from gateway.telemetry.logs import model_line
 from gateway.telemetry.metrics import GatewayMetrics, MqttView
@@ -74,6 +73,20 @@ from gateway.telemetry.payloads import tidy
 from gateway.telemetry.publish import Publisher, status_line
 
 log = logging.getLogger("rodfeed.gateway")
+
+
+class Answerer(Protocol):
+    """A face's answer to one of its commands (`MqttLink.answer` for MQTT)."""
+
+    async def __call__(
+        self,
+        command: Command,
+        *,
+        ok: bool,
+        result: Mapping[str, Any] | None = None,
+        error: str | None = None,
+    ) -> None: ...
+
 
 # Kept for callers of the first version (tests, the demo): the names moved to their rooms.
 GatewayCommandError = CommandError
@@ -121,9 +134,14 @@ class Gateway:
         self._planner = FeedPlanner.from_config(config, None)
         self._stopping = False
         self._started = False
+        # Each face's answer to its commands (`add_answerer`): MQTT's, when it is on.
+        self._answerers: dict[str, Answerer] = {}
+        if links.mqtt is not None:
+            self._answerers["mqtt"] = links.mqtt.answer
         # The series of interfaces §11; served only with `[metrics] enabled`, counted always
         # (a few hundred ns a request), so that turning the endpoint on changes nothing else.
-        self.metrics = GatewayMetrics(self)
+        self.values = rig_values(config)
+        self.metrics = GatewayMetrics(self, self.values)
         self.cycle = FeedCycle(
             decide=self._decide,
             mailbox=links.mailbox,
@@ -283,11 +301,8 @@ class Gateway:
 
     # --- what a scrape of /metrics reads (gateway.metrics.MetricsSource) ----------------------
 
-    def metrics_state(self) -> GatewayState:
-        return self.state
-
-    def metrics_sensors(self) -> SensorSnapshot:
-        return self.tracker.snapshot(self._clock())
+    def metrics_document(self) -> Mapping[str, Any]:
+        return self.state_json()
 
     def metrics_can_frames(self) -> Mapping[str, int]:
         return self.reducer.frames
@@ -363,16 +378,23 @@ class Gateway:
         request = record.request
         if request.plc_sequence is not None and record.outcome is not None:
             self.metrics.plc_request(request.command.name.lower(), record.name_of(record.outcome))
-        command = request.mqtt
-        if command is None or self.links.mqtt is None:
+        command = request.reply_to
+        answer = None if command is None else self._answerers.get(command.source)
+        if command is None or answer is None:
             return
         ok = record.outcome is Outcome.PLACED
-        await self.links.mqtt.answer(
+        await answer(
             command,
             ok=ok,
             result=tidy(self.record_json(record)),
             error=None if ok else record.message,
         )
+
+    def add_answerer(self, source: str, answer: Answerer) -> None:
+        """Where the late answer (a feed's, an unload's) of a command from `source` goes:
+        each face that takes commands adds its own, so that a command is answered where
+        it came from."""
+        self._answerers[source] = answer
 
     # --- the other tasks ------------------------------------------------------------------------
 

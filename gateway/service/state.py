@@ -22,14 +22,13 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from enum import StrEnum
 from typing import Any
 
 from drivers.can.encoders import SensorSnapshot
 from drivers.efort.telegram import RobotStatus
 from gateway.service.bounded import fit, json_size
 from gateway.service.taught import TEACHING_BYTES
-from gateway.telemetry.payloads import value_key
+from gateway.shared.rig_values import GatewayState, value_key
 
 MAX_STATE_BYTES = 128 * 1024
 """The most the `state` document's JSON takes: half what a dashboard takes in."""
@@ -53,15 +52,6 @@ OTHER_EXTRA_BYTES = 4 * 1024
 SENSOR_BYTES = 2 * 1024
 # All but the teaching summary: what fits in this as it is needs no part cut.
 REST_BYTES = sum(b for k, b in BUDGETS.items() if k != "teaching") + OTHER_EXTRA_BYTES
-
-
-class GatewayState(StrEnum):
-    STARTING = "starting"
-    READY = "ready"
-    FEEDING = "feeding"
-    DEGRADED = "degraded"
-    FAULT = "fault"
-    STOPPING = "stopping"
 
 
 @dataclass(frozen=True)
@@ -175,6 +165,8 @@ def _document(view: StateView) -> dict[str, Any]:
         },
         "robot": {
             "connected": view.robot.connected,
+            # What the robot's readiness is for every face (gateway.shared.rig_values).
+            "ready": view.robot.connected and view.robot.not_ready is None,
             "mode": None if status is None else status.mode.name.lower(),
             "servo": None if status is None else status.servo_enabled,
             "estop": None if status is None else not status.estop_clear,

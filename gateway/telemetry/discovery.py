@@ -1,21 +1,26 @@
 """Home Assistant MQTT discovery (interfaces §12): the retained configs that let Home
 Assistant (and anything else that reads its discovery topics) find a rig by itself.
-Pure: `discovery_configs` builds them from the configuration; the gateway publishes
-them retained through `MqttLink.publish_discovery`, which re-sends them after every
-reconnect.
+Pure: `discovery_configs` builds them from the configuration and the rig's description
+(`gateway.shared.rig_values`: one entity per entry shown in Home Assistant, its unit the
+entry's); the gateway publishes them retained through `MqttLink.publish_discovery`,
+which re-sends them after every reconnect.
 
-    <prefix>/sensor/<rig>_lift/config          lift, mm          from rodfeed/<rig>/sensors
-    <prefix>/sensor/<rig>_translation/config   translation, mm   from rodfeed/<rig>/sensors
-    <prefix>/sensor/<rig>_angle/config         angle, °          from rodfeed/<rig>/sensors
-    <prefix>/sensor/<rig>_state/config         gateway state (enum)      from .../state
-    <prefix>/binary_sensor/<rig>_robot_ready/config  robot ready  from .../state
-    <prefix>/sensor/<rig>_last_feed/config     last feed's outcome (enum) from .../state
+    <prefix>/<component>/<rig>_<object>/config      one per entity, e.g.
+    <prefix>/sensor/<rig>_lift/config               lift, mm        from rodfeed/<rig>/sensors
+    <prefix>/sensor/<rig>_state/config              gateway state   from rodfeed/<rig>/state
+    <prefix>/binary_sensor/<rig>_robot_ready/config robot ready     from rodfeed/<rig>/state
 
-Every entity belongs to one device (identifiers ``[<rig>]``) and is available while
-``rodfeed/<rig>/status`` is ``online``. Keys are Home Assistant's full names, never the
-abbreviations, so that a person reading the broker understands them. Home Assistant
-only discovers object ids of ``[a-zA-Z0-9_-]``: another character of the rig id is
-written ``_`` in the topic (the unique ids keep the rig id as it is).
+A sensor's values come from the 10 Hz ``sensors`` topic, the rest from the retained
+``state``. Every entity belongs to one device (identifiers ``[<rig>]``) and is available
+while ``rodfeed/<rig>/status`` is ``online``; what an operator does not act on (counts,
+ages, codes, the CAN bus) is under the device's diagnostics. Keys are Home Assistant's
+full names, never the abbreviations, so that a person reading the broker understands
+them. Home Assistant only discovers object ids of ``[a-zA-Z0-9_-]``: another character
+of the rig id is written ``_`` in the topic (the unique ids keep the rig id as it is).
+
+Releases: Home Assistant 2024.9 or later (the first whose MQTT sensor takes ``options``,
+which the enum sensors need); 2025.10 or later for the entity ids rodfeed suggests
+(``default_entity_id``; an older release drops the key and names the entity itself).
 """
 
 from __future__ import annotations
@@ -24,23 +29,23 @@ import re
 from typing import Any
 
 from config.schema import RodfeedConfig
-from drivers.can.encoders import SensorHealth
-from drivers.can.plc_frames import Outcome
-from gateway.service.state import GatewayState
-from gateway.telemetry.payloads import SENSOR_UNITS, value_key
+from gateway.shared.rig_values import (
+    LAST_FEED_OUTCOMES,
+    NO_FEED,
+    Face,
+    Kind,
+    RigValue,
+    Unit,
+    in_face,
+    rig_values,
+)
 
 Config = dict[str, Any]
 
-# What a dashboard shows for "no feed yet" (an enum sensor needs a value for it).
-NO_FEED = "none"
-# The outcomes' names, and the refusals that name themselves (an EMCY's 0x81).
-_REFUSAL_NAMES = [h.refusal_name for h in SensorHealth if h.refusal_name is not None]
-LAST_FEED_OPTIONS = list(
-    dict.fromkeys([outcome.name.lower() for outcome in Outcome] + _REFUSAL_NAMES + [NO_FEED])
-)
-# Home Assistant's unit for degrees is the sign itself (homeassistant.const.DEGREE).
-_HA_UNITS = {"mm": "mm", "deg": "°"}
-_SENSOR_TITLES = {"lift": "Lift", "translation": "Translation", "angle": "Angle"}
+__all__ = ["LAST_FEED_OPTIONS", "NO_FEED", "discovery_configs", "entity_id", "topic_object_id"]
+LAST_FEED_OPTIONS = list(LAST_FEED_OUTCOMES)
+OLDEST_RELEASE = "2024.9"
+"""The oldest Home Assistant release that takes every config as rodfeed sends it."""
 
 
 def topic_object_id(rig_id: str, name: str) -> str:
@@ -54,7 +59,56 @@ def entity_id(component: str, rig_id: str, name: str) -> str:
     return f"{component}.{slug}"
 
 
-# Longer than a screen: one entry per Home Assistant entity, listed as the operator sees them.
+def _guarded(path: tuple[str, ...]) -> str:
+    """``value_json.a.b`` with each part that may be null checked first (a last feed
+    before any feed, a model not loaded): the template renders none, not an error."""
+    full = "value_json." + ".".join(path)
+    guards = ["value_json." + ".".join(path[:n]) for n in range(1, len(path))]
+    return full if not guards else f"({full} if {' and '.join(guards)} else none)"
+
+
+def _entity(value: RigValue, base: str) -> tuple[str, str, Config]:
+    ha = value.ha
+    assert ha is not None
+    in_sensors = value.path[0] == "sensors"
+    # A sensor's values come at the sensors rate on their own topic; the rest in `state`.
+    topic, path = (
+        (f"{base}/sensors", value.path[1:]) if in_sensors else (f"{base}/state", value.path)
+    )
+    got = _guarded(path)
+    fields: Config = {"name": value.title, "state_topic": topic}
+    if value.kind is Kind.BOOLEAN:
+        # "None" is Home Assistant's unknown: no telegram yet is not "off".
+        fields["value_template"] = (
+            f"{{{{ 'ON' if {got} is true else ('OFF' if {got} is false else 'None') }}}}"
+        )
+        fields["payload_on"], fields["payload_off"] = "ON", "OFF"
+    elif value.kind is Kind.ENUM:
+        fallback = f"'{NO_FEED}'" if NO_FEED in value.options else "none"
+        fields["value_template"] = f"{{{{ {got} if {got} is not none else {fallback} }}}}"
+        fields["device_class"] = "enum"
+        fields["options"] = list(value.options)
+    else:
+        # A stale sensor publishes null, which the template renders as None: Home
+        # Assistant then shows the value as unknown rather than an old one.
+        fields["value_template"] = f"{{{{ {got} }}}}"
+    if value.unit is not None:
+        fields["unit_of_measurement"] = value.unit.symbol
+        fields["state_class"] = "measurement"
+        fields["suggested_display_precision"] = 0 if value.unit is Unit.MS else 3
+    if ha.device_class is not None:
+        fields["device_class"] = ha.device_class
+    if ha.diagnostic:
+        fields["entity_category"] = "diagnostic"
+    if ha.attributes is not None:
+        part = "value_json." + ".".join(ha.attributes)
+        leaf = ha.attributes[-1]
+        attributes = f"{{'{leaf}': {part}}}" if value.path == ("state",) else f"({part} or {{}})"
+        fields["json_attributes_topic"] = f"{base}/state"
+        fields["json_attributes_template"] = f"{{{{ {attributes} | tojson }}}}"
+    return ha.component, ha.object_id or "_".join(value.segments), fields
+
+
 def discovery_configs(config: RodfeedConfig, sw_version: str) -> dict[str, Config]:
     """Topic → config of every entity; empty when ``[mqtt] discovery_prefix`` is empty."""
     prefix = config.mqtt.discovery_prefix
@@ -75,70 +129,11 @@ def discovery_configs(config: RodfeedConfig, sw_version: str) -> dict[str, Confi
         },
         "origin": {"name": "rodfeed", "sw_version": sw_version},
     }
-    entities: list[tuple[str, str, Config]] = []
-    for sensor, unit in SENSOR_UNITS.items():
-        reading: Config = {
-            "name": _SENSOR_TITLES[sensor],
-            "state_topic": f"{base}/sensors",
-            # A stale sensor publishes null, which the template renders as None:
-            # Home Assistant then shows the value as unknown rather than an old one.
-            "value_template": f"{{{{ value_json.{sensor}.{value_key(sensor)} }}}}",
-            "unit_of_measurement": _HA_UNITS[unit],
-            "state_class": "measurement",
-            "suggested_display_precision": 3,
-        }
-        if unit == "mm":
-            reading["device_class"] = "distance"  # Home Assistant has no angle class
-        entities.append(("sensor", sensor, reading))
-    entities.append(
-        (
-            "sensor",
-            "state",
-            {
-                "name": "State",
-                "state_topic": f"{base}/state",
-                "value_template": "{{ value_json.state }}",
-                "device_class": "enum",
-                "options": [state.value for state in GatewayState],
-                "json_attributes_topic": f"{base}/state",
-                "json_attributes_template": "{{ {'why': value_json.why} | tojson }}",
-            },
-        )
-    )
-    entities.append(
-        (
-            "binary_sensor",
-            "robot_ready",
-            {
-                "name": "Robot ready",
-                "state_topic": f"{base}/state",
-                # Ready: the status telegram comes in and no interlock holds the robot
-                # (manual mode, servo off, e-stop, alarm: interfaces §5).
-                "value_template": "{{ 'ON' if value_json.robot.connected and "
-                "value_json.robot.not_ready is none else 'OFF' }}",
-                "payload_on": "ON",
-                "payload_off": "OFF",
-                "json_attributes_topic": f"{base}/state",
-                "json_attributes_template": "{{ value_json.robot | tojson }}",
-            },
-        )
-    )
-    entities.append(
-        (
-            "sensor",
-            "last_feed",
-            {
-                "name": "Last feed",
-                "state_topic": f"{base}/state",
-                "value_template": "{{ value_json.last_feed.outcome if value_json.last_feed "
-                f"and value_json.last_feed.outcome else '{NO_FEED}' }}}}",
-                "device_class": "enum",
-                "options": LAST_FEED_OPTIONS,
-                "json_attributes_topic": f"{base}/state",
-                "json_attributes_template": "{{ (value_json.last_feed or {}) | tojson }}",
-            },
-        )
-    )
+    entities = [
+        _entity(value, base)
+        for value in in_face(rig_values(config), Face.HOME_ASSISTANT)
+        if value.ha is not None
+    ]
     return {
         f"{prefix}/{component}/{topic_object_id(rig, name)}/config": {
             **fields,

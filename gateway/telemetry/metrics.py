@@ -1,34 +1,53 @@
 """The daemon's Prometheus series (interfaces §11), in a registry of the gateway's own.
 
-What is a state (the gateway's state, the sensors, the CAN frame counts, the MQTT link)
-is read when `/metrics` is asked for, from a `MetricsSource`, in the event loop
-(`drivers.http`): nothing is copied or updated while nobody scrapes. What happens (a
-PLC request ends, a target is written) is counted as it happens, in prometheus-client's
-own Counter and Histogram.
+The rig's values are the families of its description (`gateway.shared.rig_values`:
+one family per entry's `metric`, named in base units as Prometheus' naming guide asks,
+one unit per family), read when `/metrics` is asked for from the ``state`` document a
+`MetricsSource` gives, in the event loop (`drivers.http`): nothing is copied or updated
+while nobody scrapes. Numbers are gauges (converted to the base unit: mm → metres, ° →
+radians, ms → seconds); booleans are 0/1; an enumeration is a state set (one series per
+option, 1 for the current one); texts are the labels of an ``_info`` family. A value
+that is absent (no PDO yet, no telegram) has no series, never a 0 that would look real.
+For example::
 
-    rodfeed_state{state}                       1 for the current state, 0 for the others
-    rodfeed_sensor_value{sensor}               corrected value, mm or ° (absent: none yet)
-    rodfeed_sensor_age_seconds{sensor}         since the last position PDO
-    rodfeed_can_frames_total{kind}             frames received, by kind
-    rodfeed_plc_requests_total{command,outcome} PLC requests by their last answer
-    rodfeed_feed_latency_seconds               request frame to mailbox write (histogram)
-    rodfeed_mqtt_connected                     1 connected, 0 not (absent: MQTT off)
-    rodfeed_mqtt_buffered_events               events held for the broker
+    rodfeed_state{state}                        1 for the current state, 0 for the others
+    rodfeed_sensor_position_meters{sensor}      the lift and translation sensors
+    rodfeed_sensor_angle_radians{sensor}        the platform angle
+    rodfeed_sensor_age_seconds{sensor}          since the last position PDO
+
+What happens (a PLC request ends, a target is written, a frame comes) is counted as it
+happens, in prometheus-client's own Counter and Histogram: the service's series
+(`SERVICE_SERIES`: frames by kind, PLC requests, the feed latency, the MQTT link).
+docs/interfaces.md lists every family.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Histogram
-from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
+from prometheus_client.core import (
+    CounterMetricFamily,
+    GaugeMetricFamily,
+    InfoMetricFamily,
+    Metric,
+)
 from prometheus_client.exposition import generate_latest
 
-from drivers.can.encoders import SensorSnapshot
 from drivers.http import Page
-from gateway.service.state import GatewayState
+from gateway.shared.rig_values import (
+    SERVICE_SERIES,
+    Kind,
+    RigValue,
+    metric_families,
+    raw,
+    read,
+)
+
+_SERIES = {series.name: series for series in SERVICE_SERIES}
 
 # Request to write is ~2-5 ms on the rig's PC (benchmarks/bench_gateway.py); the
 # buckets resolve that, and a slow robot link up to its connect timeout.
@@ -59,49 +78,70 @@ class MqttView:
 class MetricsSource(Protocol):
     """What the gateway shows at a scrape (gateway.service.Gateway)."""
 
-    def metrics_state(self) -> GatewayState: ...
-
-    def metrics_sensors(self) -> SensorSnapshot: ...
+    def metrics_document(self) -> Mapping[str, Any]:
+        """The ``state`` document now (at full precision)."""
 
     def metrics_can_frames(self) -> Mapping[str, int]: ...
 
     def metrics_mqtt(self) -> MqttView | None: ...
 
 
+def _labels(entries: list[RigValue]) -> list[str]:
+    return [key for key, _ in entries[0].metric.labels] if entries[0].metric else []
+
+
+def _family(name: str, entries: list[RigValue], document: Mapping[str, Any]) -> Metric:
+    """One family of the rig's values, from the document."""
+    first = entries[0]
+    assert first.metric is not None
+    help_text = first.metric.help or first.description
+    labels = _labels(entries)
+    if first.kind is Kind.TEXT:
+        info = InfoMetricFamily(name.removesuffix("_info"), help_text)
+        if all(raw(document, v) is not None for v in entries):
+            info.add_metric([], {v.segments[-1]: read(document, v) for v in entries})
+        return info
+    if first.kind is Kind.ENUM:
+        # A state set as a gauge whose label is named as the entry (`state`, `health`):
+        # prometheus-client's StateSet would name it after the family in the text format.
+        states = GaugeMetricFamily(name, help_text, labels=[*labels, first.segments[-1]])
+        for value in entries:
+            current = read(document, value)
+            if current is not None:
+                own = [v for _, v in value.metric.labels] if value.metric else []
+                for option in value.options:
+                    states.add_metric([*own, option], 1.0 if option == current else 0.0)
+        return states
+    gauge = GaugeMetricFamily(name, help_text, labels=labels)
+    for value in entries:
+        got = read(document, value)
+        if got is None:
+            continue
+        number = float(got)
+        if value.unit is not None:
+            number *= value.unit.to_base
+        if math.isfinite(number):
+            gauge.add_metric([v for _, v in value.metric.labels] if value.metric else [], number)
+    return gauge
+
+
 class _StateCollector:
     """The series read from the source at each scrape."""
 
-    def __init__(self, source: MetricsSource) -> None:
+    def __init__(self, source: MetricsSource, values: tuple[RigValue, ...]) -> None:
         self._source = source
+        self._families = metric_families(values)
 
     def collect(self) -> Iterator[Metric]:
         source = self._source
-        state = GaugeMetricFamily(
-            "rodfeed_state", "The gateway's state: 1 for the current one", labels=["state"]
-        )
-        current = source.metrics_state()
-        for each in GatewayState:
-            state.add_metric([each.value], 1.0 if each is current else 0.0)
-        yield state
-
-        value = GaugeMetricFamily(
-            "rodfeed_sensor_value", "Corrected sensor value, mm or degrees", labels=["sensor"]
-        )
-        age = GaugeMetricFamily(
-            "rodfeed_sensor_age_seconds",
-            "Seconds since the sensor's last position PDO",
-            labels=["sensor"],
-        )
-        for reading in source.metrics_sensors().readings:
-            if reading.value is not None:
-                value.add_metric([reading.name], reading.value)
-            if reading.age_ms is not None:
-                age.add_metric([reading.name], reading.age_ms / 1e3)
-        yield value
-        yield age
+        document = source.metrics_document()
+        for name, entries in self._families.items():
+            yield _family(name, entries, document)
 
         frames = CounterMetricFamily(
-            "rodfeed_can_frames", "CAN frames received, by kind", labels=["kind"]
+            _SERIES["rodfeed_can_frames_total"].name.removesuffix("_total"),
+            _SERIES["rodfeed_can_frames_total"].help,
+            labels=list(_SERIES["rodfeed_can_frames_total"].labels),
         )
         for kind, count in sorted(source.metrics_can_frames().items()):
             frames.add_metric([kind], float(count))
@@ -109,10 +149,10 @@ class _StateCollector:
 
         mqtt = source.metrics_mqtt()
         connected = GaugeMetricFamily(
-            "rodfeed_mqtt_connected", "1 when connected to the MQTT broker"
+            "rodfeed_mqtt_connected", _SERIES["rodfeed_mqtt_connected"].help
         )
         buffered = GaugeMetricFamily(
-            "rodfeed_mqtt_buffered_events", "Events held until the broker takes them"
+            "rodfeed_mqtt_buffered_events", _SERIES["rodfeed_mqtt_buffered_events"].help
         )
         if mqtt is not None:
             connected.add_metric([], 1.0 if mqtt.connected else 0.0)
@@ -124,18 +164,20 @@ class _StateCollector:
 class GatewayMetrics:
     """The registry of one gateway; `page()` is what `/metrics` serves."""
 
-    def __init__(self, source: MetricsSource) -> None:
+    def __init__(self, source: MetricsSource, values: tuple[RigValue, ...]) -> None:
         self.registry = CollectorRegistry(auto_describe=False)
-        self.registry.register(_StateCollector(source))
+        self.registry.register(_StateCollector(source, values))
+        requests = _SERIES["rodfeed_plc_requests_total"]
         self._requests = Counter(
-            "rodfeed_plc_requests",
-            "PLC requests, by command and the outcome of their last answer",
-            ["command", "outcome"],
+            requests.name.removesuffix("_total"),
+            requests.help,
+            list(requests.labels),
             registry=self.registry,
         )
+        latency = _SERIES["rodfeed_feed_latency_seconds"]
         self._latency = Histogram(
-            "rodfeed_feed_latency_seconds",
-            "Seconds from a feed or unload request frame to the mailbox write",
+            latency.name,
+            latency.help,
             buckets=LATENCY_BUCKETS_S,
             registry=self.registry,
         )

@@ -20,19 +20,13 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
-from config.base import SENSOR_NAMES, SENSOR_VALUE_KEYS
+# The sensors' value keys are the rig's description's (one place for names and units).
+from gateway.shared.rig_values import value_key
+
+__all__ = ["tidy", "value_key"]
 
 LENGTH_AND_ANGLE_DECIMALS = 3
 POSE_KEYS = frozenset("xyzabc")
-# The unit of each sensor's value: the suffix of its corrected-value key (height_mm, ...).
-SENSOR_UNITS: dict[str, str] = {
-    name: key.rsplit("_", 1)[1] for name, key in zip(SENSOR_NAMES, SENSOR_VALUE_KEYS, strict=True)
-}
-
-
-def value_key(sensor: str) -> str:
-    """``value_mm`` for the lift and translation sensors, ``value_deg`` for the angle."""
-    return f"value_{SENSOR_UNITS[sensor]}"
 
 
 def _round(value: float, decimals: int) -> float:

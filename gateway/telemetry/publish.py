@@ -33,7 +33,7 @@ from drivers.can.encoders import SensorSnapshot
 from drivers.mqtt import MqttLink
 from drivers.mqtt.outbox import Priority
 from drivers.systemd import Notifier
-from gateway.service.state import GatewayState
+from gateway.shared.rig_values import GatewayState
 from gateway.telemetry.payloads import tidy, value_key
 
 log = logging.getLogger("rodfeed.gateway")

@@ -28,8 +28,8 @@ from config import RodfeedConfig
 from drivers.sim.truth import GroundTruth
 from gateway.cli import main as cli
 from gateway.offline import prediction
-from gateway.service.state import GatewayState
 from gateway.shared import fitting, models
+from gateway.shared.rig_values import GatewayState
 from gateway.telemetry.publish import Publisher
 from tests.envelope import envelope
 from tests.support.paths import PAPER_TABLE4

@@ -24,14 +24,9 @@ from drivers.can.devices import DeviceIdentity
 from drivers.can.encoders import SensorHealth, SensorReading, SensorSnapshot
 from drivers.efort.telegram import RobotMode, RobotStatus
 from gateway.service.bounded import ELLIPSIS, Fitted, fit, json_size
-from gateway.service.state import (
-    MAX_STATE_BYTES,
-    GatewayState,
-    RobotView,
-    StateView,
-    state_document,
-)
+from gateway.service.state import MAX_STATE_BYTES, RobotView, StateView, state_document
 from gateway.service.taught import LABELS_BYTES, TEACHING_BYTES, TeachingSummary
+from gateway.shared.rig_values import GatewayState
 from tests.envelope import envelope
 from tests.support.state_document import WORST_LABEL, published, teaching_file
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import os
 import re
 import resource
@@ -194,8 +195,14 @@ async def test_metrics_of_a_serving_gateway_agree_with_what_it_did(
     total_s = value(samples, "rodfeed_feed_latency_seconds_sum")
     assert total_s == pytest.approx(sum(latencies_s), rel=1e-9)
     for reading in snapshot.readings:
-        got = value(samples, "rodfeed_sensor_value", sensor=reading.name)
-        assert got == pytest.approx(reading.value, abs=1.0), reading
+        # Base units: metres for the lift and translation, radians for the angle.
+        family, scale = (
+            ("rodfeed_sensor_angle_radians", math.pi / 180)
+            if reading.name == "angle"
+            else ("rodfeed_sensor_position_meters", 1e-3)
+        )
+        got = value(samples, family, sensor=reading.name)
+        assert got == pytest.approx(reading.value * scale, abs=1.0 * scale), reading
         age_s = value(samples, "rodfeed_sensor_age_seconds", sensor=reading.name)
         assert age_s is not None
         assert 0.0 <= age_s < 1.0
@@ -261,7 +268,8 @@ def test_curl_of_metrics_during_the_demo(tmp_path: Path) -> None:
     states = {labels: v for (n, labels), v in samples.items() if n == "rodfeed_state"}
     assert sorted(states.values()) == [0.0] * (len(states) - 1) + [1.0]
     assert {n for n, _ in samples} >= {
-        "rodfeed_sensor_value",
+        "rodfeed_sensor_position_meters",
+        "rodfeed_sensor_angle_radians",
         "rodfeed_sensor_age_seconds",
         "rodfeed_plc_requests_total",
     }

@@ -18,8 +18,8 @@ from typing import Any
 import pytest
 
 from drivers.mqtt import MqttLink
-from gateway.service.state import GatewayState
 from gateway.service.store import MAX_HEALTH_BYTES, StateStore, read_health
+from gateway.shared.rig_values import GatewayState
 from gateway.telemetry.publish import STATUS_CHARS, status_line
 from tests.support.broker import Broker, Observer
 from tests.support.gateway_harness import running_system

@@ -40,6 +40,7 @@ from pydantic import ValidationError
 from config.links import MqttConfig
 from drivers.mqtt import MqttLink
 from gateway import __version__
+from gateway.shared.rig_values import Face, in_face, rig_values
 from gateway.telemetry.discovery import discovery_configs, entity_id, topic_object_id
 from gateway.telemetry.payloads import tidy
 from tests.support import deadline
@@ -217,7 +218,15 @@ def render(template: str, payload: dict[str, Any]) -> str:
         inner = template.strip()
         assert inner.startswith("{{"), template
         assert inner.endswith("}}"), template
-        expression = inner[2:-2].strip().replace(" is none", " is None")
+        expression = inner[2:-2].strip()
+        for jinja, python in (
+            (" is not none", " is not None"),
+            (" is none", " is None"),
+            (" is true", " is True"),
+            (" is false", " is False"),
+            (" else none", " else None"),
+        ):
+            expression = expression.replace(jinja, python)
         if expression.endswith("| tojson"):
             expression = f"tojson({expression.removesuffix('| tojson').strip()})"
         assert "|" not in expression, expression
@@ -316,7 +325,8 @@ async def test_every_discovery_config_is_one_home_assistant_takes(
     link = _link(broker)
     async with running_system(tmp_path, model=model, mqtt=link) as system:
         expected = set(discovery_configs(system.config, __version__))
-        assert len(expected) == 6
+        shown = in_face(rig_values(system.config), Face.HOME_ASSISTANT)
+        assert len(expected) == len(shown) > 6
         await system.feed()  # a last feed for its sensor
         with Observer(broker).connect(f"{PREFIX}/#", f"{BASE}/state", f"{BASE}/sensors") as ha:
             await ha.wait_for(lambda _: set(_configs(ha)) >= expected, 10.0, "configs")
@@ -367,13 +377,19 @@ async def test_every_discovery_config_is_one_home_assistant_takes(
     assert render(by_id[f"{RIG}_robot_ready"]["value_template"], state) == (
         "ON" if ready else "OFF"
     )
-    is_ready = {**state, "robot": {**robot, "connected": True, "not_ready": None}}
+    is_ready = {**state, "robot": {**robot, "connected": True, "not_ready": None, "ready": True}}
     assert render(by_id[f"{RIG}_robot_ready"]["value_template"], is_ready) == "ON"
     outcome = render(by_id[f"{RIG}_last_feed"]["value_template"], state)
     assert outcome == "placed"
     assert outcome in by_id[f"{RIG}_last_feed"]["options"]
-    not_ready = {**state, "robot": {**state["robot"], "not_ready": "servo off"}}
+    not_ready = {**state, "robot": {**robot, "not_ready": "servo off", "ready": False}}
     assert render(by_id[f"{RIG}_robot_ready"]["value_template"], not_ready) == "OFF"
+    # Before the first telegram the robot's interlocks are unknown, not "off".
+    unknown = {**state, "robot": {**robot, "servo": None}}
+    assert render(by_id[f"{RIG}_robot_servo"]["value_template"], unknown) == "None"
+    # A value under a part that is null (no model loaded) renders none, not an error.
+    no_model = {**state, "model": None}
+    assert render(by_id[f"{RIG}_model_id"]["value_template"], no_model) == "None"
     no_feed = {**state, "last_feed": None}
     assert render(by_id[f"{RIG}_last_feed"]["value_template"], no_feed) == "none"
 

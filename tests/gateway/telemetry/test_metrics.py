@@ -13,6 +13,7 @@ import os
 import socket
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import aiohttp
 import numpy as np
@@ -25,32 +26,53 @@ from prometheus_client.parser import text_string_to_metric_families
 from config import RodfeedConfig
 from config.links import MetricsConfig
 from drivers.can.canopen_frames import TpdoPosition
-from drivers.can.encoders import EncoderTracker, SensorSnapshot
+from drivers.can.encoders import EncoderTracker
 from drivers.http import HttpEndpoint, HttpError
-from gateway.service.state import GatewayState
+from gateway.service.state import RobotView, StateView, state_document
+from gateway.shared.rig_values import GatewayState, RigValue, rig_values
 from gateway.telemetry.metrics import LATENCY_BUCKETS_S, GatewayMetrics, MqttView
 from tests.support.deadline import eventually
 
 
 @dataclass
 class Source:
+    """The gateway's side of a scrape: its `state` document, made by the gateway's own
+    `state_document` from what the test sets."""
+
     tracker: EncoderTracker
+    values: tuple[RigValue, ...]
     now_s: float = 100.0
     state: GatewayState = GatewayState.DEGRADED
     frames: dict[str, int] = field(default_factory=dict)
     mqtt: MqttView | None = None
+    last_feed: dict[str, Any] | None = None
+    model: dict[str, Any] | None = None
 
-    def metrics_state(self) -> GatewayState:
-        return self.state
-
-    def metrics_sensors(self) -> SensorSnapshot:
-        return self.tracker.snapshot(self.now_s)
+    def metrics_document(self) -> Mapping[str, Any]:
+        return state_document(
+            StateView(
+                state=self.state,
+                why=("test",),
+                time="2026-12-22T00:00:00+00:00",
+                snapshot=self.tracker.snapshot(self.now_s),
+                zeroed_at={},
+                robot=RobotView(False, None, "no status telegram"),
+                can={"bus": "active", "failure": None, "malformed_frames": 0},
+                model=self.model,
+                warnings={},
+                last_feed=self.last_feed,
+            )
+        )
 
     def metrics_can_frames(self) -> Mapping[str, int]:
         return self.frames
 
     def metrics_mqtt(self) -> MqttView | None:
         return self.mqtt
+
+
+def metrics_of(source: Source) -> GatewayMetrics:
+    return GatewayMetrics(source, source.values)
 
 
 def samples(metrics: GatewayMetrics) -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
@@ -64,11 +86,11 @@ def samples(metrics: GatewayMetrics) -> dict[tuple[str, tuple[tuple[str, str], .
 
 @pytest.fixture
 def source(config: RodfeedConfig) -> Source:
-    return Source(EncoderTracker(config.can, config.sensors))
+    return Source(EncoderTracker(config.can, config.sensors), rig_values(config))
 
 
 def test_state_is_one_hot(source: Source) -> None:
-    metrics = GatewayMetrics(source)
+    metrics = metrics_of(source)
     for state in GatewayState:
         source.state = state
         got = samples(metrics)
@@ -77,21 +99,27 @@ def test_state_is_one_hot(source: Source) -> None:
 
 
 def test_sensor_value_and_age_follow_the_pdos(config: RodfeedConfig, source: Source) -> None:
-    metrics = GatewayMetrics(source)
-    assert not any(name == "rodfeed_sensor_value" for name, _ in samples(metrics))
-    lift = config.sensors.lift
+    metrics = metrics_of(source)
+    assert not any(name == "rodfeed_sensor_position_meters" for name, _ in samples(metrics))
+    lift, angle = config.sensors.lift, config.sensors.angle
     source.tracker.observe(TpdoPosition(lift.node_id, 2000, 99.75), 99.75)
     got = samples(metrics)
-    assert got[("rodfeed_sensor_value", (("sensor", "lift"),))] == pytest.approx(
-        lift.coefficient * 2000
+    # Base units, one per family: the lift's millimetres as metres.
+    assert got[("rodfeed_sensor_position_meters", (("sensor", "lift"),))] == pytest.approx(
+        lift.coefficient * 2000 / 1e3
     )
     assert got[("rodfeed_sensor_age_seconds", (("sensor", "lift"),))] == pytest.approx(0.25)
     # Nothing heard from the others: no value, no age (not 0, which would look fresh).
-    assert ("rodfeed_sensor_value", (("sensor", "angle"),)) not in got
+    assert ("rodfeed_sensor_angle_radians", (("sensor", "angle"),)) not in got
+    source.tracker.observe(TpdoPosition(angle.node_id, 1000, 99.9), 99.9)
+    got = samples(metrics)
+    assert got[("rodfeed_sensor_angle_radians", (("sensor", "angle"),))] == pytest.approx(
+        np.radians(angle.coefficient * 1000)
+    )
 
 
 def test_can_frames_and_mqtt(source: Source) -> None:
-    metrics = GatewayMetrics(source)
+    metrics = metrics_of(source)
     source.frames = {"pdo": 120, "malformed": 3}
     got = samples(metrics)
     assert got[("rodfeed_can_frames_total", (("kind", "pdo"),))] == 120
@@ -104,7 +132,7 @@ def test_can_frames_and_mqtt(source: Source) -> None:
 
 
 def test_plc_requests_count_by_command_and_outcome(source: Source) -> None:
-    metrics = GatewayMetrics(source)
+    metrics = metrics_of(source)
     for _ in range(3):
         metrics.plc_request("feed", "placed")
     metrics.plc_request("feed", "busy")
@@ -120,7 +148,7 @@ def test_plc_requests_count_by_command_and_outcome(source: Source) -> None:
 def test_latency_histogram_counts_what_was_observed(
     config: RodfeedConfig, latencies_s: list[float]
 ) -> None:
-    metrics = GatewayMetrics(Source(EncoderTracker(config.can, config.sensors)))
+    metrics = metrics_of(Source(EncoderTracker(config.can, config.sensors), rig_values(config)))
     for seconds in latencies_s:
         metrics.feed_latency(seconds)
     got = samples(metrics)
@@ -141,7 +169,7 @@ async def _get(url: str) -> tuple[int, str, str]:
 
 @pytest.mark.timeout(20)
 async def test_served_over_http_in_the_text_format(source: Source) -> None:
-    metrics = GatewayMetrics(source)
+    metrics = metrics_of(source)
     metrics.feed_latency(0.003)
 
     async with HttpEndpoint("127.0.0.1", 0, {"/metrics": metrics.page}) as endpoint:
@@ -161,7 +189,7 @@ async def test_served_over_http_in_the_text_format(source: Source) -> None:
 @pytest.mark.timeout(20)
 async def test_a_port_in_use_is_a_clear_error(source: Source) -> None:
     async def scenario(port: int) -> None:
-        endpoint = HttpEndpoint("127.0.0.1", port, {"/metrics": GatewayMetrics(source).page})
+        endpoint = HttpEndpoint("127.0.0.1", port, {"/metrics": metrics_of(source).page})
         async with endpoint:
             pass
 
@@ -204,7 +232,7 @@ def _descriptors() -> int:
 async def test_a_crowd_of_idle_connections_leaves_room_for_a_scrape(source: Source) -> None:
     """More idle connections than the listener holds, from the scraper's own address:
     the scrape is answered, and the endpoint holds no more descriptors than its limit."""
-    metrics = GatewayMetrics(source)
+    metrics = metrics_of(source)
     limit = 16  # [metrics] max_connections, as shipped (checked at the end)
 
     async with HttpEndpoint("127.0.0.1", 0, {"/metrics": metrics.page}) as endpoint:
@@ -231,7 +259,7 @@ async def test_a_crowd_of_idle_connections_leaves_room_for_a_scrape(source: Sour
 async def test_a_request_head_sent_a_byte_a_second_is_cut_off(source: Source) -> None:
     """Slowloris: at the shipped idle timeout (10 s) a connection whose request head never
     ends is closed, however steadily its bytes come."""
-    metrics = GatewayMetrics(source)
+    metrics = metrics_of(source)
     head = b"GET /metrics HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: " + b"s" * 40
 
     async def scenario() -> int:
@@ -262,7 +290,7 @@ async def test_a_request_head_sent_a_byte_a_second_is_cut_off(source: Source) ->
 async def test_a_request_body_that_does_not_come_is_cut_off(source: Source) -> None:
     from drivers.http import HttpLimits  # noqa: PLC0415
 
-    metrics = GatewayMetrics(source)
+    metrics = metrics_of(source)
     limits = HttpLimits(idle_timeout_s=0.5)
 
     async with HttpEndpoint("127.0.0.1", 0, {"/metrics": metrics.page}, limits) as endpoint:

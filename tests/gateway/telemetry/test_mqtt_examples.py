@@ -50,10 +50,24 @@ COMMANDS: list[tuple[str, dict[str, Any]]] = [
 ]
 
 
+# The discovery configs shown in full, one of each kind an operator sees first; the table
+# of docs/rig-values.md lists every entity (tests/gateway/telemetry/test_rig_values.py).
+SHOWN_DISCOVERY = {
+    "discovery/sensor/lift",
+    "discovery/sensor/translation",
+    "discovery/sensor/angle",
+    "discovery/sensor/state",
+    "discovery/binary_sensor/robot_ready",
+    "discovery/sensor/last_feed",
+    "discovery/sensor/sensors_lift_age",
+}
+
+
 def key_of(topic: str, payload: bytes) -> str | None:
     if topic.startswith("homeassistant/"):
         _, component, object_id, _ = topic.split("/")
-        return f"discovery/{component}/{object_id.removeprefix(f'{RIG}_')}"
+        key = f"discovery/{component}/{object_id.removeprefix(f'{RIG}_')}"
+        return key if key in SHOWN_DISCOVERY else None
     suffix = topic.removeprefix(f"{BASE}/")
     if suffix == topic:
         return None
