@@ -232,7 +232,12 @@ async def test_can_is_served_while_tls_fails_and_the_link_recovers(
         assert await system.feed(rod=3) == [0x00, 0x01, 0x02]
         assert await system.feed(rod=4) == [0x00, 0x01, 0x02]
         assert system.gateway.state.value == "ready"
-        assert link.stats().tls_failure == "expired"
+        # The link retries all along: on a loaded machine one try may end in a connect
+        # timeout (no TLS failure) rather than the handshake. The next TLS one is awaited,
+        # then the document read in the same turn of the loop.
+        await deadline.eventually(
+            lambda: link.stats().tls_failure == "expired", 10.0, "an expired certificate"
+        )
         # Said in the state document (and STATUS=), not only in the log.
         mqtt = system.gateway.state_json()["mqtt"]
         assert mqtt["connected"] is False

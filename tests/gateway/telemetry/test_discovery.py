@@ -41,7 +41,12 @@ from config.links import MqttConfig
 from drivers.mqtt import MqttLink
 from gateway import __version__
 from gateway.shared.rig_values import Face, in_face, rig_values
-from gateway.telemetry.discovery import discovery_configs, entity_id, topic_object_id
+from gateway.telemetry.discovery import (
+    OLDEST_RELEASE,
+    discovery_configs,
+    entity_id,
+    topic_object_id,
+)
 from gateway.telemetry.payloads import tidy
 from tests.support import deadline
 from tests.support.broker import Broker, BrokerFactory, Observer
@@ -479,3 +484,32 @@ async def test_the_configs_come_back_after_a_broker_restart(
             again = _configs(late)
     assert again == {t: c for t, c in again.items() if t in expected}
     assert all(not schema_problems(t, c) for t, c in again.items())
+
+
+# -- the oldest Home Assistant release that takes the configs ------------------------------
+
+# What the MQTT sensor and entity schemas took, by release (Home Assistant's own changes:
+# `options` for MQTT sensors in 2024.9, home-assistant/core#123248; `default_entity_id`,
+# replacing `object_id`, in 2025.10). A key a release does not know it drops in silence.
+ADDED_IN = {"options": (2024, 9), "default_entity_id": (2025, 10)}
+# What an entity cannot do without: an enum sensor without its options is refused.
+NEEDED = {"options"}
+
+
+def dropped_by(release: tuple[int, int], config: dict[str, Any]) -> set[str]:
+    return {key for key, since in ADDED_IN.items() if key in config and release < since}
+
+
+def test_the_oldest_release_named_is_the_first_that_takes_every_config(config: Any) -> None:
+    configs = discovery_configs(config, "1")
+    oldest = tuple(int(part) for part in OLDEST_RELEASE.split("."))
+    assert oldest == (2024, 9)
+
+    def takes(release: tuple[int, int]) -> bool:
+        return all(not (dropped_by(release, c) & NEEDED) for c in configs.values())
+
+    assert takes(oldest)
+    assert not takes((2024, 3))  # drops the enum sensors' options
+    assert not takes((oldest[0], oldest[1] - 1))
+    # Between 2024.9 and 2025.10 only the suggested entity ids are lost.
+    assert {k for c in configs.values() for k in dropped_by((2025, 9), c)} == {"default_entity_id"}
