@@ -249,7 +249,7 @@ async def test_a_dashboard_cannot_feed_and_an_operator_can(
             await asyncio.sleep(0.5)
             assert len(operator.on(f"{BASE}/cmd/feed/result")) == 1
         # The gateway saw one feed over MQTT: the operator's.
-        ids = [r.request.mqtt.id for r in system.gateway.history if r.request.mqtt]
+        ids = [r.request.reply_to.id for r in system.gateway.history if r.request.reply_to]
         assert ids == ["from-operator"]
     denied = [line for line in full_log(b) if "Denied PUBLISH from dashboard-panel" in line]
     assert len(denied) == 1
