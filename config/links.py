@@ -1,5 +1,6 @@
-"""The configuration of rodfeed's links to the world (interfaces §4–§6, §10–§12): the CAN
-bus, the EFORT controller, the MQTT broker, the metrics endpoint, the dashboard page.
+"""The configuration of rodfeed's links to the world (interfaces §4–§6, §10–§12, §15): the
+CAN bus, the EFORT controller, the MQTT broker, the Sparkplug B edge node, the metrics
+endpoint, the dashboard page.
 Frozen pydantic models like the rest of `config.schema`, which assembles them.
 """
 
@@ -11,6 +12,7 @@ from typing import Annotated, Literal
 from pydantic import AfterValidator, Field, field_validator, model_validator
 
 from config.base import (
+    RIG_ID_PATTERN,
     Finite,
     Frozen,
     KeysError,
@@ -132,6 +134,83 @@ class MqttConfig(Frozen):
             raise KeysError(
                 f"{', '.join(files)} set but tls = false: set tls = true to use them",
                 ("mqtt.tls", *(f"mqtt.{k}" for k in files)),
+            )
+        return self
+
+
+def sparkplug_id(value: str) -> str:
+    """A Sparkplug group, edge node or host id: one topic level (`RIG_ID_PATTERN`), since
+    each is a level of ``spBv1.0/<group>/<type>/<edge node>`` (a field validator)."""
+    if re.fullmatch(RIG_ID_PATTERN, value) is None:
+        raise ValueError(
+            "must be one MQTT topic level: 1 to 64 characters, none of them "
+            "'/', '+', '#' or a control character"
+        )
+    return value
+
+
+SparkplugId = Annotated[str, AfterValidator(sparkplug_id)]
+
+
+class SparkplugConfig(Frozen):
+    """The Sparkplug B 3.0 edge node (interfaces §15): a broker session of its own, its
+    death certificate the will, topics ``spBv1.0/<group_id>/{NBIRTH|NDEATH|NDATA|NCMD}/
+    <edge_node_id>``. The password is read from `password_file`, never written here."""
+
+    enabled: bool = False
+    host: str = "localhost"
+    port: int = Field(default=1883, ge=1, le=65535)
+    tls: bool = False
+    ca_file: str = ""
+    cert_file: str = ""
+    key_file: str = ""
+    username: str = ""
+    password_file: str = ""
+    group_id: SparkplugId = "rodfeed"
+    # None: the rig id.
+    edge_node_id: SparkplugId | None = None
+    # Set: no birth until this host's STATE says it is online (spBv1.0/STATE/<id>).
+    primary_host_id: SparkplugId | None = None
+    # Rig commands over NCMD beyond abort, through the gate of the MQTT commands.
+    allow_commands: bool = False
+    reconnect_initial_ms: Millis = 500.0
+    reconnect_max_ms: Millis = 30_000.0
+    reconnect_jitter: float = Field(default=1.0, ge=0, le=1, allow_inf_nan=False)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_password(cls, data: object) -> object:
+        # Said plainly rather than as an unknown key: the password must live elsewhere.
+        if isinstance(data, dict) and "password" in data:
+            raise KeysError(
+                "the password is never written in the configuration: put it in a file "
+                "readable only by rodfeed's user and name it in password_file",
+                ("sparkplug.password",),
+            )
+        return data
+
+    @model_validator(mode="after")
+    def _files(self) -> SparkplugConfig:
+        if bool(self.cert_file) != bool(self.key_file):
+            raise KeysError(
+                "cert_file and key_file go together (mutual TLS): give both or neither",
+                ("sparkplug.cert_file", "sparkplug.key_file"),
+            )
+        files = [k for k in ("ca_file", "cert_file", "key_file") if getattr(self, k)]
+        if files and not self.tls:
+            raise KeysError(
+                f"{', '.join(files)} set but tls = false: set tls = true to use them",
+                ("sparkplug.tls", *(f"sparkplug.{k}" for k in files)),
+            )
+        if self.password_file and not self.username:
+            raise KeysError(
+                "password_file set but username empty: a password needs a user name",
+                ("sparkplug.password_file", "sparkplug.username"),
+            )
+        if self.reconnect_initial_ms > self.reconnect_max_ms:
+            raise KeysError(
+                "reconnect_initial_ms must not be above reconnect_max_ms",
+                ("sparkplug.reconnect_initial_ms", "sparkplug.reconnect_max_ms"),
             )
         return self
 

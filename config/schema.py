@@ -41,7 +41,14 @@ from config.base import (
     Millis,
     Vec3,
 )
-from config.links import CanConfig, DashboardConfig, MetricsConfig, MqttConfig, RobotConfig
+from config.links import (
+    CanConfig,
+    DashboardConfig,
+    MetricsConfig,
+    MqttConfig,
+    RobotConfig,
+    SparkplugConfig,
+)
 
 
 class Link(Frozen):
@@ -322,6 +329,7 @@ class RodfeedConfig(Frozen):
     can: CanConfig = CanConfig()
     robot: RobotConfig = RobotConfig()
     mqtt: MqttConfig = MqttConfig()
+    sparkplug: SparkplugConfig = SparkplugConfig()
     paths: PathsConfig = PathsConfig()
     maintenance: MaintenanceConfig = MaintenanceConfig()
     service: ServiceConfig = ServiceConfig()

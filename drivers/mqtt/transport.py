@@ -6,6 +6,10 @@
   used is `MqttTlsConfigError`, a configuration error.
 * `make_client` builds one `aiomqtt.Client` from the validated `MqttConfig` (a fresh one
   per connection attempt, inside the running loop, as aiomqtt v2 requires).
+
+Each takes any `BrokerSettings` (`MqttConfig` is one; the Sparkplug edge node's session
+is another, `drivers.sparkplug.edge`), and `section` names the configuration section in
+what it says about a file or a certificate.
 * `connect` builds and connects one, and says why it could not: `MqttTlsError` with a
   `TlsFailure` (the broker's certificate untrusted, for another host name, expired; the
   broker refusing ours), else `MqttConnectError`, each naming the broker.
@@ -21,10 +25,10 @@ import re
 import ssl
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Protocol
 
 import aiomqtt
 
-from config.links import MqttConfig
 from drivers.mqtt.errors import (
     MqttConnectError,
     MqttLinkError,
@@ -37,11 +41,33 @@ Client = aiomqtt.Client
 Message = aiomqtt.Message
 MqttError = aiomqtt.MqttError
 
+
+class BrokerSettings(Protocol):
+    """Where the broker is and how to log in: what a client is built from."""
+
+    @property
+    def host(self) -> str: ...
+    @property
+    def port(self) -> int: ...
+    @property
+    def username(self) -> str: ...
+    @property
+    def password(self) -> str: ...
+    @property
+    def tls(self) -> bool: ...
+    @property
+    def ca_file(self) -> str: ...
+    @property
+    def cert_file(self) -> str: ...
+    @property
+    def key_file(self) -> str: ...
+
+
 # paho's own log lines (through aiomqtt), under the project's name.
 _PAHO_LOG = logging.getLogger("drivers.mqtt.paho")
 
 
-def broker_url(config: MqttConfig) -> str:
+def broker_url(config: BrokerSettings) -> str:
     """How the broker is named in messages: ``mqtts://host:port`` with TLS."""
     return f"{'mqtts' if config.tls else 'mqtt'}://{config.host}:{config.port}"
 
@@ -49,52 +75,52 @@ def broker_url(config: MqttConfig) -> str:
 # -- the TLS context -----------------------------------------------------------------------
 
 
-def _readable(key: str, path: str) -> None:
+def _readable(section: str, key: str, path: str) -> None:
     # ssl names neither the file nor the key when one is missing: say both.
     try:
         with Path(path).open("rb"):
             pass
     except OSError as exc:
-        raise MqttTlsConfigError(f"[mqtt] {key} {path}: {exc.strerror or exc}") from exc
+        raise MqttTlsConfigError(f"[{section}] {key} {path}: {exc.strerror or exc}") from exc
 
 
-def _encrypted_key(key_file: str) -> bytes:
+def _encrypted_key(section: str, key_file: str) -> bytes:
     # Without a password callback OpenSSL would prompt on the terminal, and a daemon
     # has none: an encrypted key is a configuration error.
     raise MqttTlsConfigError(
-        f"[mqtt] key_file {key_file}: the key is encrypted; rodfeed needs it unencrypted "
+        f"[{section}] key_file {key_file}: the key is encrypted; rodfeed needs it unencrypted "
         "(readable only by rodfeed's user)"
     )
 
 
-def build_tls_context(config: MqttConfig) -> ssl.SSLContext | None:
+def build_tls_context(config: BrokerSettings, section: str = "mqtt") -> ssl.SSLContext | None:
     """The TLS context of `config`, None without `tls`; reads the files once."""
     if not config.tls:
         return None
     if config.ca_file:
-        _readable("ca_file", config.ca_file)
+        _readable(section, "ca_file", config.ca_file)
     try:
         context = ssl.create_default_context(cafile=config.ca_file or None)
     except (ssl.SSLError, OSError) as exc:
         what = f"ca_file {config.ca_file}" if config.ca_file else "the system's CAs"
-        raise MqttTlsConfigError(f"[mqtt] {what}: not a PEM CA bundle ({exc})") from exc
+        raise MqttTlsConfigError(f"[{section}] {what}: not a PEM CA bundle ({exc})") from exc
     # Both already true for a default context; said here because they are the point.
     context.check_hostname = True
     context.verify_mode = ssl.CERT_REQUIRED
     if config.cert_file or config.key_file:
         if not (config.cert_file and config.key_file):  # the schema refuses it too
-            raise MqttTlsConfigError("[mqtt] cert_file and key_file: give both or neither")
-        _readable("cert_file", config.cert_file)
-        _readable("key_file", config.key_file)
+            raise MqttTlsConfigError(f"[{section}] cert_file and key_file: give both or neither")
+        _readable(section, "cert_file", config.cert_file)
+        _readable(section, "key_file", config.key_file)
         try:
             context.load_cert_chain(
                 config.cert_file,
                 config.key_file,
-                password=lambda: _encrypted_key(config.key_file),
+                password=lambda: _encrypted_key(section, config.key_file),
             )
         except (ssl.SSLError, OSError) as exc:
             raise MqttTlsConfigError(
-                f"[mqtt] cert_file {config.cert_file} / key_file {config.key_file}: "
+                f"[{section}] cert_file {config.cert_file} / key_file {config.key_file}: "
                 f"not a PEM certificate and its key ({exc})"
             ) from exc
     return context
@@ -134,29 +160,32 @@ def _client_logger(alerts: _TlsAlerts) -> logging.Logger:
 
 
 def make_client(
-    config: MqttConfig,
+    config: BrokerSettings,
     identifier: str,
     *,
     will: tuple[str, bytes] | None = None,
+    will_retain: bool = True,
     tls_context: ssl.SSLContext | None = None,
     keepalive_s: int = 15,
     timeout_s: float = 5.0,
     logger: logging.Logger | None = None,
+    section: str = "mqtt",
 ) -> aiomqtt.Client:
-    """A client for one connection attempt; `will` is (topic, payload), retained, QoS 1.
+    """A client for one connection attempt; `will` is (topic, payload), QoS 1, retained
+    unless `will_retain` is false (a Sparkplug NDEATH is not retained).
 
     With `tls` and no `tls_context`, the context is built from `config` (its files read
     now: `MqttTlsConfigError`)."""
     tls = None
     if config.tls:
-        tls = tls_context if tls_context is not None else build_tls_context(config)
+        tls = tls_context if tls_context is not None else build_tls_context(config, section)
     return aiomqtt.Client(
         config.host,
         config.port,
         username=config.username or None,
         password=(config.password or None) if config.username else None,
         identifier=identifier,
-        will=None if will is None else aiomqtt.Will(will[0], will[1], qos=1, retain=True),
+        will=None if will is None else aiomqtt.Will(will[0], will[1], qos=1, retain=will_retain),
         clean_session=True,
         keepalive=keepalive_s,
         timeout=timeout_s,
@@ -166,13 +195,15 @@ def make_client(
 
 
 async def connect(
-    config: MqttConfig,
+    config: BrokerSettings,
     identifier: str,
     *,
     will: tuple[str, bytes] | None = None,
+    will_retain: bool = True,
     tls_context: ssl.SSLContext | None = None,
     keepalive_s: int = 15,
     timeout_s: float = 5.0,
+    section: str = "mqtt",
 ) -> aiomqtt.Client:
     """A connected client (leave it with ``await client.__aexit__(None, None, None)``).
 
@@ -183,15 +214,17 @@ async def connect(
         config,
         identifier,
         will=will,
+        will_retain=will_retain,
         tls_context=tls_context,
         keepalive_s=keepalive_s,
         timeout_s=timeout_s,
         logger=_client_logger(alerts),
+        section=section,
     )
     try:
         await client.__aenter__()
     except (aiomqtt.MqttError, OSError) as exc:
-        raise connect_error(config, exc, alerts.last) from exc
+        raise connect_error(config, exc, alerts.last, section) from exc
     return client
 
 
@@ -235,7 +268,7 @@ def _alert_text(text: str) -> str:
 
 
 def connect_error(
-    config: MqttConfig, exc: BaseException, alert: str | None = None
+    config: BrokerSettings, exc: BaseException, alert: str | None = None, section: str = "mqtt"
 ) -> MqttConnectError:
     """The driver's error for a failed connect: `MqttTlsError` when TLS said why."""
     where = f"cannot connect to {broker_url(config)}"
@@ -243,14 +276,14 @@ def connect_error(
         if isinstance(cause, ssl.SSLCertVerificationError):
             return _verify_error(config, where, cause)
         if isinstance(cause, ssl.SSLError):
-            return _alert_error(config, where, str(cause))
+            return _alert_error(config, where, str(cause), section)
     if alert is not None and config.tls:
-        return _alert_error(config, where, alert)
+        return _alert_error(config, where, alert, section)
     return MqttConnectError(f"{where}: {exc}")
 
 
 def _verify_error(
-    config: MqttConfig, where: str, cause: ssl.SSLCertVerificationError
+    config: BrokerSettings, where: str, cause: ssl.SSLCertVerificationError
 ) -> MqttTlsError:
     failure = _VERIFY_CODES.get(cause.verify_code, TlsFailure.BAD_CERTIFICATE)
     detail = cause.verify_message
@@ -271,11 +304,15 @@ def _verify_error(
     return MqttTlsError(f"{where}: TLS: {text}", failure)
 
 
-def _alert_error(config: MqttConfig, where: str, text: str) -> MqttTlsError:
+def _alert_error(
+    config: BrokerSettings, where: str, text: str, section: str = "mqtt"
+) -> MqttTlsError:
     detail = _alert_text(text)
     client_alert = _CLIENT_ALERTS.search(text)
     if client_alert is not None and client_alert.group(1) == "CERTIFICATE_REQUIRED":
-        message = "the broker requires a client certificate (set [mqtt] cert_file and key_file)"
+        message = (
+            f"the broker requires a client certificate (set [{section}] cert_file and key_file)"
+        )
         return MqttTlsError(f"{where}: TLS: {message}", TlsFailure.CLIENT_CERTIFICATE_REQUIRED)
     if client_alert is not None:
         ours = f" {config.cert_file}" if config.cert_file else ""

@@ -1,6 +1,7 @@
 """The pure driver modules stay pure: the CAN framing and the simulated rig's traffic
 generator load no event loop, no python-can and no canopen (the live rig, the port and
-the log reader are the modules that do)."""
+the log reader are the modules that do); nor do the Sparkplug payloads and STATE
+(the session, `drivers.sparkplug.edge`, does)."""
 
 from __future__ import annotations
 
@@ -16,6 +17,9 @@ PURE = (
     "drivers.can.error_frames",
     "drivers.can.events",
     "drivers.sim.traffic",
+    "drivers.sparkplug.topics",
+    "drivers.sparkplug.payloads",
+    "drivers.sparkplug.host",
 )
 
 
