@@ -257,6 +257,8 @@ class SparkplugEdge(AsyncLifecycle):
         self.reconnects = 0
         self.host_online: bool | None = None
         self.last_error: SparkplugError | None = None
+        self.recent_backoffs_s: deque[float] = self._backoff.recent_s
+        """The last waits before reconnecting, in seconds (diagnostics, tests)."""
 
     # -- values ----------------------------------------------------------------------------
 
