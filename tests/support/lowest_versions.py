@@ -64,6 +64,11 @@ FAST_TESTS: dict[str, tuple[str, ...]] = {
         "tests/compensation/test_model_signing.py::test_key_files_are_told_apart",
         "tests/compensation/test_model_signing.py::test_the_model_reader_checks_the_signature",
     ),
+    # The Sparkplug B payloads: the generated module at the oldest runtime it allows.
+    "protobuf": (
+        "tests/drivers/sparkplug/test_payloads.py",
+        "tests/drivers/sparkplug/test_edge.py",
+    ),
     "numpy": ("tests/compensation/test_kinematics.py", "tests/compensation/test_kabsch.py"),
     "scipy": ("tests/compensation/test_rotations.py", "tests/compensation/test_kabsch.py"),
 }
