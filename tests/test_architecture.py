@@ -166,6 +166,35 @@ def test_the_daemon_loads_no_offline_commissioning_demo_dashboard_or_plotting() 
     assert stray == []
 
 
+SPARKPLUG_OFF_IMPORTS = """
+import json, sys
+from config import load_config
+from gateway.service.root import Gateway, Links
+links = Links.from_config(load_config(None, environ={}))
+Gateway(load_config(None, environ={}), links)
+print(json.dumps(sorted(sys.modules)))
+"""
+
+
+def test_the_daemon_without_sparkplug_loads_no_protobuf() -> None:
+    # [sparkplug] is off by default: a rig without it pays nothing for it.
+    done = subprocess.run(
+        [sys.executable, "-c", SPARKPLUG_OFF_IMPORTS],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    loaded = json.loads(done.stdout)
+    assert "gateway.service.root" in loaded
+    stray = [
+        m
+        for m in loaded
+        if m.startswith(("google.protobuf", "drivers.sparkplug", "gateway.telemetry.sparkplug"))
+    ]
+    assert stray == []
+
+
 ISSUE_NUMBER = re.compile(r"\bissues? ?#?\d+\b|\(#\d+\)", re.IGNORECASE)
 READ_BY_USERS = ("*.py", "*.md", "*.toml", "*.service", "*.conf", "*.sh", "Dockerfile", "dev")
 

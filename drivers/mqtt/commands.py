@@ -331,6 +331,11 @@ class CommandGate:
     # The face whose messages this gate reads: every face has a gate of its own, the same
     # rules (`Command.source`).
     source: str = "mqtt"
+    # What a refusal names as the switch that would let a command through: the keys of
+    # this face's configuration.
+    motion_switch: str = "mqtt.allow_motion_commands"
+    commissioning_switch: str = "mqtt.allow_commissioning_commands"
+    credentials_switch: str = "mqtt.username is empty"
 
     def __post_init__(self) -> None:
         if self.key is not None and not self.rig_id:
@@ -396,16 +401,16 @@ class CommandGate:
             return "retained commands are refused; publish with retain=0"
         if name in MOTION_COMMANDS:
             if not self.allow_motion:
-                return f"motion command {name!r} refused: disabled (mqtt.allow_motion_commands)"
+                return f"motion command {name!r} refused: disabled ({self.motion_switch})"
             if not self.has_credentials:
                 return (
                     f"motion command {name!r} refused over a connection without credentials "
-                    "(mqtt.username is empty)"
+                    f"({self.credentials_switch})"
                 )
         if name in COMMISSIONING_COMMANDS and not self.allow_commissioning:
             return (
                 f"command {name!r} changes what later targets are and is refused: disabled "
-                "(mqtt.allow_commissioning_commands)"
+                f"({self.commissioning_switch})"
             )
         if self.key is None or name == "abort":
             return None

@@ -68,7 +68,7 @@ from drivers.backoff import Backoff
 from drivers.lifecycle import AsyncLifecycle, cancel_all
 from drivers.mqtt import transport
 from drivers.mqtt.access import CommandKeyError, command_gate, has_credentials, load_command_key
-from drivers.mqtt.commands import Command, CommandGate, CommandRefusal
+from drivers.mqtt.commands import Command, CommandGate, CommandRefusal, NonceStore
 from drivers.mqtt.errors import MqttConnectionLostError, MqttLinkError, MqttTlsError
 from drivers.mqtt.nonces import NonceFile
 from drivers.mqtt.outbox import (
@@ -302,6 +302,12 @@ class MqttLink(AsyncLifecycle):
         )
         self._gate.nonces = store
         return store.problem
+
+    @property
+    def nonces(self) -> NonceStore:
+        """The nonces of the signed commands this link accepted: another face's gate that
+        shares them carries out a signed command once, whichever face it came through."""
+        return self._gate.nonces
 
     async def commands(self) -> AsyncIterator[Command]:
         """Validated commands, in arrival order; ends once the link is closed."""

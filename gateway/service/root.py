@@ -4,8 +4,8 @@ validated configuration and the links it is given, and owns one TaskGroup.
 `Links.from_config` (gateway.links) builds the real links (tests and the demo pass a
 virtual CAN port or point the robot at the fake). They are async context managers on one
 exit stack: the CAN port, the CANopen master, the robot's status client and mailbox, the
-MQTT link, the metrics endpoint (with `[metrics] enabled`). `run()` owns one TaskGroup
-of named tasks:
+MQTT link, the Sparkplug edge node (with `[sparkplug] enabled`), the metrics endpoint
+(with `[metrics] enabled`). `run()` owns one TaskGroup of named tasks:
 
     can            frames in, through the CAN reducer (gateway.can_side)
     can-watch      time passes on a silent bus: NMT restarts of silent nodes
@@ -13,6 +13,8 @@ of named tasks:
                    configuration in a worker thread, its report back to the reducer
     robot-status   telegram updates: interlocks, pose, a stuck handshake settled
     mqtt-commands  commands from dashboards and operators (gateway.commands)
+    sparkplug      the Sparkplug face, with [sparkplug] enabled: the values at the sensors'
+                   rate, the commands of NCMD (gateway.telemetry.sparkplug)
     feed-cycle     one request at a time (gateway.cycle)
     publisher      state (retained), health file and rate-limited sensors
     persistence    teaching rows, calibration records and refits, in order, durably
@@ -35,7 +37,7 @@ import logging
 import time
 from collections import deque
 from collections.abc import Callable, Coroutine, Mapping
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from config.base import SensorName
 from config.schema import RodfeedConfig
@@ -44,7 +46,7 @@ from drivers.can.plc_frames import Outcome, PlcRequest
 from drivers.can.reducer import CanReducer
 from drivers.http import HttpEndpoint, HttpError, HttpLimits
 from drivers.mqtt.commands import MAX_CLOCK_SKEW_S, Command
-from drivers.mqtt.nonces import NONCE_FILE
+from drivers.mqtt.nonces import NONCE_FILE, NonceFile
 from drivers.repeats import LoopErrors
 from drivers.systemd import Notifier
 from gateway import __version__
@@ -71,6 +73,9 @@ from gateway.telemetry.logs import model_line
 from gateway.telemetry.metrics import GatewayMetrics, MqttView
 from gateway.telemetry.payloads import tidy
 from gateway.telemetry.publish import Publisher, status_line
+
+if TYPE_CHECKING:  # imported where it is built: protobuf only with [sparkplug] enabled
+    from gateway.telemetry.sparkplug import SparkplugFace
 
 log = logging.getLogger("rodfeed.gateway")
 
@@ -138,6 +143,16 @@ class Gateway:
         self._answerers: dict[str, Answerer] = {}
         if links.mqtt is not None:
             self._answerers["mqtt"] = links.mqtt.answer
+        # The Sparkplug B face (interfaces §15): the edge node's values from the state
+        # document, its commands through a gate of its own.
+        self.sparkplug: SparkplugFace | None = None
+        if links.sparkplug is not None:
+            from gateway.telemetry.sparkplug import SparkplugFace, sparkplug_gate  # noqa: PLC0415
+
+            self.sparkplug = SparkplugFace(
+                config, links.sparkplug, sparkplug_gate(config), wall_clock=wall_clock
+            )
+            self.add_answerer("sparkplug", self.sparkplug.answer)
         # The series of interfaces §11; served only with `[metrics] enabled`, counted always
         # (a few hundred ns a request), so that turning the endpoint on changes nothing else.
         self.values = rig_values(config)
@@ -284,7 +299,13 @@ class Gateway:
                     "mqtt": None if self.links.mqtt is None else self.links.mqtt.stats().as_json(),
                     # What a commissioning guide recovers its progress from (gateway.guide).
                     "teaching": self.commands.teaching_summary(),
-                },
+                }
+                # The edge node's session, only where there is one (docs/sparkplug.md).
+                | (
+                    {}
+                    if self.links.sparkplug is None
+                    else {"sparkplug": self.links.sparkplug.stats().as_json()}
+                ),
             )
         )
 
@@ -407,6 +428,35 @@ class Gateway:
                 result = None if reply.result is None else tidy(reply.result)
                 await link.answer(command, ok=reply.ok, result=result, error=reply.error)
 
+    async def _sparkplug_task(self) -> None:
+        """The Sparkplug face: the state document's values at the sensors' rate (the
+        edge sends the changed ones), and the commands of NCMD."""
+        face = self.sparkplug
+        assert face is not None
+        async with asyncio.TaskGroup() as group:
+            group.create_task(self._sparkplug_values(face), name="sparkplug-values")
+            group.create_task(self._sparkplug_commands(face), name="sparkplug-commands")
+
+    async def _sparkplug_values(self, face: SparkplugFace) -> None:
+        period_s = 1.0 / self.config.service.sensors_rate_hz
+        said = False
+        while True:
+            try:
+                face.update(self.state_json())
+            except Exception:
+                # A bug in a face must not stop the gateway: said once, tried again.
+                if not said:
+                    log.exception("sparkplug: the values could not be taken")
+                    said = True
+            await asyncio.sleep(period_s)
+
+    async def _sparkplug_commands(self, face: SparkplugFace) -> None:
+        async for command in face.commands():
+            reply = await self.commands.handle(command)
+            if reply is not None:
+                result = None if reply.result is None else tidy(reply.result)
+                await face.answer(command, ok=reply.ok, result=result, error=reply.error)
+
     def _write_health(self, state: str | None = None) -> None:
         derived, why = derive_state(self._conditions())
         with contextlib.suppress(OSError):
@@ -454,6 +504,20 @@ class Gateway:
                     lost,
                     MAX_CLOCK_SKEW_S,
                 )
+        if self.sparkplug is not None and self.sparkplug.gate.key is not None:
+            # One record of used nonces for every face: a command signed once is carried
+            # out once, whichever face it came through.
+            if self.links.mqtt is not None:
+                self.sparkplug.gate.nonces = self.links.mqtt.nonces
+            else:
+                store = NonceFile.load(
+                    self.state_dir / NONCE_FILE,
+                    self._wall().timestamp(),
+                    max_clock_skew_s=self.sparkplug.gate.max_clock_skew_s,
+                )
+                self.sparkplug.gate.nonces = store
+                if store.problem is not None:
+                    log.warning("command nonces: %s", store.problem)
         self.zeros.use(self.store.read_calibration())
         self._use_model(read_model(self.config))
         log.info("%s", model_line(self.model.info, self.model.problem))
@@ -494,6 +558,9 @@ class Gateway:
                 self.publisher.discovery(discovery_configs(self.config, __version__))
                 # Left first: `offline` goes out after the last events of the stop.
                 await stack.enter_async_context(self.links.mqtt)
+            if self.links.sparkplug is not None:
+                # Left before the MQTT link: its NDEATH goes out at the start of the stop.
+                await stack.enter_async_context(self.links.sparkplug)
             await self._serve_metrics(stack)
             try:
                 async with asyncio.TaskGroup() as group:
@@ -527,6 +594,8 @@ class Gateway:
             named["mqtt-commands"] = self._mqtt_commands_task
         if self.links.devices is not None:
             named["can-devices"] = self.can_side.devices_task
+        if self.sparkplug is not None:
+            named["sparkplug"] = self._sparkplug_task
         return [group.create_task(start(), name=name) for name, start in named.items()]
 
     async def _stop(self) -> None:

@@ -96,7 +96,7 @@ def startup_lines(layers: LoadedConfig) -> list[str]:
         broker = f"MQTT broker {mqtt.host}:{mqtt.port} ({security}{user})"
     else:
         broker = "MQTT off ([mqtt] enabled = false)"
-    return [
+    lines = [
         f"rodfeed {__version__}, rig {config.rig_id} ({config.rig.model})",
         f"configuration: {', '.join(layers.sources)}",
         f"CAN: interface {can.interface}, channel {can.channel}, {can.bitrate} bit/s",
@@ -105,6 +105,17 @@ def startup_lines(layers: LoadedConfig) -> list[str]:
         broker,
         f"state directory: {config.paths.state_dir}",
     ]
+    spark = config.sparkplug
+    if spark.enabled:
+        # Said only when on: a Sparkplug node is an integration some rigs have.
+        host = f", primary host {spark.primary_host_id}" if spark.primary_host_id else ""
+        lines.insert(
+            5,
+            f"Sparkplug B: broker {spark.host}:{spark.port} ({'TLS' if spark.tls else 'no TLS'}), "
+            f"spBv1.0/{spark.group_id}/…/{spark.edge_node_id or config.rig_id}{host}, "
+            f"commands {'allowed' if spark.allow_commands else 'abort only'}",
+        )
+    return lines
 
 
 def model_line(info: Mapping[str, object] | None, problem: str | None) -> str:
