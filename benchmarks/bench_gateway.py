@@ -1,6 +1,6 @@
 """Gateway latency and idle CPU, against the fake robot on loopback.
 
-    .venv/bin/python benchmarks/bench_gateway.py [--cycles N] [--idle-s S]
+    .venv/bin/python benchmarks/bench_gateway.py [--cycles N] [--idle-s S] [--sparkplug]
 
 1. Latency from the PLC's request frame (as the gateway receives it) to the
    mailbox write of the target, over N feed cycles: median and 99th percentile,
@@ -11,8 +11,12 @@
    CPU time over S seconds with the gateway running, minus the same without it
    (the simulated rig and the fake robot share the process).
 
+3. With `--sparkplug`: the latency of 1. again with `[sparkplug]` on, against a real
+   Mosquitto with a Sparkplug host subscribed to ``spBv1.0/#`` (its NDATA decoded), beside
+   the figures with it off; and the idle CPU with it on.
+
 Prints figures; asserts nothing. Aim: p99 under 5 ms (a quarter of a 20 ms cycle);
-idle CPU a few percent of one core.
+idle CPU a few percent of one core; the Sparkplug face changing neither much.
 """
 
 from __future__ import annotations
@@ -40,9 +44,10 @@ from drivers.sim.motion import Hold, Motion
 from drivers.sim.sensors import SensorTruth
 from drivers.sim.traffic import SimulatedRig
 from gateway.shared import fitting
-from tests.support.broker import free_port
+from tests.support.broker import Broker, free_port
 from tests.support.gateway_harness import FEED_AT, finished, running_system, write_config
 from tests.support.rig import make_teaching, rigid_error, shipped_rig
+from tests.support.sparkplug_host import SparkplugHost
 
 Buckets = list[tuple[float, float]]  # (upper bound s, cumulative count)
 
@@ -72,9 +77,18 @@ def histogram_quantile(q: float, buckets: Buckets) -> float:
     return lower_s
 
 
-async def latency(tmp: Path, model: Path, cycles: int) -> tuple[list[float], Buckets]:
+def sparkplug_section(broker: Broker) -> str:
+    return (
+        f'[sparkplug]\nenabled = true\nhost = "{broker.host}"\nport = {broker.port}\n'
+        "reconnect_initial_ms = 50\nreconnect_max_ms = 200\n"
+    )
+
+
+async def latency(
+    tmp: Path, model: Path, cycles: int, more: str = ""
+) -> tuple[list[float], Buckets]:
     port = free_port()
-    extra = f"[metrics]\nenabled = true\nport = {port}\n"
+    extra = f"[metrics]\nenabled = true\nport = {port}\n{more}"
     async with running_system(tmp, model=model, extra_config=extra) as system:
         system.gateway.config = system.gateway.config.model_copy(
             update={"robot": system.gateway.config.robot.model_copy(update={"poll_period_ms": 1.0})}
@@ -90,10 +104,12 @@ async def latency(tmp: Path, model: Path, cycles: int) -> tuple[list[float], Buc
         return list(system.gateway.latencies_s), buckets
 
 
-async def cpu_over(tmp: Path, model: Path, seconds: float, with_gateway: bool) -> float:
+async def cpu_over(
+    tmp: Path, model: Path, seconds: float, with_gateway: bool, more: str = ""
+) -> float:
     if with_gateway:
         # The shipped status period (50 ms), not the tests' faster one.
-        async with running_system(tmp, model=model, status_period_ms=50.0):
+        async with running_system(tmp, model=model, status_period_ms=50.0, extra_config=more):
             start = time.process_time()
             await asyncio.sleep(seconds)
             return time.process_time() - start
@@ -127,6 +143,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--cycles", type=int, default=1000)
     parser.add_argument("--idle-s", type=float, default=10.0)
+    parser.add_argument(
+        "--sparkplug", action="store_true", help="also with [sparkplug] on and a host subscribed"
+    )
     args = parser.parse_args()
     config, chain, grid = shipped_rig()
     with tempfile.TemporaryDirectory() as tmp_name:
@@ -135,11 +154,50 @@ def main() -> None:
         teach.write_text(format_teaching_csv(make_teaching(chain, grid, rigid_error())))
         model = tmp / "model.json"
         fitting.fit(config, teach, model, "paper")
-        for sub in ("a", "b", "c"):
+        for sub in ("a", "b", "c", "d", "e"):
             (tmp / sub).mkdir()
         lat, buckets = asyncio.run(latency(tmp / "a", model, args.cycles))
         base = asyncio.run(cpu_over(tmp / "b", model, args.idle_s, with_gateway=False))
         full = asyncio.run(cpu_over(tmp / "c", model, args.idle_s, with_gateway=True))
+        if args.sparkplug:
+            sparkplug(tmp, model, args, base=base, full=full, off=lat)
+    report(args, lat, buckets, base, full)
+
+
+def p99_ms(latencies_s: list[float]) -> float:
+    ms = sorted(v * 1e3 for v in latencies_s)
+    return ms[int(0.99 * (len(ms) - 1))]
+
+
+def sparkplug(
+    tmp: Path, model: Path, args: argparse.Namespace, *, base: float, full: float, off: list[float]
+) -> None:
+    broker = Broker(tmp / "broker")
+    broker.start()
+    try:
+        with SparkplugHost(broker, node=load_config(environ={}).rig_id) as host:
+            on, _ = asyncio.run(latency(tmp / "d", model, args.cycles, sparkplug_section(broker)))
+            cpu = asyncio.run(
+                cpu_over(tmp / "e", model, args.idle_s, True, sparkplug_section(broker))
+            )
+            births, data = len(host.seen("NBIRTH")), len(host.seen("NDATA"))
+    finally:
+        broker.kill()
+    ms = sorted(v * 1e3 for v in on)
+    print(f"sparkplug: the host saw {births} NBIRTH and {data} NDATA")
+    print(
+        f"request frame -> mailbox write, sparkplug on: median {statistics.median(ms):.2f} ms, "
+        f"p99 {p99_ms(on):.2f} ms, max {ms[-1]:.2f} ms (off: p99 {p99_ms(off):.2f} ms)"
+    )
+    print(
+        f"gateway idle CPU, sparkplug on: {100 * (cpu - base) / args.idle_s:.1f} % of one core "
+        f"(off: {100 * (full - base) / args.idle_s:.1f} %)"
+    )
+
+
+def report(
+    args: argparse.Namespace, lat: list[float], buckets: Buckets, base: float, full: float
+) -> None:
     ms = sorted(v * 1e3 for v in lat)
     print(f"feed cycles: {len(ms)}")
     print(

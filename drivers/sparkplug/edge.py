@@ -90,6 +90,12 @@ from drivers.sparkplug.payloads import (
 from drivers.sparkplug.topics import NodeTopics, state_topic
 
 MAX_PASSWORD_BYTES = 4096
+MAX_TEXT_CHARS = 32 * 1024
+"""A text value longer than this is cut (ending in "…"): a birth holds every value, and
+the broker's packet limit (256 KiB, deploy/mosquitto/rodfeed.conf) disconnects a client
+that sends more, at every reconnect again."""
+MAX_DATA_BYTES = 64 * 1024
+"""About the most one NDATA carries; more changes go out in the next one."""
 
 _log = logging.getLogger(__name__)
 
@@ -285,12 +291,19 @@ class SparkplugEdge(AsyncLifecycle):
 
     def _checked(self, name: str, value: Value) -> Value:
         try:
-            return check_value(self.table.by_name[name].datatype, value)
+            checked = check_value(self.table.by_name[name].datatype, value)
         except ValueError as exc:
-            if name not in self._bad_values:
-                self._bad_values.add(name)
-                _log.error("Sparkplug: metric %s: %s; sent as null", name, exc)
+            self._say_once(name, f"{exc}; sent as null")
             return None
+        if isinstance(checked, str) and len(checked) > MAX_TEXT_CHARS:
+            self._say_once(name, f"a text of {len(checked)} characters, cut to {MAX_TEXT_CHARS}")
+            return checked[: MAX_TEXT_CHARS - 1] + "…"
+        return checked
+
+    def _say_once(self, name: str, what: str) -> None:
+        if name not in self._bad_values:
+            self._bad_values.add(name)
+            _log.error("Sparkplug: metric %s: %s", name, what)
 
     def _queue(self, change: Change) -> None:
         if len(self._pending) >= self._pending_limit:
@@ -558,13 +571,23 @@ class SparkplugEdge(AsyncLifecycle):
             if self._birth_wanted and self._host_allows_birth():
                 await self._publish_birth(client)
             while self.born and self._pending:
-                batch = [
-                    self._pending.popleft()
-                    for _ in range(min(len(self._pending), MAX_DATA_METRICS))
-                ]
+                batch = self._next_batch()
                 self.seq = next_seq(self.seq)
                 payload = data(self.table, batch, seq=self.seq, timestamp_ms=self._wall_ms())
                 await self._publish(client, self.topics.ndata, payload, qos=0)
+
+    def _next_batch(self) -> list[Change]:
+        """The oldest pending changes that fit one NDATA (at least one)."""
+        batch: list[Change] = []
+        size = 0
+        while self._pending and len(batch) < MAX_DATA_METRICS:
+            value = self._pending[0].value
+            cost = 32 + (len(value.encode("utf-8")) if isinstance(value, str) else 8)
+            if batch and size + cost > MAX_DATA_BYTES:
+                break
+            batch.append(self._pending.popleft())
+            size += cost
+        return batch
 
     async def _publish_birth(self, client: transport.Client) -> None:
         self._birth_wanted = False

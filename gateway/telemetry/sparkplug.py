@@ -46,7 +46,7 @@ from config.schema import RodfeedConfig
 from drivers.mqtt.access import load_command_key
 from drivers.mqtt.commands import MAX_COMMAND_BYTES, Command, CommandGate, CommandRefusal
 from drivers.sparkplug.edge import SparkplugEdge
-from drivers.sparkplug.payloads import Datatype, MetricSpec, Refusal, Value, Write
+from drivers.sparkplug.payloads import Datatype, MetricSpec, NodeTable, Refusal, Value, Write
 from gateway.shared.rig_values import (
     Face,
     Kind,
@@ -235,3 +235,20 @@ class SparkplugFace:
                 | {"seq": answer["seq"]}
             )
         self.edge.update({RESULT: text})
+
+
+def markdown(config: RodfeedConfig) -> str:
+    """The metrics as docs/sparkplug.md lists them (a test keeps that page so)."""
+    table = NodeTable(metric_specs(config))
+    lines = [
+        "| alias | metric | datatype | engUnit | engLow … engHigh | writable | documentation |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for spec in table.metrics:
+        span = "" if spec.low is None or spec.high is None else f"{spec.low:g} … {spec.high:g}"
+        lines.append(
+            f"| {table.alias[spec.name]} | `{spec.name}` | {spec.datatype.name.title()} "
+            f"| {spec.unit or ''} | {span} | {'yes' if spec.writable else ''} "
+            f"| {(spec.description or '').replace('|', '/')} |"
+        )
+    return "\n".join(lines) + "\n"

@@ -20,12 +20,14 @@ from typing import Any
 import pytest
 
 from config.links import SparkplugConfig
+from drivers.mqtt.errors import TlsFailure
 from drivers.sparkplug import sparkplug_b_pb2 as pb
-from drivers.sparkplug.edge import SparkplugEdge
+from drivers.sparkplug.edge import MAX_DATA_BYTES, MAX_TEXT_CHARS, SparkplugEdge
 from drivers.sparkplug.errors import SparkplugConfigError, SparkplugConnectError
 from drivers.sparkplug.payloads import Datatype, MetricSpec, Refusal, Write
 from tests.support import deadline
-from tests.support.broker import Broker, BrokerFactory
+from tests.support.broker import Broker, BrokerFactory, BrokerTls
+from tests.support.certs import CertificateAuthority
 from tests.support.paths import ROOT
 from tests.support.sparkplug_host import NODE, SparkplugHost, edge_config, topic, value_of
 
@@ -541,3 +543,43 @@ async def test_a_dead_broker_is_retried_with_backoff_and_update_never_blocks(
             host.rebirth()
             born = await host.wait("NBIRTH", timeout_s=15.0)
     assert value_of(born[-1].metrics()[TICKS.name]) == 9999
+
+
+async def test_long_texts_are_cut_and_large_changes_split_into_several_ndata(
+    broker: Broker,
+) -> None:
+    with SparkplugHost(broker) as host:
+        async with make_edge(broker) as edge:
+            edge.update({STATE.name: "x" * (MAX_TEXT_CHARS * 3)})
+            (born,) = await host.wait("NBIRTH")
+            texts = [f"{n}" + "y" * (MAX_TEXT_CHARS - 10) for n in range(8)]
+            for text in texts:  # all pending before the writer runs
+                edge.update({STATE.name: text})
+            await until(lambda: sum(len(d.payload.metrics) for d in host.seen("NDATA")) == 8, "8")
+            data = host.seen("NDATA")
+    cut = value_of(born.metrics()[STATE.name])
+    assert len(cut) == MAX_TEXT_CHARS
+    assert cut.endswith("…")
+    assert [value_of(m) for d in data for m in d.payload.metrics] == texts
+    assert len(data) >= 4  # about 64 KiB each
+    assert all(len(d.message.payload) < MAX_DATA_BYTES + MAX_TEXT_CHARS + 1024 for d in data)
+
+
+async def test_tls_with_the_right_ca_births_and_a_wrong_one_is_said_and_retried(
+    broker_factory: BrokerFactory, tmp_path: Path
+) -> None:
+    ca = CertificateAuthority.create(tmp_path / "pki", "rig CA")
+    rogue = CertificateAuthority.create(tmp_path / "pki", "rogue CA")
+    leaf = ca.issue("broker", hosts=("127.0.0.1", "localhost"))
+    broker = broker_factory(tls=BrokerTls(ca.cert, leaf.cert, leaf.key))
+    with SparkplugHost(broker) as host:
+        async with make_edge(broker) as edge:
+            await host.wait("NBIRTH")
+            assert edge.stats().broker == f"mqtts://127.0.0.1:{broker.port}"
+    async with make_edge(broker, ca_file=str(rogue.cert)) as edge:
+        await until(lambda: len(edge.recent_backoffs_s) >= 2, "retried")
+        assert not edge.connected
+        assert isinstance(edge.last_error, SparkplugConnectError)
+        assert edge.last_error.tls_failure is TlsFailure.UNTRUSTED
+        assert edge.stats().tls_failure == "untrusted"
+        assert "ca_file" in str(edge.last_error)

@@ -6,6 +6,7 @@ protobuf class (tests/support/sparkplug_host.py)."""
 
 from __future__ import annotations
 
+import datetime as dt
 import itertools
 import json
 from pathlib import Path
@@ -13,10 +14,12 @@ from typing import Any
 
 import pytest
 
+from drivers.mqtt import MqttLink
+from drivers.mqtt.commands import sign
 from drivers.sim.motion import Hold, Motion, MoveTo
 from gateway.shared.rig_values import Face, in_face, rig_values
 from tests.support import deadline
-from tests.support.broker import Broker, BrokerFactory
+from tests.support.broker import Broker, BrokerFactory, Observer
 from tests.support.gateway_harness import FEED_AT, running_system, wait_for
 from tests.support.sparkplug_host import Seen, SparkplugHost, value_of
 
@@ -161,3 +164,50 @@ async def test_the_gateway_s_stop_publishes_the_ndeath(
             (born,) = await host.wait("NBIRTH", timeout_s=10.0)
         (dead,) = await host.wait("NDEATH")
     assert dead.bdseq() == born.bdseq()
+
+
+async def test_a_command_signed_once_is_carried_out_once_whichever_face_it_came_through(
+    tmp_path: Path, model: Path, broker_factory: BrokerFactory
+) -> None:
+    broker = broker_factory(credentials=("rig", "rig-password"))
+    key = b"0123456789abcdef0123456789abcdef"
+    key_file = tmp_path / "command.key"
+    key_file.write_bytes(key + b"\n")
+    secret = tmp_path / "sparkplug-password"
+    secret.write_text("rig-password\n")
+    link = MqttLink(
+        broker.mqtt_config(
+            allow_commissioning_commands=True,
+            allow_motion_commands=True,
+            command_key_file=str(key_file),
+        ),
+        RIG,
+    )
+    extra = f'[mqtt]\ncommand_key_file = "{key_file}"\nallow_commissioning_commands = true\n'
+    extra += sparkplug_section(
+        broker, username="rig", password_file=str(secret), allow_commands=True
+    )
+    zero = sign(
+        "zero",
+        {"id": "z-1", "sensor": "lift", "value": 150.0},
+        key,
+        rig=RIG,
+        now=dt.datetime.now(dt.UTC),
+        nonce="once-only",
+    )
+    with (
+        SparkplugHost(broker, node=RIG) as host,
+        Observer(broker).connect(f"rodfeed/{RIG}/cmd/+/result") as observer,
+    ):
+        async with running_system(tmp_path, model=model, mqtt=link, extra_config=extra):
+            (born,) = await host.wait("NBIRTH", timeout_s=10.0)
+            await wait_for(lambda: link.connected, 5.0, "the MQTT link")
+            observer.publish(f"rodfeed/{RIG}/cmd/zero", json.dumps(zero))
+            (answer,) = await observer.wait_topic(f"rodfeed/{RIG}/cmd/zero/result")
+            host.command(
+                {"alias": born.metrics()["Command/zero"].alias, "string_value": json.dumps(zero)}
+            )
+            replayed = await wait_result(host, born, command="zero", id="z-1")
+    assert json.loads(answer.payload)["ok"] is True
+    assert replayed["ok"] is False
+    assert "used before" in replayed["error"]

@@ -30,10 +30,12 @@ from gateway.telemetry.sparkplug import (
     ABORT_NOW,
     RESULT,
     SparkplugFace,
+    markdown,
     metric_specs,
     sparkplug_gate,
 )
 from tests.gateway.telemetry.test_rig_values import document
+from tests.support.paths import ROOT
 
 NOW = dt.datetime(2026, 12, 22, 12, 0, tzinfo=dt.UTC)
 KEY = b"0123456789abcdef0123456789abcdef"
@@ -255,3 +257,8 @@ def test_a_host_s_write_to_a_command_reaches_the_face_as_it_was_written(
         metrics=[pb.Payload.Metric(alias=table.alias["Command/feed"], string_value=text)]
     ).SerializeToString()
     assert parse_command(table, raw) == [Write(table.by_name["Command/feed"], text)]
+
+
+def test_docs_sparkplug_lists_the_metrics(config: RodfeedConfig) -> None:
+    page = (ROOT / "docs" / "sparkplug.md").read_text(encoding="utf-8")
+    assert markdown(config) in page
