@@ -168,6 +168,8 @@ class SparkplugStats:
 class SparkplugEdge(AsyncLifecycle):
     """The edge node; an async context manager, or `run()` in the caller's TaskGroup."""
 
+    # Longer than a screen: every piece of the session's state is made here, with what it
+    # means, so that what a session resets and what outlives it reads in one place.
     def __init__(
         self,
         config: SparkplugConfig,
