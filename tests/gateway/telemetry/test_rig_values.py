@@ -281,3 +281,40 @@ def test_rodfeed_values_prints_every_entry_and_command(
         "MMT",
         "rodfeed_sensor_position_meters",
     )
+
+
+def test_the_shipped_acl_gives_the_rig_its_own_sparkplug_node(config: RodfeedConfig) -> None:
+    from drivers.sparkplug.topics import NodeTopics  # noqa: PLC0415 - protobuf's room
+
+    acl = (ROOT / "deploy" / "mosquitto" / "rodfeed.acl").read_text()
+    rig_block = acl.split(f"# >>> rig {config.rig_id}")[1].split(f"# <<< rig {config.rig_id}")[0]
+    lines = {line for line in rig_block.splitlines() if "spBv1.0" in line}
+    node = NodeTopics(config.sparkplug.group_id, config.sparkplug.edge_node_id or config.rig_id)
+    assert lines == {
+        f"topic write {node.nbirth}",
+        f"topic write {node.ndata}",
+        f"topic write {node.ndeath}",
+        f"topic read {node.ncmd}",
+        "topic read spBv1.0/STATE/+",
+    }
+
+
+def test_every_entry_is_a_sparkplug_metric_with_its_unit(config: RodfeedConfig) -> None:
+    from drivers.sparkplug import sparkplug_b_pb2 as pb  # noqa: PLC0415 - protobuf's room
+    from drivers.sparkplug.payloads import NodeTable, birth  # noqa: PLC0415
+    from gateway.telemetry.sparkplug import metric_specs  # noqa: PLC0415
+
+    specs = metric_specs(config)
+    doc = document(config, fed=True)
+    values = {v.name: read(doc, v) for v in in_face(rig_values(config), Face.SPARKPLUG)}
+    # The birth's bytes, read back by the schema's own class: what a host sees.
+    payload = pb.Payload.FromString(birth(NodeTable(specs), values, bdseq=0, timestamp_ms=1))
+    metrics = {m.name: m for m in payload.metrics}
+    for value in rig_values(config):
+        if Face.SPARKPLUG not in value.faces:
+            assert value.name not in metrics, value.name
+            continue
+        metric = metrics[value.name]
+        properties = zip(metric.properties.keys, metric.properties.values, strict=True)
+        units = [p.string_value for key, p in properties if key == "engUnit"]
+        assert units == ([] if value.unit is None else [value.unit.symbol]), value.name
