@@ -44,6 +44,7 @@ def write_config(
     status_period_ms: float = 20.0,
     can_extra: str = "",
     compensation_extra: str = "",
+    state_period_ms: float = 200.0,
 ) -> Path:
     path = tmp / "rodfeed.toml"
     model_line = f'model = "{model}"' if model else f'model = "{tmp / "no-model.json"}"'
@@ -73,7 +74,7 @@ reconnect_max_ms = 200
 [paths]
 state_dir = "{tmp / "state"}"
 [service]
-state_period_ms = 200
+state_period_ms = {state_period_ms}
 {extra}
 """)
     return path
@@ -174,12 +175,14 @@ async def running_system(
     rig_commands: Sequence[RigCommand] = (),
     rig_lead_s: float = 0.0,
     rig_config: Callable[[RodfeedConfig], RodfeedConfig] | None = None,
+    state_period_ms: float = 200.0,
 ) -> AsyncIterator[System]:
     """The system running; `rig_commands` are told to the rig before anything else
     happens (before the gateway's first frame), `rig_lead_s` is how long the rig runs
     before the gateway starts (its boot-up and boot EMCYs then go unheard), and
     `rig_config` gives the rig a configuration of its own (other node ids: the
-    gateway's configured nodes that are not on the bus)."""
+    gateway's configured nodes that are not on the bus); `state_period_ms` is the
+    gateway's `[service]` period of its retained state (200 ms: quick tests)."""
     channel = channel or f"rodfeed-test-{next(_channels)}"
     async with FakeRobot(
         faults=faults, speed_mm_s=20_000.0, speed_deg_s=3_000.0, judge=judge
@@ -195,6 +198,7 @@ async def running_system(
                 status_period_ms=status_period_ms,
                 can_extra=can_extra,
                 compensation_extra=compensation_extra,
+                state_period_ms=state_period_ms,
             ),
             environ={},
         )
