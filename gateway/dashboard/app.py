@@ -123,6 +123,7 @@ async def run(config: RodfeedConfig, host: str, port: int, stop: asyncio.Event) 
         tls=https is not None,
     )
     watch = BrokerWatch(config.mqtt, model, hub.changed, tls_context=tls)
+    hub.follower = watch
     guard = ConnectionGuard(limits(config.dashboard), "dashboard")
     runner = make_runner(server.app(guard), guard.limits)
     await runner.setup()

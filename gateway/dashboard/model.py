@@ -37,7 +37,7 @@ clock, so a stream that stops leaves no value looking fresh).
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -127,6 +127,7 @@ class Sensor:
     health: str | None = None
     detail: str | None = None
     received_s: float = 0.0
+    time: str | None = None  # the gateway's `time` of the message that brought it
 
 
 @dataclass(frozen=True)
@@ -244,7 +245,9 @@ class Dashboard:
             changes.add((rig.name, RIGS))
         sensors = body.get("sensors")
         if isinstance(sensors, Mapping):
-            self._merge_sensors(rig, sensors, now_s, from_state=True)
+            self._merge_sensors(
+                rig, sensors, now_s, from_state=True, time=fields.text(body.get("time"))
+            )
         last = body.get("last_feed")
         if isinstance(last, Mapping) and self._last_feed(rig, last):
             changes.add((rig.name, "feeds"))
@@ -288,10 +291,16 @@ class Dashboard:
         return True
 
     def _sensors(self, rig: Rig, body: Mapping[str, Any], now_s: float) -> None:
-        self._merge_sensors(rig, body, now_s, from_state=False)
+        self._merge_sensors(rig, body, now_s, from_state=False, time=fields.text(body.get("time")))
 
     def _merge_sensors(
-        self, rig: Rig, sensors: Mapping[str, Any], now_s: float, *, from_state: bool
+        self,
+        rig: Rig,
+        sensors: Mapping[str, Any],
+        now_s: float,
+        *,
+        from_state: bool,
+        time: str | None = None,
     ) -> None:
         for name, values in sensors.items():
             if not isinstance(values, Mapping) or not isinstance(name, str):
@@ -304,6 +313,7 @@ class Dashboard:
             sensor.value, unit = fields.sensor_value(values)
             sensor.age_ms = fields.age_ms(values)
             sensor.received_s = now_s
+            sensor.time = time
             if unit:
                 sensor.unit = unit
             count = fields.integer(values.get("count"))
@@ -417,9 +427,11 @@ class Dashboard:
 
     # -- sections out ------------------------------------------------------------------
 
-    def rigs_json(self, now_s: float) -> list[dict[str, Any]]:
+    def rigs_json(self, now_s: float, only: Collection[str] | None = None) -> list[dict[str, Any]]:
+        """The list of rigs by name; `only`: the entries of those rigs (that are known)."""
         out = []
-        for name in sorted(self.rigs):
+        names = self.rigs if only is None else [n for n in only if n in self.rigs]
+        for name in sorted(names):
             rig = self.rigs[name]
             state = rig.state or {}
             out.append(
@@ -522,6 +534,7 @@ class Dashboard:
                     # The gateway's age at publishing, plus the time since it came.
                     "age_ms": None if s.age_ms is None else round(s.age_ms + since_ms),
                     "received_ms_ago": round(since_ms),
+                    "time": s.time,
                     "stale_after_ms": round(self.stale_after_s * 1e3),
                     "stale": self._sensor_stale(rig, s, now_s),
                     "health": s.health,

@@ -2,14 +2,25 @@
 
 `BrokerWatch.run()` connects with `[mqtt]`'s broker, credentials and TLS
 (`drivers.mqtt.transport.connect`, the gateway's own TLS checks), subscribes to every
-rig's `TOPICS` (``rodfeed/+/status``, ``rodfeed/+/state``, …) and hands each message to
-the model (a payload above `fields.THREAD_PARSE_BYTES` parsed in a thread, off the event
-loop; one the model cannot take logged once a minute per rig and topic, and shown on
-the page); what the model says changed goes to `on_change` (the page's hub). A lost
-broker is recorded (`model.set_broker`, shown on the page), logged once per distinct
-failure and retried with `[mqtt]`'s backoff (`drivers.backoff`, as `MqttLink` does); the
-broker's retained messages come again on each connection. It publishes nothing: commands
-go out through `drivers.mqtt.client.send_command`, on their own connection.
+rig's `EVERY_RIG` topics (``rodfeed/+/status``, ``rodfeed/+/state``, …) and to the live
+`FOLLOWED` topics (``rodfeed/<rig>/sensors``) of the rigs an open page shows
+(`follow` / `unfollow`, told by the page's hub), and hands each message to the model (a
+payload above `fields.THREAD_PARSE_BYTES` parsed in a thread, off the event loop; one
+the model cannot take logged once a minute per rig and topic, and shown on the page);
+what the model says changed goes to `on_change` (the page's hub).
+
+Why the sensors only of the rigs on a page: a gateway publishes them at up to 10 Hz, and
+on a broker of a few hundred rigs they would be two thirds of what the dashboard reads
+(each message costs its client ~0.1 ms: 200 rigs' sensors alone are a fifth of a core),
+for values no page shows. Every rig's `state` brings its sensors too (every
+`[service] state_period_ms`), so a rig no page shows is current to that period, and the
+page opened on it is sent the live values from its subscription on.
+
+A lost broker is recorded (`model.set_broker`, shown on the page), logged once per
+distinct failure and retried with `[mqtt]`'s backoff (`drivers.backoff`, as `MqttLink`
+does); the broker's retained messages come again on each connection, and the followed
+rigs are subscribed again. It publishes nothing: commands go out through
+`drivers.mqtt.client.send_command`, on their own connection.
 """
 
 from __future__ import annotations
@@ -32,6 +43,22 @@ from gateway.dashboard import fields
 from gateway.dashboard.model import TOPICS, Changes, Dashboard
 
 log = logging.getLogger("rodfeed.dashboard")
+
+FOLLOWED = ("sensors",)
+EVERY_RIG = tuple(topic for topic in TOPICS if topic not in FOLLOWED)
+_NOT_IN_A_LEVEL = frozenset("/+#\0")
+
+
+def followable(rig: str) -> bool:
+    """Whether `rig` can be one level of a topic filter: no wildcard may come from a page
+    (``rig=+`` would subscribe every rig's sensors)."""
+    if not rig or len(rig) > 64 or not _NOT_IN_A_LEVEL.isdisjoint(rig):
+        return False
+    try:
+        rig.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
 
 
 class BrokerWatch:
@@ -61,6 +88,22 @@ class BrokerWatch:
         self.connections = 0
         self.last_error: str | None = None
         self._unreadable = Repeats()
+        self.followed: dict[str, int] = {}
+        """The rigs open pages show, each with its count of pages."""
+        self._follow_changed = asyncio.Event()
+
+    def follow(self, rig: str) -> None:
+        """A page opened on `rig`: its live topics are read while one is open."""
+        if followable(rig):
+            self.followed[rig] = self.followed.get(rig, 0) + 1
+            self._follow_changed.set()
+
+    def unfollow(self, rig: str) -> None:
+        count = self.followed.get(rig, 0) - 1
+        if count > 0:
+            self.followed[rig] = count
+        elif self.followed.pop(rig, None) is not None:
+            self._follow_changed.set()
 
     def _say(self, connected: bool, error: str | None) -> None:
         self._on_change(self._model.set_broker(connected, self.url, error))
@@ -106,18 +149,44 @@ class BrokerWatch:
         client = await transport.connect(self._config, self.client_id, tls_context=self._tls)
         try:
             with transport.mqtt_errors(MqttConnectionLostError, f"connection to {self.url} lost"):
-                for topic in TOPICS:
-                    await client.subscribe(f"rodfeed/+/{topic}", qos=1)
+                for topic in EVERY_RIG:
+                    await client.subscribe(f"rodfeed/+/{topic}", qos=0)
                 self.connections += 1
                 if self.last_error is not None:
                     log.info("dashboard: MQTT: connected to %s again", self.url)
                 self.last_error = None
                 self._say(True, None)
-                async for message in client.messages:
-                    payload = message.payload
-                    data = bytes(payload) if isinstance(payload, bytes | bytearray) else b""
-                    await self.take(str(message.topic), data)
+                following = asyncio.create_task(self._follow(client), name="dashboard-follow")
+                try:
+                    async for message in client.messages:
+                        payload = message.payload
+                        data = bytes(payload) if isinstance(payload, bytes | bytearray) else b""
+                        await self.take(str(message.topic), data)
+                finally:
+                    following.cancel()
+                    with contextlib.suppress(asyncio.CancelledError):
+                        await following
                 raise MqttConnectionLostError(f"connection to {self.url} lost: stream ended")
         finally:
             with contextlib.suppress(transport.MqttError, OSError):
                 await client.__aexit__(None, None, None)
+
+    async def _follow(self, client: transport.Client) -> None:
+        """Keep the session's subscriptions to the followed rigs' live topics in step
+        with `followed`. A subscription that fails is tried again at the next change;
+        a connection that broke ends the session's message loop, and the next session
+        subscribes them all again."""
+        subscribed: set[str] = set()
+        while True:
+            self._follow_changed.clear()
+            wanted = set(self.followed)
+            with contextlib.suppress(transport.MqttError):
+                for rig in sorted(wanted - subscribed):
+                    for topic in FOLLOWED:
+                        await client.subscribe(f"rodfeed/{rig}/{topic}", qos=0)
+                    subscribed.add(rig)
+                for rig in sorted(subscribed - wanted):
+                    for topic in FOLLOWED:
+                        await client.unsubscribe(f"rodfeed/{rig}/{topic}")
+                    subscribed.discard(rig)
+            await self._follow_changed.wait()

@@ -19,9 +19,14 @@ name to the dashboard's address can neither read it nor post to it.
 Each browser's event stream carries the list of rigs and the broker link for all, and
 the sections of the one rig it asked for (`model.SECTIONS`); changes are coalesced per
 stream (`COALESCE_S`), so a slow browser is sent the newest of each section, never a
-backlog. Streams are limited in all and per client address (``max_streams``,
-``max_streams_per_address``), and one whose browser takes nothing for
-``stream_send_timeout_s`` (its buffers full) is closed, its place freed.
+backlog. The list of rigs is sent whole once (``event: rigs``), then only the entries
+of the rigs that changed since the last send (``event: rig-updates``, merged by the
+page): on a broker of 200 rigs whose states change every few seconds, the whole list
+(~50 kB) ten times a second would be most of what the dashboard does, and of what a
+browser parses. Streams are limited in all and per client address (``max_streams``,
+``max_streams_per_address``); one whose browser takes nothing for
+``stream_send_timeout_s`` (its buffers full) is closed, and one whose browser went away
+ends within `GONE_CHECK_S`, its place freed.
 
 Read-only unless ``[dashboard] allow_commands``: then every POST but the login and
 `abort` needs the session cookie (HttpOnly, SameSite=Strict, Secure under HTTPS) and its
@@ -44,7 +49,7 @@ import socket
 import time
 from collections.abc import Awaitable, Callable
 from importlib import resources
-from typing import Any
+from typing import Any, Protocol
 
 from aiohttp import web
 
@@ -60,7 +65,12 @@ log = logging.getLogger("rodfeed.dashboard")
 COOKIE = "rodfeed_session"
 CSRF_HEADER = "X-CSRF-Token"
 COALESCE_S = 0.1
+RIG_UPDATES = "rig-updates"
 KEEPALIVE_S = 15.0
+# A closed page's stream is ended within this even when nothing changes: aiohttp does not
+# cancel a handler whose client went away, and the place it holds is one of
+# `max_streams_per_address` (eight reloads of a quiet page would find them all taken).
+GONE_CHECK_S = 1.0
 MAX_BODY_BYTES = 16 * 1024
 STATIC_TYPES = {".html": "text/html", ".css": "text/css", ".js": "text/javascript"}
 STATIC_NAME = re.compile(r"[a-z][a-z0-9_-]{0,63}\.(html|css|js)")
@@ -91,12 +101,14 @@ def static_file(name: str) -> bytes | None:
 
 
 class Stream:
-    """One browser's event stream: its rig, and the sections changed since it was sent."""
+    """One browser's event stream: its rig, the sections changed since it was sent, and
+    the rigs whose entry of the list changed (None: the whole list is to be sent)."""
 
     def __init__(self, rig: str, client: str = "?") -> None:
         self.rig = rig
         self.client = client
         self.dirty: set[str] = {RIGS, *GLOBAL_SECTIONS, *SECTIONS}
+        self.rigs_changed: set[str] | None = None
         self.wake = asyncio.Event()
         self.wake.set()
 
@@ -104,21 +116,48 @@ class Stream:
         for rig, section in changes:
             if section in GLOBAL_SECTIONS or rig == self.rig:
                 self.dirty.add(section)
+            if section == RIGS and self.rigs_changed is not None:
+                if rig:
+                    self.rigs_changed.add(rig)
+                else:
+                    self.rigs_changed = None
         if self.dirty:
             self.wake.set()
 
 
-class Hub:
-    """The open streams; `changed` is the MQTT side's `on_change`."""
+class Follower(Protocol):
+    """Who is told which rigs the open pages show (`mqtt_side.BrokerWatch`: it reads
+    their live sensors)."""
 
-    def __init__(self) -> None:
+    def follow(self, rig: str) -> None: ...
+
+    def unfollow(self, rig: str) -> None: ...
+
+
+class Hub:
+    """The open streams; `changed` is the MQTT side's `on_change`; `follower` is told of
+    each stream's rig as it opens and closes."""
+
+    def __init__(self, follower: Follower | None = None) -> None:
         self.streams: set[Stream] = set()
+        self.follower = follower
         self.closing = asyncio.Event()
         self.dropped_slow = 0
         """Streams closed because their browser took nothing for the send timeout."""
 
     def of(self, client: str) -> int:
         return sum(1 for stream in self.streams if stream.client == client)
+
+    def open(self, stream: Stream) -> None:
+        self.streams.add(stream)
+        if self.follower is not None:
+            self.follower.follow(stream.rig)
+
+    def close(self, stream: Stream) -> None:
+        if stream in self.streams:
+            self.streams.discard(stream)
+            if self.follower is not None:
+                self.follower.unfollow(stream.rig)
 
     def changed(self, changes: Changes) -> None:
         if changes:
@@ -278,8 +317,17 @@ class DashboardServer:
     def _sections(self, stream: Stream) -> list[tuple[str, Any]]:
         now = self._clock()
         dirty, stream.dirty = stream.dirty, set()
+        changed, stream.rigs_changed = stream.rigs_changed, set()
         order = [RIGS, *sorted(GLOBAL_SECTIONS - {RIGS}), *SECTIONS]
-        return [(s, self.model.section(stream.rig, s, now)) for s in order if s in dirty]
+        out = []
+        for section in order:
+            if section not in dirty:
+                continue
+            if section == RIGS and changed is not None:
+                out.append((RIG_UPDATES, self.model.rigs_json(now, only=changed)))
+            else:
+                out.append((section, self.model.section(stream.rig, section, now)))
+        return out
 
     async def _events(self, request: web.Request) -> web.StreamResponse:
         config = self.config
@@ -302,18 +350,23 @@ class DashboardServer:
             }
         )
         await response.prepare(request)
-        self.hub.streams.add(stream)
+        self.hub.open(stream)
         try:
             await self._send(request, response, b"retry: 2000\n\n")
+            quiet_s = 0.0
             while not self.hub.closing.is_set():
                 with contextlib.suppress(TimeoutError):
-                    async with asyncio.timeout(KEEPALIVE_S):
+                    async with asyncio.timeout(GONE_CHECK_S):
                         await stream.wake.wait()
-                if self.hub.closing.is_set():
+                if self.hub.closing.is_set() or _gone(request):
                     break
                 if not stream.wake.is_set():
-                    await self._send(request, response, b": keepalive\n\n")
+                    quiet_s += GONE_CHECK_S
+                    if quiet_s >= KEEPALIVE_S:
+                        quiet_s = 0.0
+                        await self._send(request, response, b": keepalive\n\n")
                     continue
+                quiet_s = 0.0
                 await asyncio.sleep(COALESCE_S)
                 stream.wake.clear()
                 chunks = [
@@ -324,7 +377,7 @@ class DashboardServer:
         except (ConnectionResetError, ConnectionError, _StalledError):
             pass
         finally:
-            self.hub.streams.discard(stream)
+            self.hub.close(stream)
         return response
 
     async def _send(self, request: web.Request, response: web.StreamResponse, data: bytes) -> None:
@@ -444,6 +497,12 @@ class DashboardServer:
         log.info("dashboard: %s (%s) sends %s to %s", who, _client(request), name, rig)
         result = await self._send_command(rig, name, payload)
         return _json(result)
+
+
+def _gone(request: web.Request) -> bool:
+    """Whether the browser of a request closed its connection."""
+    transport = request.transport
+    return transport is None or transport.is_closing()
 
 
 class _StalledError(Exception):

@@ -6,7 +6,7 @@ where a missing browser (or Playwright) fails: CI must not pass by skipping the 
 test that asks for it is marked `browser` (tests/support/markers.py).
 `dashboard_process` runs ``rodfeed dashboard`` as a process of its own on a free port
 against a test broker (with the broker's credentials, if it has any) and yields its
-URL; `browser` launches Chromium.
+URL (`dashboard_running`: its URL and pid); `browser` launches Chromium.
 """
 
 from __future__ import annotations
@@ -16,7 +16,8 @@ import contextlib
 import json
 import os
 import shutil
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -78,13 +79,31 @@ port = 8080
     return path
 
 
+@dataclass(frozen=True)
+class Running:
+    """A ``rodfeed dashboard`` process: the URL it printed, its pid."""
+
+    url: str
+    pid: int
+
+
 @contextlib.asynccontextmanager
 async def dashboard_process(config: Path) -> AsyncIterator[str]:
     """``rodfeed dashboard --port 0``; yields the URL it printed (its log goes to
     dashboard.log next to the configuration)."""
+    async with dashboard_running(config) as running:
+        yield running.url
+
+
+@contextlib.asynccontextmanager
+async def dashboard_running(
+    config: Path, command: Sequence[str] = (RODFEED,)
+) -> AsyncIterator[Running]:
+    """As `dashboard_process`, yielding its pid too (what the fleet's CPU is read of);
+    `command` is what runs ``dashboard …`` (a profiler's, for benchmarks/bench_fleet.py)."""
     log = (config.parent / "dashboard.log").open("wb")
     process = await asyncio.create_subprocess_exec(
-        RODFEED,
+        *command,
         "dashboard",
         "--config",
         str(config),
@@ -101,7 +120,7 @@ async def dashboard_process(config: Path) -> AsyncIterator[str]:
             await process.wait()
             error = (config.parent / "dashboard.log").read_text(errors="replace")
             raise AssertionError(f"rodfeed dashboard did not start: {error}")
-        yield str(json.loads(line)["dashboard"])
+        yield Running(str(json.loads(line)["dashboard"]), process.pid)
     finally:
         if process.returncode is None:
             process.terminate()

@@ -475,8 +475,20 @@ function renderGuide(g) {
   box.append(dl);
 }
 
+// The list of rigs comes whole when the stream opens (`rigs`), then as the entries of
+// the rigs that changed (`rig-updates`), merged here into the list.
+function mergeRigs(changed) {
+  const byName = new Map((view.sections.rigs || []).map((r) => [r.rig, r]));
+  for (const r of changed) byName.set(r.rig, r);
+  const rigs = [...byName.values()].sort((a, b) => (a.rig < b.rig ? -1 : a.rig > b.rig ? 1 : 0));
+  view.sections.rigs = rigs;
+  view.at.rigs = performance.now();
+  renderRigs(rigs);
+}
+
 const RENDER = {
   rigs: renderRigs,
+  "rig-updates": mergeRigs,
   broker: renderBroker,
   state: renderState,
   sensors: renderSensors,

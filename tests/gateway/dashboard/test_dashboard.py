@@ -54,9 +54,15 @@ def test_sensors_merge_the_state_and_the_live_topic_whatever_the_value_is_called
     key: str,
 ) -> None:
     model = Dashboard()
-    state = {"sensors": {"lift": {key: 150.0, "age_ms": 3.0, "health": "ok", "count": 3105}}}
+    lift = {key: 150.0, "age_ms": 3.0, "health": "ok", "count": 3105}
+    state = {"time": "2026-12-22T12:00:00.000+00:00", "sensors": {"lift": lift}}
     model.apply(f"{BASE}/state", json.dumps(state).encode(), 10.0)
-    live = {"time": "t", "lift": {key: 151.25, "age_ms": 4.0, "health": "stale"}}
+    # Each value says the gateway's time of the message that brought it.
+    assert model.section(RIG, "sensors", 10.0)[0]["time"] == state["time"]
+    live = {
+        "time": "2026-12-22T12:00:00.500+00:00",
+        "lift": {key: 151.25, "age_ms": 4.0, "health": "stale"},
+    }
     changed = model.apply(f"{BASE}/sensors", json.dumps(live).encode(), 10.5)
     assert (RIG, "sensors") in changed
     [lift] = model.section(RIG, "sensors", 11.0)
@@ -64,6 +70,7 @@ def test_sensors_merge_the_state_and_the_live_topic_whatever_the_value_is_called
     assert lift["health"] == "stale"
     assert lift["unit"] == "mm"
     assert lift["count"] == 3105
+    assert lift["time"] == live["time"]
     # The gateway's age, plus the time since it came.
     assert lift["age_ms"] == 504
 

@@ -161,10 +161,47 @@ async def test_the_event_stream_sends_every_section_then_changes() -> None:
         assert "event: rigs\ndata: []" in text
         hub.changed(model.apply(f"{BASE}/status", b"online", 0.0))
         text = ""
-        while "event: rigs" not in text:
+        while "event: rig-updates" not in text:
             text += (await response.content.readany()).decode()
         assert '"status": "online"' in text
         response.close()
+
+
+async def test_the_list_of_rigs_is_sent_whole_once_then_only_what_changed() -> None:
+    model = Dashboard()
+    hub = Hub()
+    server = DashboardServer(DashboardConfig(), model, hub, Sent())
+    for i in range(50):
+        model.apply(f"rodfeed/rig-{i:02d}/status", b"online", 0.0)
+    async with TestClient(TestServer(server.app())) as c:
+        response = await c.get("/events?rig=rig-07")
+        sent = await _read_events(response, "target")
+        whole = [json.loads(data) for name, data in sent if name == "rigs"]
+        assert [len(w) for w in whole] == [50]
+        state = json.dumps({"state": "feeding", "why": []}).encode()
+        hub.changed(model.apply("rodfeed/rig-31/state", state, 0.5))
+        hub.changed(model.apply("rodfeed/rig-32/status", b"offline", 0.5))
+        sent = await _read_events(response, "rig-updates")
+        assert not [name for name, _ in sent if name == "rigs"]
+        updates = [json.loads(data) for name, data in sent if name == "rig-updates"]
+        assert [[(r["rig"], r["status"], r["state"]) for r in u] for u in updates] == [
+            [("rig-31", "online", "feeding"), ("rig-32", "offline", None)]
+        ]
+        response.close()
+
+
+async def _read_events(response: aiohttp.ClientResponse, until: str) -> list[tuple[str, str]]:
+    """The (event, data) pairs of a stream up to and with the first `until` event."""
+    text = ""
+    async with asyncio.timeout(10):
+        while f"event: {until}\n" not in text or not text.endswith("\n\n"):
+            text += (await response.content.readany()).decode()
+    out = []
+    for block in text.strip().split("\n\n"):
+        lines = dict(line.split(": ", 1) for line in block.split("\n") if ": " in line)
+        if "event" in lines:
+            out.append((lines["event"], lines.get("data", "")))
+    return out
 
 
 # -- the command line ----------------------------------------------------------------------
@@ -561,6 +598,91 @@ async def test_one_address_cannot_take_every_event_stream() -> None:
         finally:
             for response in opened:
                 response.close()
+
+
+async def test_a_closed_page_frees_its_place_while_nothing_changes() -> None:
+    model = Dashboard()
+    hub = Hub()
+    server = DashboardServer(DashboardConfig(), model, hub, Sent())
+    places = DashboardConfig().max_streams_per_address
+    async with TestClient(TestServer(server.app())) as c:
+        for _reload in range(3):  # a quiet rig's page reloaded, again and again
+            opened = [await c.get(f"/events?rig={RIG}") for _ in range(places)]
+            assert [r.status for r in opened] == [200] * places
+            for response in opened:
+                response.close()
+            await wait_for(lambda: not hub.streams, 5.0, "the closed pages' places freed")
+
+
+async def test_a_rigs_live_sensors_are_read_while_a_page_shows_it(broker: Broker) -> None:
+    from gateway.dashboard.mqtt_side import BrokerWatch  # noqa: PLC0415
+
+    model = Dashboard()
+    watch = BrokerWatch(broker.mqtt_config(reconnect_initial_ms=50), model, lambda _c: None)
+    task = asyncio.create_task(watch.run())
+
+    def sensors_time(rig: str) -> str | None:
+        section = model.section(rig, "sensors", 0.0) or [{}]
+        return section[0].get("time")
+
+    def state(time_text: str) -> bytes:
+        lift = {"value_mm": 150.0, "count": 3000, "age_ms": 1, "health": "ok"}
+        return json.dumps(
+            {"state": "ready", "why": [], "time": time_text, "sensors": {"lift": lift}}
+        ).encode()
+
+    def live(time_text: str) -> bytes:
+        lift = {"value_mm": 151.0, "count": 3010, "age_ms": 1, "health": "ok"}
+        return json.dumps({"time": time_text, "lift": lift}).encode()
+
+    async def live_arrives(rig: str, n: int) -> bool:
+        """Publish a live reading of `rig`, then a state of the other rig as a barrier:
+        whether the reading came before the barrier did."""
+        other = "rig-b" if rig == "rig-a" else "rig-a"
+        observer.publish(f"rodfeed/{rig}/sensors", live(f"live-{n}"))
+        observer.publish(f"rodfeed/{other}/state", state(f"barrier-{n}"), retain=True)
+        await wait_for(
+            lambda: (model.section(other, "state", 0.0) or {}).get("time") == f"barrier-{n}"
+        )
+        return sensors_time(rig) == f"live-{n}"
+
+    async def until(arrives: bool, rig: str, start: int) -> int:
+        for n in range(start, start + 50):
+            if await live_arrives(rig, n) is arrives:
+                return n + 1
+            await asyncio.sleep(0.1)
+        raise AssertionError(f"live sensors of {rig} still {'not ' if arrives else ''}read")
+
+    observer = Observer(broker).connect()
+    try:
+        await wait_for(lambda: model.broker["connected"], 5.0, "connected")
+        for rig in ("rig-a", "rig-b"):
+            observer.publish(f"rodfeed/{rig}/state", state("state-0"), retain=True)
+        await wait_for(lambda: sensors_time("rig-b") == "state-0", 5.0, "states")
+        # No page shows either: their sensors are the states'.
+        assert not await live_arrives("rig-a", 0)
+        watch.follow("rig-a")
+        n = await until(True, "rig-a", 1)
+        assert not await live_arrives("rig-b", n)
+        # A page's rig is a topic level, never a wildcard.
+        for name in ("+", "#", "rig/+", ""):
+            watch.follow(name)
+        assert watch.followed == {"rig-a": 1}
+        assert not await live_arrives("rig-b", n + 1)
+        # Over a broker restart the followed rig is subscribed again.
+        observer.close()
+        broker.restart()
+        observer = Observer(broker).connect()
+        await wait_for(lambda: watch.connections == 2, 10.0, "connected again")
+        n = await until(True, "rig-a", n + 2)
+        # Its last page closed: its live sensors are no longer read.
+        watch.unfollow("rig-a")
+        await until(False, "rig-a", n)
+    finally:
+        observer.close()
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
 
 
 @pytest.mark.timeout(90)
