@@ -149,6 +149,11 @@ class BrokerWatch:
         client = await transport.connect(self._config, self.client_id, tls_context=self._tls)
         try:
             with transport.mqtt_errors(MqttConnectionLostError, f"connection to {self.url} lost"):
+                # QoS 0: the dashboard only reads, on a clean session: what QoS 1 would
+                # add (the broker's resend) ends with the connection anyway, and its
+                # PUBACK for each state and event cost nearly half the dashboard's time on a
+                # fleet (benchmarks/bench_fleet.py). An event lost with a connection
+                # shows as a gap in its rig's `seq` (counted as missed).
                 for topic in EVERY_RIG:
                     await client.subscribe(f"rodfeed/+/{topic}", qos=0)
                 self.connections += 1
