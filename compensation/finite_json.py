@@ -52,5 +52,15 @@ def finite(value: Any, *, strict: bool = False, where: str = "") -> Any:
 
 
 def dumps(value: Any, *, strict: bool = False, **options: Any) -> str:
-    """`json.dumps(value, **options)` without NaN or infinity (see the module)."""
+    """`json.dumps(value, **options)` without NaN or infinity (see the module).
+
+    Most values hold no such number: `json` writes them as they are (refusing one with
+    `ValueError`), and only then is the copy without them made, or the error named. With
+    a `default`, the copy always comes first: `finite` turns every mapping into a dict,
+    which `json` would otherwise hand to `default`."""
+    if "default" not in options:
+        try:
+            return json.dumps(value, allow_nan=False, **options)
+        except (ValueError, TypeError):
+            pass  # a number to map or to name, or a mapping json does not write itself
     return json.dumps(finite(value, strict=strict), allow_nan=False, **options)
