@@ -623,7 +623,8 @@ async def test_a_rigs_live_sensors_are_read_while_a_page_shows_it(broker: Broker
 
     def sensors_time(rig: str) -> str | None:
         section = model.section(rig, "sensors", 0.0) or [{}]
-        return section[0].get("time")
+        time_text: str | None = section[0].get("time")
+        return time_text
 
     def state(time_text: str) -> bytes:
         lift = {"value_mm": 150.0, "count": 3000, "age_ms": 1, "health": "ok"}

@@ -1,0 +1,189 @@
+"""A fleet on one broker: N rigs replaying a real gateway's recorded stream against one
+Mosquitto, watched by one `rodfeed dashboard` process.
+
+    .venv/bin/python benchmarks/bench_fleet.py [--rigs 200] [--seconds 30] [--watch 4]
+
+The rigs are tests/support/fleet.py's light publishers (one paho client per rig, its
+own retained status and state, its will `offline`; the recording of
+tests/fixtures/fleet/stream.jsonl looped, each rig from its own offset: state every
+second and on its changes, sensors at 10 Hz, events with `seq`, a feed every 5 s). The
+dashboard is started once the fleet is on the broker, as a control room's would be
+after a restart; `--watch` pages (server-sent event streams) follow one rig each, the
+first of them reading the list of rigs too.
+
+Prints one JSON object:
+
+* ``rigs``, ``messages_per_s`` (what the fleet published), ``listed_all_s`` (from the
+  dashboard's first line on stdout to a page's list holding every rig);
+* ``dashboard_cpu_percent``: the dashboard process's user + system time over the replay
+  (``/proc/<pid>/stat``), in % of one core;
+* ``page_delay_ms``: published ``time`` → the page's chunk that carried it, p50/p95/max,
+  for the watched rigs' states and sensors;
+* ``updates``: of the watched rigs' published markers, how many the pages were sent,
+  `coalesced` (a newer one of the same rig came within the stream's coalescing time,
+  0.1 s: the page is sent the newest) and `missed` (dropped);
+* ``latest_shown``: after the replay, for every rig a page opened then shows the newest
+  state the rig published (`stale`: rigs for which it does not).
+
+Asserts nothing (tests/system/test_fleet.py checks what must hold).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import aiohttp
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from gateway.dashboard.server import COALESCE_S
+from tests.support.broker import Broker
+from tests.support.cli import RODFEED
+from tests.support.dashboard_browser import dashboard_config, dashboard_running
+from tests.support.fleet import (
+    Fleet,
+    Judged,
+    Watch,
+    cpu_seconds,
+    latest_states,
+    list_judged,
+    quantile,
+)
+
+
+def _ms(values: list[float] | tuple[float, ...]) -> dict[str, float | None]:
+    if not values:
+        return {"p50": None, "p95": None, "max": None, "n": 0}
+    return {
+        "p50": round(quantile(values, 0.5) * 1e3, 1),
+        "p95": round(quantile(values, 0.95) * 1e3, 1),
+        "max": round(max(values) * 1e3, 1),
+        "n": len(values),
+    }
+
+
+@dataclass(frozen=True)
+class Options:
+    rigs: int = 200
+    seconds: float = 30.0
+    watched: int = 4
+    profile: Path | None = None
+
+
+async def bench(options: Options) -> dict[str, Any]:
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        broker = Broker(root / "broker")
+        broker.start()
+        try:
+            return await _with_broker(root, broker, options)
+        finally:
+            broker.kill()
+
+
+def _judged(fleet: Fleet, watches: list[Watch], since: float) -> dict[str, Judged]:
+    window_s = 2 * COALESCE_S  # what a page's send every 0.1 s (and its own time) may fold
+    out = {
+        topic: Judged.total(
+            Judged.of(fleet.records[w.rig].section(topic), w.seen.markers[topic], window_s, since)
+            for w in watches
+        )
+        for topic in ("state", "sensors")
+    }
+    entries = watches[0].seen.entries
+    out["list"] = Judged.total(
+        list_judged(
+            fleet.records[name].changes,
+            [(at, e) for at, e in entries if e["rig"] == name],
+            window_s,
+            since,
+        )
+        for name in fleet.names
+    )
+    return out
+
+
+# Longer than a screen: one run in order (fleet, dashboard, pages, replay, checks), its
+# figures read at the steps where they are true.
+async def _with_broker(root: Path, broker: Broker, options: Options) -> dict[str, Any]:
+    command = [RODFEED]
+    if options.profile is not None:
+        profiled = ["-m", "cProfile", "-o", str(options.profile), "-m", "gateway.cli"]
+        command = [sys.executable, *profiled]
+    async with Fleet(broker.host, broker.port, options.rigs) as fleet:
+        config = dashboard_config(root, broker)
+        async with (
+            dashboard_running(config, command) as dashboard,
+            aiohttp.ClientSession() as session,
+            contextlib.AsyncExitStack() as pages,
+        ):
+            started = time.time()
+            names = fleet.names
+            step = max(1, len(names) // max(1, options.watched))
+            watches = [
+                await pages.enter_async_context(Watch(session, dashboard.url, rig, rigs=i == 0))
+                for i, rig in enumerate(names[::step][: options.watched])
+            ]
+            listed = await watches[0].wait(
+                lambda s: len(s.listed) >= options.rigs, 30.0, f"{options.rigs} rigs listed"
+            )
+            await asyncio.sleep(1.0)  # the retained messages read, the pages settled
+            cpu0, wall0, sent0 = cpu_seconds(dashboard.pid), time.monotonic(), fleet.published
+            own0, broker0 = time.process_time(), cpu_seconds(broker.pid or 0)
+            since = time.time()
+            await fleet.play(options.seconds)
+            cpu1, wall1, sent1 = cpu_seconds(dashboard.pid), time.monotonic(), fleet.published
+            own1, broker1 = time.process_time(), cpu_seconds(broker.pid or 0)
+            await asyncio.sleep(1.0)  # what is on its way arrives
+            await pages.aclose()
+            shown = await latest_states(session, dashboard.url, names)
+    judged = _judged(fleet, watches, since)
+    stale = [n for n in names if shown[n].get("time") != fleet.records[n].markers["state"][-1][0]]
+    listed_now = watches[0].seen.listed
+    wrong = [n for n in names if listed_now[n].get("state") != fleet.records[n].last_state]
+    wall = wall1 - wall0
+    return {
+        "rigs": options.rigs,
+        "seconds": options.seconds,
+        "messages_per_s": round((sent1 - sent0) / wall),
+        "listed_all_s": round(listed - started, 3),
+        "dashboard_cpu_percent": round(100 * (cpu1 - cpu0) / wall, 1),
+        "broker_cpu_percent": round(100 * (broker1 - broker0) / wall, 1),
+        "fleet_and_pages_cpu_percent": round(100 * (own1 - own0) / wall, 1),
+        "page_delay_ms": {topic: _ms(j.delays_s) for topic, j in judged.items()},
+        "updates": {
+            topic: {
+                "published": j.published,
+                "seen": j.seen,
+                "coalesced": j.coalesced,
+                "missed": j.missed,
+            }
+            for topic, j in judged.items()
+        },
+        "watched_rigs": len(watches),
+        "latest_shown": {"rigs": len(shown), "stale": len(stale), "list_wrong": len(wrong)},
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--rigs", type=int, default=200)
+    parser.add_argument("--seconds", type=float, default=30.0)
+    parser.add_argument("--watch", type=int, default=4, help="pages following one rig each")
+    parser.add_argument("--profile", type=Path, help="run the dashboard under cProfile, to this")
+    args = parser.parse_args()
+    figures = asyncio.run(bench(Options(args.rigs, args.seconds, args.watch, args.profile)))
+    print(json.dumps(figures))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,132 @@
+"""A fleet on one broker: 200 rigs replaying a real gateway's recorded stream
+(tests/support/fleet.py) against one Mosquitto, and `rodfeed dashboard` as a process of
+its own reading them all.
+
+What must hold, whatever the machine's load: every rig listed, online, and updated in
+the list as its state changes; a page on a rig is sent that rig's states and live
+sensors; once the rigs stop, a page opened on any rig shows the newest state that rig
+published, and the list shows its newest state name. How fast and at what cost (CPU,
+page delay, coalesced updates) is benchmarks/bench_fleet.py's to print: on a loaded CI
+machine a timed bound would fail for the machine's sake. The test prints them too.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import time
+from pathlib import Path
+
+import aiohttp
+import pytest
+
+from gateway.dashboard.server import COALESCE_S
+from tests.support.broker import Broker
+from tests.support.dashboard_browser import dashboard_config, dashboard_running
+from tests.support.fleet import (
+    Fleet,
+    Judged,
+    Seen,
+    Watch,
+    cpu_seconds,
+    latest_states,
+    quantile,
+)
+
+RIGS = 200
+# Of the recording's five seconds: its start, a feed, a move; the rigs spread over it.
+PLAY_S = 6.0
+WATCHED = 4
+
+
+@pytest.mark.timeout(120)
+async def test_a_dashboard_lists_and_follows_200_rigs_on_one_broker(
+    tmp_path: Path, broker: Broker
+) -> None:
+    async with Fleet(broker.host, broker.port, RIGS) as fleet:
+        config = dashboard_config(tmp_path, broker)
+        async with (
+            dashboard_running(config) as dashboard,
+            aiohttp.ClientSession() as session,
+            contextlib.AsyncExitStack() as pages,
+        ):
+            chosen = fleet.names[:: RIGS // WATCHED]
+            watches = [
+                await pages.enter_async_context(Watch(session, dashboard.url, rig, rigs=i == 0))
+                for i, rig in enumerate(chosen)
+            ]
+            listing = watches[0]
+            await listing.wait(
+                lambda s: (
+                    len(s.listed) == RIGS
+                    and all(e["status"] == "online" and e["state"] for e in s.listed.values())
+                ),
+                30.0,
+                f"{RIGS} rigs listed online with their retained state",
+            )
+            assert sorted(listing.seen.listed) == sorted(fleet.names)
+            entries_before = len(listing.seen.entries)
+            cpu_before, started = cpu_seconds(dashboard.pid), time.monotonic()
+            since = time.time()
+            await fleet.play(PLAY_S)
+            cpu_s, wall_s = cpu_seconds(dashboard.pid) - cpu_before, time.monotonic() - started
+
+            # The list followed every rig's changes of state, to its newest.
+            def newest_listed(seen: Seen) -> bool:
+                return all(
+                    seen.listed[n]["state"] == fleet.records[n].last_state for n in fleet.names
+                )
+
+            await listing.wait(newest_listed, 20.0, "the list showing each rig's newest state")
+            updated = {e["rig"] for _, e in listing.seen.entries[entries_before:]}
+            assert updated == set(fleet.names), "rigs whose entry never changed in the list"
+
+            # Each page was sent its rig's states and live sensors, to the newest.
+            for w in watches:
+                record = fleet.records[w.rig]
+                for topic in ("state", "sensors"):
+                    newest = record.section(topic)[-1][0]
+
+                    def shows(seen: Seen, t: str = topic, m: str = newest) -> bool:
+                        return bool(seen.markers[t]) and seen.markers[t][-1][0] == m
+
+                    await w.wait(
+                        shows,
+                        20.0,
+                        f"the page of {w.rig} showing its newest {topic} ({newest})",
+                    )
+                    assert len(w.seen.markers[topic]) > 1, f"{w.rig}: {topic} never updated live"
+            judged = {
+                topic: Judged.total(
+                    Judged.of(
+                        fleet.records[w.rig].section(topic),
+                        w.seen.markers[topic],
+                        2 * COALESCE_S,
+                        since,
+                    )
+                    for w in watches
+                )
+                for topic in ("state", "sensors")
+            }
+            await pages.aclose()  # the pages closed: their places free for the check
+
+            # Once the rigs stopped, a page opened on any rig shows its newest state.
+            shown = await latest_states(session, dashboard.url, fleet.names)
+    stale = {
+        name: (shown[name].get("time"), fleet.records[name].markers["state"][-1][0])
+        for name in fleet.names
+        if shown[name].get("time") != fleet.records[name].markers["state"][-1][0]
+    }
+    assert not stale, f"rigs whose page shows an older state (shown, newest): {stale}"
+    figures = {
+        "rigs": RIGS,
+        "messages_per_s": round(fleet.published / wall_s),
+        "dashboard_cpu_percent": round(100 * cpu_s / wall_s, 1),
+        "page_delay_ms_p95": {
+            t: round(quantile(j.delays_s, 0.95) * 1e3) for t, j in judged.items()
+        },
+        "updates_published_seen_coalesced_missed": {
+            t: (j.published, j.seen, j.coalesced, j.missed) for t, j in judged.items()
+        },
+    }
+    print(json.dumps(figures))
