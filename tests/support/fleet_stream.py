@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import itertools
 import json
 import tempfile
 import threading
@@ -80,7 +81,7 @@ def check(stream: tuple[Recorded, ...]) -> list[str]:
             problems.append(f"no {needed} message")
     if kinds - TOPICS:
         problems.append(f"topics no gateway publishes: {sorted(kinds - TOPICS)}")
-    if any(b.at_s < a.at_s for a, b in zip(stream, stream[1:], strict=False)):
+    if any(b.at_s < a.at_s for a, b in itertools.pairwise(stream)):
         problems.append("messages out of time order")
     for m in stream:
         if m.topic == "status":

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import aiohttp
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gateway.dashboard.server import COALESCE_S
 from tests.support.broker import Broker
@@ -27,12 +29,16 @@ from tests.support.fleet import (
     Fleet,
     Judged,
     Seen,
+    Template,
     Watch,
     cpu_seconds,
+    iso,
     latest_states,
     quantile,
 )
+from tests.support.fleet_stream import Recorded, check, load
 
+STREAM = load()
 RIGS = 200
 # Of the recording's five seconds: its start, a feed, a move; the rigs spread over it.
 PLAY_S = 6.0
@@ -130,3 +136,43 @@ async def test_a_dashboard_lists_and_follows_200_rigs_on_one_broker(
         },
     }
     print(json.dumps(figures))
+
+
+def test_the_recorded_stream_is_what_a_gateway_publishes() -> None:
+    assert check(STREAM) == []
+    assert {m.topic for m in STREAM} == {"status", "state", "sensors", "events", "target"}
+    assert [m.qos for m in STREAM if m.topic == "events"] == [1] * sum(
+        m.topic == "events" for m in STREAM
+    )
+    assert all(m.retain for m in STREAM if m.topic in ("status", "state", "target"))
+    assert not any(m.retain for m in STREAM if m.topic in ("sensors", "events"))
+    # Held, fed one rod, moved on: every step of the feed is in it.
+    kinds = [m.body()["event"] for m in STREAM if m.topic == "events"]
+    for step in ("requested", "sent", "accepted", "placed"):
+        assert step in kinds
+    # What check refuses: a gap in the events' seq.
+    events = [m for m in STREAM if m.topic == "events"]
+    gap = tuple(m for m in STREAM if m is not events[1])
+    assert any("seq" in problem for problem in check(gap))
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    index=st.integers(min_value=0, max_value=len(STREAM) - 1),
+    wall_s=st.floats(min_value=0, max_value=4e9, allow_nan=False),
+    seq=st.integers(min_value=0, max_value=2**40),
+)
+def test_a_replayed_message_is_the_recorded_one_with_its_own_time_and_seq(
+    index: int, wall_s: float, seq: int
+) -> None:
+    message: Recorded = STREAM[index]
+    replayed = Template.of(message).render(iso(wall_s), seq)
+    if message.topic == "status":
+        assert replayed == message.payload
+        return
+    body, recorded = json.loads(replayed), message.body()
+    assert body["time"] == iso(wall_s)
+    expected = {**recorded, "time": iso(wall_s)}
+    if message.topic == "events":
+        expected["seq"] = seq
+    assert body == expected
