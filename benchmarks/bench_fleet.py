@@ -34,6 +34,7 @@ import argparse
 import asyncio
 import contextlib
 import json
+import os
 import sys
 import tempfile
 import time
@@ -137,6 +138,7 @@ async def _with_broker(root: Path, broker: Broker, options: Options) -> dict[str
                 lambda s: len(s.listed) >= options.rigs, 30.0, f"{options.rigs} rigs listed"
             )
             await asyncio.sleep(1.0)  # the retained messages read, the pages settled
+            load0 = round(os.getloadavg()[0], 2)
             cpu0, wall0, sent0 = cpu_seconds(dashboard.pid), time.monotonic(), fleet.published
             own0, broker0 = time.process_time(), cpu_seconds(broker.pid or 0)
             since = time.time()
@@ -170,6 +172,8 @@ async def _with_broker(root: Path, broker: Broker, options: Options) -> dict[str
             for topic, j in judged.items()
         },
         "watched_rigs": len(watches),
+        # Other processes share the cores: a loaded machine inflates every CPU figure.
+        "load_average_1m": {"before": load0, "after": round(os.getloadavg()[0], 2)},
         "latest_shown": {"rigs": len(shown), "stale": len(stale), "list_wrong": len(wrong)},
     }
 
