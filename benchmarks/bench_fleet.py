@@ -1,7 +1,9 @@
 """A fleet on one broker: N rigs replaying a real gateway's recorded stream against one
-Mosquitto, watched by one `rodfeed dashboard` process.
+Mosquitto, watched by one `rodfeed dashboard` process (and, with ``--sparkplug``, by a
+Sparkplug host application).
 
-    .venv/bin/python benchmarks/bench_fleet.py [--rigs 200] [--seconds 30] [--watch 4]
+    PYTHONPATH=. .venv/bin/python benchmarks/bench_fleet.py [--rigs 200] [--seconds 30]
+        [--watch 4] [--sparkplug] [--profile FILE]
 
 The rigs are tests/support/fleet.py's light publishers (one paho client per rig, its
 own retained status and state, its will `offline`; the recording of
@@ -9,21 +11,28 @@ tests/fixtures/fleet/stream.jsonl looped, each rig from its own offset: state ev
 second and on its changes, sensors at 10 Hz, events with `seq`, a feed every 5 s). The
 dashboard is started once the fleet is on the broker, as a control room's would be
 after a restart; `--watch` pages (server-sent event streams) follow one rig each, the
-first of them reading the list of rigs too.
+first of them reading the list of rigs too. ``PYTHONPATH=.``: the dashboard process is
+the `rodfeed` script, which imports the installed tree unless told otherwise.
 
 Prints one JSON object:
 
 * ``rigs``, ``messages_per_s`` (what the fleet published), ``listed_all_s`` (from the
   dashboard's first line on stdout to a page's list holding every rig);
 * ``dashboard_cpu_percent``: the dashboard process's user + system time over the replay
-  (``/proc/<pid>/stat``), in % of one core;
-* ``page_delay_ms``: published ``time`` → the page's chunk that carried it, p50/p95/max,
-  for the watched rigs' states and sensors;
-* ``updates``: of the watched rigs' published markers, how many the pages were sent,
-  `coalesced` (a newer one of the same rig came within the stream's coalescing time,
-  0.1 s: the page is sent the newest) and `missed` (dropped);
-* ``latest_shown``: after the replay, for every rig a page opened then shows the newest
-  state the rig published (`stale`: rigs for which it does not).
+  (``/proc/<pid>/stat``), in % of one core; ``broker_cpu_percent`` the broker's, and
+  ``fleet_and_pages_cpu_percent`` this process's (publishers, pages, host);
+* ``page_delay_ms``: published ``time`` → the page's chunk that carried it, p50/p95/max:
+  the watched rigs' states and sensors, and every rig's change of state in the list;
+* ``updates``: of those, how many the pages were sent, `coalesced` (a newer one of the
+  same rig came within two coalescing times, 0.2 s: the page is sent the newest) and
+  `missed` (dropped: never sent, nothing newer came);
+* ``latest_shown``: after the replay a page opened on each rig in turn: `stale` rigs
+  whose page shows an older state than the newest they published, `list_wrong` rigs
+  whose entry in the list does not show their newest state;
+* ``load_average_1m``: the machine's, before and after (other work inflates CPU);
+* ``sparkplug`` (with ``--sparkplug``): the host's births, deaths, NDATA, faults (gaps
+  in `seq`, data before a birth, unknown aliases, a death's wrong `bdSeq`) and delay
+  (an NDATA's timestamp → the host reading it).
 
 Asserts nothing (tests/system/test_fleet.py checks what must hold).
 """
@@ -78,6 +87,7 @@ class Options:
     seconds: float = 30.0
     watched: int = 4
     profile: Path | None = None
+    sparkplug: bool = False
 
 
 async def bench(options: Options) -> dict[str, Any]:
@@ -113,14 +123,55 @@ def _judged(fleet: Fleet, watches: list[Watch], since: float) -> dict[str, Judge
     return out
 
 
-# Longer than a screen: one run in order (fleet, dashboard, pages, replay, checks), its
-# figures read at the steps where they are true.
 async def _with_broker(root: Path, broker: Broker, options: Options) -> dict[str, Any]:
     command = [RODFEED]
     if options.profile is not None:
         profiled = ["-m", "cProfile", "-o", str(options.profile), "-m", "gateway.cli"]
         command = [sys.executable, *profiled]
-    async with Fleet(broker.host, broker.port, options.rigs) as fleet:
+    async with contextlib.AsyncExitStack() as sparkplug:
+        host = await _sparkplug_host(sparkplug, broker, options)
+        figures = await _with_fleet(root, broker, options, command)
+    if host is not None:
+        figures["sparkplug"] = _host_figures(host)
+    return figures
+
+
+async def _sparkplug_host(
+    stack: contextlib.AsyncExitStack, broker: Broker, options: Options
+) -> Any:
+    """With --sparkplug, the host application, subscribed before any node is born."""
+    if not options.sparkplug:
+        return None
+    from tests.support.fleet_sparkplug import FleetHost  # noqa: PLC0415 - loads protobuf
+
+    return await stack.enter_async_context(FleetHost(broker.host, broker.port))
+
+
+def _host_figures(host: Any) -> dict[str, Any]:
+    nodes = host.nodes.values()
+    return {
+        "edge_nodes": len(host.nodes),
+        "births": sum(n.births for n in nodes),
+        "deaths": sum(n.deaths for n in nodes),
+        "ndata": sum(n.data for n in nodes),
+        "faults": host.faults(),
+        "host_delay_ms": _ms(host.delays_s),
+    }
+
+
+# Longer than a screen: one run in order (fleet, dashboard, pages, replay, checks), its
+# figures read at the steps where they are true.
+async def _with_fleet(
+    root: Path, broker: Broker, options: Options, command: list[str]
+) -> dict[str, Any]:
+    async with (
+        Fleet(broker.host, broker.port, options.rigs) as fleet,
+        contextlib.AsyncExitStack() as edges,  # left first: each node's death, then the rigs'
+    ):
+        if options.sparkplug:
+            from tests.support.fleet_sparkplug import SparkplugFleet  # noqa: PLC0415
+
+            await edges.enter_async_context(SparkplugFleet(fleet))
         config = dashboard_config(root, broker)
         async with (
             dashboard_running(config, command) as dashboard,
@@ -184,8 +235,13 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=30.0)
     parser.add_argument("--watch", type=int, default=4, help="pages following one rig each")
     parser.add_argument("--profile", type=Path, help="run the dashboard under cProfile, to this")
+    parser.add_argument(
+        "--sparkplug", action="store_true", help="the rigs as Sparkplug edge nodes too, a host"
+    )
     args = parser.parse_args()
-    figures = asyncio.run(bench(Options(args.rigs, args.seconds, args.watch, args.profile)))
+    figures = asyncio.run(
+        bench(Options(args.rigs, args.seconds, args.watch, args.profile, args.sparkplug))
+    )
     print(json.dumps(figures))
 
 

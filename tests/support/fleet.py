@@ -40,15 +40,18 @@ within that time is `missed`: a dropped update.
 
 from __future__ import annotations
 
+import array
 import asyncio
 import contextlib
 import datetime as dt
+import fcntl
 import heapq
 import itertools
 import json
 import os
 import re
 import statistics
+import termios
 import time
 from collections.abc import AsyncIterator, Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -153,6 +156,20 @@ class RigRecord:
         return list(self.markers[name])
 
 
+def _read_all(client: paho.Client, sock: Any) -> None:
+    """Every packet the socket holds now: paho reads one per call, and a subscriber that
+    takes one per turn of the loop falls behind publishers that write many."""
+    for _ in range(1000):
+        client.loop_read()
+        waiting = array.array("i", [0])
+        try:
+            fcntl.ioctl(sock.fileno(), termios.FIONREAD, waiting)
+        except (OSError, ValueError):
+            return
+        if waiting[0] <= 0:
+            return
+
+
 class _LoopClient:
     """A paho client whose socket the caller's event loop watches (no thread)."""
 
@@ -164,7 +181,7 @@ class _LoopClient:
         c = self.client
 
         def opened(client: paho.Client, _u: Any, sock: Any) -> None:
-            loop.add_reader(sock, client.loop_read)
+            loop.add_reader(sock, lambda: _read_all(client, sock))
 
         def closed(_c: paho.Client, _u: Any, sock: Any) -> None:
             loop.remove_reader(sock)
@@ -229,6 +246,9 @@ class Fleet:
         self._last_marker: dict[tuple[str, str], float] = {}
         self.published = 0
         self.connected_s: float | None = None  # how long connecting every rig took
+        self.listeners: list[Callable[[str, Template], None]] = []
+        """Told of each replayed message (rig, its template) once it is published: the
+        rigs' Sparkplug edge nodes (tests/support/fleet_sparkplug.py)."""
 
     async def __aenter__(self) -> Fleet:
         loop = asyncio.get_running_loop()
@@ -308,6 +328,8 @@ class Fleet:
         self._clients[name].publish(topic, payload, template.qos, template.retain)
         record.messages += 1
         self.published += 1
+        for listener in self.listeners:
+            listener(name, template)
 
     async def play(self, seconds: float) -> None:
         """Replay the recording on every rig for `seconds` (see the module)."""

@@ -15,7 +15,9 @@ from __future__ import annotations
 import contextlib
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import aiohttp
 import pytest
@@ -23,6 +25,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gateway.dashboard.server import COALESCE_S
+from tests.support import deadline
 from tests.support.broker import Broker
 from tests.support.dashboard_browser import dashboard_config, dashboard_running
 from tests.support.fleet import (
@@ -136,6 +139,47 @@ async def test_a_dashboard_lists_and_follows_200_rigs_on_one_broker(
         },
     }
     print(json.dumps(figures))
+
+
+@pytest.mark.timeout(120)
+async def test_a_sparkplug_host_sees_200_edge_nodes_born_and_their_seq_unbroken(
+    broker: Broker,
+) -> None:
+    pytest.importorskip("drivers.sparkplug", reason="the Sparkplug driver is not here yet")
+    from tests.support.fleet_sparkplug import FleetHost, SparkplugFleet  # noqa: PLC0415
+
+    async with FleetHost(broker.host, broker.port) as host:
+        async with Fleet(broker.host, broker.port, RIGS) as fleet, SparkplugFleet(fleet) as edges:
+            await host_sees(host, lambda n: n.births == 1, "every node born once")
+            await fleet.play(PLAY_S)
+            sent = {name: edge.seq for name, edge in edges.edges.items()}
+            await host_sees(
+                host,
+                lambda n: n.data > 0 and n.seq == sent[n.name],
+                "every node's last NDATA",
+            )
+        # A clean stop: each node's NDEATH, with the bdSeq of its birth.
+        await host_sees(host, lambda n: n.deaths == 1, "every node's death")
+    assert sorted(host.nodes) == sorted(fleet.names)
+    assert host.faults() == dict.fromkeys(host.faults(), 0)
+    assert all(n.births == 1 and n.deaths == 1 for n in host.nodes.values())
+    delays = host.delays_s
+    figures = {
+        "edge_nodes": len(host.nodes),
+        "ndata": sum(n.data for n in host.nodes.values()),
+        "host_delay_ms_p95": round(quantile(delays, 0.95) * 1e3),
+    }
+    print(json.dumps(figures))
+
+
+async def host_sees(host: Any, holds: Callable[[Any], bool], what: str) -> None:
+    """Until every rig's node, as the host knows it, `holds` (a generous deadline)."""
+    await deadline.eventually(
+        lambda: len(host.nodes) == RIGS and all(holds(n) for n in host.nodes.values()),
+        30.0,
+        what,
+        poll_s=0.05,
+    )
 
 
 def test_the_recorded_stream_is_what_a_gateway_publishes() -> None:
