@@ -60,6 +60,7 @@ from tests.support.broker import Broker
 from tests.support.cli import RODFEED
 from tests.support.dashboard_browser import dashboard_config, dashboard_running
 from tests.support.fleet import (
+    DASHBOARD,
     Fleet,
     Judged,
     Watch,
@@ -172,7 +173,7 @@ async def _with_fleet(
             from tests.support.fleet_sparkplug import SparkplugFleet  # noqa: PLC0415
 
             await edges.enter_async_context(SparkplugFleet(fleet))
-        config = dashboard_config(root, broker)
+        config = dashboard_config(root, broker, extra=DASHBOARD)
         async with (
             dashboard_running(config, command) as dashboard,
             aiohttp.ClientSession() as session,

@@ -473,11 +473,11 @@ class Watch:
 
 
 async def shown_state(session: aiohttp.ClientSession, url: str, rig: str) -> dict[str, Any]:
-    """The `state` section a page opened now on `rig` is sent first (a 429 waited out: a
-    page closed just before holds its place up to `GONE_CHECK_S`)."""
+    """The `state` section a page opened now on `rig` is sent first (a 429 or 503 waited
+    out: a page closed just before holds its place up to `GONE_CHECK_S`)."""
     while True:
         async with session.get(f"{url}events", params={"rig": rig}) as response:
-            if response.status == 429:
+            if response.status in (429, 503):  # per address, in all: wait for a place
                 await asyncio.sleep(0.2)
                 continue
             response.raise_for_status()
@@ -490,11 +490,18 @@ async def shown_state(session: aiohttp.ClientSession, url: str, rig: str) -> dic
         raise AssertionError(f"the stream of {rig} ended before its state")
 
 
+# The dashboard's [dashboard] settings of the fleet's runs: room for `latest_states` to
+# open a page per rig, many at a time, from one address (a closed page holds its place up
+# to a second); four pages follow rigs during the replay.
+DASHBOARD = "max_streams_per_address = 64"
+AT_ONCE = 24
+
+
 async def latest_states(
-    session: aiohttp.ClientSession, url: str, rigs: Iterable[str], at_once: int = 4
+    session: aiohttp.ClientSession, url: str, rigs: Iterable[str], at_once: int = AT_ONCE
 ) -> dict[str, dict[str, Any]]:
     """Each rig's `state` section as a page opened now shows it (`at_once` streams open
-    at a time: within the dashboard's per-address limit)."""
+    at a time: within the dashboard's per-address limit, `DASHBOARD`)."""
     names = list(rigs)
     out: dict[str, dict[str, Any]] = {}
     places = asyncio.Semaphore(at_once)

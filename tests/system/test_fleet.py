@@ -12,6 +12,7 @@ machine a timed bound would fail for the machine's sake. The test prints them to
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import json
 import time
@@ -27,8 +28,9 @@ from hypothesis import strategies as st
 from gateway.dashboard.server import COALESCE_S
 from tests.support import deadline
 from tests.support.broker import Broker
-from tests.support.dashboard_browser import dashboard_config, dashboard_running
+from tests.support.dashboard_browser import browser, dashboard_config, dashboard_running
 from tests.support.fleet import (
+    DASHBOARD,
     Fleet,
     Judged,
     Seen,
@@ -53,7 +55,7 @@ async def test_a_dashboard_lists_and_follows_200_rigs_on_one_broker(
     tmp_path: Path, broker: Broker
 ) -> None:
     async with Fleet(broker.host, broker.port, RIGS) as fleet:
-        config = dashboard_config(tmp_path, broker)
+        config = dashboard_config(tmp_path, broker, extra=DASHBOARD)
         async with (
             dashboard_running(config) as dashboard,
             aiohttp.ClientSession() as session,
@@ -139,6 +141,32 @@ async def test_a_dashboard_lists_and_follows_200_rigs_on_one_broker(
         },
     }
     print(json.dumps(figures))
+
+
+@pytest.mark.timeout(120)
+async def test_the_page_lists_200_rigs_and_shows_each_ones_newest_state(
+    tmp_path: Path, broker: Broker, chromium: str
+) -> None:
+    from playwright.async_api import expect  # noqa: PLC0415
+
+    expect.set_options(timeout=30_000)
+    async with Fleet(broker.host, broker.port, RIGS) as fleet:
+        config = dashboard_config(tmp_path, broker)
+        async with dashboard_running(config) as dashboard, browser(chromium) as launched:
+            page = await launched.new_page(viewport={"width": 1600, "height": 1000})
+            await page.goto(f"{dashboard.url}#rig={fleet.names[7]}")
+            await expect(page.locator(".rig-btn")).to_have_count(RIGS)
+            await fleet.play(PLAY_S / 2)
+            newest = {name: fleet.records[name].last_state for name in fleet.names}
+
+            script = "bs => bs.map(b => [b.dataset.rig, b.querySelector('.sub').textContent])"
+            until = time.monotonic() + 30.0
+            while (shown := dict(await page.eval_on_selector_all(".rig-btn", script))) != newest:
+                wrong = {n: (shown.get(n), s) for n, s in newest.items() if shown.get(n) != s}
+                assert time.monotonic() < until, f"buttons (shown, newest): {wrong}"
+                await asyncio.sleep(0.2)
+            # The rig the page shows: its newest state, in words.
+            await expect(page.locator("#state-word")).to_have_text(newest[fleet.names[7]] or "")
 
 
 @pytest.mark.timeout(120)
