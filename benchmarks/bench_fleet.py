@@ -240,6 +240,8 @@ def main() -> None:
         "--sparkplug", action="store_true", help="the rigs as Sparkplug edge nodes too, a host"
     )
     args = parser.parse_args()
+    if args.watch < 1 or args.rigs < 1:
+        parser.error("--rigs and --watch must be at least 1 (the first page reads the list)")
     figures = asyncio.run(
         bench(Options(args.rigs, args.seconds, args.watch, args.profile, args.sparkplug))
     )

@@ -21,7 +21,8 @@ flag. What changes from the recording is what a gateway would change:
 * ``seq`` of the events grows by one per event and rig over the loops, as a gateway's.
 
 Each rig keeps what it published (`RigRecord`): every state's and sensors' marker with
-its wall time. A publish costs paho ~20 µs: 200 rigs at ~15 messages/s are ~6 % of a core.
+its wall time, and each change of its state. A publish costs paho ~20 µs; 200 rigs (~2 900
+messages/s) and four pages read here take about a third of a core.
 
 **The dashboard's side.** `Watch` reads one ``/events?rig=`` stream (the page's own
 server-sent events) and writes down what came when: the list of rigs, the rig's `state`

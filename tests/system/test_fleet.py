@@ -106,7 +106,9 @@ async def test_a_dashboard_lists_and_follows_200_rigs_on_one_broker(
                         20.0,
                         f"the page of {w.rig} showing its newest {topic} ({newest})",
                     )
-                    assert len(w.seen.markers[topic]) > 1, f"{w.rig}: {topic} never updated live"
+                    own = {m for m, _ in record.markers[topic]}  # its topic's, not a state's
+                    sent = [m for m, _ in w.seen.markers[topic] if m in own]
+                    assert len(sent) > 1, f"{w.rig}: {topic} never updated live"
             judged = {
                 topic: Judged.total(
                     Judged.of(
