@@ -254,8 +254,8 @@ def _cmd_commission(config: RodfeedConfig, args: argparse.Namespace) -> int:
 
 def _cmd_dashboard(config: RodfeedConfig, args: argparse.Namespace) -> int:
     # aiohttp and the broker's client load only for the page.
+    from drivers.passwords import hash_password  # noqa: PLC0415
     from gateway.dashboard import app  # noqa: PLC0415
-    from gateway.dashboard.auth import hash_password  # noqa: PLC0415
 
     if args.hash_password:
         try:
