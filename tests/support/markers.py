@@ -34,6 +34,7 @@ from typing import Any
 
 import aiohttp
 import aiohttp.test_utils
+import asyncua
 import pytest
 from pytest_asyncio import is_async_test
 
@@ -46,6 +47,7 @@ from drivers.efort.fake_robot import FakeRobot, serve_fake_robot
 from drivers.efort.mailbox import MailboxClient
 from drivers.efort.status_client import StatusClient
 from drivers.http import HttpEndpoint
+from drivers.opcua.server import OpcUaServer
 from gateway.service.refit import fit_apart
 from gateway.service.root import Gateway
 from tests.support.gateway_harness import running_system
@@ -82,6 +84,8 @@ BEYOND_UNIT: frozenset[Any] = frozenset(
         aiohttp.test_utils.TestServer,
         aiohttp.test_utils.TestClient,
         HttpEndpoint,
+        OpcUaServer,
+        asyncua.Client,
         FakeRobot,
         serve_fake_robot,
         StatusClient,
