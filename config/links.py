@@ -1,11 +1,12 @@
 """The configuration of rodfeed's links to the world (interfaces §4–§6, §10–§12, §15): the
 CAN bus, the EFORT controller, the MQTT broker, the Sparkplug B edge node, the metrics
-endpoint, the dashboard page.
+endpoint, the dashboard page, the OPC UA server.
 Frozen pydantic models like the rest of `config.schema`, which assembles them.
 """
 
 from __future__ import annotations
 
+import ipaddress
 import re
 from typing import Annotated, Literal
 
@@ -304,5 +305,103 @@ class DashboardConfig(Frozen):
                 "allow_commands = true needs operator_password_hash (the operator's login; "
                 "make it with `rodfeed dashboard --hash-password`)",
                 ("dashboard.allow_commands", "dashboard.operator_password_hash"),
+            )
+        return self
+
+
+def loopback_host(host: str) -> bool:
+    """Whether a listen address reaches only this machine: 127.0.0.0/8, ::1, localhost
+    (0.0.0.0 and :: listen on every interface)."""
+    if host.lower() in ("localhost", "localhost."):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+# An OPC UA user name: what a client types, one line of printable text.
+OPCUA_USER_PATTERN = r"^[^\x00-\x1f\x7f]{1,64}$"
+
+
+class OpcuaConfig(Frozen):
+    """The OPC UA server for control systems (interfaces §15; docs/opcua.md). On a
+    loopback host: anonymous sessions that read, and users beside them when a
+    certificate is given; on any other host only Basic256Sha256 SignAndEncrypt, with
+    trusted client certificates and users (name → a salted scrypt hash)."""
+
+    enabled: bool = False
+    host: str = "127.0.0.1"
+    port: int = Field(default=4840, ge=1, le=65535)
+    # The server's application instance certificate and its RSA key (PEM or DER).
+    cert_file: str = ""
+    key_file: str = ""
+    # The client certificates the server trusts, each itself (files, or directories of
+    # .pem/.der/.crt files); a client whose channel certificate is not among them cannot
+    # log in.
+    trusted_certs: tuple[str, ...] = ()
+    users: dict[str, str] = Field(default_factory=dict)
+    # Methods other than Abort (which every session may call); they need a user and the
+    # [mqtt] switch of their kind too (allow_motion_commands, allow_commissioning_commands).
+    allow_commands: bool = False
+    max_connections: Connections = 32
+    max_connections_per_address: Connections = 8
+    max_sessions: int = Field(default=16, ge=1, le=1024)
+    max_subscriptions: int = Field(default=64, ge=1, le=4096)
+    max_subscriptions_per_session: int = Field(default=8, ge=1, le=256)
+    max_monitored_items_per_session: int = Field(default=1000, ge=1, le=100_000)
+    max_message_bytes: int = Field(default=1024 * 1024, ge=64 * 1024, le=64 * 1024 * 1024)
+    min_publishing_interval_ms: float = Field(default=50.0, ge=10, le=10_000, allow_inf_nan=False)
+    activation_timeout_s: IdleSeconds = 10.0
+    max_session_timeout_s: float = Field(default=600.0, ge=10, le=86_400, allow_inf_nan=False)
+
+    @field_validator("users")
+    @classmethod
+    def _hashes(cls, value: dict[str, str]) -> dict[str, str]:
+        if len(value) > 64:
+            raise ValueError("at most 64 users")
+        for name, text in value.items():
+            if re.fullmatch(OPCUA_USER_PATTERN, name) is None:
+                raise ValueError("a user name is 1 to 64 characters of one line")
+            # The value is never quoted back: a password typed here by mistake stays unseen.
+            if re.fullmatch(PASSWORD_HASH_PATTERN, text) is None:
+                raise ValueError(
+                    f"user {name!r}: not a password hash (scrypt$n$r$p$salt$hash); make one "
+                    "with `rodfeed dashboard --hash-password`, never put the password here"
+                )
+        return value
+
+    @model_validator(mode="after")
+    def _security(self) -> OpcuaConfig:
+        if bool(self.cert_file) != bool(self.key_file):
+            raise KeysError(
+                "cert_file and key_file go together: give both or neither",
+                ("opcua.cert_file", "opcua.key_file"),
+            )
+        if not self.enabled:
+            return self
+        if not loopback_host(self.host):
+            missing = [
+                f"opcua.{key}"
+                for key in ("cert_file", "key_file", "trusted_certs", "users")
+                if not getattr(self, key)
+            ]
+            if missing:
+                raise KeysError(
+                    f"host {self.host!r} is not loopback: the server then takes only "
+                    "Basic256Sha256 SignAndEncrypt with trusted client certificates and users, "
+                    f"and needs {', '.join(missing)}",
+                    ("opcua.host", *missing),
+                )
+        if (self.users or self.trusted_certs) and not self.cert_file:
+            raise KeysError(
+                "users and trusted_certs need cert_file and key_file: a password is taken "
+                "only on an encrypted channel",
+                ("opcua.users", "opcua.trusted_certs", "opcua.cert_file", "opcua.key_file"),
+            )
+        if self.allow_commands and not self.users:
+            raise KeysError(
+                "allow_commands = true needs users: methods other than Abort need a user's session",
+                ("opcua.allow_commands", "opcua.users"),
             )
         return self

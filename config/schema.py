@@ -3,7 +3,7 @@
 One `RodfeedConfig` is loaded once (see `config.loader`) and handed to the
 constructors that need a part of it. Units are in the key names. The names of the axes
 and methods, the number types and `Frozen` are the layer below (`config.base`); the
-sections of the links to the world (CAN, robot, MQTT, metrics, dashboard) are
+sections of the links to the world (CAN, robot, MQTT, metrics, dashboard, OPC UA) are
 `config.links`.
 
 Error tree: validation errors are pydantic's `ValidationError`; the loader
@@ -46,6 +46,7 @@ from config.links import (
     DashboardConfig,
     MetricsConfig,
     MqttConfig,
+    OpcuaConfig,
     RobotConfig,
     SparkplugConfig,
 )
@@ -335,6 +336,7 @@ class RodfeedConfig(Frozen):
     service: ServiceConfig = ServiceConfig()
     metrics: MetricsConfig = MetricsConfig()
     dashboard: DashboardConfig = DashboardConfig()
+    opcua: OpcuaConfig = OpcuaConfig()
 
     @field_validator("rig_id")
     @classmethod

@@ -25,13 +25,13 @@ right password clears its address); an unknown user costs the same hash as a kno
 from __future__ import annotations
 
 import asyncio
-import ipaddress
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
 
+from config.links import loopback_host
 from drivers.opcua import OpcUaConfigError
 from drivers.passwords import (
     DEFAULT_N,
@@ -49,13 +49,8 @@ _NOBODY = PasswordHash(DEFAULT_N, DEFAULT_R, DEFAULT_P, b"\x00" * 16, b"\x00" * 
 
 
 def is_loopback(host: str) -> bool:
-    """Whether a listen address reaches only this machine (0.0.0.0 and :: do not)."""
-    if host.lower() in ("localhost", "localhost."):
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:
-        return False
+    """Whether a listen address reaches only this machine (`config.links.loopback_host`)."""
+    return loopback_host(host)
 
 
 @dataclass(frozen=True)
