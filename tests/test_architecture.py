@@ -161,6 +161,9 @@ def test_the_daemon_loads_no_offline_commissioning_demo_dashboard_or_plotting() 
         "gateway.dashboard",
         "matplotlib",
         "rich",
+        # The OPC UA server loads only with [opcua] enabled.
+        "asyncua",
+        "drivers.opcua.server",
     )
     stray = [m for m in loaded for u in unwanted if m == u or m.startswith(u + ".")]
     assert stray == []

@@ -69,6 +69,8 @@ FAST_TESTS: dict[str, tuple[str, ...]] = {
         "tests/drivers/sparkplug/test_payloads.py",
         "tests/drivers/sparkplug/test_edge.py",
     ),
+    # The OPC UA server and its security against asyncua's own client.
+    "asyncua": ("tests/drivers/opcua/test_opcua.py",),
     "numpy": ("tests/compensation/test_kinematics.py", "tests/compensation/test_kabsch.py"),
     "scipy": ("tests/compensation/test_rotations.py", "tests/compensation/test_kabsch.py"),
 }
