@@ -319,10 +319,11 @@ def _cmd_run(config: RodfeedConfig, args: argparse.Namespace) -> int:
 
     from drivers.can import CanError  # noqa: PLC0415
     from drivers.mqtt.link import CommandKeyError  # noqa: PLC0415
+    from drivers.opcua import OpcUaConfigError  # noqa: PLC0415
 
     try:
         asyncio.run(serve())
-    except CommandKeyError as exc:
+    except (CommandKeyError, OpcUaConfigError) as exc:
         # A configuration error: systemd must not restart it (RestartPreventExitStatus=2).
         _fail(f"rodfeed run: {exc}")
         return EXIT_BAD_INPUT

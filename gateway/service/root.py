@@ -19,6 +19,8 @@ MQTT link, the Sparkplug edge node (with `[sparkplug] enabled`), the metrics end
     publisher      state (retained), health file and rate-limited sensors
     persistence    teaching rows, calibration records and refits, in order, durably
     watchdog       systemd watchdog, fed only while the loop keeps time
+    opcua          the OPC UA server's values from the state, at the sensors' rate
+                   (with `[opcua] enabled`; gateway.telemetry.opcua)
 
 The rooms: the state and why are derived by `service.state` from what the parts report;
 what the service says is `gateway.telemetry.publish`; the model and the zero points in
@@ -74,7 +76,8 @@ from gateway.telemetry.metrics import GatewayMetrics, MqttView
 from gateway.telemetry.payloads import tidy
 from gateway.telemetry.publish import Publisher, status_line
 
-if TYPE_CHECKING:  # imported where it is built: protobuf only with [sparkplug] enabled
+if TYPE_CHECKING:  # imported where they are built: protobuf and asyncua only when enabled
+    from gateway.telemetry.opcua import OpcUaFace
     from gateway.telemetry.sparkplug import SparkplugFace
 
 log = logging.getLogger("rodfeed.gateway")
@@ -141,6 +144,8 @@ class Gateway:
         self._started = False
         # Each face's answer to its commands (`add_answerer`): MQTT's, when it is on.
         self._answerers: dict[str, Answerer] = {}
+        # The OPC UA face, while `[opcua] enabled` serves (gateway.telemetry.opcua).
+        self._opcua: OpcUaFace | None = None
         if links.mqtt is not None:
             self._answerers["mqtt"] = links.mqtt.answer
         # The Sparkplug B face (interfaces §15): the edge node's values from the state
@@ -331,6 +336,35 @@ class Gateway:
     def metrics_mqtt(self) -> MqttView | None:
         link = self.links.mqtt
         return None if link is None else MqttView(link.connected, link.pending)
+
+    async def _serve_opcua(self, stack: contextlib.AsyncExitStack) -> None:
+        """The OPC UA server, if enabled (gateway.telemetry.opcua, imported only then: the
+        daemon without it loads no asyncua). An address that cannot be bound is said (log,
+        event) and the gateway serves on without it, as without its metrics; a
+        configuration it cannot take (`OpcUaConfigError`) ends the start (exit 2)."""
+        if not self.config.opcua.enabled:
+            return
+        from drivers.opcua import OpcUaBindError  # noqa: PLC0415
+        from gateway.shared.rig_values import rig_commands  # noqa: PLC0415
+        from gateway.telemetry.opcua import OpcUaFace  # noqa: PLC0415
+
+        face = OpcUaFace(
+            self.config,
+            self.values,
+            rig_commands(),
+            handle=self.commands.handle,
+            document=self.state_json,
+            wall=self._wall,
+        )
+        try:
+            await stack.enter_async_context(face)
+        except OpcUaBindError as exc:
+            log.error("opcua: %s; serving without it", exc)
+            self.event("fault", what="opcua", message=str(exc))
+            return
+        self.add_answerer("opcua", face.answer)
+        self._opcua = face
+        log.info("opcua: %s", face.url)
 
     async def _serve_metrics(self, stack: contextlib.AsyncExitStack) -> None:
         """The endpoint, if enabled. An address that cannot be bound is said (log, event)
@@ -562,6 +596,7 @@ class Gateway:
                 # Left before the MQTT link: its NDEATH goes out at the start of the stop.
                 await stack.enter_async_context(self.links.sparkplug)
             await self._serve_metrics(stack)
+            await self._serve_opcua(stack)
             try:
                 async with asyncio.TaskGroup() as group:
                     tasks = self._start_tasks(group)
@@ -592,6 +627,8 @@ class Gateway:
         }
         if self.links.mqtt is not None:
             named["mqtt-commands"] = self._mqtt_commands_task
+        if self._opcua is not None:
+            named["opcua"] = self._opcua.run
         if self.links.devices is not None:
             named["can-devices"] = self.can_side.devices_task
         if self.sparkplug is not None:
