@@ -350,7 +350,9 @@ class OpcuaConfig(Frozen):
     max_subscriptions: int = Field(default=64, ge=1, le=4096)
     max_subscriptions_per_session: int = Field(default=8, ge=1, le=256)
     max_monitored_items_per_session: int = Field(default=1000, ge=1, le=100_000)
-    max_message_bytes: int = Field(default=1024 * 1024, ge=64 * 1024, le=64 * 1024 * 1024)
+    max_message_bytes: int = Field(default=64 * 1024, ge=16 * 1024, le=64 * 1024 * 1024)
+    max_nodes_per_request: int = Field(default=256, ge=16, le=10_000)
+    max_request_bytes_per_s: int = Field(default=64 * 1024, ge=4096, le=64 * 1024 * 1024)
     min_publishing_interval_ms: float = Field(default=50.0, ge=10, le=10_000, allow_inf_nan=False)
     activation_timeout_s: IdleSeconds = 10.0
     max_session_timeout_s: float = Field(default=600.0, ge=10, le=86_400, allow_inf_nan=False)

@@ -42,6 +42,7 @@ Errors: asyncua's exceptions (`UaError`, `ServiceError`, status code errors) and
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import datetime as dt
 import logging
@@ -97,6 +98,10 @@ CHUNK_BYTES = 65535
 # What one read of the socket brings at most (asyncio's selector transports).
 _READ_BYTES = 256 * 1024
 MAX_CERT_FILE_BYTES = 64 * 1024
+# What the cheapest request costs in the pacing of `Limits.max_request_bytes_per_s` (a
+# Publish or a one-node Read is tens of bytes, but its answer costs as much as a few
+# hundred): at most rate / MIN_REQUEST_COST requests a second.
+MIN_REQUEST_COST = 256
 MAX_TRUSTED_CERTS = 1000
 _VARIANT = {
     DataType.BOOLEAN: ua.VariantType.Boolean,
@@ -123,9 +128,17 @@ class Limits:
     max_subscriptions: int = 64
     max_subscriptions_per_session: int = 8
     max_monitored_items_per_session: int = 1000
-    max_message_bytes: int = 1024 * 1024
+    max_message_bytes: int = 64 * 1024
     max_queued_messages: int = 32
     max_calls_per_request: int = 16
+    # Nodes (read, browsed, translated, monitored items created) in one request: asyncua
+    # answers each node in pure Python on the event loop (tens of µs each).
+    max_nodes_per_request: int = 256
+    # The bytes of requests taken per second, in all; a request counts at least
+    # `MIN_REQUEST_COST` bytes. Beyond, a connection's next request waits its turn (its
+    # client slows down, nothing is refused): the server's share of the event loop that
+    # serves the PLC stays bounded whatever the clients ask.
+    max_request_bytes_per_s: int = 64 * 1024
     min_publishing_interval_ms: float = 50.0
     activation_timeout_s: float = 10.0
     max_session_timeout_s: float = 600.0
@@ -255,6 +268,7 @@ class _Session(InternalSession):  # type: ignore[misc]
         return await super().create_subscription(params, callback, request_callback)
 
     async def create_monitored_items(self, params: Any) -> list[Any]:
+        self._bounded(params.ItemsToCreate)
         # asyncua counts no monitored items: its own table is read here, at the edge.
         have = sum(len(sub.monitored_item_srv._monitored_items) for sub in self._mine())
         room = max(0, self.owner.limits.max_monitored_items_per_session - have)
@@ -271,6 +285,27 @@ class _Session(InternalSession):  # type: ignore[misc]
         if len(params) > self.owner.limits.max_calls_per_request:
             raise _service_error("BadTooManyOperations")
         return [await self.owner.call(self, request) for request in params]
+
+    def _bounded(self, nodes: Any) -> None:
+        if len(nodes or ()) > self.owner.limits.max_nodes_per_request:
+            self.owner.said("request refused", "more nodes than max_nodes_per_request")
+            raise _service_error("BadTooManyOperations")
+
+    async def read(self, params: Any) -> Any:
+        self._bounded(params.NodesToRead)
+        return await super().read(params)
+
+    async def browse(self, params: Any) -> Any:
+        self._bounded(params.NodesToBrowse)
+        return await super().browse(params)
+
+    async def translate_browsepaths_to_nodeids(self, params: Any) -> Any:
+        self._bounded(params)
+        return await super().translate_browsepaths_to_nodeids(params)
+
+    async def history_read(self, params: Any) -> Any:
+        self._bounded(params.NodesToRead)
+        return await super().history_read(params)
 
 
 class _InternalServer(InternalServer):  # type: ignore[misc]
@@ -312,9 +347,14 @@ class _InternalServer(InternalServer):  # type: ignore[misc]
 
 class _Processor(UaProcessor):  # type: ignore[misc]
     session: Any
+
     def __init__(self, owner: OpcUaServer, *args: Any) -> None:
         super().__init__(*args)
         self.owner = owner
+
+    async def process(self, header: Any, body: Any) -> Any:
+        await self.owner.pacer.take(max(MIN_REQUEST_COST, int(header.body_size)))
+        return await super().process(header, body)
 
     async def _process_message(
         self, typeid: Any, requesthdr: Any, seqhdr: Any, body: Buffer
@@ -416,6 +456,30 @@ class _Server(Server):  # type: ignore[misc]
         except BaseException:
             await self.iserver.stop()
             raise
+
+
+class Pacer:
+    """A token bucket of `rate` a second holding at most `burst`, by reservation
+    (GCRA): each taker is given its time in the order it came, and waits until then
+    without holding anyone else up."""
+
+    def __init__(self, rate: float, burst: float) -> None:
+        self.rate = rate
+        self.burst = burst
+        self._theoretical_s = 0.0
+        self.waited_s = 0.0
+
+    def reserve(self, cost: float, now_s: float) -> float:
+        """Take `cost` now: the seconds to wait before going on."""
+        start = max(self._theoretical_s, now_s)
+        self._theoretical_s = start + cost / self.rate
+        return max(0.0, self._theoretical_s - self.burst / self.rate - now_s)
+
+    async def take(self, cost: float) -> None:
+        wait_s = self.reserve(cost, time.monotonic())
+        if wait_s > 0:
+            self.waited_s += wait_s
+            await asyncio.sleep(wait_s)
 
 
 @contextlib.contextmanager
@@ -567,6 +631,8 @@ class OpcUaServer(AsyncLifecycle):
         self._said = Repeats()
         self.port = endpoint.port
         self.refusals = 0
+        rate = self.limits.max_request_bytes_per_s
+        self.pacer = Pacer(rate, max(rate, self.limits.max_message_bytes))
 
     @property
     def url(self) -> str:
@@ -640,6 +706,22 @@ class OpcUaServer(AsyncLifecycle):
         iserver.min_session_timeout_ms = min(5000.0, limits.max_session_timeout_s * 1000)
         iserver.max_monitored_item_queue_size = limits.monitored_item_queue
         iserver.max_unacked_messages_per_subscription = limits.monitored_item_queue
+        # What a client reads of the limits (asyncua writes 10000 for each).
+        operation_limits = {
+            "MaxNodesPerRead": limits.max_nodes_per_request,
+            "MaxNodesPerBrowse": limits.max_nodes_per_request,
+            "MaxNodesPerTranslateBrowsePathsToNodeIds": limits.max_nodes_per_request,
+            "MaxMonitoredItemsPerCall": limits.max_nodes_per_request,
+            "MaxNodesPerHistoryReadData": limits.max_nodes_per_request,
+            "MaxNodesPerHistoryReadEvents": limits.max_nodes_per_request,
+            "MaxNodesPerMethodCall": limits.max_calls_per_request,
+            "MaxNodesPerWrite": 0,
+        }
+        for name, value in operation_limits.items():
+            node_id = getattr(ua.ObjectIds, f"Server_ServerCapabilities_OperationLimits_{name}")
+            await server.get_node(ua.NodeId(node_id)).write_value(
+                ua.Variant(value, ua.VariantType.UInt32)
+            )
 
     async def _build(self, server: _Server) -> None:
         namespace = await server.register_namespace(self.description.namespace)

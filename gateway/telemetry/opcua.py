@@ -210,7 +210,10 @@ def arguments_of(command: RigCommand) -> tuple[tuple[str, Argument], ...]:
     for name, info in command.fields.model_fields.items():
         if name in _SIGNING_FIELDS:
             continue
-        found.append((name, Argument(browse_name(name), _datatype(info.annotation), words[name])))
+        # Every OPC UA argument is given: an optional field's none is its zero ("", 0,
+        # false), which means none to the command as well.
+        text = words[name].removesuffix(", optional")
+        found.append((name, Argument(browse_name(name), _datatype(info.annotation), text)))
     return tuple(found)
 
 
@@ -282,6 +285,8 @@ def limits_of(config: RodfeedConfig) -> Limits:
         max_subscriptions_per_session=opcua.max_subscriptions_per_session,
         max_monitored_items_per_session=opcua.max_monitored_items_per_session,
         max_message_bytes=opcua.max_message_bytes,
+        max_nodes_per_request=opcua.max_nodes_per_request,
+        max_request_bytes_per_s=opcua.max_request_bytes_per_s,
         min_publishing_interval_ms=opcua.min_publishing_interval_ms,
         activation_timeout_s=opcua.activation_timeout_s,
         max_session_timeout_s=opcua.max_session_timeout_s,

@@ -30,9 +30,7 @@ def test_the_defaults_are_a_server_off_on_loopback() -> None:
 
 
 @pytest.mark.parametrize("host", ["0.0.0.0", "::", "10.1.2.3", "rig-pc"])
-def test_a_host_off_loopback_without_its_security_names_the_keys(
-    tmp_path: Path, host: str
-) -> None:
+def test_a_host_off_loopback_without_its_security_names_the_keys(tmp_path: Path, host: str) -> None:
     with pytest.raises(ConfigError) as refused:
         _load(tmp_path, f'[opcua]\nenabled = true\nhost = "{host}"\n')
     for key in ("opcua.cert_file", "opcua.key_file", "opcua.trusted_certs", "opcua.users"):

@@ -387,7 +387,7 @@ async def test_hostile_arguments_are_refused_and_the_server_serves_on(
             feed = f"{ns}:Feed"
             rod = ua.Variant(1, ua.VariantType.Int64)
             with pytest.raises(UaStatusCodeError, match="BadInvalidArgument"):
-                await rig.call_method(feed, rod, "x" * 100_000)
+                await rig.call_method(feed, rod, "x" * 10_000)
             with pytest.raises(UaStatusCodeError, match="BadTypeMismatch"):
                 await rig.call_method(feed, "1", "x")
             with pytest.raises(UaStatusCodeError, match="BadTooManyArguments"):
@@ -444,6 +444,44 @@ async def test_sessions_subscriptions_and_items_are_bounded() -> None:
         # Once they are closed, a new session gets in.
         async with anonymous_client(server.url) as client:
             await rig_node(client)
+
+
+async def test_a_request_of_too_many_nodes_is_refused() -> None:
+    async with serving() as server, anonymous_client(server.url) as client:
+        await server.update([Update(STATE, "ready")])
+        ns, rig = await rig_node(client)
+        state = await rig.get_child(f"{ns}:State")
+        limit = Limits().max_nodes_per_request
+        assert len(await client.read_values([state] * limit)) == limit
+        with pytest.raises(UaStatusCodeError, match="BadTooManyOperations"):
+            await client.read_values([state] * (limit + 1))
+        assert await state.read_value() == "ready"  # the session is served on
+        limits = client.nodes.server
+        read = await (
+            await limits.get_child(
+                ["0:ServerCapabilities", "0:OperationLimits", "0:MaxNodesPerRead"]
+            )
+        ).read_value()
+        assert read == limit
+
+
+async def test_a_client_that_hammers_is_slowed_to_the_request_rate() -> None:
+    # 16 KiB/s at 256 bytes at least a request: at most 64 requests a second after the
+    # first second's burst.
+    limits = Limits(max_request_bytes_per_s=16 * 1024, max_message_bytes=16 * 1024)
+    async with serving(limits=limits) as server, anonymous_client(server.url) as client:
+        await server.update([Update(STATE, "ready")])
+        ns, rig = await rig_node(client)
+        state = await rig.get_child(f"{ns}:State")
+        await asyncio.sleep(1.2)  # the bucket fills
+        started, reads = time.monotonic(), 0
+        while time.monotonic() - started < 3.0:
+            await state.read_value()
+            reads += 1
+        rate = reads / (time.monotonic() - started)
+        print(f"a client reading as fast as it can: {rate:.0f} requests/s (bound 64 + burst)")
+        assert rate < 64 * 1.5 + 64 / 3.0
+        assert server.pacer.waited_s > 0
 
 
 async def test_the_publishing_interval_is_at_least_the_minimum() -> None:
