@@ -477,9 +477,10 @@ class Pacer:
 
     async def take(self, cost: float) -> None:
         wait_s = self.reserve(cost, time.monotonic())
-        if wait_s > 0:
-            self.waited_s += wait_s
-            await asyncio.sleep(wait_s)
+        self.waited_s += wait_s
+        # Always a turn of the loop: a connection's queued requests never run back to back
+        # ahead of the CAN frames and the feed cycle.
+        await asyncio.sleep(wait_s)
 
 
 @contextlib.contextmanager

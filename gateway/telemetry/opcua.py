@@ -67,7 +67,7 @@ from drivers.mqtt.commands import (
     CommandGate,
     CommandRefusal,
 )
-from drivers.opcua import OpcUaConfigError, OpcUaServerError
+from drivers.opcua import OpcUaConfigError, OpcUaSecurityError, OpcUaServerError
 from drivers.opcua.access import Security
 from drivers.opcua.description import (
     Answer,
@@ -335,14 +335,14 @@ class OpcUaFace:
             {(ROOT,): f"The drilling rig {config.rig_id}: its state, sensors, robot, feeds"},
         )
         opcua = config.opcua
-        self.server = OpcUaServer(
-            Endpoint(
-                opcua.host, opcua.port, f"rodfeed {config.rig_id}", f"urn:rodfeed:{config.rig_id}"
-            ),
-            security_of(config),
-            description,
-            limits_of(config),
+        endpoint = Endpoint(
+            opcua.host, opcua.port, f"rodfeed {config.rig_id}", f"urn:rodfeed:{config.rig_id}"
         )
+        try:
+            self.server = OpcUaServer(endpoint, security_of(config), description, limits_of(config))
+        except OpcUaSecurityError as exc:
+            # Its message names the setting (cert_file …): named here as the key it is.
+            raise OpcUaConfigError(f"opcua.{exc}") from exc
 
     async def __aenter__(self) -> OpcUaFace:
         await self.server.__aenter__()

@@ -42,6 +42,7 @@ from gateway.telemetry.opcua import (
     variable_of,
 )
 from tests.support.broker import free_port
+from tests.support.cli import rodfeed
 from tests.support.gateway_harness import FEED_AT, finished, running_system
 from tests.support.opcua import CLIENT_URI, application_cert, secure_client
 
@@ -341,3 +342,18 @@ async def test_an_address_taken_is_said_and_the_gateway_serves_on(
             assert faults
             assert str(port) in faults[0]["message"]
             assert (await system.feed())[-1] == 0x02
+
+
+def test_rodfeed_run_with_an_unreadable_certificate_exits_2_naming_the_key(
+    tmp_path: Path,
+) -> None:
+    config = tmp_path / "rig.toml"
+    missing = tmp_path / "missing.pem"
+    config.write_text(
+        f'[paths]\nstate_dir = "{tmp_path / "state"}"\n'
+        f"[opcua]\nenabled = true\nport = {free_port()}\n"
+        f'cert_file = "{missing}"\nkey_file = "{missing}"\n'
+    )
+    done = rodfeed("run", "--config", config, check=False, timeout=60)
+    assert done.returncode == 2, done.stderr
+    assert "opcua.cert_file" in done.stderr
