@@ -19,8 +19,8 @@ MQTT link, the Sparkplug edge node (with `[sparkplug] enabled`), the metrics end
     publisher      state (retained), health file and rate-limited sensors
     persistence    teaching rows, calibration records and refits, in order, durably
     watchdog       systemd watchdog, fed only while the loop keeps time
-    opcua          the OPC UA server's values from the state, at the sensors' rate
-                   (with `[opcua] enabled`; gateway.telemetry.opcua)
+    opcua          the OPC UA server: up, its values from the state at the sensors'
+                   rate, down (with `[opcua] enabled`; gateway.telemetry.opcua)
 
 The rooms: the state and why are derived by `service.state` from what the parts report;
 what the service says is `gateway.telemetry.publish`; the model and the zero points in
@@ -144,8 +144,10 @@ class Gateway:
         self._started = False
         # Each face's answer to its commands (`add_answerer`): MQTT's, when it is on.
         self._answerers: dict[str, Answerer] = {}
-        # The OPC UA face, while `[opcua] enabled` serves (gateway.telemetry.opcua).
+        # The OPC UA face with `[opcua] enabled` (gateway.telemetry.opcua), and its URL
+        # while it serves.
         self._opcua: OpcUaFace | None = None
+        self.opcua_url: str | None = None
         if links.mqtt is not None:
             self._answerers["mqtt"] = links.mqtt.answer
         # The Sparkplug B face (interfaces §15): the edge node's values from the state
@@ -337,18 +339,17 @@ class Gateway:
         link = self.links.mqtt
         return None if link is None else MqttView(link.connected, link.pending)
 
-    async def _serve_opcua(self, stack: contextlib.AsyncExitStack) -> None:
-        """The OPC UA server, if enabled (gateway.telemetry.opcua, imported only then: the
-        daemon without it loads no asyncua). An address that cannot be bound is said (log,
-        event) and the gateway serves on without it, as without its metrics; a
-        configuration it cannot take (`OpcUaConfigError`) ends the start (exit 2)."""
+    def _build_opcua(self) -> None:
+        """The OPC UA face, if enabled (gateway.telemetry.opcua, imported only then: the
+        daemon without it loads no asyncua). Built before the links open, so that a
+        configuration it cannot take (`OpcUaConfigError`: a certificate unreadable, a hash
+        beyond bounds) ends the start (exit 2); it is served by the task ``opcua``."""
         if not self.config.opcua.enabled:
             return
-        from drivers.opcua import OpcUaBindError  # noqa: PLC0415
         from gateway.shared.rig_values import rig_commands  # noqa: PLC0415
         from gateway.telemetry.opcua import OpcUaFace  # noqa: PLC0415
 
-        face = OpcUaFace(
+        self._opcua = OpcUaFace(
             self.config,
             self.values,
             rig_commands(),
@@ -356,15 +357,29 @@ class Gateway:
             document=self.state_json,
             wall=self._wall,
         )
+
+    async def _opcua_task(self) -> None:
+        """The task ``opcua``: the server up (its standard address space takes a second or
+        two to load: the other tasks serve the PLC meanwhile), its values pushed at the
+        sensors' rate, the server closed when the task ends. An address that cannot be
+        bound, or a server asyncua cannot build, is said (log, event) and the gateway
+        serves on without it, as without its metrics."""
+        from drivers.opcua import OpcUaBindError, OpcUaServerError  # noqa: PLC0415
+
+        face = self._opcua
+        assert face is not None
         try:
-            await stack.enter_async_context(face)
-        except OpcUaBindError as exc:
+            async with face:
+                self.add_answerer("opcua", face.answer)
+                self.opcua_url = face.url
+                log.info("opcua: %s", face.url)
+                await face.run()
+        except (OpcUaBindError, OpcUaServerError) as exc:
             log.error("opcua: %s; serving without it", exc)
             self.event("fault", what="opcua", message=str(exc))
-            return
-        self.add_answerer("opcua", face.answer)
-        self._opcua = face
-        log.info("opcua: %s", face.url)
+        finally:
+            self.opcua_url = None
+            self._answerers.pop("opcua", None)
 
     async def _serve_metrics(self, stack: contextlib.AsyncExitStack) -> None:
         """The endpoint, if enabled. An address that cannot be bound is said (log, event)
@@ -527,6 +542,7 @@ class Gateway:
         """Before serving: the state directory, the zero points, the model (blocking; the
         links are not open yet)."""
         self.store.prepare()
+        self._build_opcua()
         if self.links.mqtt is not None:
             # Before any command can arrive: a signed one accepted before a restart is
             # refused after it (drivers.mqtt.nonces).
@@ -596,7 +612,6 @@ class Gateway:
                 # Left before the MQTT link: its NDEATH goes out at the start of the stop.
                 await stack.enter_async_context(self.links.sparkplug)
             await self._serve_metrics(stack)
-            await self._serve_opcua(stack)
             try:
                 async with asyncio.TaskGroup() as group:
                     tasks = self._start_tasks(group)
@@ -628,7 +643,7 @@ class Gateway:
         if self.links.mqtt is not None:
             named["mqtt-commands"] = self._mqtt_commands_task
         if self._opcua is not None:
-            named["opcua"] = self._opcua.run
+            named["opcua"] = self._opcua_task
         if self.links.devices is not None:
             named["can-devices"] = self.can_side.devices_task
         if self.sparkplug is not None:

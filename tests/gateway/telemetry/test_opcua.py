@@ -43,7 +43,7 @@ from gateway.telemetry.opcua import (
 )
 from tests.support.broker import free_port
 from tests.support.cli import rodfeed
-from tests.support.gateway_harness import FEED_AT, finished, running_system
+from tests.support.gateway_harness import FEED_AT, finished, running_system, wait_for
 from tests.support.opcua import CLIENT_URI, application_cert, secure_client
 
 COMMANDS = {c.name: c for c in rig_commands()}
@@ -163,6 +163,13 @@ def _opcua(port: int, extra: str = "") -> str:
     return f"\n[opcua]\nenabled = true\nport = {port}\n{extra}\n"
 
 
+async def _serving(system: Any) -> str:
+    """The server's URL once it serves (it comes up beside the other tasks: its standard
+    address space takes a second or two to load)."""
+    await wait_for(lambda: system.gateway.opcua_url is not None, 30.0, "the OPC UA server")
+    return str(system.gateway.opcua_url)
+
+
 async def _rig(client: Client) -> tuple[int, Any]:
     ns = await client.get_namespace_index(NAMESPACE)
     return ns, await client.nodes.objects.get_child(f"{ns}:Rig")
@@ -191,7 +198,7 @@ async def test_the_gateway_serves_the_rig_and_a_subscription_sees_the_lift_move(
     async with running_system(
         tmp_path, model=model, extra_config=_opcua(port), motion=motion
     ) as system:
-        url = f"opc.tcp://127.0.0.1:{port}/rodfeed/"
+        url = await _serving(system)
         async with Client(url, timeout=10) as client:
             ns, rig = await _rig(client)
             names = {(await n.read_browse_name()).Name for n in await rig.get_children()}
@@ -235,7 +242,7 @@ async def test_abort_is_accepted_and_feed_refused_without_allow_commands(
 ) -> None:
     port = free_port()
     async with running_system(tmp_path, model=model, extra_config=_opcua(port)) as system:
-        async with Client(f"opc.tcp://127.0.0.1:{port}/rodfeed/", timeout=10) as client:
+        async with Client(await _serving(system), timeout=10) as client:
             ns, rig = await _rig(client)
             ok, result, error = await rig.call_method(f"{ns}:Abort")
             assert (ok, error) == (True, "")
@@ -262,7 +269,7 @@ async def test_a_users_feed_is_answered_when_its_cycle_ends(tmp_path: Path, mode
         "[mqtt]\nallow_motion_commands = true\n",
     )
     async with running_system(tmp_path, model=model, extra_config=extra) as system:
-        url = f"opc.tcp://127.0.0.1:{port}/rodfeed/"
+        url = await _serving(system)
         async with secure_client(
             url, client_cert, user="operator", password="feed me", timeout_s=30
         ) as client:
@@ -283,12 +290,13 @@ async def test_a_users_feed_is_answered_when_its_cycle_ends(tmp_path: Path, mode
 async def test_feeds_are_placed_while_a_client_hammers_reads(tmp_path: Path, model: Path) -> None:
     port = free_port()
     async with running_system(tmp_path, model=model, extra_config=_opcua(port)) as system:
+        url = await _serving(system)
         quiet = await _feeds(system, 15)
         stop = asyncio.Event()
         reads = [0]
 
         async def hammer() -> None:
-            async with Client(f"opc.tcp://127.0.0.1:{port}/rodfeed/", timeout=10) as client:
+            async with Client(url, timeout=10) as client:
                 ns, rig = await _rig(client)
                 nodes = [
                     await _child(rig, ns, "Sensors", s, "Value")
@@ -338,8 +346,12 @@ async def test_an_address_taken_is_said_and_the_gateway_serves_on(
         taken.listen()
         port = taken.getsockname()[1]
         async with running_system(tmp_path, model=model, extra_config=_opcua(port)) as system:
-            faults = [e for e in system.events_of("fault") if e.get("what") == "opcua"]
-            assert faults
+
+            def said() -> list[dict[str, Any]]:
+                return [e for e in system.events_of("fault") if e.get("what") == "opcua"]
+
+            await wait_for(lambda: bool(said()), 30.0, "the fault event")
+            faults = said()
             assert str(port) in faults[0]["message"]
             assert (await system.feed())[-1] == 0x02
 
