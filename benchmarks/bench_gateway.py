@@ -1,6 +1,7 @@
 """Gateway latency and idle CPU, against the fake robot on loopback.
 
     .venv/bin/python benchmarks/bench_gateway.py [--cycles N] [--idle-s S] [--sparkplug]
+        [--opcua] [--opcua-reads-per-s R]
 
 1. Latency from the PLC's request frame (as the gateway receives it) to the
    mailbox write of the target, over N feed cycles: median and 99th percentile,
@@ -14,21 +15,29 @@
 3. With `--sparkplug`: the latency of 1. again with `[sparkplug]` on, against a real
    Mosquitto with a Sparkplug host subscribed to ``spBv1.0/#`` (its NDATA decoded), beside
    the figures with it off; and the idle CPU with it on.
+4. With `--opcua`: the latency of 1. again with `[opcua]` on and an OPC UA client in a
+   process of its own (benchmarks/opcua_client.py) subscribed to every variable of the
+   rig at 50 ms, with `--opcua-reads-per-s` also reading all of them that often (as far
+   as the server's request pacing lets it); beside the figures with it off.
 
 Prints figures; asserts nothing. Aim: p99 under 5 ms (a quarter of a 20 ms cycle);
-idle CPU a few percent of one core; the Sparkplug face changing neither much.
+idle CPU a few percent of one core; the Sparkplug and OPC UA faces changing neither much.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
+import json
 import statistics
 import sys
 import tempfile
 import time
 import urllib.request
+from collections.abc import AsyncIterator
 from pathlib import Path
+from typing import Any
 
 from prometheus_client.parser import text_string_to_metric_families
 
@@ -45,7 +54,13 @@ from drivers.sim.sensors import SensorTruth
 from drivers.sim.traffic import SimulatedRig
 from gateway.shared import fitting
 from tests.support.broker import Broker, free_port
-from tests.support.gateway_harness import FEED_AT, finished, running_system, write_config
+from tests.support.gateway_harness import (
+    FEED_AT,
+    finished,
+    running_system,
+    wait_for,
+    write_config,
+)
 from tests.support.rig import make_teaching, rigid_error, shipped_rig
 from tests.support.sparkplug_host import SparkplugHost
 
@@ -84,24 +99,58 @@ def sparkplug_section(broker: Broker) -> str:
     )
 
 
+@contextlib.asynccontextmanager
+async def opcua_client(system: Any, reads_per_s: float, got: dict[str, Any]) -> AsyncIterator[None]:
+    """benchmarks/opcua_client.py against the gateway's server, in a process of its own,
+    subscribed before the cycles begin; what it got goes into `got`."""
+    await wait_for(lambda: system.gateway.opcua_url is not None, 30.0, "the OPC UA server")
+    client = await asyncio.create_subprocess_exec(
+        sys.executable,
+        str(Path(__file__).with_name("opcua_client.py")),
+        str(system.gateway.opcua_url),
+        "--reads-per-s",
+        str(reads_per_s),
+        stdout=asyncio.subprocess.PIPE,
+    )
+    assert client.stdout is not None
+    got.update(json.loads(await client.stdout.readline()))
+    try:
+        yield
+    finally:
+        client.terminate()
+        got.update(json.loads(await client.stdout.readline()))
+        await client.wait()
+
+
 async def latency(
-    tmp: Path, model: Path, cycles: int, more: str = ""
+    tmp: Path, model: Path, cycles: int, more: str = "", opcua: dict[str, Any] | None = None
 ) -> tuple[list[float], Buckets]:
     port = free_port()
     extra = f"[metrics]\nenabled = true\nport = {port}\n{more}"
     async with running_system(tmp, model=model, extra_config=extra) as system:
-        system.gateway.config = system.gateway.config.model_copy(
-            update={"robot": system.gateway.config.robot.model_copy(update={"poll_period_ms": 1.0})}
+        watcher = (
+            contextlib.nullcontext()
+            if opcua is None
+            else opcua_client(system, opcua["reads_per_s"], opcua)
         )
-        for i in range(cycles):
-            # A new rod each time: the sequence wraps at 256, and the same sequence with
-            # the same command and rod inside the window is a retransmission.
-            seq = (i + 1) % 256
-            system.forget(seq)
-            await system.request(PlcCommand.FEED, rod=i, sequence=seq)
-            await system.wait_answer(seq, finished, timeout_s=10.0)
-        buckets = await asyncio.to_thread(scrape_buckets, port)
-        return list(system.gateway.latencies_s), buckets
+        async with watcher:
+            found = await _cycles(system, cycles, port)
+    return found
+
+
+async def _cycles(system: Any, cycles: int, port: int) -> tuple[list[float], Buckets]:
+    system.gateway.config = system.gateway.config.model_copy(
+        update={"robot": system.gateway.config.robot.model_copy(update={"poll_period_ms": 1.0})}
+    )
+    for i in range(cycles):
+        # A new rod each time: the sequence wraps at 256, and the same sequence with
+        # the same command and rod inside the window is a retransmission.
+        seq = (i + 1) % 256
+        system.forget(seq)
+        await system.request(PlcCommand.FEED, rod=i, sequence=seq)
+        await system.wait_answer(seq, finished, timeout_s=10.0)
+    buckets = await asyncio.to_thread(scrape_buckets, port)
+    return list(system.gateway.latencies_s), buckets
 
 
 async def cpu_over(
@@ -146,6 +195,10 @@ def main() -> None:
     parser.add_argument(
         "--sparkplug", action="store_true", help="also with [sparkplug] on and a host subscribed"
     )
+    parser.add_argument(
+        "--opcua", action="store_true", help="also with [opcua] on and a client subscribed"
+    )
+    parser.add_argument("--opcua-reads-per-s", type=float, default=0.0)
     args = parser.parse_args()
     config, chain, grid = shipped_rig()
     with tempfile.TemporaryDirectory() as tmp_name:
@@ -154,14 +207,33 @@ def main() -> None:
         teach.write_text(format_teaching_csv(make_teaching(chain, grid, rigid_error())))
         model = tmp / "model.json"
         fitting.fit(config, teach, model, "paper")
-        for sub in ("a", "b", "c", "d", "e"):
+        for sub in ("a", "b", "c", "d", "e", "f"):
             (tmp / sub).mkdir()
         lat, buckets = asyncio.run(latency(tmp / "a", model, args.cycles))
         base = asyncio.run(cpu_over(tmp / "b", model, args.idle_s, with_gateway=False))
         full = asyncio.run(cpu_over(tmp / "c", model, args.idle_s, with_gateway=True))
         if args.sparkplug:
             sparkplug(tmp, model, args, base=base, full=full, off=lat)
+        if args.opcua:
+            opcua(tmp, model, args, off=lat)
     report(args, lat, buckets, base, full)
+
+
+def opcua(tmp: Path, model: Path, args: argparse.Namespace, *, off: list[float]) -> None:
+    got: dict[str, Any] = {"reads_per_s": args.opcua_reads_per_s}
+    section = f"[opcua]\nenabled = true\nport = {free_port()}\n"
+    on, _ = asyncio.run(latency(tmp / "f", model, args.cycles, section, opcua=got))
+    ms = sorted(v * 1e3 for v in on)
+    print(
+        f"opcua: a client process subscribed to all {got['variables']} variables at 50 ms "
+        f"(asked to read them all {args.opcua_reads_per_s:g} times/s) got "
+        f"{got.get('notifications', 0)} notifications and made {got.get('reads', 0)} reads"
+    )
+    print(
+        f"request frame -> mailbox write, opcua on: median {statistics.median(ms):.2f} ms, "
+        f"p99 {p99_ms(on):.2f} ms, max {ms[-1]:.2f} ms (off: p99 {p99_ms(off):.2f} ms, "
+        f"max {max(off) * 1e3:.2f} ms)"
+    )
 
 
 def p99_ms(latencies_s: list[float]) -> float:

@@ -341,8 +341,8 @@ class OpcuaConfig(Frozen):
     # log in.
     trusted_certs: tuple[str, ...] = ()
     users: dict[str, str] = Field(default_factory=dict)
-    # Methods other than Abort (which every session may call); they need a user and the
-    # [mqtt] switch of their kind too (allow_motion_commands, allow_commissioning_commands).
+    # Methods other than Abort (which every session may call); they need a user, and Teach,
+    # Zero, Refit and Reload [mqtt] allow_commissioning_commands too (as for Sparkplug).
     allow_commands: bool = False
     max_connections: Connections = 32
     max_connections_per_address: Connections = 8

@@ -30,13 +30,13 @@ value …}``) and goes through a `drivers.mqtt.commands.CommandGate` of its own
 
 * ``Abort``: every session the server admits (anonymous ones on loopback too): the MQTT
   rule, "abort is always accepted".
-* ``Feed``, ``Unload``: a user's session, with `[opcua] allow_commands` and `[mqtt]
-  allow_motion_commands`; ``Teach``, ``Zero``, ``Refit``, ``Reload``: the same with
-  `[mqtt] allow_commissioning_commands`. Anything else is BadUserAccessDenied.
+* ``Feed``, ``Unload``: a user's session, with `[opcua] allow_commands`; ``Teach``,
+  ``Zero``, ``Refit``, ``Reload``: the same, and `[mqtt] allow_commissioning_commands`
+  (as for Sparkplug's commands). Anything else is BadUserAccessDenied.
 
 OPC UA sessions are authenticated by the server (certificate and password): the gate
-takes no command key (`[mqtt] command_key_file` signs MQTT commands, whose broker is
-shared). A call is answered with ``Ok`` (Boolean), ``Result`` (the MQTT result as JSON
+takes no command key (`[mqtt] command_key_file` signs the commands that come through a
+broker, MQTT's and Sparkplug's). A call is answered with ``Ok`` (Boolean), ``Result`` (the MQTT result as JSON
 text) and ``Error`` (text): at once, or, for Feed and Unload, when their cycle ends (the
 gateway's answerer ``opcua``), at most `answer_wait_s` later (then ``Ok`` false and the
 request still goes on: LastFeed tells its end).
@@ -224,17 +224,15 @@ def payload(command_id: str, fields: Mapping[str, str], arguments: Mapping[str, 
 
 
 def permission(config: RodfeedConfig, command: RigCommand, user: str | None) -> str | None:
-    """Why `user` (None: an anonymous session) may not call `command`, or None."""
+    """Why `user` (None: an anonymous session) may not call `command`, or None: as for
+    Sparkplug's commands, the face's own switch for motion, and `[mqtt]`'s too for what
+    changes later targets."""
     if command.who == "always":
         return None
     if user is None:
-        return (
-            f"{command.title} needs a user's session (anonymous sessions may only read and abort)"
-        )
+        return f"{command.title} needs a user's session (anonymous sessions may only read and abort)"
     if not config.opcua.allow_commands:
         return f"{command.title} refused: disabled (opcua.allow_commands)"
-    if command.who == "motion" and not config.mqtt.allow_motion_commands:
-        return f"{command.title} refused: motion commands are disabled (mqtt.allow_motion_commands)"
     if command.who == "commissioning" and not config.mqtt.allow_commissioning_commands:
         return (
             f"{command.title} refused: commissioning commands are disabled "
@@ -244,15 +242,19 @@ def permission(config: RodfeedConfig, command: RigCommand, user: str | None) -> 
 
 
 def gate_of(config: RodfeedConfig) -> CommandGate:
-    """The gate OPC UA's commands go through: the same rules as MQTT's, switched by both
-    sections; a user's session is the credentials; no key (the server authenticates)."""
+    """The gate OPC UA's commands go through: the same rules as MQTT's and Sparkplug's,
+    switched by `[opcua] allow_commands` (and `[mqtt] allow_commissioning_commands`); a
+    user's session is the credentials; no key (the server authenticates the session)."""
     allowed = config.opcua.allow_commands
     return CommandGate(
-        allow_motion=allowed and config.mqtt.allow_motion_commands,
+        allow_motion=allowed,
         allow_commissioning=allowed and config.mqtt.allow_commissioning_commands,
         has_credentials=True,
         rig_id=config.rig_id,
         source="opcua",
+        motion_switch="opcua.allow_commands",
+        commissioning_switch="opcua.allow_commands and mqtt.allow_commissioning_commands",
+        credentials_switch="an anonymous session",
     )
 
 

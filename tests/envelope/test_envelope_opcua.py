@@ -28,9 +28,7 @@ CONFIG = load_config(environ={})
 OPEN = CONFIG.model_copy(
     update={
         "opcua": CONFIG.opcua.model_copy(update={"allow_commands": True, "port": 4999}),
-        "mqtt": CONFIG.mqtt.model_copy(
-            update={"allow_motion_commands": True, "allow_commissioning_commands": True}
-        ),
+        "mqtt": CONFIG.mqtt.model_copy(update={"allow_commissioning_commands": True}),
     }
 )
 COMMANDS = {c.title: c for c in rig_commands()}

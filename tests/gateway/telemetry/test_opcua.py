@@ -107,7 +107,6 @@ def test_a_feed_call_is_the_mqtt_command_through_the_same_gate(rod: int) -> None
     opened = config.model_copy(
         update={
             "opcua": config.opcua.model_copy(update={"allow_commands": True}),
-            "mqtt": config.mqtt.model_copy(update={"allow_motion_commands": True}),
         }
     )
     feed = COMMANDS["feed"]
@@ -137,9 +136,7 @@ def test_who_may_call_what(config: RodfeedConfig) -> None:
             }
         )
 
-    everything = opened(
-        allow_commands=True, allow_motion_commands=True, allow_commissioning_commands=True
-    )
+    everything = opened(allow_commands=True, allow_commissioning_commands=True)
     for name, command in COMMANDS.items():
         assert permission(everything, command, "operator") is None
         if name == "abort":
@@ -147,10 +144,9 @@ def test_who_may_call_what(config: RodfeedConfig) -> None:
         else:
             assert permission(everything, command, None) is not None
             assert "opcua.allow_commands" in str(permission(config, command, "operator"))
-    motion_off = opened(allow_commands=True, allow_commissioning_commands=True)
-    assert "allow_motion_commands" in str(permission(motion_off, COMMANDS["feed"], "op"))
-    assert permission(motion_off, COMMANDS["teach"], "op") is None
-    commissioning_off = opened(allow_commands=True, allow_motion_commands=True)
+    # As for Sparkplug: the face's switch for motion; [mqtt]'s too for commissioning.
+    commissioning_off = opened(allow_commands=True)
+    assert permission(commissioning_off, COMMANDS["feed"], "op") is None
     assert "allow_commissioning_commands" in str(
         permission(commissioning_off, COMMANDS["zero"], "op")
     )
@@ -265,8 +261,7 @@ async def test_a_users_feed_is_answered_when_its_cycle_ends(tmp_path: Path, mode
         port,
         f'cert_file = "{server.cert}"\nkey_file = "{server.key}"\n'
         f'trusted_certs = ["{client_cert.cert}"]\nallow_commands = true\n'
-        f'[opcua.users]\noperator = "{hash_password("feed me", n=2**10)}"\n'
-        "[mqtt]\nallow_motion_commands = true\n",
+        f'[opcua.users]\noperator = "{hash_password("feed me", n=2**10)}"\n',
     )
     async with running_system(tmp_path, model=model, extra_config=extra) as system:
         url = await _serving(system)
