@@ -36,10 +36,10 @@ value …}``) and goes through a `drivers.mqtt.commands.CommandGate` of its own
 
 OPC UA sessions are authenticated by the server (certificate and password): the gate
 takes no command key (`[mqtt] command_key_file` signs the commands that come through a
-broker, MQTT's and Sparkplug's). A call is answered with ``Ok`` (Boolean), ``Result`` (the MQTT result as JSON
-text) and ``Error`` (text): at once, or, for Feed and Unload, when their cycle ends (the
-gateway's answerer ``opcua``), at most `answer_wait_s` later (then ``Ok`` false and the
-request still goes on: LastFeed tells its end).
+broker, MQTT's and Sparkplug's). A call is answered with ``Ok`` (Boolean), ``Result``
+(the MQTT result as JSON text) and ``Error`` (text): at once, or, for Feed and Unload,
+when their cycle ends (the gateway's answerer ``opcua``), at most `answer_wait_s` later
+(then ``Ok`` false and the request still goes on: LastFeed tells its end).
 
 Errors: a configuration the server cannot take (unreadable certificates, a password hash
 beyond its bounds) is `drivers.opcua.OpcUaConfigError`, raised when the face is built;
@@ -230,7 +230,7 @@ def permission(config: RodfeedConfig, command: RigCommand, user: str | None) -> 
     if command.who == "always":
         return None
     if user is None:
-        return f"{command.title} needs a user's session (anonymous sessions may only read and abort)"
+        return f"{command.title} needs a user's session (anonymous ones may only read and abort)"
     if not config.opcua.allow_commands:
         return f"{command.title} refused: disabled (opcua.allow_commands)"
     if command.who == "commissioning" and not config.mqtt.allow_commissioning_commands:
