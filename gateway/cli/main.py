@@ -254,8 +254,8 @@ def _cmd_commission(config: RodfeedConfig, args: argparse.Namespace) -> int:
 
 def _cmd_dashboard(config: RodfeedConfig, args: argparse.Namespace) -> int:
     # aiohttp and the broker's client load only for the page.
+    from drivers.passwords import hash_password  # noqa: PLC0415
     from gateway.dashboard import app  # noqa: PLC0415
-    from gateway.dashboard.auth import hash_password  # noqa: PLC0415
 
     if args.hash_password:
         try:
@@ -319,10 +319,11 @@ def _cmd_run(config: RodfeedConfig, args: argparse.Namespace) -> int:
 
     from drivers.can import CanError  # noqa: PLC0415
     from drivers.mqtt.link import CommandKeyError  # noqa: PLC0415
+    from drivers.opcua import OpcUaConfigError  # noqa: PLC0415
 
     try:
         asyncio.run(serve())
-    except CommandKeyError as exc:
+    except (CommandKeyError, OpcUaConfigError) as exc:
         # A configuration error: systemd must not restart it (RestartPreventExitStatus=2).
         _fail(f"rodfeed run: {exc}")
         return EXIT_BAD_INPUT
