@@ -54,16 +54,20 @@ class GatewayState(StrEnum):
 class Unit(Enum):
     """A unit, as each face names it. `unece` is the UN/ECE Recommendation 20 common code
     and `unece_id` the number OPC UA's EUInformation carries for it (OPC UA Part 8: the
-    code's characters, 8 bits each); `base` and `to_base` are Prometheus' base unit."""
+    code's characters, 8 bits each); `long_name` its name in words (EUInformation's
+    Description); `base` and `to_base` are Prometheus' base unit."""
 
-    MM = ("mm", "mm", "MMT", "meters", 1e-3)
-    DEG = ("deg", "°", "DD", "radians", math.pi / 180.0)
-    MS = ("ms", "ms", "C26", "seconds", 1e-3)
+    MM = ("mm", "mm", "MMT", "millimetre", "meters", 1e-3)
+    DEG = ("deg", "°", "DD", "degree", "radians", math.pi / 180.0)
+    MS = ("ms", "ms", "C26", "millisecond", "seconds", 1e-3)
 
-    def __init__(self, suffix: str, symbol: str, unece: str, base: str, to_base: float) -> None:
+    def __init__(  # noqa: PLR0917 - an Enum member's value is one tuple, taken in order
+        self, suffix: str, symbol: str, unece: str, long_name: str, base: str, to_base: float
+    ) -> None:
         self.suffix = suffix
         self.symbol = symbol
         self.unece = unece
+        self.long_name = long_name
         self.base = base
         self.to_base = to_base
 

@@ -91,7 +91,6 @@ from gateway.shared.rig_values import (
     Kind,
     RigCommand,
     RigValue,
-    Unit,
     command_json,
     in_face,
     raw,
@@ -114,13 +113,6 @@ _KIND_TYPE = {
     Kind.BOOLEAN: DataType.BOOLEAN,
     Kind.TEXT: DataType.STRING,
     Kind.ENUM: DataType.STRING,
-}
-# EUInformation's Description is the unit's name (OPC UA Part 8); every `Unit` has one
-# here (tests/gateway/telemetry/test_opcua.py checks it).
-UNIT_NAMES: Mapping[Unit, str] = {
-    Unit.MM: "millimetre",
-    Unit.DEG: "degree",
-    Unit.MS: "millisecond",
 }
 QUALITY_OF_HEALTH: Mapping[str, Quality] = {
     SensorHealth.OK.value: Quality.GOOD,
@@ -153,7 +145,7 @@ def variable_of(value: RigValue) -> Variable:
         description = f"{description} (one of: {', '.join(value.options)})"
     units = None
     if value.unit is not None:
-        units = Units(value.unit.unece, value.unit.symbol, UNIT_NAMES[value.unit])
+        units = Units(value.unit.unece, value.unit.symbol, value.unit.long_name)
     return Variable(
         value_path(value), _KIND_TYPE[value.kind], value.title, description, units, value.range
     )
@@ -462,7 +454,6 @@ __all__ = [
     "NAMESPACE",
     "OUTPUTS",
     "QUALITY_OF_HEALTH",
-    "UNIT_NAMES",
     "OpcUaFace",
     "arguments_of",
     "browse_name",

@@ -218,7 +218,7 @@ def render(template: str, payload: dict[str, Any]) -> str:
     in the part of Jinja that is also Python (conditional expressions, and/or, ``is
     none``, literals, ``| tojson``), which is evaluated as Python on attribute views."""
     try:
-        import jinja2  # type: ignore[import-not-found]  # noqa: PLC0415 - optional
+        import jinja2  # noqa: PLC0415 - optional
     except ImportError:
         inner = template.strip()
         assert inner.startswith("{{"), template

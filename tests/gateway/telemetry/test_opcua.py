@@ -9,6 +9,7 @@ import asyncio
 import datetime as dt
 import json
 import socket
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -30,7 +31,6 @@ from gateway.shared.rig_values import Face, Unit, in_face, rig_commands, rig_val
 from gateway.telemetry.opcua import (
     NAMESPACE,
     QUALITY_OF_HEALTH,
-    UNIT_NAMES,
     arguments_of,
     browse_name,
     gate_of,
@@ -52,7 +52,7 @@ COMMANDS = {c.name: c for c in rig_commands()}
 def test_every_unit_has_its_name_and_the_sensors_their_unece_units(
     config: RodfeedConfig,
 ) -> None:
-    assert set(UNIT_NAMES) == set(Unit)
+    assert all(unit.long_name for unit in Unit)
     values = {v.name: v for v in rig_values(config)}
     lift = variable_of(values["sensors/lift/value"])
     assert lift.path == ("Rig", "Sensors", "Lift", "Value")
@@ -287,7 +287,7 @@ async def test_feeds_are_placed_while_a_client_hammers_reads(tmp_path: Path, mod
     async with running_system(tmp_path, model=model, extra_config=_opcua(port)) as system:
         url = await _serving(system)
         quiet = await _feeds(system, 15)
-        stop = asyncio.Event()
+        stop = threading.Event()
         reads = [0]
 
         async def hammer() -> None:
@@ -301,13 +301,20 @@ async def test_feeds_are_placed_while_a_client_hammers_reads(tmp_path: Path, mod
                     await client.read_values(nodes)
                     reads[0] += 1
 
-        hammers = [asyncio.create_task(hammer()) for _ in range(4)]
+        async def hammers() -> None:
+            await asyncio.gather(*(hammer() for _ in range(4)))
+
+        # The clients in a loop of their own, as a client on the network is: the gateway's
+        # loop serves them and the PLC, and runs none of their code.
+        clients = threading.Thread(target=asyncio.run, args=(hammers(),), daemon=True)
+        clients.start()
         await asyncio.sleep(1.0)
         started, before = time.monotonic(), reads[0]
         busy = await _feeds(system, 15)
         rate = (reads[0] - before) / (time.monotonic() - started)
         stop.set()
-        await asyncio.gather(*hammers)
+        await asyncio.to_thread(clients.join, 20.0)
+        assert not clients.is_alive()
     print(
         f"feed latency (request frame to mailbox write): quiet p50 {_ms(quiet, 50)} "
         f"max {_ms(quiet, 100)}; 4 clients reading {rate:.0f} reads/s: p50 {_ms(busy, 50)} "

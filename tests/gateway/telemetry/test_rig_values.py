@@ -318,3 +318,26 @@ def test_every_entry_is_a_sparkplug_metric_with_its_unit(config: RodfeedConfig) 
         properties = zip(metric.properties.keys, metric.properties.values, strict=True)
         units = [p.string_value for key, p in properties if key == "engUnit"]
         assert units == ([] if value.unit is None else [value.unit.symbol]), value.name
+
+
+def test_every_entry_is_an_opcua_variable_with_its_unece_unit_and_range(
+    config: RodfeedConfig,
+) -> None:
+    from gateway.telemetry.opcua import value_path, variable_of  # noqa: PLC0415 - asyncua's room
+
+    for value in rig_values(config):
+        if Face.OPCUA not in value.faces:
+            continue
+        variable = variable_of(value)
+        assert variable.path == value_path(value)
+        assert len(variable.path) == len(value.segments) + 1, value.name
+        if value.unit is None:
+            assert variable.units is None, value.name
+        else:
+            assert variable.units is not None, value.name
+            assert (variable.units.code, variable.units.display) == (
+                value.unit.unece,
+                value.unit.symbol,
+            )
+            assert variable.units.unit_id == value.unit.unece_id
+        assert variable.range == value.range, value.name
