@@ -1,7 +1,7 @@
 """Gateway latency and idle CPU, against the fake robot on loopback.
 
     .venv/bin/python benchmarks/bench_gateway.py [--cycles N] [--idle-s S] [--sparkplug]
-        [--opcua] [--opcua-reads-per-s R]
+        [--opcua] [--opcua-reads-per-s R] [--both]
 
 1. Latency from the PLC's request frame (as the gateway receives it) to the
    mailbox write of the target, over N feed cycles: median and 99th percentile,
@@ -19,6 +19,8 @@
    process of its own (benchmarks/opcua_client.py) subscribed to every variable of the
    rig at 50 ms, with `--opcua-reads-per-s` also reading all of them that often (as far
    as the server's request pacing lets it); beside the figures with it off.
+5. With `--both`: the latency of 1. with `[sparkplug]` and `[opcua]` on together, the
+   host and the client of 3. and 4. subscribed to everything.
 
 Prints figures; asserts nothing. Aim: p99 under 5 ms (a quarter of a 20 ms cycle);
 idle CPU a few percent of one core; the Sparkplug and OPC UA faces changing neither much.
@@ -199,6 +201,11 @@ def main() -> None:
         "--opcua", action="store_true", help="also with [opcua] on and a client subscribed"
     )
     parser.add_argument("--opcua-reads-per-s", type=float, default=0.0)
+    parser.add_argument(
+        "--both",
+        action="store_true",
+        help="also with [sparkplug] and [opcua] on together, a host and a client subscribed",
+    )
     args = parser.parse_args()
     config, chain, grid = shipped_rig()
     with tempfile.TemporaryDirectory() as tmp_name:
@@ -207,7 +214,7 @@ def main() -> None:
         teach.write_text(format_teaching_csv(make_teaching(chain, grid, rigid_error())))
         model = tmp / "model.json"
         fitting.fit(config, teach, model, "paper")
-        for sub in ("a", "b", "c", "d", "e", "f"):
+        for sub in ("a", "b", "c", "d", "e", "f", "g"):
             (tmp / sub).mkdir()
         lat, buckets = asyncio.run(latency(tmp / "a", model, args.cycles))
         base = asyncio.run(cpu_over(tmp / "b", model, args.idle_s, with_gateway=False))
@@ -216,7 +223,35 @@ def main() -> None:
             sparkplug(tmp, model, args, base=base, full=full, off=lat)
         if args.opcua:
             opcua(tmp, model, args, off=lat)
+        if args.both:
+            both(tmp, model, args, off=lat)
     report(args, lat, buckets, base, full)
+
+
+def both(tmp: Path, model: Path, args: argparse.Namespace, *, off: list[float]) -> None:
+    """Sparkplug and OPC UA on in one gateway: a Sparkplug host and an OPC UA client
+    subscribed to everything, against both off."""
+    got: dict[str, Any] = {"reads_per_s": args.opcua_reads_per_s}
+    broker = Broker(tmp / "broker-both")
+    broker.start()
+    try:
+        with SparkplugHost(broker, node=load_config(environ={}).rig_id) as host:
+            section = sparkplug_section(broker) + f"[opcua]\nenabled = true\nport = {free_port()}\n"
+            on, _ = asyncio.run(latency(tmp / "g", model, args.cycles, section, opcua=got))
+            data = len(host.seen("NDATA"))
+    finally:
+        broker.kill()
+    ms = sorted(v * 1e3 for v in on)
+    print(
+        f"both: the Sparkplug host saw {data} NDATA; the OPC UA client "
+        f"{got.get('notifications', 0)} notifications of {got['variables']} variables"
+    )
+    print(
+        f"request frame -> mailbox write, sparkplug and opcua on: median "
+        f"{statistics.median(ms):.2f} ms, p99 {p99_ms(on):.2f} ms, max {ms[-1]:.2f} ms "
+        f"(both off: median {statistics.median(v * 1e3 for v in off):.2f} ms, "
+        f"p99 {p99_ms(off):.2f} ms, max {max(off) * 1e3:.2f} ms)"
+    )
 
 
 def opcua(tmp: Path, model: Path, args: argparse.Namespace, *, off: list[float]) -> None:
