@@ -203,6 +203,7 @@ _SENSOR_TITLES: dict[str, str] = {
 _POSE_AXES = ("x", "y", "z", "a", "b", "c")
 
 _TEXT_ONLY = frozenset({Face.MQTT, Face.DASHBOARD, Face.SPARKPLUG, Face.OPCUA})
+_NOT_ON_THE_PAGE = ALL_FACES - {Face.DASHBOARD}
 _LONG_TEXT = (
     "a text of up to kilobytes: Home Assistant takes 255 characters in a state (it is in "
     "the entity's attributes) and Prometheus takes numbers"
@@ -317,6 +318,8 @@ def rig_values(config: RodfeedConfig) -> tuple[RigValue, ...]:
             "The robot's status telegram comes in and no interlock holds it",
             ha=HomeAssistant("binary_sensor", object_id="robot_ready", attributes=robot),
             metric=Metric("rodfeed_robot_ready", help="1 when the robot may be moved"),
+            faces=_NOT_ON_THE_PAGE,
+            absent="the operators' page shows what holds the robot (robot/not_ready) instead",
         ),
         RigValue(
             "robot/connected",
@@ -394,6 +397,8 @@ def rig_values(config: RodfeedConfig) -> tuple[RigValue, ...]:
             "The last answer's code to the PLC (0x80 placed, 0x81 … 0x88 refused)",
             ha=HomeAssistant(diagnostic=True),
             metric=Metric("rodfeed_last_feed_code", help="The last answer's code"),
+            faces=_NOT_ON_THE_PAGE,
+            absent="the operators' page says the outcome and its reason in words",
         ),
         RigValue(
             "last_feed/command",
@@ -469,6 +474,8 @@ def rig_values(config: RodfeedConfig) -> tuple[RigValue, ...]:
             options=BUS_STATES,
             ha=HomeAssistant(diagnostic=True),
             metric=Metric("rodfeed_can_bus_state", help="The CAN controller's state"),
+            faces=_NOT_ON_THE_PAGE,
+            absent="a diagnostic: on the operators' page a bus that stops the rig is in its why",
         ),
         RigValue(
             "can/malformed_frames",
@@ -478,6 +485,8 @@ def rig_values(config: RodfeedConfig) -> tuple[RigValue, ...]:
             "CAN frames on the rig's ids that could not be read, since the start",
             ha=HomeAssistant(diagnostic=True),
             metric=Metric("rodfeed_can_malformed_frames", help="Malformed frames since start"),
+            faces=_NOT_ON_THE_PAGE,
+            absent="a diagnostic for the integrator, not the operators' page",
         ),
     ]
     return tuple(values)

@@ -22,7 +22,7 @@ from drivers.can.encoders import EncoderTracker
 from drivers.efort.telegram import RobotMode, RobotStatus
 from gateway.cli.main import main
 from gateway.dashboard.fields import sensor_value
-from gateway.dashboard.model import SENSOR_ORDER, UNITS
+from gateway.dashboard.model import SENSOR_ORDER, UNITS, Dashboard
 from gateway.service.state import RobotView, StateView, state_document
 from gateway.shared.rig_values import (
     ALL_FACES,
@@ -38,7 +38,6 @@ from gateway.shared.rig_values import (
     read,
     rig_commands,
     rig_values,
-    value_key,
 )
 from gateway.telemetry.discovery import discovery_configs
 from gateway.telemetry.metrics import GatewayMetrics, MqttView
@@ -226,16 +225,43 @@ def test_every_entry_has_one_prometheus_family_in_base_units(config: RodfeedConf
     assert "rodfeed_sensor_value" not in families
 
 
-def test_the_dashboard_shows_the_sensors_in_the_table_s_units(config: RodfeedConfig) -> None:
+def _on_the_page(dashboard: Dashboard, value: RigValue) -> Any:
+    """What the dashboard's page is sent for an entry (its sections' JSON)."""
+    head, *rest = value.path
+    if head == "sensors":
+        item = next(x for x in dashboard.section("r1", "sensors", 1.0) if x["name"] == rest[0])
+        return item["value" if rest[1].startswith("value_") else rest[1]]
+    if head == "last_feed":
+        feed = dashboard.section("r1", "feeds", 1.0)[0]
+        if rest[0] == "target":
+            return feed["target"][rest[1]]
+        return feed["stage" if rest[0] == "outcome" else "why" if rest[0] == "message" else rest[0]]
+    here: Any = dashboard.section("r1", "state", 1.0)
+    for key in value.path:
+        here = here[key]
+    return "; ".join(here) if isinstance(here, list) else here
+
+
+def test_the_dashboard_shows_every_entry_of_its_face_in_the_table_s_units(
+    config: RodfeedConfig,
+) -> None:
     assert tuple(SENSOR_UNITS) == SENSOR_ORDER
     assert {name: unit.symbol for name, unit in SENSOR_UNITS.items()} == UNITS
-    doc = document(config, fed=True)
-    for value in rig_values(config):
+    published = json.loads(json.dumps(tidy(document(config, fed=True))))
+    dashboard = Dashboard()
+    dashboard.apply("rodfeed/r1/status", b"online", 1.0)
+    dashboard.apply("rodfeed/r1/state", json.dumps(published).encode(), 1.0)
+    sensors = {x["name"]: x for x in dashboard.section("r1", "sensors", 1.0)}
+    for value in in_face(rig_values(config), Face.DASHBOARD):
+        expected = read(published, value)
+        got = _on_the_page(dashboard, value)
+        assert (got or "") == (expected or "") if value.kind is Kind.TEXT else got == expected, (
+            value.name
+        )
         if value.path[0] == "sensors" and value.unit is not None and value.quality:
-            sensor = value.path[1]
-            assert value.path[-1] == value_key(sensor)
-            number, unit = sensor_value(doc["sensors"][sensor])
-            assert (number, unit) == (read(doc, value), value.unit.symbol)
+            assert sensors[value.path[1]]["unit"] == value.unit.symbol, value.name
+            number, unit = sensor_value(published["sensors"][value.path[1]])
+            assert (number, unit) == (expected, value.unit.symbol)
 
 
 def test_faces_with_fewer_entries_say_why(values: tuple[RigValue, ...]) -> None:
@@ -243,7 +269,7 @@ def test_faces_with_fewer_entries_say_why(values: tuple[RigValue, ...]) -> None:
         missing = [v for v in values if v not in in_face(values, face)]
         assert all(v.absent for v in missing), face
     # Everything an operator acts on is in every face.
-    for name in ("state/state", "sensors/lift/value", "robot/ready", "last_feed/outcome"):
+    for name in ("state/state", "sensors/lift/value", "robot/servo", "last_feed/outcome"):
         assert next(v for v in values if v.name == name).faces == ALL_FACES
 
 
