@@ -132,6 +132,11 @@ class Metric:
 
 @dataclass(frozen=True)
 class RigValue:
+    """One value of the rig. `name` is a path of ``/``-separated segments (the Sparkplug
+    metric's name, the OPC UA browse path); `path` is where the ``state`` document holds
+    it; `quality` the path of the health that says whether the value may be trusted;
+    `faces` where it appears, `absent` why not in the others."""
+
     name: str
     title: str
     kind: Kind

@@ -69,8 +69,24 @@ FAST_TESTS: dict[str, tuple[str, ...]] = {
         "tests/drivers/sparkplug/test_payloads.py",
         "tests/drivers/sparkplug/test_edge.py",
     ),
-    # The OPC UA server and its security against asyncua's own client.
-    "asyncua": ("tests/drivers/opcua/test_opcua.py",),
+    # The OPC UA server against asyncua's own client, at the oldest asyncua it allows:
+    # the tests that go through what the driver subclasses (sessions, security, limits,
+    # the protocol's framing); the rest of the module runs on the host.
+    "asyncua": tuple(
+        f"tests/drivers/opcua/test_opcua.py::{name}"
+        for name in (
+            "test_browse_and_read_with_units_and_range",
+            "test_a_subscription_sees_a_change_within_200_ms",
+            "test_abort_is_for_everyone_and_feed_needs_a_user",
+            "test_users_log_in_over_basic256sha256_with_a_trusted_certificate",
+            "test_a_wrong_client_certificate_is_refused",
+            "test_anonymous_is_refused_off_loopback",
+            "test_hostile_arguments_are_refused_and_the_server_serves_on",
+            "test_sessions_subscriptions_and_items_are_bounded",
+            "test_a_request_of_too_many_nodes_is_refused",
+            "test_garbage_on_a_raw_socket_never_stops_the_server",
+        )
+    ),
     "numpy": ("tests/compensation/test_kinematics.py", "tests/compensation/test_kabsch.py"),
     "scipy": ("tests/compensation/test_rotations.py", "tests/compensation/test_kabsch.py"),
 }
