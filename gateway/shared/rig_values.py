@@ -324,7 +324,7 @@ def rig_values(config: RodfeedConfig) -> tuple[RigValue, ...]:
             ha=HomeAssistant("binary_sensor", object_id="robot_ready", attributes=robot),
             metric=Metric("rodfeed_robot_ready", help="1 when the robot may be moved"),
             faces=_NOT_ON_THE_PAGE,
-            absent="the operators' page shows what holds the robot (robot/not_ready) instead",
+            absent="the operators' page derives 'ready to move' from robot/not_ready",
         ),
         RigValue(
             "robot/connected",
