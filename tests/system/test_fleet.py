@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -169,13 +170,21 @@ async def test_the_page_lists_200_rigs_and_shows_each_ones_newest_state(
                 await asyncio.sleep(0.2)
             # The rig the page shows: its newest state, in words.
             await expect(page.locator("#state-word")).to_have_text(newest[fleet.names[7]] or "")
+            # The sticky bar keeps to two rows of rigs (its list scrolls): 200 buttons had
+            # covered the page they lead to.
+            bar = await page.locator("header.bar").bounding_box()
+            assert bar is not None
+            assert bar["height"] < 140, bar
+            # DASHBOARD_SCREENSHOTS=DIR: the page of a fleet, to look at (as the dashboard's
+            # own screenshots, tests/gateway/dashboard/test_dashboard_http.py).
+            if shots := os.environ.get("DASHBOARD_SCREENSHOTS"):
+                await page.screenshot(path=str(Path(shots) / "dashboard-fleet-200.png"))
 
 
 @pytest.mark.timeout(120)
 async def test_a_sparkplug_host_sees_200_edge_nodes_born_and_their_seq_unbroken(
     broker: Broker,
 ) -> None:
-    pytest.importorskip("drivers.sparkplug", reason="the Sparkplug driver is not here yet")
     from tests.support.fleet_sparkplug import FleetHost, SparkplugFleet  # noqa: PLC0415
 
     async with FleetHost(broker.host, broker.port) as host:
