@@ -217,7 +217,12 @@ class Scene:
             and event.sequence == sequence
         ]
 
-    async def until(self, predicate: Callable[[], bool], what: str, timeout_s: float = 5.0) -> None:
+    # What the processes do takes milliseconds; the deadline is for a user-mode Linux kernel
+    # that shares its cores with another run (./dev test runs the vcan tests beside the
+    # lowest versions' run), where they take seconds. Only a failure waits it out.
+    async def until(
+        self, predicate: Callable[[], bool], what: str, timeout_s: float = 15.0
+    ) -> None:
         await eventually(predicate, timeout_s, what, poll_s=0.01)
 
     async def outcome(self, request: dict[str, Any], since_s: float) -> list[int]:
