@@ -64,7 +64,7 @@ from pathlib import Path
 from typing import Any
 
 from config.links import MqttConfig
-from drivers.backoff import Backoff
+from drivers.backoff import Backoff, keep_trying
 from drivers.lifecycle import AsyncLifecycle, cancel_all
 from drivers.mqtt import transport
 from drivers.mqtt.access import CommandKeyError, command_gate, has_credentials, load_command_key
@@ -386,38 +386,25 @@ class MqttLink(AsyncLifecycle):
             raise RuntimeError("MqttLink.run() is already running")
         self._run_task = asyncio.current_task()
         self._stopped.clear()
-        logged: str | None = None  # the failure last logged: each is said once, not per try
         try:
-            while not self._closing.is_set():
-                connections = self.connections
-                try:
-                    await self._session()
-                except MqttLinkError as exc:
-                    self.last_error = exc
-                except Exception as exc:
-                    # A bug here must not take the gateway (and its CAN side) down with it:
-                    # log it loudly, record it, and keep trying like for any MQTT failure.
-                    _log.exception("MQTT link session failed unexpectedly")
-                    self.last_error = MqttLinkError(f"internal error: {exc!r}")
-                    self.last_error.__cause__ = exc
-                if self.connections != connections:
-                    # It got through the connect sequence (and was lost or closed since):
-                    # the next trouble starts a fresh backoff, and is logged again.
-                    self._backoff.reset()
-                    logged = None
-                if self._closing.is_set():
-                    break
-                delay = self._backoff.next_s()
-                if self.last_error is not None and str(self.last_error) != logged:
-                    logged = str(self.last_error)
-                    _log.warning("MQTT: %s; retrying (next in %.1f s)", logged, delay)
-                with contextlib.suppress(TimeoutError):
-                    async with asyncio.timeout(delay):
-                        await self._closing.wait()
+            await keep_trying(
+                self._session,
+                backoff=self._backoff,
+                closing=self._closing,
+                connections=lambda: self.connections,
+                expected=MqttLinkError,
+                failed=self._failed,
+                last_error=lambda: self.last_error,
+                what="MQTT",
+                log=_log,
+            )
         finally:
             self.connected = False
             self._run_task = None
             self._stopped.set()
+
+    def _failed(self, error: MqttLinkError) -> None:
+        self.last_error = error
 
     async def _session(self) -> bool:
         """One connection, from connect to loss or close. True if it got fully connected.

@@ -57,7 +57,7 @@ from pathlib import Path
 from typing import Any
 
 from config.links import SparkplugConfig
-from drivers.backoff import Backoff
+from drivers.backoff import Backoff, keep_trying
 from drivers.lifecycle import AsyncLifecycle, cancel_all
 from drivers.mqtt import transport
 from drivers.mqtt.errors import MqttLinkError, MqttTlsConfigError, MqttTlsError
@@ -454,36 +454,26 @@ class SparkplugEdge(AsyncLifecycle):
             raise RuntimeError("SparkplugEdge.run() is already running")
         self._run_task = asyncio.current_task()
         self._stopped.clear()
-        logged: str | None = None
         try:
-            while not self._closing.is_set():
-                connections = self.connections
-                try:
-                    await self._session()
-                except SparkplugError as exc:
-                    self.last_error = exc
-                except Exception as exc:
-                    # A bug here must not take the gateway down: say it, keep trying.
-                    _log.exception("Sparkplug session failed unexpectedly")
-                    self.last_error = SparkplugError(f"internal error: {exc!r}")
-                    self.last_error.__cause__ = exc
-                if self.connections != connections:
-                    self._backoff.reset()
-                    logged = None
-                if self._closing.is_set():
-                    break
-                delay = self._backoff.next_s()
-                if self.last_error is not None and str(self.last_error) != logged:
-                    logged = str(self.last_error)
-                    _log.warning("Sparkplug: %s; retrying (next in %.1f s)", logged, delay)
-                with contextlib.suppress(TimeoutError):
-                    async with asyncio.timeout(delay):
-                        await self._closing.wait()
+            await keep_trying(
+                self._session,
+                backoff=self._backoff,
+                closing=self._closing,
+                connections=lambda: self.connections,
+                expected=SparkplugError,
+                failed=self._failed,
+                last_error=lambda: self.last_error,
+                what="Sparkplug",
+                log=_log,
+            )
         finally:
             self.connected = False
             self.born = False
             self._run_task = None
             self._stopped.set()
+
+    def _failed(self, error: SparkplugError) -> None:
+        self.last_error = error
 
     async def _session(self) -> None:
         """One session, from CONNECT to its loss, the host's leaving or `close()`."""
